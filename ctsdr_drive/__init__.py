@@ -1,0 +1,1 @@
+"""ctsdr_drive."""

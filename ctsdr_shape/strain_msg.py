@@ -1,0 +1,89 @@
+"""The strain message contract as sensor_msgs/PointCloud2, built and read with numpy.
+
+Layout (README "Strain message"): height 1, width = number of gauges, FLOAT32
+fields `s` (m along the fiber), `strain` (microstrain), `quality` (quality
+factor, NaN = unknown). NaN strain marks an invalid gauge, so `is_dense` is
+false whenever one is present. Readers look fields up by name and accept
+FLOAT32 or FLOAT64 in either byte order, so other producers can feed us.
+
+No rclpy import here: only message types, so offline tools can use it too.
+"""
+from __future__ import annotations
+
+import array
+
+import numpy as np
+from sensor_msgs.msg import PointCloud2, PointField
+
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.strain import StrainFrame
+
+FIELD_NAMES = ('s', 'strain', 'quality')
+_POINT_DTYPE = np.dtype([('s', '<f4'), ('strain', '<f4'), ('quality', '<f4')])
+_NUMPY_OF_DATATYPE = {PointField.FLOAT32: 'f4', PointField.FLOAT64: 'f8'}
+_FIELDS = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+           for i, name in enumerate(FIELD_NAMES)]
+
+
+def stamp_to_ns(stamp) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def set_stamp_ns(stamp, stamp_ns: int) -> None:
+    """Write integer nanoseconds into a builtin_interfaces/Time in place."""
+    stamp.sec, stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+
+
+def frame_to_msg(frame: StrainFrame) -> PointCloud2:
+    """StrainFrame -> PointCloud2 following the strain message contract."""
+    points = np.empty(frame.size, dtype=_POINT_DTYPE)
+    points['s'] = frame.s_m
+    points['strain'] = frame.strain_ue
+    points['quality'] = frame.quality
+    msg = PointCloud2()
+    set_stamp_ns(msg.header.stamp, frame.stamp_ns)
+    msg.header.frame_id = frame.frame_id
+    msg.height = 1
+    msg.width = frame.size
+    msg.fields = list(_FIELDS)
+    msg.is_bigendian = False
+    msg.point_step = _POINT_DTYPE.itemsize
+    msg.row_step = _POINT_DTYPE.itemsize * frame.size
+    # array('B') skips the per-byte range check the generated setter runs on bytes.
+    msg.data = array.array('B', points.tobytes())
+    msg.is_dense = bool(np.isfinite(frame.strain_ue).all())
+    return msg
+
+
+def msg_to_frame(msg: PointCloud2) -> StrainFrame:
+    """PointCloud2 -> StrainFrame. Raises ShapeError when the message breaks the contract."""
+    offsets: dict[str, tuple[int, str]] = {}
+    for field in msg.fields:
+        if field.name in FIELD_NAMES:
+            kind = _NUMPY_OF_DATATYPE.get(field.datatype)
+            if kind is None or field.count != 1:
+                raise ShapeError(
+                    f"strain message field '{field.name}' has datatype {field.datatype} "
+                    f'count {field.count}; expected FLOAT32 (7) or FLOAT64 (8), count 1')
+            offsets[field.name] = (int(field.offset), kind)
+    for required in ('s', 'strain'):
+        if required not in offsets:
+            raise ShapeError(f"strain message has no field '{required}'; fields are "
+                             f'{[f.name for f in msg.fields]}')
+    n = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    data = memoryview(msg.data).cast('B') if not isinstance(msg.data, bytes) else msg.data
+    if len(data) < n * step:
+        raise ShapeError(f'strain message data holds {len(data)} bytes; {n} points of '
+                         f'{step} bytes need {n * step}')
+    order = '>' if msg.is_bigendian else '<'
+    dtype = np.dtype({'names': list(offsets),
+                      'formats': [order + kind for _, kind in offsets.values()],
+                      'offsets': [off for off, _ in offsets.values()],
+                      'itemsize': step})
+    points = np.frombuffer(data, dtype=dtype, count=n)
+    quality = points['quality'] if 'quality' in offsets else None
+    return StrainFrame.create(stamp_ns=stamp_to_ns(msg.header.stamp),
+                              frame_id=msg.header.frame_id, s_m=points['s'],
+                              strain_ue=points['strain'], quality=quality)

@@ -1,0 +1,61 @@
+"""The `ctsdr` command: one entry point, one subcommand per tool.
+
+Each subcommand lives in its own module and is imported only when used, so
+`ctsdr --help` stays fast and a tool's heavy imports never slow another.
+A subcommand module exposes `add_arguments(parser)` and `run(args) -> int`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import NamedTuple, Sequence
+
+
+class Subcommand(NamedTuple):
+    name: str
+    module: str
+    summary: str
+
+
+SUBCOMMANDS: tuple[Subcommand, ...] = (
+    Subcommand('demo', 'ctsdr_tools.demo',
+               'run the simulated rig end to end and print Table-I style errors'),
+    Subcommand('calibrate', 'ctsdr_shape.calibration_cli',
+               'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG'),
+    Subcommand('import-odisi', 'ctsdr_tools.import_odisi',
+               'convert an ODiSI export (.tsv) into a rosbag2 bag of strain messages'),
+)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='ctsdr', description='CT-SDR tools (shape sensing, interrogator, drive).')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+    for cmd in SUBCOMMANDS:
+        sub.add_parser(cmd.name, help=cmd.summary, add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _build_parser()
+    if not argv or argv[0] in ('-h', '--help'):
+        parser.print_help()
+        return 0 if argv else 2
+    by_name = {cmd.name: cmd for cmd in SUBCOMMANDS}
+    cmd = by_name.get(argv[0])
+    if cmd is None:
+        parser.error(f"unknown command '{argv[0]}'; expected one of: {', '.join(by_name)}")
+    module = importlib.import_module(cmd.module)
+    sub = argparse.ArgumentParser(prog=f'ctsdr {cmd.name}', description=cmd.summary)
+    module.add_arguments(sub)
+    args = sub.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

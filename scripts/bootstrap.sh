@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Creates (or refreshes) the project's virtual environment so that a fresh
+# Debian/Ubuntu machine with only Python 3.11+ can run the rig and the tests.
+# Usage: scripts/bootstrap.sh [--test]
+#   --test  also installs the test tools and the Debian packages the
+#           firmware-in-the-loop tests need (listed in scripts/apt-packages.txt).
+# The venv lives in $CTSDR_VENV (default: .venv in the repository).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="${CTSDR_VENV:-$root/.venv}"
+want_test=0
+[ "${1:-}" = "--test" ] && want_test=1
+
+say() { echo "[bootstrap] $*" >&2; }
+can_apt() { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; }
+apt_updated=0
+apt_install() {
+  if [ $apt_updated = 0 ]; then
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq >/dev/null
+    apt_updated=1
+  fi
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@" >/dev/null
+}
+
+py="${PYTHON:-python3}"
+if ! command -v "$py" >/dev/null 2>&1; then
+  say "no $py on PATH: install Python 3.11 or newer first"; exit 1
+fi
+if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+  say "$py is $("$py" -V 2>&1); ctsdr needs Python 3.11 or newer"; exit 1
+fi
+
+if [ ! -x "$venv/bin/python" ]; then
+  if ! "$py" -c 'import venv, ensurepip' >/dev/null 2>&1; then
+    if can_apt; then
+      say "installing python3-venv"; apt_install python3-venv
+    else
+      say "Python's venv module is missing: run 'sudo apt-get install python3-venv'"; exit 1
+    fi
+  fi
+  say "creating $venv"
+  "$py" -m venv "$venv"
+fi
+
+reqs="$root/requirements.txt"
+[ $want_test = 1 ] && reqs="$root/requirements-test.txt"
+stamp="$venv/.ctsdr-stamp$([ $want_test = 1 ] && echo -test)"
+digest="$(cat "$root/requirements.txt" "$reqs" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1)"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
+  say "installing pinned Python dependencies (first run takes a few minutes)"
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check -r "$reqs"
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$root"
+  echo "$digest" > "$stamp"
+fi
+
+if [ $want_test = 1 ] && [ -f "$root/scripts/apt-packages.txt" ]; then
+  missing=()
+  while read -r pkg; do
+    case "$pkg" in ''|'#'*) continue ;; esac
+    dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
+  done < "$root/scripts/apt-packages.txt"
+  if [ ${#missing[@]} -gt 0 ]; then
+    if can_apt; then
+      say "installing Debian packages for firmware-in-the-loop tests: ${missing[*]}"
+      apt_install "${missing[@]}" || say "WARNING: apt-get failed; firmware tests will be skipped"
+    else
+      say "WARNING: Debian packages missing (${missing[*]}): firmware-in-the-loop tests will be SKIPPED."
+      say "         Install them with: sudo apt-get install ${missing[*]}"
+    fi
+  fi
+fi

@@ -1,0 +1,36 @@
+"""ament_python set-up for the ctsdr package (one ROS package, several Python packages)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'ctsdr'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    package_data={'ctsdr_shape': ['data/*.yaml']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='ctsdr developers',
+    maintainer_email='ctsdr@example.org',
+    description='CT-SDR: OFDR strain streaming, shape reconstruction and drive.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'ctsdr = ctsdr_tools.cli:main',
+            'shape_node = ctsdr_shape.shape_node:main',
+            'odisi_node = ctsdr_interrogator.odisi_node:main',
+            'mock_odisi = ctsdr_interrogator.mock_odisi_node:main',
+            'drive_node = ctsdr_drive.drive_node:main',
+            'sim_stage = ctsdr_drive.sim_stage:main',
+        ],
+    },
+)
