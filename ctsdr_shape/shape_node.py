@@ -1,0 +1,325 @@
+"""shape_node: strain (PointCloud2) -> live shape (nav_msgs/Path), tip, markers, errors.
+
+Thin ROS wrapper around `ctsdr_shape.pipeline`. Topics (relative, so namespaces and
+remapping work):
+  in   strain        sensor_msgs/PointCloud2  strain message contract (README)
+  out  shape         nav_msgs/Path            base + one pose per gauge, in `frame_id`
+  out  tip           geometry_msgs/PoseStamped
+  out  shape_markers visualization_msgs/MarkerArray (RViz)
+  out  planned_shape nav_msgs/Path (transient local), when a plan is configured
+  out  tip_error, shape_error  std_msgs/Float64 [m], when a plan is configured
+  out  /diagnostics  diagnostic_msgs/DiagnosticArray
+Services: ~/reload_calibration (std_srvs/Trigger) re-reads `calibration_file`.
+Setting `calibration_file` (or any shape parameter) at run time swaps it in between
+frames; a bad value is rejected with the reason and the old one keeps working.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Path
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
+from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
+from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
+                                        TipDirection)
+from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
+from ctsdr_shape.trajectory import JTrajectory
+
+MAX_MARKER_POINTS = 256
+MALFORMED = 'malformed_message'
+
+
+def _describe(text: str, *, read_only: bool = False, float_range: tuple[float, float] | None = None,
+              int_range: tuple[int, int] | None = None) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=text, read_only=read_only)
+    if float_range is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float_range[0], to_value=float_range[1], step=0.0)]
+    if int_range is not None:
+        descriptor.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1],
+                                                 step=1)]
+    return descriptor
+
+
+PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
+    ('calibration_file', '', _describe(
+        "calibration YAML (see README); '' = the paper's calibration shipped with ctsdr")),
+    ('base_s_m', 0.400, _describe(
+        'fiber position of the instrument base (origin of the shape frame) [m]')),
+    ('length_m', 0.045, _describe('instrument length reconstructed from the base [m]',
+                                  float_range=(1e-4, 100.0))),
+    ('tip_direction', 'increasing_s', _describe(
+        "which way the tip lies along the fiber from the base: 'increasing_s' or "
+        "'decreasing_s'")),
+    ('frame_id', 'ctsdr_base', _describe(
+        'frame of the shape: origin at the base, +x initial insertion direction, x-y bending '
+        'plane')),
+    ('max_bridge_gauges', 3, _describe(
+        'longest run of invalid (NaN) gauges bridged by interpolation', int_range=(0, 1000))),
+    ('max_invalid_fraction', 0.2, _describe(
+        'frames with a larger share of invalid gauges in the region are refused',
+        float_range=(0.0, 1.0))),
+    ('smoothing_window', 1, _describe(
+        'moving-average width over curvature, in gauges (1 = off)', int_range=(1, 1001))),
+    ('planned_enabled', False, _describe(
+        'compare with a planned J-trajectory and publish tip_error / shape_error')),
+    ('planned_straight_m', 0.015, _describe(
+        'planned straight run before the arc [m]', float_range=(0.0, 100.0))),
+    ('planned_radius_m', 0.0, _describe(
+        'planned arc radius [m] (the NiTi tube); 0 = straight (R-infinity)',
+        float_range=(0.0, 1000.0))),
+    ('planned_bend_sign', 1, _describe('planned bend toward +y (1) or -y (-1)',
+                                       int_range=(-1, 1))),
+    ('stale_timeout_s', 1.0, _describe(
+        'diagnostics warn when no strain arrived for this long [s]', float_range=(0.01, 3600.0))),
+    ('diagnostics_period_s', 1.0, _describe('period of /diagnostics [s]', read_only=True,
+                                            float_range=(0.05, 60.0))),
+)
+
+
+def config_from_values(values: dict[str, object]) -> ShapeConfig:
+    """Parameter values -> ShapeConfig; raises ShapeError naming a bad value."""
+    try:
+        tip = TipDirection(values['tip_direction'])
+    except ValueError:
+        raise ShapeError(f"tip_direction = {values['tip_direction']!r}: expected "
+                         "'increasing_s' or 'decreasing_s'") from None
+    region = RegionOfInterest(base_s_m=float(values['base_s_m']),
+                              length_m=float(values['length_m']), tip_direction=tip)
+    options = ReconstructionOptions(max_bridge_gauges=int(values['max_bridge_gauges']),
+                                    max_invalid_fraction=float(values['max_invalid_fraction']),
+                                    smoothing_window=int(values['smoothing_window']))
+    plan = None
+    if values['planned_enabled']:
+        radius = float(values['planned_radius_m'])
+        if int(values['planned_bend_sign']) == 0:
+            raise ShapeError('planned_bend_sign = 0: expected 1 or -1')
+        plan = JTrajectory(straight_m=float(values['planned_straight_m']),
+                           radius_m=math.inf if radius == 0.0 else radius,
+                           bend_sign=int(values['planned_bend_sign']))
+    return ShapeConfig(region=region, options=options, plan=plan)
+
+
+def calibration_from_value(path: str) -> Calibration:
+    return paper_calibration() if not path else load_calibration(path)
+
+
+class ShapeNode(Node):
+    """Reconstructs the drill's shape from every strain frame."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('shape_node', **kwargs)
+        for name, default, descriptor in PARAMETERS:
+            self.declare_parameter(name, default, descriptor)
+        values = self._values()
+        self._calibration_file = str(values['calibration_file'])
+        self.pipeline = ShapePipeline(calibration_from_value(self._calibration_file),
+                                      config_from_values(values))
+        self._frame_id = str(values['frame_id'])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
+        self.create_subscription(PointCloud2, 'strain', self._on_strain, reliable, raw=True)
+        self._shape_pub = self.create_publisher(Path, 'shape', reliable)
+        self._tip_pub = self.create_publisher(PoseStamped, 'tip', reliable)
+        self._marker_pub = self.create_publisher(MarkerArray, 'shape_markers', reliable)
+        self._planned_pub = self.create_publisher(Path, 'planned_shape', latched)
+        self._tip_error_pub = self.create_publisher(Float64, 'tip_error', reliable)
+        self._shape_error_pub = self.create_publisher(Float64, 'shape_error', reliable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
+        self.create_service(Trigger, '~/reload_calibration', self._on_reload_calibration)
+
+        self._last_frame_monotonic: float | None = None
+        self._window_frames = 0
+        self._window_started = time.monotonic()
+        self._processing_s: list[float] = []
+        self._last_refusal = ''
+        self._last_errors: tuple[float, float] | None = None
+        self._publish_plan()
+        self.create_timer(float(values['diagnostics_period_s']), self._publish_diagnostics)
+        self.get_logger().info(
+            f'shape_node ready: region {self.pipeline.config.region}, calibration '
+            f"{self._calibration_file or 'paper (shipped)'}")
+
+    # -- parameters -------------------------------------------------------------------------
+    def _values(self, overrides: list[Parameter] | None = None) -> dict[str, object]:
+        values = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
+        for param in overrides or []:
+            values[param.name] = param.value
+        return values
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        values = self._values(params)
+        try:
+            config = config_from_values(values)
+            new_file = str(values['calibration_file'])
+            calibration = (calibration_from_value(new_file)
+                           if new_file != self._calibration_file else None)
+        except (ShapeError, TypeError, ValueError) as exc:
+            self.get_logger().error(f'parameter change rejected: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+        if calibration is not None:
+            self.pipeline.calibration = calibration
+            self._calibration_file = new_file
+            self.get_logger().info(f"calibration swapped to {new_file or 'paper (shipped)'}")
+        self.pipeline.config = config
+        self._frame_id = str(values['frame_id'])
+        self._publish_plan()
+        return SetParametersResult(successful=True)
+
+    def _on_reload_calibration(self, request: Trigger.Request,
+                               response: Trigger.Response) -> Trigger.Response:
+        try:
+            self.pipeline.calibration = calibration_from_value(self._calibration_file)
+        except ShapeError as exc:
+            response.success, response.message = False, f'kept the old calibration: {exc}'
+        else:
+            response.success = True
+            response.message = f"reloaded {self._calibration_file or 'paper (shipped)'}"
+        return response
+
+    # -- per frame --------------------------------------------------------------------------
+    def _on_strain(self, raw: bytes) -> None:
+        started = time.perf_counter()
+        self._last_frame_monotonic = time.monotonic()
+        self._window_frames += 1
+        try:
+            frame = msg_to_frame(deserialize_message(raw, PointCloud2))
+        except (ShapeError, ValueError, TypeError) as exc:
+            self.pipeline.count_refusal(MALFORMED)
+            self._last_refusal = f'{MALFORMED}: {exc}'
+            self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
+            return
+        try:
+            result = self.pipeline.process(frame)
+        except FrameRefused as exc:
+            self._last_refusal = str(exc)
+            self.get_logger().warning(f'strain frame refused: {exc}', throttle_duration_sec=5.0)
+            return
+        shape = result.shape
+        self._shape_pub.publish(serialize_planar_path(
+            stamp_ns=frame.stamp_ns, frame_id=self._frame_id, x_m=shape.x_m, y_m=shape.y_m,
+            heading_rad=shape.heading_rad))
+        tip = PoseStamped()
+        set_stamp_ns(tip.header.stamp, frame.stamp_ns)
+        tip.header.frame_id = self._frame_id
+        tip.pose.position.x, tip.pose.position.y = float(shape.x_m[-1]), float(shape.y_m[-1])
+        qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
+        tip.pose.orientation.z, tip.pose.orientation.w = float(qz), float(qw)
+        self._tip_pub.publish(tip)
+        self._marker_pub.publish(self._markers(tip, shape.x_m, shape.y_m))
+        if result.errors is not None:
+            self._tip_error_pub.publish(Float64(data=result.errors.tip_error_m))
+            self._shape_error_pub.publish(Float64(data=result.errors.shape_error_m))
+            self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
+        # Whole callback, publishing included: this is what must fit in a frame period.
+        self._processing_s.append(time.perf_counter() - started)
+
+    def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
+        step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))
+        index = np.unique(np.concatenate((np.arange(0, x_m.size, step), [x_m.size - 1])))
+        line = Marker(header=tip.header, ns='ctsdr_shape', id=0, type=Marker.LINE_STRIP,
+                      action=Marker.ADD)
+        line.pose.orientation.w = 1.0
+        line.scale.x = 0.001
+        line.color.r, line.color.g, line.color.b, line.color.a = 0.1, 0.6, 1.0, 1.0
+        line.points = [Point(x=float(x), y=float(y)) for x, y in zip(x_m[index], y_m[index])]
+        tip_marker = Marker(header=tip.header, ns='ctsdr_shape', id=1, type=Marker.SPHERE,
+                            action=Marker.ADD, pose=tip.pose)
+        tip_marker.scale.x = tip_marker.scale.y = tip_marker.scale.z = 0.002
+        tip_marker.color.r, tip_marker.color.a = 1.0, 1.0
+        return MarkerArray(markers=[line, tip_marker])
+
+    def _publish_plan(self) -> None:
+        plan = self.pipeline.config.plan
+        if plan is None:
+            return
+        arc = np.linspace(0.0, self.pipeline.config.region.length_m, 200)
+        xy = plan.points_m(arc)
+        self._planned_pub.publish(deserialize_message(serialize_planar_path(
+            stamp_ns=self.get_clock().now().nanoseconds, frame_id=self._frame_id,
+            x_m=xy[:, 0], y_m=xy[:, 1], heading_rad=plan.heading_rad(arc)), Path))
+
+    # -- diagnostics ------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        elapsed = max(now - self._window_started, 1e-9)
+        rate_hz = self._window_frames / elapsed
+        self._window_frames, self._window_started = 0, now
+        times_ms = np.array(self._processing_s) * 1e3
+        self._processing_s = []
+        counters = self.pipeline.counters
+        status = DiagnosticStatus(name=f'{self.get_name()}: shape reconstruction',
+                                  hardware_id=self._frame_id)
+        stale = (self._last_frame_monotonic is None
+                 or now - self._last_frame_monotonic > self.get_parameter('stale_timeout_s').value)
+        if stale:
+            status.level, status.message = DiagnosticStatus.WARN, 'no strain input'
+        elif counters.refused and self._last_refusal:
+            status.level, status.message = DiagnosticStatus.OK, 'reconstructing (some refused)'
+        else:
+            status.level, status.message = DiagnosticStatus.OK, 'reconstructing'
+        values = {
+            'input rate (Hz)': f'{rate_hz:.2f}',
+            'frames in': str(counters.frames_in),
+            'shapes published': str(counters.frames_out),
+            'frames refused': str(sum(counters.refused.values())),
+            'bridged gauges (total)': str(counters.bridged_gauges),
+            'processing time mean (ms)': f'{times_ms.mean():.3f}' if times_ms.size else 'n/a',
+            'processing time max (ms)': f'{times_ms.max():.3f}' if times_ms.size else 'n/a',
+            'calibration': self._calibration_file or 'paper (shipped)',
+            'last refusal': self._last_refusal or 'none',
+        }
+        for reason, count in sorted(counters.refused.items()):
+            values[f'refused: {reason}'] = str(count)
+        if self._last_errors is not None:
+            values['tip error (mm)'] = f'{self._last_errors[0] * 1e3:.3f}'
+            values['shape error (mm)'] = f'{self._last_errors[1] * 1e3:.3f}'
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ShapeNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ShapeError as exc:
+        rclpy.logging.get_logger('shape_node').fatal(f'cannot start: {exc}')
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
