@@ -594,7 +594,7 @@ def plot_calibration_fit(result: CalibrationFit, path: str | Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.0, 4.5), dpi=120)
+    fig = Figure(figsize=(7.5, 5.5), dpi=120)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     colours = {Direction.POSITIVE: 'tab:blue', Direction.NEGATIVE: 'tab:orange'}
@@ -613,12 +613,13 @@ def plot_calibration_fit(result: CalibrationFit, path: str | Path) -> None:
         magnitudes = np.abs([r.mean_strain_ue for r in f.residuals])
         eps = np.linspace(magnitudes.min() * 0.9, magnitudes.max() * 1.1, 200)
         ax.plot(f.direction.sign * eps, f.model.a_mm * eps ** f.model.b, '-', color=colour,
-                label=(f'$\\rho = {f.model.a_mm:.4g}\\,|\\varepsilon|^{{{f.model.b:.3f}}}$, '
+                label=(f'{f.direction.value} fit: '
+                       f'$\\rho = {f.model.a_mm:.0f}\\,|\\varepsilon|^{{{f.model.b:.3f}}}$, '
                        f'$R^2 = {f.statistics.r_squared:.4f}$'))
     ax.set_xlabel('strain [$\\mu\\varepsilon$]')
     ax.set_ylabel('radius of curvature [mm]')
     ax.set_title(f'Strain-curvature calibration ({result.source})')
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc='upper center')
+    ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.14), ncol=2)
     fig.tight_layout()
     fig.savefig(str(path), format='png')
