@@ -1,0 +1,106 @@
+"""The strain message contract and the numpy-serialized Path."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped
+from hypothesis import given, settings, strategies as st
+from nav_msgs.msg import Path
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import PointCloud2, PointField
+
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.path_cdr import serialize_planar_path
+from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain_msg import frame_to_msg, msg_to_frame
+
+
+def _frame(n: int = 50) -> StrainFrame:
+    rng = np.random.default_rng(1)
+    strain = rng.normal(0.0, 500.0, n)
+    strain[3] = np.nan
+    return StrainFrame.create(stamp_ns=1_765_000_000_123_456_789, frame_id='ctsdr_fiber',
+                              s_m=np.arange(n) * 0.00065, strain_ue=strain,
+                              quality=rng.uniform(0.0, 1.0, n))
+
+
+def test_strain_message_layout() -> None:
+    msg = frame_to_msg(_frame())
+    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 50, 12, 600)
+    assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
+        ('s', 0, PointField.FLOAT32, 1), ('strain', 4, PointField.FLOAT32, 1),
+        ('quality', 8, PointField.FLOAT32, 1)]
+    assert msg.is_dense is False
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_765_000_000, 123_456_789)
+
+
+def test_strain_message_round_trips_through_the_wire() -> None:
+    frame = _frame()
+    back = msg_to_frame(deserialize_message(serialize_message(frame_to_msg(frame)), PointCloud2))
+    assert back.stamp_ns == frame.stamp_ns and back.frame_id == 'ctsdr_fiber'
+    np.testing.assert_allclose(back.s_m, frame.s_m, rtol=1e-6)
+    np.testing.assert_allclose(back.strain_ue, frame.strain_ue, rtol=1e-6)
+    np.testing.assert_allclose(back.quality, frame.quality, rtol=1e-6)
+
+
+@pytest.mark.parametrize('bigendian', [False, True])
+def test_reader_accepts_float64_fields_in_any_order_and_byte_order(bigendian: bool) -> None:
+    order = '>' if bigendian else '<'
+    points = np.zeros(4, dtype=[('pad', 'u1', (3,)), ('strain', order + 'f8'),
+                                ('s', order + 'f8')])
+    points['strain'] = [1.0, -2.0, np.nan, 4.0]
+    points['s'] = [0.1, 0.2, 0.3, 0.4]
+    msg = PointCloud2(height=1, width=4, is_bigendian=bigendian,
+                      point_step=points.dtype.itemsize, data=points.tobytes())
+    msg.fields = [PointField(name='strain', offset=points.dtype.fields['strain'][1],
+                             datatype=PointField.FLOAT64, count=1),
+                  PointField(name='s', offset=points.dtype.fields['s'][1],
+                             datatype=PointField.FLOAT64, count=1)]
+    frame = msg_to_frame(msg)
+    np.testing.assert_array_equal(frame.s_m, [0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_array_equal(frame.strain_ue[[0, 1, 3]], [1.0, -2.0, 4.0])
+    assert np.isnan(frame.quality).all()
+
+
+def test_reader_rejects_contract_breaches() -> None:
+    msg = frame_to_msg(_frame())
+    msg.fields = msg.fields[:1]
+    with pytest.raises(ShapeError, match="no field 'strain'"):
+        msg_to_frame(msg)
+    short = frame_to_msg(_frame())
+    short.width = 51
+    with pytest.raises(ShapeError, match='holds 600 bytes; 51 points of 12 bytes need 612'):
+        msg_to_frame(short)
+    wrong = frame_to_msg(_frame())
+    wrong.fields[1].datatype = PointField.INT16
+    with pytest.raises(ShapeError, match="field 'strain' has datatype 3"):
+        msg_to_frame(wrong)
+
+
+def _reference_path(stamp_ns: int, frame_id: str, x, y, heading) -> Path:
+    path = Path()
+    path.header.stamp.sec, path.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    path.header.frame_id = frame_id
+    for xi, yi, hi in zip(x, y, heading):
+        pose = PoseStamped()
+        pose.header = path.header
+        pose.pose.position.x, pose.pose.position.y = float(xi), float(yi)
+        pose.pose.orientation.z, pose.pose.orientation.w = float(np.sin(hi / 2)), float(np.cos(hi / 2))
+        path.poses.append(pose)
+    return path
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(0, 12),
+       frame_id=st.text(st.characters(exclude_characters='\x00', exclude_categories=('Cs',)),
+                        max_size=12),
+       stamp_ns=st.integers(0, (2 ** 31 - 1) * 1_000_000_000))
+def test_numpy_path_equals_rclpy_serialization(n: int, frame_id: str, stamp_ns: int) -> None:
+    rng = np.random.default_rng(n)
+    x, y, heading = rng.normal(size=(3, n))
+    ours = serialize_planar_path(stamp_ns=stamp_ns, frame_id=frame_id, x_m=x, y_m=y,
+                                 heading_rad=heading)
+    reference = _reference_path(stamp_ns, frame_id, x, y, heading)
+    # Same length as rclpy's own bytes (padding content differs: Fast CDR leaves it unset)
+    assert len(ours) == len(serialize_message(reference))
+    assert deserialize_message(ours, Path) == reference
