@@ -1,0 +1,224 @@
+"""sim_stage: a simulated drive Arduino behind a real pseudo-terminal.
+
+The drive node opens the pty exactly as it would open /dev/ttyUSB0. The device
+behaviour is `device_model.DeviceModel` (the firmware's rules in Python), run in
+real time by one thread; faults are injected on demand: unplug (the pty closes),
+garbage bytes, dropped or delayed replies, a spontaneous reset. Runnable without ROS::
+
+    sim_stage [--link /tmp/ctsdr-stage]   # prints the port path, serves until Ctrl-C
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import signal
+import sys
+import tempfile
+import threading
+import time
+import tty
+from pathlib import Path
+
+from ctsdr_drive.device_model import DeviceModel, Physical
+from ctsdr_drive.protocol import DriveError, ResetCause
+
+TICK_S = 0.001
+
+
+class SimStage:
+    """One simulated controller on a pty; `port` is a stable symlink to the current pty."""
+
+    def __init__(self, *, link: str | os.PathLike[str] | None = None,
+                 physical: Physical | None = None) -> None:
+        self._tmpdir: tempfile.TemporaryDirectory[str] | None = None
+        if link is None:
+            self._tmpdir = tempfile.TemporaryDirectory(prefix='ctsdr-sim-')
+            link = Path(self._tmpdir.name) / 'ttyCTSDR'
+        self.port = str(link)
+        self._lock = threading.RLock()
+        self.model = DeviceModel(physical=physical or Physical())
+        self._t0 = time.monotonic()
+        self._master = -1
+        self._slave = -1
+        self._drop_replies = 0
+        self._delay_s = 0.0
+        self._delayed: list[tuple[float, bytes]] = []
+        self._stop = threading.Event()
+        self._plugged = threading.Event()
+        self._open_pty()
+        self._thread = threading.Thread(target=self._run, name='sim_stage', daemon=True)
+        self._thread.start()
+
+    # --- pty -----------------------------------------------------------------------------------
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)       # no echo, no line discipline: what a USB CDC port gives
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        tmp = self.port + '.new'
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.port)
+        self._plugged.set()
+
+    def _close_pty(self) -> None:
+        self._plugged.clear()
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                os.close(fd)
+        self._master = self._slave = -1
+
+    def now(self) -> float:
+        """Simulation clock, seconds (wall clock since start)."""
+        return time.monotonic() - self._t0
+
+    @property
+    def physical(self) -> Physical:
+        return self.model.physical
+
+    # --- fault injection -----------------------------------------------------------------------
+    def unplug(self) -> None:
+        """The USB cable is pulled: the pty goes away; the board loses power (outputs off)."""
+        with self._lock:
+            self._close_pty()
+            if os.path.lexists(self.port):
+                os.unlink(self.port)
+            self.model.reset(self.now(), ResetCause.POWER)   # banner goes nowhere
+
+    def replug(self) -> None:
+        """A new pty appears under the same port path; the board boots (banner)."""
+        with self._lock:
+            if self._master >= 0:
+                return
+            self._open_pty()
+
+    def reset(self) -> None:
+        """A spontaneous reset (brown-out, DTR): outputs off, banner, position unknown."""
+        with self._lock:
+            self._write(self.model.reset(self.now(), ResetCause.EXTERNAL))
+
+    def inject_garbage(self, data: bytes) -> None:
+        """Bytes on the line towards the host, as from a noisy cable."""
+        with self._lock:
+            self._write(data, raw=True)
+
+    def drop_replies(self, count: int) -> None:
+        """The next `count` output chunks (lines) from the device are lost."""
+        with self._lock:
+            self._drop_replies = count
+
+    def delay_replies(self, delay_s: float) -> None:
+        """Everything the device says arrives `delay_s` late (0 turns it off)."""
+        with self._lock:
+            self._delay_s = delay_s
+
+    def set_estop_button(self, pressed: bool) -> None:
+        with self._lock:
+            self.model.physical.estop_button = pressed
+
+    def set_joystick(self, x: float) -> None:
+        with self._lock:
+            self.model.physical.joystick = max(-1.0, min(1.0, x))
+
+    # --- loop ----------------------------------------------------------------------------------
+    def _write(self, data: bytes, *, raw: bool = False) -> None:
+        if not data or self._master < 0:
+            return
+        if not raw and self._drop_replies > 0:
+            lines = data.split(b'\n')[:-1]
+            while lines and self._drop_replies > 0:
+                lines.pop(0)
+                self._drop_replies -= 1
+            data = b''.join(line + b'\n' for line in lines)
+            if not data:
+                return
+        if not raw and self._delay_s > 0:
+            self._delayed.append((self.now() + self._delay_s, data))
+            return
+        try:
+            os.write(self._master, data)
+        except (BlockingIOError, OSError):
+            pass    # nobody reading and the pty buffer is full: the bytes are lost, like on a UART
+
+    def _run(self) -> None:
+        last = self.now()
+        while not self._stop.is_set():
+            master = self._master
+            if master < 0:
+                self._plugged.wait(0.05)
+                with self._lock:
+                    now = self.now()
+                    self.model.advance(now, now - last)
+                    last = now
+                continue
+            try:
+                ready, _, _ = select.select([master], [], [], TICK_S)
+            except (OSError, ValueError):
+                continue
+            with self._lock:
+                if master != self._master:
+                    continue
+                now = self.now()
+                out = bytearray(self.model.advance(now, now - last))
+                last = now
+                if ready:
+                    try:
+                        data = os.read(master, 4096)
+                    except (BlockingIOError, InterruptedError):
+                        data = b''
+                    except OSError:
+                        data = b''      # EIO: no process has the slave open; keep serving
+                    out += self.model.receive(data, now)
+                self._write(bytes(out))
+                due = [d for d in self._delayed if d[0] <= now]
+                if due:
+                    self._delayed = [d for d in self._delayed if d[0] > now]
+                    for _, data in due:
+                        os.write(self._master, data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        with self._lock:
+            self._close_pty()
+            if os.path.lexists(self.port):
+                os.unlink(self.port)
+        if self._tmpdir is not None:
+            self._tmpdir.cleanup()
+
+    def __enter__(self) -> SimStage:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description='Simulated ctsdr drive Arduino on a pseudo-terminal.')
+    parser.add_argument('--link', help='path of the symlink to the pty (default: a temporary one)')
+    parser.add_argument('--start-mm', type=float, default=5.0,
+                        help='carriage position above the min switch at power-up, mm')
+    args = parser.parse_args(argv)
+    from ctsdr_drive.protocol import STEPS_PER_MM
+    try:
+        sim = SimStage(link=args.link, physical=Physical(start_steps=round(args.start_mm * STEPS_PER_MM)))
+    except (OSError, DriveError) as exc:
+        print(f'sim_stage: {exc}', file=sys.stderr)
+        return 1
+    print(sim.port, flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
