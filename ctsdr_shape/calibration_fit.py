@@ -112,10 +112,7 @@ def parse_jig_csv(text: str, *, source: str = '<string>') -> tuple[JigSample, ..
 
     Raises ShapeError naming the source, the line and the offending value.
     """
-    try:
-        rows = list(_numbered_rows(text))
-    except csv.Error as exc:
-        raise ShapeError(f'{source}: not a readable CSV: {exc}') from None
+    rows = list(_numbered_rows(text, source))
     if not rows:
         raise ShapeError(f'{source}: no header row; expected columns {", ".join(JIG_COLUMNS)}')
     header_line, header = rows[0]
@@ -139,11 +136,19 @@ def parse_jig_csv(text: str, *, source: str = '<string>') -> tuple[JigSample, ..
     return tuple(samples)
 
 
-def _numbered_rows(text: str) -> Iterable[tuple[int, list[str]]]:
+def _numbered_rows(text: str, source: str) -> Iterable[tuple[int, list[str]]]:
+    """(first physical line, cells) of each row that is not blank or a '#' comment."""
     reader = csv.reader(io.StringIO(text, newline=''), strict=True)
     start = 1
-    for cells in reader:
-        # line_num counts physical lines read so far; a row starts after the previous one.
+    while True:
+        try:
+            cells = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise ShapeError(f'{source}: line {reader.line_num}: not readable as CSV: '
+                             f'{exc}') from None
+        # line_num counts physical lines read so far (a quoted cell may span several).
         line, start = start, reader.line_num + 1
         if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith('#'):
             continue
