@@ -502,7 +502,7 @@ def fit_direction(samples: Sequence[JigSample], direction: Direction, *,
             n_samples=int(values.size), mean_strain_ue=mean,
             strain_sd_ue=float(values.std(ddof=1)) if values.size > 1 else math.nan,
             implied_radius_mm=implied,
-            offset_too_large=implied < _STRAIGHT_OFFSET_RADIUS_FACTOR * max(radius))
+            offset_too_large=bool(implied < _STRAIGHT_OFFSET_RADIUS_FACTOR * radius.max()))
 
     return DirectionFit(
         direction=direction, model=model, a_mm=a_est, b=b_est, confidence=confidence,
