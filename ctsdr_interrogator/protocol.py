@@ -1,0 +1,542 @@
+"""ODiSI Measurement Streaming Protocol: message records, decoding and encoding, no ROS.
+
+Decoding follows ../shared/reference/odisi-streaming.md. Plain functions with an
+explicit receive time (nmea_navsat_driver style): `decode_message(json_text,
+received_ns=...)` returns one of `Acknowledgement`, `Metadata`, `Measurement`,
+`Tare` or raises `DecodeError` carrying a `DropReason`, so the caller can count
+what it drops by reason. Encoding (`*_document`, `encode_frame`) serves the mock
+instrument, the tests and the benchmark, so all of them speak the same bytes.
+
+Units: the wire carries mm (locations, pitch), m (length) and microstrain; the
+records here carry metres and microstrain.
+"""
+from __future__ import annotations
+
+import calendar
+import datetime as _dt
+import enum
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence, Union
+
+import numpy as np
+import orjson
+
+from ctsdr_interrogator.checksum import Coverage, covered_bytes, crc16_function, format_checksum
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
+
+UINT32_MODULUS = 1 << 32
+MAX_CHANNEL = 8
+MEASUREMENT_VERSION = 2
+
+JsonLoads = Callable[[Union[bytes, str]], Any]
+
+
+class DropReason(enum.Enum):
+    """Why a frame or message was not turned into output."""
+
+    BUFFER_OVERFLOW = 'buffer_overflow'
+    FRAMING = 'framing'
+    CHECKSUM = 'checksum'
+    MALFORMED_JSON = 'malformed_json'
+    NOT_AN_OBJECT = 'not_an_object'
+    UNKNOWN_TYPE = 'unknown_type'
+    MISSING_FIELD = 'missing_field'
+    WRONG_TYPE = 'wrong_type'
+    BAD_VALUE = 'bad_value'
+    LENGTH_MISMATCH = 'length_mismatch'
+    METADATA_MISMATCH = 'metadata_mismatch'
+    NO_METADATA = 'no_metadata'
+    EMPTY_DATA = 'empty_data'
+    NOT_MEASURING = 'not_measuring'
+    OTHER_CHANNEL = 'other_channel'
+
+
+class DecodeError(InterrogatorError):
+    """A message that must be dropped; `reason` says which counter it goes to."""
+
+    def __init__(self, reason: DropReason, detail: str) -> None:
+        super().__init__(f'{reason.value}: {detail}')
+        self.reason = reason
+        self.detail = detail
+
+
+class SystemStatus(enum.Enum):
+    ACKNOWLEDGED = ''            # the empty metadata sent on connect
+    STOPPED = 'stopped'
+    MEASURING = 'measuring'
+    OTHER = 'other'
+
+
+@dataclass(frozen=True)
+class Gage:
+    name: str
+    location_m: float
+    index: int
+
+
+@dataclass(frozen=True)
+class Segment:
+    """`size` gauges evenly spaced at the sensor's pitch from `location_m`."""
+
+    name: str
+    location_m: float
+    size: int
+    index: int
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    channel: int
+    sensor_name: str
+    sensor_type: str
+    length_m: float
+    gage_pitch_m: float
+    units: str
+    gages: tuple[Gage, ...] = ()
+    segments: tuple[Segment, ...] = ()
+
+    @property
+    def gauge_count(self) -> int:
+        if not self.gages and not self.segments:
+            return len(self._fallback_positions())
+        return len(self.gages) + sum(seg.size for seg in self.segments)
+
+    def positions_m(self) -> np.ndarray:
+        """Gauge positions in measurement order: gages first, then each segment's vector.
+
+        A sensor listing neither gages nor segments is read as one full-fiber segment
+        from 0 m at the gage pitch over `length (m)` (the metadata's own layout words).
+        """
+        if not self.gages and not self.segments:
+            return self._fallback_positions()
+        parts = [np.array([g.location_m for g in self.gages], dtype=np.float64)]
+        for seg in self.segments:
+            parts.append(seg.location_m + np.arange(seg.size, dtype=np.float64)
+                         * self.gage_pitch_m)
+        return np.concatenate(parts)
+
+    def _fallback_positions(self) -> np.ndarray:
+        if self.gage_pitch_m <= 0.0:
+            return np.empty(0)
+        count = int(math.floor(self.length_m / self.gage_pitch_m + 1e-9))
+        return np.arange(count, dtype=np.float64) * self.gage_pitch_m
+
+
+@dataclass(frozen=True)
+class Acknowledgement:
+    json_text: bytes
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class Metadata:
+    status: SystemStatus
+    system_status: str
+    measurement_rate_hz: float
+    sensors: tuple[SensorConfig, ...]
+    test_name: str
+    notes: str
+    product: str
+    file_type: str
+    software_version: str
+    hardware_version: str
+    json_text: bytes
+    received_ns: int
+
+    def sensor(self, channel: int) -> SensorConfig | None:
+        for sensor in self.sensors:
+            if sensor.channel == channel:
+                return sensor
+        return None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    message_version: int
+    product: str
+    serial_number: str
+    sequence: int
+    stamp_ns: int
+    channel: int
+    gauge_count: int
+    strain_ue: np.ndarray
+    quality: np.ndarray
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class Tare:
+    message_version: int
+    product: str
+    serial_number: str
+    channel: int
+    gauge_count: int
+    strain_ue: np.ndarray
+    received_ns: int
+
+
+Message = Union[Acknowledgement, Metadata, Measurement, Tare]
+
+
+# ---------------------------------------------------------------------------- decoding
+
+def decode_message(json_text: bytes, *, received_ns: int, loads: JsonLoads = orjson.loads,
+                   honor_time_zone: bool = False) -> Message:
+    """Decode one message's JSON text. Raises DecodeError (with a DropReason) when bad."""
+    try:
+        doc = loads(json_text)
+    except (ValueError, TypeError, RecursionError) as exc:  # orjson.JSONDecodeError is ValueError
+        raise DecodeError(DropReason.MALFORMED_JSON, f'{exc}') from None
+    if not isinstance(doc, dict):
+        raise DecodeError(DropReason.NOT_AN_OBJECT,
+                          f'message is a JSON {type(doc).__name__}; expected an object')
+    kind = _get(doc, 'message type', str).strip().lower()
+    if kind == 'measurement':
+        return _measurement(doc, received_ns, honor_time_zone)
+    if kind == 'metadata':
+        status = doc.get('system status', None)
+        if status == '' and not doc.get('sensors'):
+            return Acknowledgement(json_text=bytes(json_text), received_ns=received_ns)
+        return _metadata(doc, json_text, received_ns)
+    if kind in ('acknowledgement', 'acknowledgment', 'ack'):
+        return Acknowledgement(json_text=bytes(json_text), received_ns=received_ns)
+    if kind == 'tare':
+        return _tare(doc, received_ns)
+    raise DecodeError(DropReason.UNKNOWN_TYPE, f"'message type' = {kind!r}; expected "
+                      "'metadata', 'measurement' or 'tare'")
+
+
+_NoneType = type(None)
+_NUMBER_TYPES = {int, float}
+_NULLABLE_NUMBER_TYPES = {int, float, _NoneType}
+
+
+def _get(doc: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
+         default: Any = ...) -> Any:
+    if key not in doc:
+        if default is not ...:
+            return default
+        raise DecodeError(DropReason.MISSING_FIELD, f"no field '{key}'")
+    value = doc[key]
+    # bool is an int in Python, never a number on this wire
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+        raise DecodeError(DropReason.WRONG_TYPE, f"field '{key}' = {_short(value)} is "
+                          f'{type(value).__name__}; expected {_kind_name(kind)}')
+    return value
+
+
+def _get_int(doc: Mapping[str, Any], key: str, lo: int, hi: int, default: Any = ...) -> int:
+    value = _get(doc, key, int, default)
+    if value is default and default is not ...:
+        return value
+    if not lo <= value <= hi:
+        raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' = {value}; expected "
+                          f'{lo}..{hi}')
+    return value
+
+
+def _get_number(doc: Mapping[str, Any], key: str, default: Any = ...) -> float:
+    value = _get(doc, key, (int, float), default)
+    if value is default and default is not ...:
+        return value
+    if not math.isfinite(value):
+        raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' = {value}; expected finite")
+    return float(value)
+
+
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return ' or '.join(k.__name__ for k in kinds)
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + '...'
+
+
+def float_array(values: Any, key: str) -> np.ndarray:
+    """A JSON list of numbers/null -> float64 array with NaN for null; strict about types."""
+    if not isinstance(values, list):
+        raise DecodeError(DropReason.WRONG_TYPE, f"field '{key}' is {type(values).__name__}; "
+                          'expected a list of numbers')
+    # numpy would quietly accept '1.5' and True; the wire carries neither
+    kinds = set(map(type, values))
+    if not kinds <= _NULLABLE_NUMBER_TYPES:
+        bad = sorted(k.__name__ for k in kinds - _NULLABLE_NUMBER_TYPES)
+        raise DecodeError(DropReason.WRONG_TYPE, f"field '{key}' holds {', '.join(bad)}; "
+                          'expected numbers or null')
+    try:
+        return np.array(values, dtype=np.float64)
+    except (OverflowError, ValueError, TypeError) as exc:
+        raise DecodeError(DropReason.BAD_VALUE, f"field '{key}': {exc}") from None
+
+
+def measurement_stamp_ns(doc: Mapping[str, Any], *, honor_time_zone: bool = False) -> int:
+    """UTC acquisition time from the time fields, integer ns since the epoch.
+
+    `microseconds`, when present, is read as the full sub-second value if its
+    thousands equal `milliseconds` (e.g. ms 123, us 123456), else as the
+    microseconds within the millisecond (ms 123, us 456 -> .123456 s).
+    """
+    year = _get_int(doc, 'year', 1970, 9999)
+    month = _get_int(doc, 'month', 1, 12)
+    day = _get_int(doc, 'day', 1, 31)
+    hours = _get_int(doc, 'hours', 0, 23)
+    minutes = _get_int(doc, 'minutes', 0, 59)
+    seconds = _get_int(doc, 'seconds', 0, 60)
+    millis = _get_int(doc, 'milliseconds', 0, 999)
+    micros = _get_int(doc, 'microseconds', 0, 999_999, default=None)
+    if micros is None:
+        sub_us = millis * 1000
+    elif micros // 1000 == millis:
+        sub_us = micros
+    elif micros < 1000:
+        sub_us = millis * 1000 + micros
+    else:
+        raise DecodeError(DropReason.BAD_VALUE, f"'microseconds' = {micros} agrees with "
+                          f"neither reading of 'milliseconds' = {millis}")
+    try:
+        _dt.date(year, month, day)
+    except ValueError as exc:
+        raise DecodeError(DropReason.BAD_VALUE, f'date {year}-{month}-{day}: {exc}') from None
+    epoch_s = calendar.timegm((year, month, day, hours, minutes, seconds, 0, 0, 0))
+    if honor_time_zone:
+        epoch_s -= utc_offset_s(doc.get('time zone'))
+    return epoch_s * 1_000_000_000 + sub_us * 1000
+
+
+_OFFSET = re.compile(r'^\s*(?:UTC|GMT)?\s*([+-])\s*(\d{1,2})(?::?(\d{2}))?\s*$', re.IGNORECASE)
+
+
+def utc_offset_s(zone: Any) -> int:
+    """'UTC-05:00', '+0200', '-5' -> offset east of UTC in seconds; names/unknown -> 0."""
+    if not isinstance(zone, str):
+        return 0
+    match = _OFFSET.match(zone)
+    if not match:
+        return 0
+    sign = -1 if match.group(1) == '-' else 1
+    return sign * (int(match.group(2)) * 3600 + int(match.group(3) or 0) * 60)
+
+
+def _channel(doc: Mapping[str, Any]) -> int:
+    return _get_int(doc, 'channel', 1, MAX_CHANNEL)
+
+
+def _gauge_data(doc: Mapping[str, Any]) -> tuple[int, np.ndarray]:
+    count = _get_int(doc, 'number of gages', 0, 10_000_000)
+    data = float_array(_get(doc, 'data', list), 'data')
+    if data.size == 0:
+        raise DecodeError(DropReason.EMPTY_DATA, f"'data' is empty; 'number of gages' = {count}")
+    if data.size != count:
+        raise DecodeError(DropReason.LENGTH_MISMATCH, f"'data' holds {data.size} values; "
+                          f"'number of gages' = {count}")
+    return count, data
+
+
+def _measurement(doc: dict, received_ns: int, honor_time_zone: bool) -> Measurement:
+    count, data = _gauge_data(doc)
+    quality = float_array(_get(doc, 'quality factor', list), 'quality factor')
+    if quality.size != count:
+        raise DecodeError(DropReason.LENGTH_MISMATCH, f"'quality factor' holds {quality.size} "
+                          f"values; 'number of gages' = {count}")
+    return Measurement(
+        message_version=_get_int(doc, 'message version', 0, 1_000_000, default=MEASUREMENT_VERSION),
+        product=_get(doc, 'product', str, default=''),
+        serial_number=str(_get(doc, 'system serial number', (str, int), default='')),
+        sequence=_get_int(doc, 'sequence number', 0, UINT32_MODULUS - 1),
+        stamp_ns=measurement_stamp_ns(doc, honor_time_zone=honor_time_zone),
+        channel=_channel(doc), gauge_count=count, strain_ue=data, quality=quality,
+        received_ns=received_ns)
+
+
+def _tare(doc: dict, received_ns: int) -> Tare:
+    count, data = _gauge_data(doc)
+    return Tare(
+        message_version=_get_int(doc, 'message version', 0, 1_000_000, default=MEASUREMENT_VERSION),
+        product=_get(doc, 'product', str, default=''),
+        serial_number=str(_get(doc, 'system serial number', (str, int), default='')),
+        channel=_channel(doc), gauge_count=count, strain_ue=data, received_ns=received_ns)
+
+
+def _rate_hz(value: Any) -> float:
+    if isinstance(value, bool):
+        raise DecodeError(DropReason.WRONG_TYPE, "'measurement rate' is a bool")
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):
+        text = value.strip().lower().removesuffix('hz').strip()
+        try:
+            return float(text) if text else math.nan
+        except ValueError:
+            pass
+    raise DecodeError(DropReason.BAD_VALUE, f"'measurement rate' = {_short(value)}; expected "
+                      "a number of Hz")
+
+
+def _sensor(doc: Any) -> SensorConfig:
+    if not isinstance(doc, dict):
+        raise DecodeError(DropReason.WRONG_TYPE, f"a 'sensors' entry is {type(doc).__name__}; "
+                          'expected an object')
+    pitch_mm = _get_number(doc, 'gage pitch (mm)', default=math.nan)
+    gages = []
+    for entry in _get(doc, 'gages', list, default=[]):
+        if not isinstance(entry, dict):
+            raise DecodeError(DropReason.WRONG_TYPE, "a 'gages' entry is not an object")
+        gages.append(Gage(name=str(_get(entry, 'gage name', (str, int), default='')),
+                          location_m=_get_number(entry, 'location (mm)') * 1e-3,
+                          index=_get_int(entry, 'index', 0, 10_000_000, default=len(gages))))
+    segments = []
+    for entry in _get(doc, 'segments', list, default=[]):
+        if not isinstance(entry, dict):
+            raise DecodeError(DropReason.WRONG_TYPE, "a 'segments' entry is not an object")
+        segments.append(Segment(name=str(_get(entry, 'segment name', (str, int), default='')),
+                                location_m=_get_number(entry, 'location (mm)') * 1e-3,
+                                size=_get_int(entry, 'size', 0, 10_000_000),
+                                index=_get_int(entry, 'index', 0, 10_000_000,
+                                               default=len(segments))))
+    if segments and not (math.isfinite(pitch_mm) and pitch_mm > 0.0):
+        raise DecodeError(DropReason.BAD_VALUE, f"'gage pitch (mm)' = {pitch_mm}; segments "
+                          'need a pitch > 0')
+    return SensorConfig(
+        channel=_channel(doc), sensor_name=str(_get(doc, 'sensor name', (str, int), default='')),
+        sensor_type=str(_get(doc, 'sensor type', (str, int), default='')),
+        length_m=_get_number(doc, 'length (m)', default=math.nan),
+        gage_pitch_m=pitch_mm * 1e-3, units=str(_get(doc, 'units', str, default='')),
+        gages=tuple(gages), segments=tuple(segments))
+
+
+def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
+    system_status = _get(doc, 'system status', str)
+    try:
+        status = SystemStatus(system_status.strip().lower())
+    except ValueError:
+        status = SystemStatus.OTHER
+    sensors = tuple(_sensor(entry) for entry in _get(doc, 'sensors', list, default=[]))
+
+    def text(key: str) -> str:
+        value = doc.get(key, '')
+        return value if isinstance(value, str) else str(value)
+
+    return Metadata(
+        status=status, system_status=system_status,
+        measurement_rate_hz=_rate_hz(doc.get('measurement rate', math.nan)),
+        sensors=sensors, test_name=text('test name'), notes=text('notes'),
+        product=text('product'), file_type=text('file type'),
+        software_version=text('software version'), hardware_version=text('hardware version'),
+        json_text=bytes(json_text), received_ns=received_ns)
+
+
+# ---------------------------------------------------------------------------- encoding
+
+@dataclass(frozen=True)
+class Instrument:
+    """Identity fields the instrument puts in its messages."""
+
+    product: str = 'ODiSI 6104'
+    serial_number: str = 'MOCK-0001'
+    software_version: str = '2.4.2'
+    hardware_version: str = '1'
+    time_zone: str = 'UTC'
+
+
+def sensor_document(sensor: SensorConfig) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        'channel': sensor.channel, 'sensor name': sensor.sensor_name,
+        'sensor type': sensor.sensor_type, 'length (m)': sensor.length_m,
+        'gage pitch (mm)': round(sensor.gage_pitch_m * 1e3, 6), 'units': sensor.units}
+    if sensor.gages:
+        doc['gages'] = [{'gage name': g.name, 'location (mm)': round(g.location_m * 1e3, 6),
+                         'index': g.index} for g in sensor.gages]
+    if sensor.segments:
+        doc['segments'] = [{'segment name': s.name, 'location (mm)': round(s.location_m * 1e3, 6),
+                            'size': s.size, 'index': s.index} for s in sensor.segments]
+    return doc
+
+
+def metadata_document(*, status: SystemStatus, sensors: Sequence[SensorConfig],
+                      rate_hz: float, instrument: Instrument, test_name: str = '',
+                      notes: str = '') -> dict[str, Any]:
+    if status is SystemStatus.ACKNOWLEDGED:  # what the instrument sends on connect
+        return {'message type': 'metadata', 'system status': '', 'measurement rate': 0,
+                'sensors': [], 'test name': '', 'notes': '', 'product': '', 'file type': '',
+                'software version': '', 'hardware version': ''}
+    return {'message type': 'metadata', 'system status': status.value,
+            'measurement rate': rate_hz, 'sensors': [sensor_document(s) for s in sensors],
+            'test name': test_name, 'notes': notes, 'product': instrument.product,
+            'file type': 'ODiSI 6xxx streaming', 'software version': instrument.software_version,
+            'hardware version': instrument.hardware_version}
+
+
+def time_fields(stamp_ns: int) -> dict[str, int]:
+    seconds, sub_ns = divmod(int(stamp_ns), 1_000_000_000)
+    t = _dt.datetime.fromtimestamp(seconds, tz=_dt.timezone.utc)
+    micros = sub_ns // 1000
+    return {'year': t.year, 'month': t.month, 'day': t.day, 'hours': t.hour,
+            'minutes': t.minute, 'seconds': t.second, 'milliseconds': micros // 1000,
+            'microseconds': micros}
+
+
+def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Sequence[Any],
+                         quality: Sequence[Any], instrument: Instrument,
+                         gauge_count: int | None = None) -> dict[str, Any]:
+    doc: dict[str, Any] = {'message type': 'measurement', 'message version': MEASUREMENT_VERSION,
+                           'product': instrument.product,
+                           'system serial number': instrument.serial_number,
+                           'sequence number': int(sequence) % UINT32_MODULUS}
+    doc.update(time_fields(stamp_ns))
+    doc.update({'time zone': instrument.time_zone, 'channel': channel,
+                'number of gages': len(data) if gauge_count is None else gauge_count,
+                'data': data, 'quality factor': quality})
+    return doc
+
+
+def tare_document(*, channel: int, data: Sequence[Any], instrument: Instrument) -> dict[str, Any]:
+    return {'message type': 'tare', 'message version': MEASUREMENT_VERSION,
+            'product': instrument.product, 'system serial number': instrument.serial_number,
+            'channel': channel, 'number of gages': len(data), 'data': data}
+
+
+def values_for_json(values: np.ndarray, decimals: int | None) -> np.ndarray:
+    """Round for the wire; NaN stays NaN (orjson writes it as null)."""
+    arr = np.asarray(values, dtype=np.float64)
+    return arr if decimals is None else np.round(arr, decimals)
+
+
+def dumps(doc: Mapping[str, Any]) -> bytes:
+    """JSON text as the instrument writes it: numpy arrays as lists, NaN as null."""
+    return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+@dataclass(frozen=True)
+class FrameFormat:
+    """How frames are checksummed (both ends must agree until the variant is known)."""
+
+    variant: str = 'arc'
+    coverage: Coverage = Coverage.JSON_CRLF
+    _crc: Callable[[bytes], int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, '_crc', crc16_function(self.variant))
+
+    def checksum(self, json_text: bytes) -> int:
+        return self._crc(covered_bytes(json_text, self.coverage))
+
+    def encode(self, json_text: bytes, *, checksum: int | None = None) -> bytes:
+        """JSON + CRLF + 4 hex + NUL; `checksum` overrides the computed one (fault injection)."""
+        value = self.checksum(json_text) if checksum is None else checksum
+        return json_text + CHECKSUM_SEPARATOR + format_checksum(value) + TERMINATOR
+
+
+def encode_document(doc: Mapping[str, Any], fmt: FrameFormat) -> bytes:
+    return fmt.encode(dumps(doc))
+
+
+def parse_checksum(digits: bytes) -> int:
+    try:
+        return int(digits, 16)
+    except ValueError:
+        raise InterrogatorError(f'checksum {digits!r} is not hexadecimal') from None

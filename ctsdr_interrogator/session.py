@@ -1,0 +1,392 @@
+"""The receiving end of one ODiSI link, ROS-free: bytes in, strain frames and events out.
+
+`OdisiSession` owns the framer, the checksum policy, the latest metadata, the
+per-channel sequence trackers, the policy for measurements that arrive while
+the instrument does not report `measuring`, and every counter the node puts on
+/diagnostics. Nothing here raises on bad input: each bad frame is dropped and
+counted by `DropReason`. Transport and ROS wiring live elsewhere (transport.py,
+odisi_node.py), so all of this is tested without sockets or DDS.
+
+Policy for measurements while not `measuring` (`NotMeasuringPolicy`):
+- `publish`: publish everything (the instrument's View mode data too);
+- `drop`: publish only while the latest metadata says `measuring`;
+- `hold` (default): keep them, bounded by `hold_s` and `hold_max_frames`; a
+  `measuring` metadata releases them (a real run whose first measurements came
+  before its metadata, a reported quirk); `stopped`, an acknowledgement, the
+  link dropping or age beyond `hold_s` discards them as `not_measuring` (View
+  mode: disarmed, no `measuring` metadata ever comes; Arm sends `stopped`).
+"""
+from __future__ import annotations
+
+import collections
+import enum
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, NamedTuple, Union
+
+import numpy as np
+import orjson
+
+from ctsdr_interrogator.checksum import ChecksumMode, Coverage, DEFAULT_VARIANT
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.framer import DEFAULT_MAX_BUFFER_BYTES, Framer, split_frame
+from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
+                                         JsonLoads, Measurement, Metadata, SensorConfig,
+                                         SystemStatus, Tare, UINT32_MODULUS, decode_message,
+                                         parse_checksum)
+from ctsdr_shape.strain import StrainFrame
+
+
+class LinkState(enum.Enum):
+    """What the node knows about the instrument (published on ~/state)."""
+
+    DISCONNECTED = 'disconnected'
+    CONNECTED = 'connected'          # TCP up, nothing received yet
+    ACKNOWLEDGED = 'acknowledged'
+    STOPPED = 'stopped'
+    MEASURING = 'measuring'
+    OTHER = 'other'                  # a status word we do not know
+
+
+_STATE_OF_STATUS = {SystemStatus.ACKNOWLEDGED: LinkState.ACKNOWLEDGED,
+                    SystemStatus.STOPPED: LinkState.STOPPED,
+                    SystemStatus.MEASURING: LinkState.MEASURING,
+                    SystemStatus.OTHER: LinkState.OTHER}
+
+
+class NotMeasuringPolicy(enum.Enum):
+    PUBLISH = 'publish'
+    DROP = 'drop'
+    HOLD = 'hold'
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    channels: tuple[int, ...] = (1,)
+    frame_ids: tuple[str, ...] = ('ctsdr_fiber',)
+    checksum_mode: ChecksumMode = ChecksumMode.COUNT
+    checksum_variant: str = DEFAULT_VARIANT
+    checksum_coverage: Coverage = Coverage.JSON_CRLF
+    not_measuring_policy: NotMeasuringPolicy = NotMeasuringPolicy.HOLD
+    hold_s: float = 6.0
+    hold_max_frames: int = 400
+    max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES
+    honor_time_zone: bool = False
+    emit_raw: bool = False
+    loads: JsonLoads = orjson.loads
+
+    def __post_init__(self) -> None:
+        if not self.channels or len(set(self.channels)) != len(self.channels) \
+                or any(not 1 <= c <= 8 for c in self.channels):
+            raise InterrogatorError(f'channels = {list(self.channels)}: expected distinct '
+                                    'channel numbers 1..8')
+        if len(self.frame_ids) != len(self.channels):
+            raise InterrogatorError(f'{len(self.frame_ids)} frame ids for '
+                                    f'{len(self.channels)} channels; expected one per channel')
+        if not self.hold_s > 0.0 or self.hold_max_frames < 1:
+            raise InterrogatorError(f'hold_s = {self.hold_s}, hold_max_frames = '
+                                    f'{self.hold_max_frames}: expected > 0 and >= 1')
+
+
+# ---------------------------------------------------------------------------- events
+
+class StrainEvent(NamedTuple):
+    channel: int
+    sequence: int
+    frame: StrainFrame
+    received_ns: int
+
+
+class TareEvent(NamedTuple):
+    channel: int
+    frame: StrainFrame
+
+
+class MetadataEvent(NamedTuple):
+    metadata: Metadata
+    layout_changed: bool
+
+
+class StateEvent(NamedTuple):
+    state: LinkState
+
+
+class RawFrameEvent(NamedTuple):
+    frame: bytes
+    received_ns: int
+
+
+class IdentityEvent(NamedTuple):
+    product: str
+    serial_number: str
+
+
+Event = Union[StrainEvent, TareEvent, MetadataEvent, StateEvent, RawFrameEvent, IdentityEvent]
+
+
+# ---------------------------------------------------------------------------- counters
+
+class SequenceTracker:
+    """Per-channel sequence numbers: gaps and missing counts across the uint32 wrap."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.gaps = 0
+        self.missing = 0
+        self.restarts = 0   # went backwards: duplicate, reorder or an instrument restart
+
+    def update(self, sequence: int) -> int:
+        """Record `sequence`; return how many numbers were skipped before it."""
+        if self.last is None:
+            self.last = sequence
+            return 0
+        skipped = (sequence - self.last - 1) % UINT32_MODULUS
+        self.last = sequence
+        if skipped == 0:
+            return 0
+        if skipped >= UINT32_MODULUS // 2:
+            self.restarts += 1
+            return 0
+        self.gaps += 1
+        self.missing += skipped
+        return skipped
+
+
+@dataclass
+class SessionStats:
+    bytes_received: int = 0
+    frames: int = 0
+    messages: collections.Counter = field(default_factory=collections.Counter)
+    drops: collections.Counter = field(default_factory=collections.Counter)
+    checksum_checked: int = 0
+    checksum_mismatches: int = 0
+    leading_garbage_bytes: int = 0
+    published: collections.Counter = field(default_factory=collections.Counter)
+    released_from_hold: int = 0
+    layout_changes: int = 0
+    connects: int = 0
+    disconnects: int = 0
+    parse_times_s: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=512))
+
+    def drop(self, reason: DropReason) -> None:
+        self.drops[reason.value] += 1
+
+    @property
+    def dropped(self) -> int:
+        return sum(self.drops.values())
+
+
+class _Layout(NamedTuple):
+    sensor: SensorConfig
+    positions_m: np.ndarray
+
+
+# ---------------------------------------------------------------------------- session
+
+class OdisiSession:
+    """Stateful decoder of one instrument link. Feed bytes with their receive time."""
+
+    def __init__(self, config: SessionConfig | None = None, *,
+                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+        self.config = config or SessionConfig()
+        self._clock_ns = clock_ns
+        self.framer = Framer(max_buffer_bytes=self.config.max_buffer_bytes)
+        self.format = FrameFormat(self.config.checksum_variant, self.config.checksum_coverage)
+        self.stats = SessionStats()
+        self.state = LinkState.DISCONNECTED
+        self.metadata: Metadata | None = None
+        self.product = ''
+        self.serial_number = ''
+        self.sequences = {c: SequenceTracker() for c in self.config.channels}
+        self._frame_ids = dict(zip(self.config.channels, self.config.frame_ids))
+        self._layouts: dict[int, _Layout] = {}
+        self._held: collections.deque[StrainEvent] = collections.deque()
+        self._overflows_seen = 0
+
+    # -- link events -----------------------------------------------------------------
+    def on_connect(self) -> list[Event]:
+        self.stats.connects += 1
+        self.framer.reset()
+        return self._set_state(LinkState.CONNECTED)
+
+    def on_disconnect(self) -> list[Event]:
+        self.stats.disconnects += 1
+        if self.framer.reset():
+            self.stats.drop(DropReason.FRAMING)   # a message cut by the link
+        self._discard_held()
+        return self._set_state(LinkState.DISCONNECTED)
+
+    # -- data ------------------------------------------------------------------------
+    def feed(self, data: bytes, received_ns: int | None = None) -> list[Event]:
+        """Consume received bytes; return the events they produced, in order."""
+        now = self._clock_ns() if received_ns is None else received_ns
+        self.stats.bytes_received += len(data)
+        events: list[Event] = []
+        frames = self.framer.feed(data)
+        overflows = self.framer.stats.overflows
+        for _ in range(overflows - self._overflows_seen):
+            self.stats.drop(DropReason.BUFFER_OVERFLOW)
+        self._overflows_seen = overflows
+        for frame in frames:
+            self.stats.frames += 1
+            if self.config.emit_raw:
+                events.append(RawFrameEvent(frame, now))
+            events.extend(self._frame(frame, now))
+        self._expire_held(now)
+        return events
+
+    def _frame(self, frame: bytes, now: int) -> list[Event]:
+        started = time.perf_counter()
+        try:
+            parts = split_frame(frame)
+        except InterrogatorError:
+            self.stats.drop(DropReason.FRAMING)
+            return []
+        self.stats.leading_garbage_bytes += parts.leading_bytes
+        if self.config.checksum_mode is not ChecksumMode.OFF:
+            self.stats.checksum_checked += 1
+            if self.format.checksum(parts.json_text) != parse_checksum(parts.checksum_hex):
+                self.stats.checksum_mismatches += 1
+                if self.config.checksum_mode is ChecksumMode.DROP:
+                    self.stats.drop(DropReason.CHECKSUM)
+                    return []
+        try:
+            message = decode_message(parts.json_text, received_ns=now, loads=self.config.loads,
+                                     honor_time_zone=self.config.honor_time_zone)
+            self.stats.messages[type(message).__name__.lower()] += 1
+            if isinstance(message, Measurement):
+                events = self._measurement(message)
+                self.stats.parse_times_s.append(time.perf_counter() - started)
+                return events
+            if isinstance(message, Metadata):
+                return self._metadata(message)
+            if isinstance(message, Tare):
+                return self._tare(message)
+            return self._acknowledgement(message)
+        except DecodeError as exc:
+            self.stats.drop(exc.reason)
+            return []
+
+    def _acknowledgement(self, _: Acknowledgement) -> list[Event]:
+        self._discard_held()
+        return self._set_state(LinkState.ACKNOWLEDGED)
+
+    def _metadata(self, metadata: Metadata) -> list[Event]:
+        changed_text = self.metadata is None or metadata.json_text != self.metadata.json_text
+        layout_changed = False
+        for channel in self.config.channels:
+            sensor = metadata.sensor(channel)
+            old = self._layouts.get(channel)
+            if sensor is None:
+                layout_changed |= old is not None
+                self._layouts.pop(channel, None)
+                continue
+            if old is None or old.sensor != sensor:
+                layout_changed = True
+                self._layouts[channel] = _Layout(sensor, sensor.positions_m())
+        if layout_changed:
+            self.stats.layout_changes += 1
+        self.metadata = metadata
+        events: list[Event] = []
+        if changed_text:
+            events.append(MetadataEvent(metadata, layout_changed))
+        events.extend(self._set_state(_STATE_OF_STATUS[metadata.status]))
+        if metadata.status is SystemStatus.MEASURING:
+            events.extend(self._release_held(metadata.received_ns))
+        else:
+            self._discard_held()
+        return events
+
+    def _identity(self, product: str, serial: str) -> list[Event]:
+        if (product, serial) == (self.product, self.serial_number):
+            return []
+        self.product, self.serial_number = product, serial
+        return [IdentityEvent(product, serial)]
+
+    def _layout_for(self, channel: int, count: int) -> _Layout:
+        layout = self._layouts.get(channel)
+        if layout is None:
+            raise DecodeError(DropReason.NO_METADATA, f'no metadata describes channel {channel}')
+        if layout.positions_m.size != count:
+            raise DecodeError(DropReason.METADATA_MISMATCH, f'channel {channel} carries {count} '
+                              f'gauges; its metadata describes {layout.positions_m.size}')
+        return layout
+
+    def _measurement(self, m: Measurement) -> list[Event]:
+        events = self._identity(m.product, m.serial_number)
+        tracker = self.sequences.get(m.channel)
+        if tracker is None:
+            raise DecodeError(DropReason.OTHER_CHANNEL, f'channel {m.channel} not configured')
+        tracker.update(m.sequence)
+        layout = self._layout_for(m.channel, m.gauge_count)
+        frame = StrainFrame(stamp_ns=m.stamp_ns, frame_id=self._frame_ids[m.channel],
+                            s_m=layout.positions_m, strain_ue=m.strain_ue, quality=m.quality)
+        event = StrainEvent(m.channel, m.sequence, frame, m.received_ns)
+        policy = self.config.not_measuring_policy
+        if self.state is LinkState.MEASURING or policy is NotMeasuringPolicy.PUBLISH:
+            self.stats.published[m.channel] += 1
+            events.append(event)
+        elif policy is NotMeasuringPolicy.DROP:
+            self.stats.drop(DropReason.NOT_MEASURING)
+        else:
+            self._held.append(event)
+            while len(self._held) > self.config.hold_max_frames:
+                self._held.popleft()
+                self.stats.drop(DropReason.NOT_MEASURING)
+        return events
+
+    def _tare(self, tare: Tare) -> list[Event]:
+        events = self._identity(tare.product, tare.serial_number)
+        if tare.channel not in self._frame_ids:
+            raise DecodeError(DropReason.OTHER_CHANNEL, f'channel {tare.channel} not configured')
+        layout = self._layout_for(tare.channel, tare.gauge_count)
+        frame = StrainFrame(stamp_ns=tare.received_ns, frame_id=self._frame_ids[tare.channel],
+                            s_m=layout.positions_m, strain_ue=tare.strain_ue,
+                            quality=np.full(tare.gauge_count, np.nan))
+        events.append(TareEvent(tare.channel, frame))
+        return events
+
+    # -- hold policy -----------------------------------------------------------------
+    def _release_held(self, now: int) -> Iterable[Event]:
+        released = []
+        horizon = now - int(self.config.hold_s * 1e9)
+        while self._held:
+            event = self._held.popleft()
+            if event.received_ns < horizon:
+                self.stats.drop(DropReason.NOT_MEASURING)
+                continue
+            self.stats.published[event.channel] += 1
+            self.stats.released_from_hold += 1
+            released.append(event)
+        return released
+
+    def _expire_held(self, now: int) -> None:
+        horizon = now - int(self.config.hold_s * 1e9)
+        while self._held and self._held[0].received_ns < horizon:
+            self._held.popleft()
+            self.stats.drop(DropReason.NOT_MEASURING)
+
+    def _discard_held(self) -> None:
+        for _ in range(len(self._held)):
+            self.stats.drop(DropReason.NOT_MEASURING)
+        self._held.clear()
+
+    @property
+    def held(self) -> int:
+        return len(self._held)
+
+    def _set_state(self, state: LinkState) -> list[Event]:
+        if state is self.state:
+            return []
+        self.state = state
+        return [StateEvent(state)]
+
+    # -- summaries -------------------------------------------------------------------
+    @property
+    def gaps(self) -> int:
+        return sum(t.gaps for t in self.sequences.values())
+
+    @property
+    def missing(self) -> int:
+        return sum(t.missing for t in self.sequences.values())
