@@ -413,7 +413,7 @@ class DeviceModel:
                 self._finish(ErrorCode.LIMIT_HIT, keep_state=True)
                 self._raise_alarm(Alarm.HARD_LIMIT, now)
                 return
-            if self.position == m.target and not m.stopping:
+            if self.position == m.target:
                 if m.homing:
                     self._finish(ErrorCode.HOMING_FAILED, keep_state=True)
                     self._raise_alarm(Alarm.HOMING_FAILED, now)
@@ -432,5 +432,7 @@ class DeviceModel:
         if self.state is State.HOLD and code is ErrorCode.STOPPED and self.held is not None:
             return      # held: target kept, no done until RESUME finishes or STOP drops it
         self._done(m.seq, code)
+        if code is ErrorCode.OK:
+            self.held = None
         if not keep_state and self.state in (State.MOVING, State.JOG, State.HOMING, State.HOLD):
             self.state = State.IDLE if self.alarm is Alarm.NONE else State.ALARM

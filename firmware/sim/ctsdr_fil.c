@@ -1,0 +1,229 @@
+/* ctsdr_fil: firmware-in-the-loop harness for the ctsdr drive firmware under simavr.
+ *
+ * Loads the compiled sketch (ELF) into a simulated ATmega328P at 16 MHz, bridges its UART to
+ * a pseudo-terminal through simavr's uart_pty part and points LINK (our own symlink, never
+ * /tmp/simavr-uart0, which every instance overwrites) at it. It plays the machine around the
+ * Nano: counts STEP edges with DIR, opens the limit switches from the carriage position the
+ * steps imply, holds the e-stop button and joystick, and reads the drill output (PWM duty of
+ * OC0A and the DRILL_EN pin). Simulated time is paced to the wall clock unless --free.
+ *
+ *   ctsdr_fil FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]
+ *
+ * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit
+ * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never).
+ *
+ * Build: gcc -O2 -o ctsdr_fil ctsdr_fil.c $(pkg-config --cflags --libs simavr simavrparts) -lpthread
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <fcntl.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/prctl.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <simavr/avr_adc.h>
+#include <simavr/avr_extint.h>
+#include <simavr/avr_ioport.h>
+#include <simavr/avr_uart.h>
+#include <simavr/parts/uart_pty.h>
+#include <simavr/sim_avr.h>
+#include <simavr/sim_elf.h>
+
+#define F_CPU 16000000ULL
+#define REG_PORTB 0x25
+#define REG_PORTD 0x2B
+#define REG_TCCR0A 0x44
+#define REG_OCR0A 0x47
+
+static avr_t *avr;
+static uart_pty_t uart;
+static avr_irq_t *pin_limit_min, *pin_limit_max, *pin_estop, *adc0;
+
+static long start_steps = 2000, max_switch = 32400;
+static int dir_level = 0, step_level = 0, en_level = 0;
+static unsigned long steps = 0;
+static long net = 0;
+static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1;
+static int duty = 0, min_level = -1, max_level = -1, estop_pressed = 0;
+
+static double sim_s(long long cycle) { return cycle < 0 ? -1.0 : (double)cycle / F_CPU; }
+
+static void drive_switches(void) {
+  long phys = start_steps + net;
+  int min_now = phys <= 0 ? 0 : 1, max_now = phys >= max_switch ? 0 : 1;   /* active low */
+  if (min_now != min_level) { min_level = min_now; avr_raise_irq(pin_limit_min, min_now); }
+  if (max_now != max_level) { max_level = max_now; avr_raise_irq(pin_limit_max, max_now); }
+}
+
+static void step_hook(avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)param;
+  int v = value ? 1 : 0;
+  if (v && !step_level) {
+    steps++;
+    net += dir_level ? 1 : -1;
+    if (first_step < 0) first_step = (long long)avr->cycle;
+    last_step = (long long)avr->cycle;
+    drive_switches();
+  }
+  step_level = v;
+}
+
+static void dir_hook(avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)param;
+  dir_level = value ? 1 : 0;
+}
+
+static void en_hook(avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)param;
+  int v = value ? 1 : 0;
+  if (!v && en_level) en_fall = (long long)avr->cycle;
+  en_level = v;
+}
+
+static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)value; (void)param;
+  last_rx = (long long)avr->cycle;
+}
+
+/* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
+static int read_duty(void) {
+  if (avr->data[REG_TCCR0A] & 0x80) return avr->data[REG_OCR0A];
+  return (avr->data[REG_PORTD] & 0x40) ? 255 : 0;
+}
+
+static void print_stat(double wall) {
+  printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
+         "duty_off=%.6f rx=%.6f wall=%.6f\n",
+         sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
+         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), wall);
+  fflush(stdout);
+}
+
+static double wall_now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+static void set_inputs_idle(void) {
+  min_level = max_level = -1;
+  drive_switches();
+  avr_raise_irq(pin_estop, estop_pressed ? 0 : 1);
+  avr_raise_irq(adc0, 2500);          /* joystick centred */
+}
+
+static int handle_command(char *line, double wall) {
+  int v;
+  if (!strncmp(line, "stat", 4)) print_stat(wall);
+  else if (sscanf(line, "estop %d", &v) == 1) {
+    estop_pressed = v != 0;
+    avr_raise_irq(pin_estop, estop_pressed ? 0 : 1);
+    printf("ok\n"); fflush(stdout);
+  } else if (sscanf(line, "adc %d", &v) == 1) {
+    avr_raise_irq(adc0, (uint32_t)v);
+    printf("ok\n"); fflush(stdout);
+  } else if (!strncmp(line, "reset", 5)) {
+    avr_reset(avr);
+    step_level = 0; en_level = 0;
+    set_inputs_idle();
+    printf("ok\n"); fflush(stdout);
+  } else if (!strncmp(line, "clear", 5)) {
+    steps = 0; first_step = last_step = en_fall = duty_off = -1;
+    printf("ok\n"); fflush(stdout);
+  } else if (!strncmp(line, "quit", 4)) return 1;
+  else { printf("error unknown command\n"); fflush(stdout); }
+  return 0;
+}
+
+int main(int argc, char **argv) {
+  if (argc < 3) {
+    fprintf(stderr, "usage: %s FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]\n", argv[0]);
+    return 2;
+  }
+  int paced = 1;
+  for (int i = 3; i < argc; ++i) {
+    if (!strcmp(argv[i], "--free")) paced = 0;
+    else if (!strcmp(argv[i], "--start-steps") && i + 1 < argc) start_steps = atol(argv[++i]);
+    else if (!strcmp(argv[i], "--max-switch") && i + 1 < argc) max_switch = atol(argv[++i]);
+    else { fprintf(stderr, "unknown argument %s\n", argv[i]); return 2; }
+  }
+  prctl(PR_SET_PDEATHSIG, SIGKILL);     /* never outlive the test that started us */
+
+  elf_firmware_t fw;
+  memset(&fw, 0, sizeof fw);
+  if (elf_read_firmware(argv[1], &fw) != 0) { fprintf(stderr, "cannot read %s\n", argv[1]); return 1; }
+  strcpy(fw.mmcu, "atmega328p");
+  fw.frequency = F_CPU;
+  avr = avr_make_mcu_by_name(fw.mmcu);
+  if (!avr) { fprintf(stderr, "no atmega328p in simavr\n"); return 1; }
+  avr_init(avr);
+  avr_load_firmware(avr, &fw);
+  avr->vcc = avr->avcc = avr->aref = 5000;
+  /* simavr 1.6 re-polls INT0/INT1 every cycle while they are low; we use neither, keep it off. */
+  avr_extint_set_strict_lvl_trig(avr, 0, 0);
+  avr_extint_set_strict_lvl_trig(avr, 1, 0);
+
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 4), step_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 5), dir_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 0), en_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT), rx_hook, NULL);
+  pin_limit_min = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 1);
+  pin_limit_max = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 2);
+  pin_estop = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 4);
+  adc0 = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0);
+  set_inputs_idle();
+
+  /* uart_pty_connect prints its own note on stdout; ours comes after it. */
+  uart_pty_init(avr, &uart);
+  uart_pty_connect(&uart, '0');
+  unlink(argv[2]);
+  if (symlink(uart.pty.slavename, argv[2]) != 0) {
+    fprintf(stderr, "cannot link %s -> %s: %s\n", argv[2], uart.pty.slavename, strerror(errno));
+    return 1;
+  }
+  printf("pty %s\n", uart.pty.slavename);
+  fflush(stdout);
+
+  fcntl(0, F_SETFL, fcntl(0, F_GETFL) | O_NONBLOCK);
+  char cmd[256];
+  size_t cmd_len = 0;
+  double t0 = wall_now();
+  uint64_t next_check = F_CPU / 1000;
+  for (;;) {
+    int st = avr_run(avr);
+    if (st == cpu_Done || st == cpu_Crashed) {
+      fprintf(stderr, "simavr stopped: state %d\n", st);
+      unlink(argv[2]);
+      _exit(1);
+    }
+    if (avr->cycle < next_check) continue;
+    next_check = avr->cycle + F_CPU / 1000;             /* every simulated millisecond */
+    int d = read_duty();
+    if (d == 0 && duty != 0) duty_off = (long long)avr->cycle;
+    duty = d;
+    double wall = wall_now() - t0;
+    if (paced) {
+      double ahead = (double)avr->cycle / F_CPU - wall;
+      if (ahead > 0.0005) {
+        struct timespec ts = {0, (long)(ahead * 1e9)};
+        nanosleep(&ts, NULL);
+      }
+    }
+    for (;;) {
+      char ch;
+      ssize_t n = read(0, &ch, 1);
+      if (n == 0) { unlink(argv[2]); _exit(0); }   /* parent gone: no uart_pty_stop (it can hang) */
+      if (n < 0) break;
+      if (ch == '\n') {
+        cmd[cmd_len] = 0;
+        cmd_len = 0;
+        if (handle_command(cmd, wall)) { unlink(argv[2]); _exit(0); }
+      } else if (cmd_len < sizeof cmd - 1) cmd[cmd_len++] = ch;
+    }
+  }
+}

@@ -1,0 +1,210 @@
+"""Drive test back-ends: the same protocol suite runs against sim_stage and the real firmware.
+
+`SimBackend` wraps `ctsdr_drive.sim_stage.SimStage` (in process). `FirmwareBackend` runs the
+compiled sketch under simavr through firmware/sim/ctsdr_fil.c, which counts STEP edges and
+reads the drill output. Both expose `port` and `probe()` with the same fields, so a test
+asserts what the motor and the drill really did. Also used by test/bench_drive.py.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+FIRMWARE_DIR = REPO_ROOT / 'firmware' / 'ctsdr_drive'
+HARNESS_SRC = REPO_ROOT / 'firmware' / 'sim' / 'ctsdr_fil.c'
+SIMAVR_INCLUDE = Path('/usr/include/simavr')
+ARDUINO_MK = Path('/usr/share/arduino/Arduino.mk')
+ARDUINO_CORE = Path('/usr/share/arduino/hardware/arduino/avr/cores/arduino')
+
+
+@dataclass(frozen=True)
+class Probe:
+    """What the stage and drill physically did; times in the back-end's clock (s), NaN = never."""
+
+    t: float
+    steps: int              # STEP pulses
+    position_steps: int     # carriage position (switch frame)
+    first_step_t: float
+    last_step_t: float
+    drill_on: bool          # drill enabled or PWM duty > 0
+    drill_off_t: float      # last time the drill output went off
+    last_rx_t: float        # last byte the device received from the host
+
+
+def firmware_missing() -> str | None:
+    """Why the firmware-in-the-loop tests cannot run here, or None."""
+    missing = []
+    for tool in ('avr-gcc', 'avr-g++', 'make', 'gcc'):
+        if shutil.which(tool) is None:
+            missing.append(tool)
+    for path, pkg in ((ARDUINO_MK, 'arduino-mk'), (ARDUINO_CORE, 'arduino-core-avr'),
+                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev'),
+                      (SIMAVR_INCLUDE / 'parts' / 'uart_pty.h', 'libsimavr-dev')):
+        if not path.exists():
+            missing.append(f'{path} ({pkg})')
+    if missing:
+        return ('firmware-in-the-loop needs ' + ', '.join(missing) +
+                ': run scripts/bootstrap.sh --test as root, or apt-get install the packages in '
+                'scripts/apt-packages.txt')
+    return None
+
+
+@dataclass(frozen=True)
+class FirmwareBuild:
+    elf: Path
+    harness: Path
+
+
+def build_firmware(out_dir: Path) -> FirmwareBuild:
+    """Compile the sketch with arduino-mk and the simavr harness with gcc into `out_dir`."""
+    obj = out_dir / 'fw'
+    result = subprocess.run(['make', '-s', '-C', str(FIRMWARE_DIR), f'OBJDIR={obj}'],
+                            capture_output=True, text=True, timeout=300)
+    if result.returncode != 0:
+        raise RuntimeError(f'firmware build failed:\n{result.stdout}\n{result.stderr}')
+    elves = sorted(obj.glob('*.elf'))
+    if not elves:
+        raise RuntimeError(f'firmware build left no ELF in {obj}')
+    harness = out_dir / 'ctsdr_fil'
+    result = subprocess.run(['gcc', '-O2', '-Wall', f'-I{SIMAVR_INCLUDE}', '-o', str(harness),
+                             str(HARNESS_SRC), '-lsimavrparts', '-lsimavr', '-lpthread'],
+                            capture_output=True, text=True, timeout=120)
+    if result.returncode != 0:
+        raise RuntimeError(f'harness build failed:\n{result.stderr}')
+    return FirmwareBuild(elves[0], harness)
+
+
+def _nan(x: float) -> float:
+    return math.nan if x < 0 else x
+
+
+class FirmwareBackend:
+    """The compiled firmware in simavr behind a pty; simulated time paced to the wall clock."""
+
+    name = 'firmware'
+
+    def __init__(self, build: FirmwareBuild, *, start_steps: int = 2000) -> None:
+        self._tmp = tempfile.TemporaryDirectory(prefix='ctsdr-fil-')
+        self.port = str(Path(self._tmp.name) / 'ttyFIL')
+        self._proc = subprocess.Popen(
+            [str(build.harness), str(build.elf), self.port, '--start-steps', str(start_steps)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+        self._lock = threading.Lock()
+        deadline = time.monotonic() + 10.0
+        while True:
+            line = self._proc.stdout.readline()
+            if line.startswith('pty '):
+                break
+            if not line or time.monotonic() > deadline:
+                raise RuntimeError(f'harness did not start: {self._proc.stderr.read()}')
+        # The sketch prints its banner right after reset; give it its boot time so that a
+        # test never races the boot banner (the host synchronises with HELLO anyway).
+        self._wait_sim(0.3)
+
+    def _ask(self, line: str) -> str:
+        with self._lock:
+            self._proc.stdin.write(line + '\n')
+            self._proc.stdin.flush()
+            while True:
+                reply = self._proc.stdout.readline()
+                if not reply:
+                    raise RuntimeError('harness exited')
+                if reply.startswith(('stat ', 'ok', 'error')):
+                    return reply.strip()
+
+    def _wait_sim(self, seconds: float) -> None:
+        t_end = self.probe().t + seconds
+        while self.probe().t < t_end:
+            time.sleep(0.02)
+
+    def probe(self) -> Probe:
+        fields = dict(kv.split('=', 1) for kv in self._ask('stat').split()[1:])
+        f = {k: float(v) for k, v in fields.items()}
+        duty_on = f['duty'] > 0
+        drill_off = max(f['en_fall'], f['duty_off'])
+        return Probe(f['t'], int(f['steps']), int(f['pos']), _nan(f['first']), _nan(f['last']),
+                     bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']))
+
+    def now(self) -> float:
+        return self.probe().t
+
+    def clear(self) -> None:
+        self._ask('clear')
+
+    def reset(self) -> None:
+        self._ask('reset')
+
+    def set_estop_button(self, pressed: bool) -> None:
+        self._ask(f'estop {int(pressed)}')
+
+    def set_joystick(self, x: float) -> None:
+        self._ask(f'adc {round(2500 + 2500 * max(-1.0, min(1.0, x)))}')
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            try:
+                self._proc.stdin.write('quit\n')
+                self._proc.stdin.flush()
+                self._proc.wait(timeout=2.0)
+            except (OSError, subprocess.TimeoutExpired):
+                self._proc.kill()
+                self._proc.wait()
+        for stream in (self._proc.stdin, self._proc.stdout, self._proc.stderr):
+            stream.close()
+        self._tmp.cleanup()
+
+
+class SimBackend:
+    """sim_stage in process."""
+
+    name = 'sim'
+
+    def __init__(self, *, start_steps: int = 2000) -> None:
+        from ctsdr_drive.device_model import Physical
+        from ctsdr_drive.sim_stage import SimStage
+        self.sim = SimStage(physical=Physical(start_steps=start_steps))
+        self.port = self.sim.port
+
+    def probe(self) -> Probe:
+        with self.sim._lock:
+            p = self.sim.physical
+            return Probe(self.sim.now(), p.steps_emitted, p.position_steps, p.first_step_t, p.last_step_t,
+                         p.drill_output_rpm > 0 or self.sim.model.rpm_target > 0, p.drill_off_t, p.last_rx_t)
+
+    def now(self) -> float:
+        return self.sim.now()
+
+    def clear(self) -> None:
+        with self.sim._lock:
+            self.sim.physical.reset_counters()
+
+    def reset(self) -> None:
+        self.sim.reset()
+
+    def set_estop_button(self, pressed: bool) -> None:
+        self.sim.set_estop_button(pressed)
+
+    def set_joystick(self, x: float) -> None:
+        self.sim.set_joystick(x)
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def wait_for(condition, timeout_s: float, poll_s: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(poll_s)
+    return bool(condition())
+
+
