@@ -1,0 +1,455 @@
+"""Mock Luna ODiSI: a TCP server that speaks the streaming protocol, ROS-free.
+
+Run without ROS:  python -m ctsdr_interrogator.mock_odisi --help
+As a ROS node (insertion from joint_states): mock_odisi (mock_odisi_node.py).
+
+Behaviour, as the real instrument (../shared/reference/odisi-streaming.md):
+binds 127.0.0.1:50000 by default, serves one client at a time; on connect it
+sends the acknowledgement, then (Arm) metadata `stopped`, a tare per channel,
+(Start) metadata `measuring`, then measurements at `rate_hz` and metadata every
+`metadata_period_s`. Frames are JSON + CRLF + 4 hex checksum + NUL. The
+instrument measures whether or not a client listens: sequence numbers and
+stamps follow the wall clock (by default the sequence number is the count of
+measurement periods since the Unix epoch, mod 2^32), so a client that
+reconnects - or a mock that was restarted - shows the missed measurements as
+a sequence gap, as on the real unit.
+
+What it measures comes from `SensingModel` (or from an ODiSI export file
+replayed through the protocol). Faults on demand (`Fault`), by schedule
+(`kind@N`: before the N-th measurement of the run) or at run time (`inject`).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import enum
+import math
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, NamedTuple, Sequence
+
+import numpy as np
+
+from ctsdr_interrogator.checksum import Coverage
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Gage, Instrument, Segment,
+                                         SensorConfig, SystemStatus, dumps, measurement_document,
+                                         metadata_document, tare_document, values_for_json)
+from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,
+                                              scripted_insertion_m, tube_radius_m)
+from ctsdr_shape.calibration import load_calibration, paper_calibration
+from ctsdr_shape.trajectory import JTrajectory
+
+
+class Fault(enum.Enum):
+    DISCONNECT = 'disconnect'            # half a measurement, then the socket closes
+    GARBAGE = 'garbage'                  # random bytes ended by NUL, then carry on
+    TRUNCATED = 'truncated'              # a measurement cut short, NUL-terminated
+    BAD_CHECKSUM = 'bad_checksum'        # a measurement with a wrong checksum
+    SEQUENCE_GAP = 'sequence_gap'        # skip `gap_size` sequence numbers
+    EMPTY_DATA = 'empty_data'            # a measurement with "data": []
+    METADATA_CHANGE = 'metadata_change'  # stop, new layout (fewer gauges), start
+    VIEW_MODE = 'view_mode'              # disarm: `view_count` measurements while stopped, then Arm, Start
+
+
+class ScheduledFault(NamedTuple):
+    fault: Fault
+    at_measurement: int
+
+    @classmethod
+    def parse(cls, text: str) -> 'ScheduledFault':
+        name, _, at = text.partition('@')
+        try:
+            return cls(Fault(name.strip()), int(at) if at else 0)
+        except ValueError:
+            raise InterrogatorError(f'fault {text!r}: expected <kind>[@<measurement index>] '
+                                    f'with kind in {[f.value for f in Fault]}') from None
+
+
+class Frame(NamedTuple):
+    """What the data source gives for one measurement tick."""
+
+    strain_ue: np.ndarray
+    quality: np.ndarray
+    stamp_ns: int | None = None   # None: the mock's clock
+
+
+class DataSource:
+    """Sensor layout and per-tick data of the mocked channel."""
+
+    sensor: SensorConfig
+    rate_hz: float
+
+    def frame(self, t_s: float) -> Frame | None:   # None: source exhausted
+        raise NotImplementedError
+
+    def tare(self) -> np.ndarray:
+        return np.zeros(self.sensor.gauge_count)
+
+    def shortened(self, drop: int) -> 'DataSource':
+        raise NotImplementedError
+
+
+class ModelSource(DataSource):
+    """The physical model, with insertion from a callback (joint_states, parameter, profile)."""
+
+    def __init__(self, model: SensingModel, *, channel: int, rate_hz: float,
+                 insertion_m: Callable[[float], float], sensor_name: str = 'ctsdr_ssa') -> None:
+        self.model = model
+        self.rate_hz = rate_hz
+        self.insertion_m = insertion_m
+        layout = model.layout
+        self._count = layout.gauge_count
+        self.sensor = SensorConfig(
+            channel=channel, sensor_name=sensor_name, sensor_type='HD65',
+            length_m=round(layout.gauge_count * layout.pitch_m, 9),
+            gage_pitch_m=layout.pitch_m, units='microstrain',
+            segments=(Segment('default', layout.first_gauge_s_m, layout.gauge_count, 0),))
+
+    def frame(self, t_s: float) -> Frame:
+        strain, quality = self.model.measure(self.insertion_m(t_s))
+        return Frame(strain[:self._count], quality[:self._count])
+
+    def shortened(self, drop: int) -> 'ModelSource':
+        """The same fiber with its last `drop` gauges no longer configured."""
+        out = copy.copy(self)
+        out._count = max(1, self._count - drop)
+        segment = dataclasses.replace(self.sensor.segments[0], size=out._count)
+        out.sensor = dataclasses.replace(
+            self.sensor, sensor_name=self.sensor.sensor_name + '_changed',
+            length_m=round(out._count * self.sensor.gage_pitch_m, 9), segments=(segment,))
+        return out
+
+
+@dataclass
+class MockConfig:
+    host: str = '127.0.0.1'
+    port: int = 50000
+    metadata_period_s: float = 5.0
+    sequence_start: int = -1          # -1: periods since the epoch (wall clock)
+    decimals: int | None = 2          # strain decimals on the wire (None: full precision)
+    checksum_variant: str = 'arc'
+    checksum_coverage: Coverage = Coverage.JSON_CRLF
+    instrument: Instrument = field(default_factory=Instrument)
+    faults: tuple[ScheduledFault, ...] = ()
+    gap_size: int = 5
+    view_count: int = 10
+    test_name: str = 'ctsdr mock'
+    seed: int = 1
+
+
+class _Outcome(enum.Enum):
+    SENT = 1
+    CLOSE = 2
+    EXHAUSTED = 3
+
+
+class MockStats(NamedTuple):
+    clients: int
+    measurements_sent: int
+    faults_done: tuple[str, ...]
+
+
+class MockOdisi:
+    """The server. start() binds and serves on a thread; stop() ends it."""
+
+    def __init__(self, source: DataSource, config: MockConfig | None = None, *,
+                 on_sent: Callable[[dict], None] | None = None) -> None:
+        self.config = config or MockConfig()
+        self.source = source
+        self.format = FrameFormat(self.config.checksum_variant, self.config.checksum_coverage)
+        self._on_sent = on_sent
+        self._rng = np.random.default_rng(self.config.seed)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._pending: list[Fault] = []
+        self._scheduled = sorted(self.config.faults, key=lambda f: f.at_measurement)
+        self._sequence_offset = 0
+        self._clients = 0
+        self._sent = 0
+        self._faults_done: list[str] = []
+        self._server: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._start_s = time.time()
+        self.port = self.config.port
+
+    # -- control ---------------------------------------------------------------------
+    def start(self) -> 'MockOdisi':
+        server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        server.bind((self.config.host, self.config.port))
+        server.listen(1)
+        server.settimeout(0.2)
+        self._server = server
+        self.port = server.getsockname()[1]
+        self._thread = threading.Thread(target=self._serve, name='mock-odisi', daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(3.0)
+        if self._server is not None:
+            self._server.close()
+
+    def inject(self, fault: Fault) -> None:
+        """Apply `fault` at the next measurement."""
+        with self._lock:
+            self._pending.append(fault)
+
+    @property
+    def stats(self) -> MockStats:
+        with self._lock:
+            return MockStats(self._clients, self._sent, tuple(self._faults_done))
+
+    # -- clock -----------------------------------------------------------------------
+    def _tick_now(self) -> int:
+        return int(math.floor(time.time() * self.source.rate_hz))
+
+    def _sequence(self, tick: int) -> int:
+        start = self.config.sequence_start
+        base = tick if start < 0 else start + tick - self._first_tick
+        return (base + self._sequence_offset) % UINT32_MODULUS
+
+    # -- serving ---------------------------------------------------------------------
+    def _serve(self) -> None:
+        self._first_tick = self._tick_now()
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._server.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            with self._lock:
+                self._clients += 1
+            with conn:
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                try:
+                    self._session(conn)
+                except OSError:
+                    pass   # the client left; listen again like the instrument
+
+    def _send_doc(self, conn: socket.socket, doc: dict, *, checksum: int | None = None) -> None:
+        conn.sendall(self.format.encode(dumps(doc), checksum=checksum))
+        if self._on_sent is not None:
+            self._on_sent(doc)
+
+    def _metadata(self, conn: socket.socket, status: SystemStatus) -> None:
+        self._send_doc(conn, metadata_document(
+            status=status, sensors=(self.source.sensor,), rate_hz=self.source.rate_hz,
+            instrument=self.config.instrument, test_name=self.config.test_name))
+
+    def _arm_and_start(self, conn: socket.socket) -> None:
+        self._metadata(conn, SystemStatus.STOPPED)
+        self._send_doc(conn, tare_document(channel=self.source.sensor.channel,
+                                           data=values_for_json(self.source.tare(), 3),
+                                           instrument=self.config.instrument))
+        self._metadata(conn, SystemStatus.MEASURING)
+
+    def _session(self, conn: socket.socket) -> None:
+        self._send_doc(conn, metadata_document(status=SystemStatus.ACKNOWLEDGED, sensors=(),
+                                               rate_hz=0, instrument=self.config.instrument))
+        self._arm_and_start(conn)
+        period = 1.0 / self.source.rate_hz
+        last_metadata = time.monotonic()
+        tick = self._tick_now()
+        view_left = 0
+        while not self._stop.is_set():
+            # pace on the wall clock; after a long stall, jump (the instrument measured on)
+            wait = (tick + 1) * period - time.time()
+            if wait > 0:
+                self._stop.wait(wait)
+                continue
+            now_tick = self._tick_now()
+            tick = tick + 1 if now_tick - tick < self.source.rate_hz else now_tick
+            fault = self._next_fault()
+            if fault is Fault.VIEW_MODE:
+                self._metadata(conn, SystemStatus.STOPPED)
+                view_left = self.config.view_count
+                fault = None
+            if fault is Fault.METADATA_CHANGE:
+                self._metadata(conn, SystemStatus.STOPPED)
+                self.source = self.source.shortened(max(1, self.source.sensor.gauge_count // 10))
+                self._metadata(conn, SystemStatus.MEASURING)
+                fault = None
+            if fault is Fault.SEQUENCE_GAP:
+                self._sequence_offset += self.config.gap_size
+                fault = None
+            outcome = self._measurement(conn, tick, fault)
+            if outcome is _Outcome.CLOSE:
+                return
+            if outcome is _Outcome.EXHAUSTED:
+                self._metadata(conn, SystemStatus.STOPPED)
+                while not self._stop.wait(0.2):
+                    pass
+                return
+            if view_left:
+                view_left -= 1
+                if view_left == 0:
+                    self._arm_and_start(conn)
+            if time.monotonic() - last_metadata >= self.config.metadata_period_s:
+                last_metadata = time.monotonic()
+                if not view_left:
+                    self._metadata(conn, SystemStatus.MEASURING)
+
+    def _next_fault(self) -> Fault | None:
+        with self._lock:
+            if self._pending:
+                fault = self._pending.pop(0)
+            elif self._scheduled and self._scheduled[0].at_measurement <= self._sent:
+                fault = self._scheduled.pop(0).fault
+            else:
+                return None
+            self._faults_done.append(fault.value)
+            return fault
+
+    def _measurement(self, conn: socket.socket, tick: int, fault: Fault | None) -> '_Outcome':
+        frame = self.source.frame(time.time() - self._start_s)
+        if frame is None:
+            return _Outcome.EXHAUSTED
+        stamp_ns = frame.stamp_ns if frame.stamp_ns is not None else int(
+            round(tick * 1e9 / self.source.rate_hz))
+        data = values_for_json(frame.strain_ue, self.config.decimals)
+        quality = values_for_json(frame.quality, 3)
+        doc = measurement_document(sequence=self._sequence(tick), stamp_ns=stamp_ns,
+                                   channel=self.source.sensor.channel, data=data,
+                                   quality=quality, instrument=self.config.instrument)
+        if fault is Fault.EMPTY_DATA:
+            doc['data'] = []
+        with self._lock:
+            self._sent += 1
+        if fault is Fault.GARBAGE:
+            junk = self._rng.integers(1, 256, 300, dtype=np.uint8).tobytes()
+            conn.sendall(junk + b'\x00')
+        elif fault in (Fault.TRUNCATED, Fault.DISCONNECT):
+            encoded = self.format.encode(dumps(doc))
+            half = encoded[:len(encoded) // 2]
+            if fault is Fault.DISCONNECT:
+                conn.sendall(half)
+                return _Outcome.CLOSE
+            conn.sendall(half + b'\x00')
+            return _Outcome.SENT
+        checksum = None
+        if fault is Fault.BAD_CHECKSUM:
+            checksum = self.format.checksum(dumps(doc)) ^ 0xFFFF
+        self._send_doc(conn, doc, checksum=checksum)
+        return _Outcome.SENT
+
+
+# ---------------------------------------------------------------------------- set-up
+
+@dataclass
+class ModelConfig:
+    channel: int = 1
+    rate_hz: float = 31.25
+    gauge_count: int = 1000
+    pitch_m: float = 0.65e-3
+    first_gauge_s_m: float = 0.0
+    lead_in_m: float = 0.250
+    base_s_m: float = 0.400
+    length_m: float = 0.045
+    straight_m: float = 0.015
+    tube_radius_m: float = 0.050
+    bend_sign: int = 1
+    calibration_file: str = ''
+    ideal: bool = False
+    sensitivity: float = 0.9
+    transition_m: float = 0.010
+    noise_ue: float = 3.0
+    null_probability: float = 0.001
+    insertion_zero_m: float = 0.0
+    seed: int = 0
+
+
+def build_model(cfg: ModelConfig) -> SensingModel:
+    calibration = load_calibration(cfg.calibration_file) if cfg.calibration_file \
+        else paper_calibration()
+    effects = Effects.ideal() if cfg.ideal else Effects(
+        sensitivity=cfg.sensitivity, transition_m=cfg.transition_m, noise_ue=cfg.noise_ue,
+        null_probability=cfg.null_probability)
+    layout = FiberLayout(gauge_count=cfg.gauge_count, pitch_m=cfg.pitch_m,
+                         first_gauge_s_m=cfg.first_gauge_s_m, lead_in_m=cfg.lead_in_m,
+                         base_s_m=cfg.base_s_m, length_m=cfg.length_m)
+    trajectory = JTrajectory(cfg.straight_m, tube_radius_m(cfg.tube_radius_m), cfg.bend_sign)
+    return SensingModel(layout=layout, trajectory=trajectory, calibration=calibration,
+                        effects=effects, insertion_zero_m=cfg.insertion_zero_m, seed=cfg.seed)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = ModelConfig()
+    parser.add_argument('--host', default='127.0.0.1')
+    parser.add_argument('--port', type=int, default=50000)
+    parser.add_argument('--rate-hz', type=float, default=defaults.rate_hz)
+    parser.add_argument('--gauges', type=int, default=defaults.gauge_count,
+                        help='gauge count (up to 38,500; a 16.8 m ODiSI 6104 sensor is 25,800)')
+    parser.add_argument('--tube', default='R50',
+                        help='R39 | R50 | R117 | straight, or a radius in metres')
+    parser.add_argument('--insertion-m', type=float, default=None,
+                        help='fixed insertion [m] (default: full, length of the region)')
+    parser.add_argument('--profile-period-s', type=float, default=0.0,
+                        help='> 0: scripted triangle insertion 0 -> full -> 0 with this period')
+    parser.add_argument('--ideal', action='store_true',
+                        help='no sensitivity loss, transition ramp, noise or null gauges')
+    parser.add_argument('--calibration', default='', help='calibration YAML (default: paper)')
+    parser.add_argument('--sequence-start', type=int, default=-1)
+    parser.add_argument('--fault', action='append', default=[],
+                        help=f'kind@N, repeatable; kinds: {", ".join(f.value for f in Fault)}')
+    parser.add_argument('--export', type=Path, default=None,
+                        help='stream this ODiSI export (.tsv) instead of the model')
+    parser.add_argument('--speed', type=float, default=1.0,
+                        help='export replay speed factor (2 = twice the file rate)')
+    parser.add_argument('--checksum-variant', default='arc')
+
+
+def build_from_args(args: argparse.Namespace) -> MockOdisi:
+    config = MockConfig(host=args.host, port=args.port, sequence_start=args.sequence_start,
+                        checksum_variant=args.checksum_variant,
+                        faults=tuple(ScheduledFault.parse(f) for f in args.fault))
+    if args.export is not None:
+        from ctsdr_interrogator.export_replay import ExportSource
+        source: DataSource = ExportSource.from_file(args.export, speed=args.speed)
+    else:
+        cfg = ModelConfig(rate_hz=args.rate_hz, gauge_count=args.gauges, ideal=args.ideal,
+                          tube_radius_m=tube_radius_m(args.tube),
+                          calibration_file=args.calibration)
+        model = build_model(cfg)
+        full = cfg.length_m + cfg.insertion_zero_m
+        fixed = full if args.insertion_m is None else args.insertion_m
+        period = args.profile_period_s
+        source = ModelSource(model, channel=cfg.channel, rate_hz=cfg.rate_hz,
+                             insertion_m=(lambda t: scripted_insertion_m(
+                                 t, full_m=full, period_s=period)) if period > 0
+                             else (lambda t: fixed))
+    return MockOdisi(source, config)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='python -m ctsdr_interrogator.mock_odisi',
+                                     description='Mock Luna ODiSI streaming server (no ROS).')
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        mock = build_from_args(args).start()
+    except (InterrogatorError, OSError) as exc:
+        print(f'mock_odisi: {exc}', file=sys.stderr)
+        return 2
+    print(f'mock_odisi: listening on {args.host}:{mock.port}', flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        mock.stop()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

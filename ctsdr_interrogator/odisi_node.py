@@ -1,0 +1,293 @@
+"""odisi_node: ROS 2 client of the Luna ODiSI streaming protocol (thin node).
+
+Wires `OdisiSession` (protocol and policies) and `TcpClient` (reader thread with
+capped reconnect backoff) to topics. Topics (relative names, remappable):
+
+- `strain` (sensor_msgs/PointCloud2, strain message contract), one per channel:
+  `strain` when one channel is configured, `ch<N>/strain` for several.
+  QoS: reliable, keep-last `strain_qos_depth` (100 = 3.2 s at 31.25 Hz), volatile.
+  Reliable so a recorder or shape node that keeps up never loses a sample to a
+  dropped UDP fragment (a 25,800-gauge frame is ~310 KB on the wire); the depth
+  lets a briefly slow subscriber catch up instead of losing frames; keep-last
+  (not keep-all) bounds memory if one stalls for good. Best-effort subscribers
+  still match.
+- `tare` / `ch<N>/tare` (PointCloud2, latched): the instrument's tare per channel.
+- `~/metadata` (std_msgs/String, latched): the latest metadata JSON as received.
+- `~/state` (std_msgs/String, latched): disconnected | connected | acknowledged |
+  stopped | measuring | other.
+- `~/raw` (std_msgs/UInt8MultiArray, optional, `publish_raw`): every frame's exact
+  bytes (JSON, CRLF, checksum) so a bag can be re-parsed later.
+- `/diagnostics` (diagnostic_msgs/DiagnosticArray): link, rate, gaps, drops by
+  reason, checksum mismatches, parse time, with the instrument's product and
+  serial number as hardware id.
+"""
+from __future__ import annotations
+
+import array
+import dataclasses
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String, UInt8MultiArray
+
+from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
+                                        NotMeasuringPolicy, OdisiSession, RawFrameEvent,
+                                        SessionConfig, StateEvent, StrainEvent, TareEvent)
+from ctsdr_interrogator.transport import TcpClient, TcpClientConfig
+from ctsdr_shape.strain_msg import frame_to_msg
+
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def strain_qos(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def channel_topic(base: str, channel: int, channels: Sequence[int]) -> str:
+    return base if len(channels) == 1 else f'ch{channel}/{base}'
+
+
+def channel_frame_id(frame_id: str, channel: int, channels: Sequence[int]) -> str:
+    return frame_id if len(channels) == 1 else f'{frame_id}_ch{channel}'
+
+
+def _choice(value: str, enum_type, name: str):
+    try:
+        return enum_type(value)
+    except ValueError:
+        raise InterrogatorError(f"parameter {name} = {value!r}: expected one of "
+                                f'{[e.value for e in enum_type]}') from None
+
+
+class OdisiNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__('odisi_node', **kwargs)
+        p = self._declare
+        host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', True)
+        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', True)
+        channels = p('channels', [1], 'active channels 1..8; one strain topic each', True)
+        frame_id = p('frame_id', 'ctsdr_fiber', 'header.frame_id of strain; _ch<N> appended '
+                     'when several channels are configured', True)
+        checksum_mode = p('checksum_mode', 'count', 'off | count (mismatches counted, kept) | '
+                          'drop (mismatching messages dropped); runtime-settable')
+        variant = p('checksum_variant', 'arc', f'CRC-16 variant over poly 0x8005: '
+                    f'{sorted(VARIANTS)} (unconfirmed; arc = CRC-16-ANSI reflected)', True)
+        coverage = p('checksum_coverage', 'json_crlf', 'bytes the checksum covers: json | '
+                     'json_crlf', True)
+        policy = p('not_measuring_policy', 'hold', 'measurements while the instrument is not '
+                   'measuring (View mode): publish | drop | hold (released by a later '
+                   'measuring metadata within hold_s); runtime-settable')
+        hold_s = p('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]', True)
+        hold_max = p('hold_max_frames', 400, 'hold policy: most frames kept', True)
+        max_buffer = p('max_buffer_bytes', 4 * 1024 * 1024, 'framer bound [bytes]; a longer '
+                       'unterminated run is discarded and counted', True)
+        honor_tz = p('honor_time_zone', False, "apply the measurement's 'time zone' offset "
+                     '(the guide says stamps are UTC; default ignores the field)', True)
+        self._publish_raw = p('publish_raw', False, 'publish every frame on ~/raw', True)
+        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', True)
+        connect_timeout = p('connect_timeout_s', 1.0, 'TCP connect timeout [s]', True)
+        backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', True)
+        stale = p('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
+                  'disables (a stopped instrument may send nothing)', True)
+        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s]', True)
+
+        self._channels = tuple(int(c) for c in channels)
+        frame_ids = tuple(channel_frame_id(frame_id, c, self._channels) for c in self._channels)
+        self._lock = threading.Lock()
+        self._session = OdisiSession(SessionConfig(
+            channels=self._channels, frame_ids=frame_ids,
+            checksum_mode=_choice(checksum_mode, ChecksumMode, 'checksum_mode'),
+            checksum_variant=variant,
+            checksum_coverage=_choice(coverage, Coverage, 'checksum_coverage'),
+            not_measuring_policy=_choice(policy, NotMeasuringPolicy, 'not_measuring_policy'),
+            hold_s=hold_s, hold_max_frames=hold_max, max_buffer_bytes=max_buffer,
+            honor_time_zone=honor_tz, emit_raw=self._publish_raw))
+        self._endpoint = f'{host}:{port}'
+
+        self._strain_pubs = {c: self.create_publisher(
+            PointCloud2, channel_topic('strain', c, self._channels), strain_qos(depth))
+            for c in self._channels}
+        self._tare_pubs = {c: self.create_publisher(
+            PointCloud2, channel_topic('tare', c, self._channels), LATCHED)
+            for c in self._channels}
+        self._metadata_pub = self.create_publisher(String, '~/metadata', LATCHED)
+        self._state_pub = self.create_publisher(String, '~/state', LATCHED)
+        self._raw_pub = (self.create_publisher(UInt8MultiArray, '~/raw', 50)
+                         if self._publish_raw else None)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._publish_state(LinkState.DISCONNECTED)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._publish_times_s: list[float] = []
+        self._last_diag = (time.monotonic(), 0, 0)
+        self._client = TcpClient(
+            TcpClientConfig(host=host, port=port, connect_timeout_s=connect_timeout,
+                            backoff_max_s=max(backoff_max, 0.1), stale_timeout_s=stale),
+            on_connect=self._on_connect, on_bytes=self._on_bytes,
+            on_disconnect=self._on_disconnect)
+        self._diag_timer = self.create_timer(period, self._publish_diagnostics)
+        self._client.start()
+        self.get_logger().info(f'streaming from ODiSI at {self._endpoint}, channels '
+                               f'{list(self._channels)}')
+
+    def _declare(self, name: str, default, description: str, read_only: bool = False):
+        return self.declare_parameter(
+            name, default, ParameterDescriptor(description=description,
+                                               read_only=read_only)).value
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {}
+        for param in params:
+            try:
+                if param.name == 'checksum_mode':
+                    changes['checksum_mode'] = _choice(param.value, ChecksumMode, param.name)
+                elif param.name == 'not_measuring_policy':
+                    changes['not_measuring_policy'] = _choice(param.value, NotMeasuringPolicy,
+                                                              param.name)
+            except InterrogatorError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        if changes:
+            with self._lock:
+                self._session.config = dataclasses.replace(self._session.config, **changes)
+        return SetParametersResult(successful=True)
+
+    # -- reader thread ---------------------------------------------------------------
+    def _on_connect(self) -> None:
+        with self._lock:
+            events = self._session.on_connect()
+        self.get_logger().info(f'connected to ODiSI at {self._endpoint}')
+        self._publish(events)
+
+    def _on_disconnect(self, reason: str) -> None:
+        with self._lock:
+            events = self._session.on_disconnect()
+        self.get_logger().warning(f'ODiSI link lost ({reason}); reconnecting')
+        self._publish(events)
+
+    def _on_bytes(self, data: bytes, received_ns: int) -> None:
+        with self._lock:
+            events = self._session.feed(data, received_ns)
+        self._publish(events)
+
+    def _publish(self, events: list[Event]) -> None:
+        for event in events:
+            if isinstance(event, StrainEvent):
+                started = time.perf_counter()
+                self._strain_pubs[event.channel].publish(frame_to_msg(event.frame))
+                with self._lock:
+                    self._publish_times_s.append(time.perf_counter() - started)
+            elif isinstance(event, RawFrameEvent) and self._raw_pub is not None:
+                self._raw_pub.publish(UInt8MultiArray(data=array.array('B', event.frame)))
+            elif isinstance(event, StateEvent):
+                self._publish_state(event.state)
+            elif isinstance(event, MetadataEvent):
+                self._metadata_pub.publish(String(
+                    data=event.metadata.json_text.decode('utf-8', errors='replace')))
+                if event.layout_changed:
+                    self.get_logger().info('ODiSI sensor layout changed; new gauge positions')
+            elif isinstance(event, TareEvent):
+                self._tare_pubs[event.channel].publish(frame_to_msg(event.frame))
+            elif isinstance(event, IdentityEvent):
+                self.get_logger().info(f'instrument {event.product} s/n {event.serial_number}')
+
+    def _publish_state(self, state: LinkState) -> None:
+        self._state_pub.publish(String(data=state.value))
+
+    # -- diagnostics (executor) --------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            s = self._session
+            stats = s.stats
+            measurements = stats.messages['measurement']
+            published = sum(stats.published.values())
+            parse = np.array(stats.parse_times_s) * 1e3
+            publish = np.array(self._publish_times_s[-512:]) * 1e3
+            self._publish_times_s = self._publish_times_s[-512:]
+            values = {
+                'endpoint': self._endpoint, 'state': s.state.value,
+                'connected': str(self._client.connected), 'connects': stats.connects,
+                'disconnects': stats.disconnects, 'connect attempts': self._client.attempts,
+                'last link error': self._client.last_error,
+                'product': s.product, 'serial number': s.serial_number,
+                'measurements received': measurements, 'strain published': published,
+                'sequence gaps': s.gaps, 'sequence missing': s.missing,
+                'sequence restarts': sum(t.restarts for t in s.sequences.values()),
+                'frames': stats.frames, 'bytes received': stats.bytes_received,
+                'dropped': stats.dropped, 'held (not measuring)': s.held,
+                'released from hold': stats.released_from_hold,
+                'layout changes': stats.layout_changes,
+                'checksum mode': s.config.checksum_mode.value,
+                'checksum variant': f'{s.config.checksum_variant}/{s.config.checksum_coverage.value}',
+                'checksum checked': stats.checksum_checked,
+                'checksum mismatches': stats.checksum_mismatches,
+                'garbage bytes': stats.leading_garbage_bytes + s.framer.stats.overflow_bytes,
+                'buffered bytes': s.framer.buffered_bytes,
+            }
+            for reason, count in sorted(stats.drops.items()):
+                values[f'drop {reason}'] = count
+            state = s.state
+            hardware_id = (f'{s.product} s/n {s.serial_number}' if s.serial_number
+                           else f'odisi@{self._endpoint}')
+        last_t, last_measurements, last_published = self._last_diag
+        dt = max(now - last_t, 1e-6)
+        rate = (measurements - last_measurements) / dt
+        values['message rate (Hz)'] = f'{rate:.2f}'
+        values['publish rate (Hz)'] = f'{(published - last_published) / dt:.2f}'
+        for name, times in (('parse', parse), ('publish', publish)):
+            if times.size:
+                values[f'{name} time mean/p95/max (ms)'] = (
+                    f'{times.mean():.2f}/{np.percentile(times, 95):.2f}/{times.max():.2f}')
+        self._last_diag = (now, measurements, published)
+
+        if state is LinkState.DISCONNECTED:
+            level, message = DiagnosticStatus.ERROR, 'not connected'
+        elif state is not LinkState.MEASURING:
+            level, message = DiagnosticStatus.WARN, f'connected, instrument {state.value}'
+        elif rate == 0.0:
+            level, message = DiagnosticStatus.WARN, 'measuring but no measurements'
+        else:
+            level, message = DiagnosticStatus.OK, f'measuring at {rate:.1f} Hz'
+        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: ODiSI stream',
+                                  message=message, hardware_id=hardware_id,
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        self._client.stop()
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = OdisiNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

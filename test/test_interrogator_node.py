@@ -1,0 +1,270 @@
+"""odisi_node against mock_odisi over real TCP and DDS."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from ctsdr_interrogator.mock_odisi import (MockConfig, MockOdisi, ModelConfig, ModelSource,
+                                          ScheduledFault, build_model)
+from ctsdr_interrogator.protocol import measurement_stamp_ns
+from ctsdr_shape.calibration import paper_calibration
+from ctsdr_shape.strain_msg import msg_to_frame, stamp_to_ns
+from ctsdr_shape.trajectory import JTrajectory
+from ros_helpers import spin_until
+
+pytestmark = pytest.mark.ros
+
+TIMEOUT_S = 20.0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        return sock.getsockname()[1]
+
+
+def ideal_mock(port: int = 0, *, faults=(), gauges: int = 1000, **config) -> tuple[MockOdisi, dict]:
+    sent: dict[int, dict] = {}
+
+    def record(doc: dict) -> None:
+        if doc.get('message type') == 'measurement':
+            sent[measurement_stamp_ns(doc)] = doc
+
+    model = build_model(ModelConfig(ideal=True, gauge_count=gauges))
+    source = ModelSource(model, channel=1, rate_hz=31.25, insertion_m=lambda t: 0.045)
+    mock = MockOdisi(source, MockConfig(port=port, decimals=None, faults=tuple(
+        ScheduledFault.parse(f) for f in faults), **config), on_sent=record)
+    return mock.start(), sent
+
+
+class Probe:
+    """A node that records what odisi_node publishes."""
+
+    def __init__(self, context, *, node_name: str = 'odisi_node') -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.node import Node
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import String
+
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node = Node('probe', context=context)
+        self.strain: list = []
+        self.states: list[str] = []
+        self.metadata: list[str] = []
+        self.tare: list = []
+        self.diagnostics: list = []
+        sub = self.node.create_subscription
+        sub(PointCloud2, 'strain', lambda m: self.strain.append((time.monotonic(), m)),
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        sub(String, f'{node_name}/state', lambda m: self.states.append(m.data), latched)
+        sub(String, f'{node_name}/metadata', lambda m: self.metadata.append(m.data), latched)
+        sub(PointCloud2, 'tare', self.tare.append, latched)
+        sub(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
+
+    def diag(self) -> dict[str, str]:
+        if not self.diagnostics:
+            return {}
+        status = self.diagnostics[-1].status[0]
+        values = {kv.key: kv.value for kv in status.values}
+        values['_hardware_id'] = status.hardware_id
+        values['_level'] = int.from_bytes(status.level, 'little') if isinstance(
+            status.level, bytes) else int(status.level)
+        return values
+
+
+@pytest.fixture
+def ros(rclpy_context):
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        executor.add_node(node)
+        return node
+
+    yield rclpy_context, executor, add
+    executor.shutdown()
+    for node in nodes:
+        node.destroy_node()
+
+
+def start_odisi_node(context, port: int, **params):
+    from rclpy.parameter import Parameter
+
+    from ctsdr_interrogator.odisi_node import OdisiNode
+
+    overrides = [Parameter('port', value=port)] + [Parameter(k, value=v)
+                                                   for k, v in params.items()]
+    return OdisiNode(context=context, parameter_overrides=overrides)
+
+
+def test_node_publishes_what_the_mock_sent(ros):
+    context, executor, add = ros
+    mock, sent = ideal_mock()
+    try:
+        probe = Probe(context)
+        add(probe.node)
+        add(start_odisi_node(context, mock.port))
+        assert spin_until(executor, lambda: len(probe.strain) >= 10, TIMEOUT_S)
+        for _, msg in probe.strain[:10]:
+            frame = msg_to_frame(msg)
+            doc = sent[stamp_to_ns(msg.header.stamp)]
+            assert frame.frame_id == 'ctsdr_fiber' and frame.size == 1000
+            expected = np.array(doc['data'], dtype=np.float64)
+            np.testing.assert_array_equal(frame.strain_ue, expected.astype(np.float32))
+            np.testing.assert_allclose(frame.s_m, np.arange(1000) * 0.65e-3, atol=1e-7)
+        # the shape region carries the inverse calibration of the planned trajectory
+        frame = msg_to_frame(probe.strain[-1][1])
+        region = (frame.s_m >= 0.400) & (frame.s_m <= 0.445)
+        expected = paper_calibration().strain_ue(
+            JTrajectory(0.015, 0.050).curvature_per_m(frame.s_m[region] - 0.400))
+        np.testing.assert_allclose(frame.strain_ue[region], expected, rtol=1e-6)
+        assert spin_until(executor, lambda: probe.states and probe.metadata and probe.tare
+                          and probe.diag().get('strain published', '0') != '0', TIMEOUT_S)
+        assert probe.states[-1] == 'measuring'
+        assert '"system status":"measuring"' in probe.metadata[-1]
+        diag = probe.diag()
+        assert diag['_hardware_id'] == 'ODiSI 6104 s/n MOCK-0001'
+        assert diag['_level'] == 0 and diag['dropped'] == '0'
+        assert diag['checksum mismatches'] == '0' and int(diag['checksum checked']) > 10
+        assert 'parse time mean/p95/max (ms)' in diag
+    finally:
+        mock.stop()
+
+
+def test_node_survives_every_injected_fault_and_reports_it(ros):
+    context, executor, add = ros
+    faults = ['garbage@5', 'truncated@10', 'bad_checksum@15', 'sequence_gap@20',
+              'empty_data@25', 'view_mode@30', 'metadata_change@50', 'disconnect@60']
+    mock, _ = ideal_mock(faults=faults, gauges=300)
+    try:
+        probe = Probe(context)
+        add(probe.node)
+        add(start_odisi_node(context, mock.port))
+        widths = lambda: {m.width for _, m in probe.strain}
+        assert spin_until(executor, lambda: mock.stats.clients >= 2 and len(probe.strain) > 80,
+                          TIMEOUT_S * 2), (mock.stats, len(probe.strain))
+        assert spin_until(executor, lambda: int(probe.diag().get('strain published', 0))
+                          >= len(probe.strain) > 80, TIMEOUT_S)
+        diag = probe.diag()
+        assert set(mock.stats.faults_done) == {f.split('@')[0] for f in faults}
+        assert int(diag['drop framing']) >= 3          # garbage, truncated, cut by disconnect
+        assert int(diag['checksum mismatches']) == 1
+        assert int(diag['drop empty_data']) == 1
+        assert int(diag['drop not_measuring']) == 10   # View mode data never published
+        assert int(diag['sequence gaps']) >= 3 and int(diag['sequence missing']) >= 5
+        assert int(diag['layout changes']) == 2 and widths() == {300, 270}
+        assert int(diag['disconnects']) >= 1 and int(diag['connects']) >= 2
+        assert 'disconnected' in probe.states and probe.states[-1] == 'measuring'
+    finally:
+        mock.stop()
+
+
+def _spawn_mock(port: int, env: dict) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, '-m', 'ctsdr_interrogator.mock_odisi', '--port',
+                             str(port), '--gauges', '500'], env=env, stdout=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_listening(proc: subprocess.Popen) -> float:
+    line = proc.stdout.readline()
+    assert 'listening' in line, line
+    return time.monotonic()
+
+
+def test_kill_and_restart_mock_node_resumes_within_two_seconds(ros, ros_env, capsys):
+    context, executor, add = ros
+    port = free_port()
+    proc = _spawn_mock(port, ros_env)
+    procs = [proc]
+    try:
+        _wait_listening(proc)
+        probe = Probe(context)
+        add(probe.node)
+        add(start_odisi_node(context, port))
+        assert spin_until(executor, lambda: len(probe.strain) >= 5, TIMEOUT_S)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        assert spin_until(executor, lambda: probe.states[-1:] == ['disconnected'], TIMEOUT_S)
+        before = len(probe.strain)
+        spin_until(executor, lambda: False, 0.5)     # stay away for a while: a real outage
+        proc = _spawn_mock(port, ros_env)
+        procs.append(proc)
+        listening = _wait_listening(proc)
+        assert spin_until(executor, lambda: len(probe.strain) > before, TIMEOUT_S)
+        resumed_s = probe.strain[before][0] - listening
+        with capsys.disabled():
+            print(f'\n[interrogator] strain resumed {resumed_s:.3f} s after the restarted mock '
+                  'listened')
+        assert resumed_s < 2.0
+        assert spin_until(executor, lambda: int(probe.diag().get('sequence missing', 0)) > 0,
+                          TIMEOUT_S)
+        diag = probe.diag()
+        assert int(diag['sequence gaps']) >= 1 and int(diag['connects']) >= 2
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+            p.stdout.close()
+
+
+def test_mock_node_follows_joint_states(ros):
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    from ctsdr_interrogator.mock_odisi_node import MockOdisiNode
+
+    context, executor, add = ros
+    mock_node = add(MockOdisiNode(context=context, parameter_overrides=[
+        Parameter('port', value=0), Parameter('ideal', value=True),
+        Parameter('decimals', value=-1), Parameter('tube_radius_m', value=0.039)]))
+    probe = Probe(context)
+    add(probe.node)
+    add(start_odisi_node(context, mock_node.mock.port))
+    driver = add(Node('fake_drive', context=context))
+    joints = driver.create_publisher(JointState, 'joint_states', 10)
+
+    def region_strain(insertion_m: float) -> np.ndarray:
+        def ready() -> bool:
+            joints.publish(JointState(name=['other', 'ctsdr_insertion'],
+                                      position=[9.0, insertion_m]))
+            if not probe.strain:
+                return False
+            frame = msg_to_frame(probe.strain[-1][1])
+            region = (frame.s_m >= 0.400) & (frame.s_m <= 0.445)
+            expected = paper_calibration().strain_ue(_deployed_curvature(frame.s_m[region],
+                                                                         insertion_m))
+            return bool(np.allclose(frame.strain_ue[region], expected, rtol=1e-6))
+        assert spin_until(executor, ready, TIMEOUT_S), insertion_m
+        return msg_to_frame(probe.strain[-1][1]).strain_ue
+
+    retracted = region_strain(0.0)
+    assert np.all(retracted == 0.0)
+    half = region_strain(0.030)
+    full = region_strain(0.045)
+    assert np.count_nonzero(full) > np.count_nonzero(half) > 0   # more of the fiber is bent
+
+
+def _deployed_curvature(s_m: np.ndarray, insertion_m: float) -> np.ndarray:
+    exit_s = 0.445 - min(max(insertion_m, 0.0), 0.045)
+    kappa = JTrajectory(0.015, 0.039).curvature_per_m(s_m - exit_s)
+    return np.where(s_m >= exit_s - 1e-9, kappa, 0.0)
