@@ -21,8 +21,12 @@ from ctsdr_shape.strain import StrainFrame
 FIELD_NAMES = ('s', 'strain', 'quality')
 _POINT_DTYPE = np.dtype([('s', '<f4'), ('strain', '<f4'), ('quality', '<f4')])
 _NUMPY_OF_DATATYPE = {PointField.FLOAT32: 'f4', PointField.FLOAT64: 'f8'}
-_FIELDS = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
-           for i, name in enumerate(FIELD_NAMES)]
+
+
+def _fields() -> list[PointField]:
+    # Fresh objects per message: messages are mutable, a shared field list would leak edits.
+    return [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+            for i, name in enumerate(FIELD_NAMES)]
 
 
 def stamp_to_ns(stamp) -> int:
@@ -46,7 +50,7 @@ def frame_to_msg(frame: StrainFrame) -> PointCloud2:
     msg.header.frame_id = frame.frame_id
     msg.height = 1
     msg.width = frame.size
-    msg.fields = list(_FIELDS)
+    msg.fields = _fields()
     msg.is_bigendian = False
     msg.point_step = _POINT_DTYPE.itemsize
     msg.row_step = _POINT_DTYPE.itemsize * frame.size

@@ -9,4 +9,4 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${CTSDR_VENV:-$root/.venv}"
 cd "$root"
 echo "[test] ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE" >&2
-exec "$venv/bin/python" -m pytest test "$@"
+exec "$venv/bin/python" -m pytest "$@"

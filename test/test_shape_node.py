@@ -56,6 +56,7 @@ def shape_process(ros_env: dict[str, str]):
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+    print('shape_node output:\n' + proc.stdout.read())  # shown by pytest when a test fails
 
 
 class Peer:
