@@ -208,3 +208,27 @@ def wait_for(condition, timeout_s: float, poll_s: float = 0.01) -> bool:
     return bool(condition())
 
 
+
+
+_BUILD: FirmwareBuild | None = None
+_BUILD_DIR: tempfile.TemporaryDirectory[str] | None = None
+
+
+def cached_firmware_build() -> FirmwareBuild:
+    """Build firmware and harness once per process (every test module shares it)."""
+    global _BUILD, _BUILD_DIR
+    if _BUILD is None:
+        _BUILD_DIR = tempfile.TemporaryDirectory(prefix='ctsdr-fw-build-')
+        _BUILD = build_firmware(Path(_BUILD_DIR.name))
+    return _BUILD
+
+
+def make_backend(name: str, *, start_steps: int = 2000):
+    """'sim' or 'firmware'; skips the test (pytest) when the firmware tools are absent."""
+    if name == 'sim':
+        return SimBackend(start_steps=start_steps)
+    import pytest
+    reason = firmware_missing()
+    if reason is not None:
+        pytest.skip(reason)
+    return FirmwareBackend(cached_firmware_build(), start_steps=start_steps)

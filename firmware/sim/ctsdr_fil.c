@@ -53,11 +53,27 @@ static int duty = 0, min_level = -1, max_level = -1, estop_pressed = 0;
 
 static double sim_s(long long cycle) { return cycle < 0 ? -1.0 : (double)cycle / F_CPU; }
 
+/* simavr 1.6 re-drives every input pin with PORT=1 (pull-up) high on each PORTB write unless
+ * the port has an "external" value for it: declare ours, so the firmware's digitalWrite on
+ * D8 cannot release a pressed e-stop or an open limit switch. */
+static void declare_external(void) {
+  avr_ioport_external_t ext;
+  ext.name = 'B';
+  ext.mask = (1 << 1) | (1 << 2) | (1 << 4);
+  ext.value = (min_level > 0 ? 1 << 1 : 0) | (max_level > 0 ? 1 << 2 : 0) | (estop_pressed ? 0 : 1 << 4);
+  avr_ioctl(avr, AVR_IOCTL_IOPORT_SET_EXTERNAL('B'), &ext);
+}
+
 static void drive_switches(void) {
   long phys = start_steps + net;
   int min_now = phys <= 0 ? 0 : 1, max_now = phys >= max_switch ? 0 : 1;   /* active low */
-  if (min_now != min_level) { min_level = min_now; avr_raise_irq(pin_limit_min, min_now); }
-  if (max_now != max_level) { max_level = max_now; avr_raise_irq(pin_limit_max, max_now); }
+  if (min_now != min_level || max_now != max_level) {
+    min_level = min_now;
+    max_level = max_now;
+    declare_external();
+    avr_raise_irq(pin_limit_min, min_now);
+    avr_raise_irq(pin_limit_max, max_now);
+  }
 }
 
 static void step_hook(avr_irq_t *irq, uint32_t value, void *param) {
@@ -110,10 +126,21 @@ static double wall_now(void) {
   return ts.tv_sec + ts.tv_nsec * 1e-9;
 }
 
+/* After avr_reset the PIN registers are cleared but the IRQs still hold their old values and
+ * filter an equal value out, so every input is driven to the other level and back. */
+static void force_pin(avr_irq_t *irq, int level) {
+  avr_raise_irq(irq, !level);
+  avr_raise_irq(irq, level);
+}
+
 static void set_inputs_idle(void) {
-  min_level = max_level = -1;
-  drive_switches();
-  avr_raise_irq(pin_estop, estop_pressed ? 0 : 1);
+  long phys = start_steps + net;
+  min_level = phys <= 0 ? 0 : 1;
+  max_level = phys >= max_switch ? 0 : 1;
+  declare_external();
+  force_pin(pin_limit_min, min_level);
+  force_pin(pin_limit_max, max_level);
+  force_pin(pin_estop, estop_pressed ? 0 : 1);
   avr_raise_irq(adc0, 2500);          /* joystick centred */
 }
 
@@ -122,6 +149,7 @@ static int handle_command(char *line, double wall) {
   if (!strncmp(line, "stat", 4)) print_stat(wall);
   else if (sscanf(line, "estop %d", &v) == 1) {
     estop_pressed = v != 0;
+    declare_external();
     avr_raise_irq(pin_estop, estop_pressed ? 0 : 1);
     printf("ok\n"); fflush(stdout);
   } else if (sscanf(line, "adc %d", &v) == 1) {

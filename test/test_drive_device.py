@@ -1,0 +1,431 @@
+"""The protocol test-suite over real pseudo-terminals, against sim_stage AND the firmware in simavr.
+
+Every assertion about motion or the drill is made on what the back-end physically did (STEP
+edges, drill output), not on what the device reports.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Iterator
+
+import pytest
+import serial
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ctsdr_drive import protocol as P
+from ctsdr_drive.link import DriveLink
+from ctsdr_drive.protocol import Alarm, DriveError, ErrorCode, State
+from drive_backends import make_backend, wait_for
+
+BACKENDS = ['sim', pytest.param('firmware', marks=pytest.mark.firmware)]
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> Iterator[object]:
+    b = make_backend(request.param)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+class Events(list):
+    def done(self, seq: int) -> P.Done | None:
+        return next((e for e in self if isinstance(e, P.Done) and e.seq == seq), None)
+
+
+@pytest.fixture
+def link(backend) -> Iterator[tuple[DriveLink, Events]]:
+    events = Events()
+    lk = DriveLink(backend.port, on_event=events.append)
+    lk.open()
+    lk.handshake()
+    try:
+        yield lk, events
+    finally:
+        lk.close()
+
+
+def status(lk: DriveLink) -> P.Status:
+    lk.command('Q')
+    assert lk.last_status is not None
+    return lk.last_status
+
+
+def keep_alive_until(lk: DriveLink, condition, timeout_s: float) -> bool:
+    """Heartbeats every 50 ms while waiting (the comm watchdog is armed during motion)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        lk.command('HB')
+        time.sleep(0.05)
+    return bool(condition())
+
+
+def unlocked(lk: DriveLink) -> None:
+    lk.command('ZERO')
+    assert status(lk).state is State.IDLE
+
+
+class RawPort:
+    """Bytes in, parsed lines out: for checksum, sequence and duplicate tests."""
+
+    def __init__(self, port: str) -> None:
+        self.ser = serial.Serial(port, P.BAUD_RATE, timeout=0.02)
+        self.asm = P.LineAssembler(take_oob=False, max_len=P.MAX_LINE_LEN)
+        self.got: list[P.DeviceLine] = []
+
+    def send(self, data: bytes) -> None:
+        self.ser.write(data)
+
+    def pump(self) -> None:
+        for line in self.asm.feed(self.ser.read(4096)):
+            if line:
+                try:
+                    self.got.append(P.parse_device_line(line))
+                except DriveError:
+                    pass
+
+    def wait(self, predicate, timeout_s: float = 2.0) -> P.DeviceLine:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.pump()
+            for i, item in enumerate(self.got):
+                if predicate(item):
+                    return self.got.pop(i)
+        raise AssertionError(f'no matching line within {timeout_s} s; got {self.got}')
+
+    def hello(self) -> None:
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            self.send(P.encode_frame(0, 'HELLO'))
+            try:
+                self.wait(lambda x: x == P.Ack(0), 0.3)
+                self.got.clear()
+                return
+            except AssertionError:
+                continue
+        raise AssertionError('no HELLO ack')
+
+    def close(self) -> None:
+        self.ser.close()
+
+
+@pytest.fixture
+def raw(backend) -> Iterator[RawPort]:
+    r = RawPort(backend.port)
+    r.hello()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+# --- handshake and lock-out -----------------------------------------------------------------------
+
+def test_banner_and_boots_locked(backend, link) -> None:
+    lk, _ = link
+    assert lk.banner.protocol == P.PROTOCOL_VERSION and lk.banner.steps_per_mm == P.STEPS_PER_MM
+    s = status(lk)
+    assert (s.state, s.alarm) == (State.ALARM, Alarm.NOT_HOMED)
+    for cmd, args in (('MOVR', (400, 1000, 4000)), ('JOG', (1000, 4000)), ('DRILL', (320, 640))):
+        with pytest.raises(DriveError, match='LOCKED'):
+            lk.command(cmd, *args)
+    time.sleep(0.1)
+    p = backend.probe()
+    assert p.steps == 0 and not p.drill_on
+
+
+# --- framing: checksum, sequence, duplicates -------------------------------------------------------
+
+def test_checksum_error_gets_resend_and_executes_nothing(backend, raw) -> None:
+    good = P.encode_frame(1, 'ZERO')
+    bad = good[:-3] + (b'00' if good[-3:-1] != b'00' else b'11') + b'\n'
+    raw.send(bad)
+    assert raw.wait(lambda x: isinstance(x, (P.Resend, P.Ack, P.Rejected))) == P.Resend(1)
+    raw.send(b'N1 ' + b'9' * 80 + b'\n')             # over-long line: discarded whole
+    assert raw.wait(lambda x: isinstance(x, (P.Resend, P.Ack, P.Rejected))) == P.Resend(1)
+    raw.send(P.encode_frame(1, 'Q'))
+    raw.wait(lambda x: x == P.Ack(1))
+    statuses = [x for x in raw.got if isinstance(x, P.Status)]
+    assert statuses and statuses[-1].state is State.ALARM       # the corrupted ZERO did not run
+    assert backend.probe().steps == 0
+
+
+def test_sequence_errors_are_refused(backend, raw) -> None:
+    raw.send(P.encode_frame(5, 'ZERO'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Rejected(5, ErrorCode.SEQUENCE)
+    raw.send(P.encode_frame(1, 'HB'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(1)
+    raw.send(P.encode_frame(3, 'HB'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(3, ErrorCode.SEQUENCE)
+
+
+def test_retried_frame_is_answered_again_but_executed_once(backend, raw) -> None:
+    raw.send(P.encode_frame(1, 'ZERO'))
+    raw.wait(lambda x: x == P.Ack(1))
+    move = P.encode_frame(2, 'MOVR', 400, 2000, 40000)
+    raw.send(move)
+    raw.wait(lambda x: x == P.Ack(2))
+    raw.send(move)                                  # the host's retry after a "lost" ok
+    raw.wait(lambda x: x == P.Ack(2))
+    raw.wait(lambda x: x == P.Done(2, ErrorCode.OK), 3.0)
+    raw.send(move)                                  # even after the move finished
+    raw.wait(lambda x: x == P.Ack(2))
+    time.sleep(0.2)
+    raw.pump()
+    assert not [x for x in raw.got if isinstance(x, P.Done)]
+    assert backend.probe().steps == 400
+    bad = P.encode_frame(3, 'MOVR', 1, 1, 1)       # a rejected frame is replayed as rejected
+    raw.send(bad)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(3, ErrorCode.SPEED_LIMIT)
+    raw.send(bad)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(3, ErrorCode.SPEED_LIMIT)
+
+
+@pytest.mark.parametrize('payload, code', [
+    ('N1 MOVE 1 2 3', ErrorCode.UNKNOWN_COMMAND),
+    ('N1 MOVR 1 2', ErrorCode.BAD_ARGUMENT),
+    ('N1 MOVR 1 2 x', ErrorCode.BAD_ARGUMENT),
+    ('N1 MOVR 1  2 3', ErrorCode.BAD_ARGUMENT),
+    ('N1 MOVR 2147483648 600 4000', ErrorCode.BAD_ARGUMENT),
+    ('N1 WDT 10', ErrorCode.BAD_ARGUMENT),
+    ('N1 JOYLOCK 2', ErrorCode.BAD_ARGUMENT),
+    ('N1 RESUME', ErrorCode.NOT_HELD),
+])
+def test_bad_commands_get_their_error_code(backend, raw, payload: str, code: ErrorCode) -> None:
+    raw.send(P.seal(payload))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Rejected(1, code)
+
+
+# --- limits ----------------------------------------------------------------------------------------
+
+def test_soft_speed_and_rpm_limits_enforced_by_device(backend, link) -> None:
+    lk, _ = link
+    unlocked(lk)
+    lk.command('LIM', 0, 4000)
+    for args, code in (((4001, 1000, 4000), 'SOFT_LIMIT'), ((-1, 1000, 4000), 'SOFT_LIMIT'),
+                       ((100, P.MAX_SPEED_SPS + 1, 4000), 'SPEED_LIMIT'),
+                       ((100, 1000, P.MAX_ACCEL_SPS2 + 1), 'SPEED_LIMIT'),
+                       ((100, P.MIN_SPEED_SPS - 1, 4000), 'SPEED_LIMIT')):
+        with pytest.raises(DriveError, match=code):
+            lk.command('MOVA', *args)
+    with pytest.raises(DriveError, match='SOFT_LIMIT'):
+        lk.command('MOVR', -1, 1000, 4000)
+    with pytest.raises(DriveError, match='SOFT_LIMIT'):
+        lk.command('LIM', 0, P.TRAVEL_STEPS + 1)
+    with pytest.raises(DriveError, match='RPM_LIMIT'):
+        lk.command('DRILL', P.MAX_RPM + 1, 100)
+    with pytest.raises(DriveError, match='RPM_LIMIT'):
+        lk.command('DRILL', 320, 0)
+    time.sleep(0.1)
+    p = backend.probe()
+    assert p.steps == 0 and not p.drill_on
+    lk.command('JOG', 4000, 40000)                  # a jog stops at the soft limit
+    assert keep_alive_until(lk, lambda: lk.last_status is not None and status(lk).state is State.IDLE, 5.0)
+    assert backend.probe().steps == 4000 and status(lk).position_steps == 4000
+
+
+@pytest.mark.slow
+def test_move_10mm_at_1_5mm_s_is_exact_and_takes_the_trapezoid_time(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    steps = round(10.00 * P.STEPS_PER_MM)
+    speed, accel = round(1.5 * P.STEPS_PER_MM), 4000          # 1.5 mm/s, 10 mm/s^2
+    t0 = backend.probe().t
+    ack = lk.command('MOVR', steps, speed, accel)
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 12.0)
+    assert events.done(ack.seq).code is ErrorCode.OK
+    p = backend.probe()
+    assert p.steps == steps and p.position_steps == 2000 + steps
+    assert status(lk).position_steps == steps
+    # Trapezoid from the ramp's start speed: T = d/v + (v - v0)^2 / (a v)
+    v0 = P.MIN_SPEED_SPS
+    model_s = steps / speed + (speed - v0) ** 2 / (accel * speed)
+    measured_s = p.last_step_t - p.first_step_t
+    assert measured_s == pytest.approx(model_s, rel=0.01, abs=0.02)
+    assert p.first_step_t - t0 < 0.1
+
+
+# --- stop, hold, resume, home, drill --------------------------------------------------------------
+
+def test_stop_hold_resume(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    ack = lk.command('MOVR', 2000, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 200, 2.0)
+    lk.send_oob(P.OOB_HOLD)
+    assert keep_alive_until(lk, lambda: status(lk).state is State.HOLD and status(lk).speed_sps == 0, 2.0)
+    held_at = backend.probe().steps
+    time.sleep(0.2)
+    assert backend.probe().steps == held_at < 2000 and events.done(ack.seq) is None
+    lk.command('RESUME')
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 3.0)
+    assert events.done(ack.seq).code is ErrorCode.OK and backend.probe().steps == 2000
+    ack = lk.command('JOG', -2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 2200, 2.0)
+    lk.command('STOP')
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 2.0)
+    assert events.done(ack.seq).code is ErrorCode.STOPPED
+    s = status(lk)
+    assert s.state is State.IDLE and 0 < s.position_steps < 2000
+    assert backend.probe().position_steps == 2000 + s.position_steps
+
+
+def test_home_finds_the_min_switch(backend, link) -> None:
+    lk, events = link
+    ack = lk.command('HOME', 4000)                  # allowed while locked: it is the way out
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 3.0)
+    assert events.done(ack.seq).code is ErrorCode.OK
+    s = status(lk)
+    assert (s.state, s.alarm, s.position_steps) == (State.IDLE, Alarm.NONE, 0)
+    assert P.Flag.HOMED in s.flags and P.LimitBit.MIN in s.limits
+    assert backend.probe().position_steps == 0     # stopped at the switch: no overtravel
+    lk.command('MOVR', 400, 2000, 20000)           # and it may now move away from it
+
+
+def test_drill_ramps_and_stops(backend, link) -> None:
+    lk, _ = link
+    unlocked(lk)
+    lk.command('DRILL', 320, 1600)
+    assert keep_alive_until(lk, lambda: status(lk).rpm == 320, 2.0)
+    assert backend.probe().drill_on
+    lk.command('DSTOP')
+    time.sleep(0.05)
+    assert not backend.probe().drill_on and status(lk).rpm == 0
+
+
+# --- e-stop, watchdog, reset -----------------------------------------------------------------------
+
+def test_estop_byte_mid_move_latches(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    lk.command('DRILL', 320, 2000)
+    ack = lk.command('MOVR', 8000, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
+    lk.send_oob(P.OOB_ESTOP)
+    assert wait_for(lambda: events.done(ack.seq) is not None, 1.0)
+    assert events.done(ack.seq).code is ErrorCode.ESTOPPED
+    stopped_at = backend.probe()
+    time.sleep(0.2)
+    after = backend.probe()
+    assert after.steps == stopped_at.steps < 8000 and not after.drill_on
+    assert status(lk).state is State.ESTOP
+    for cmd, args in (('MOVR', (100, 1000, 4000)), ('DRILL', (100, 100)), ('RESUME', ())):
+        with pytest.raises(DriveError, match='LOCKED'):
+            lk.command(cmd, *args)
+    lk.command('RESET')
+    assert status(lk).state is State.IDLE           # homed before: position kept
+    lk.command('MOVR', 100, 1000, 4000)
+
+
+def test_estop_button_latches_until_released_and_reset(backend, link) -> None:
+    lk, _ = link
+    unlocked(lk)
+    backend.set_estop_button(True)
+    assert keep_alive_until(lk, lambda: status(lk).state is State.ESTOP, 1.0)
+    with pytest.raises(DriveError, match='LOCKED'):
+        lk.command('RESET')
+    backend.set_estop_button(False)
+    time.sleep(0.05)
+    assert status(lk).state is State.ESTOP          # latched
+    lk.command('RESET')
+    assert status(lk).state is State.IDLE
+
+
+def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    lk.command('WDT', 250)
+    lk.command('DRILL', 320, 2000)
+    speed, accel = 2000, 20000
+    ack = lk.command('MOVR', 20000, speed, accel)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
+    # silence: nothing more from the host
+    assert wait_for(lambda: events.done(ack.seq) is not None, 2.0)
+    assert events.done(ack.seq).code is ErrorCode.WATCHDOG
+    assert wait_for(lambda: AlarmRaisedSeen(events), 0.5)
+    time.sleep(0.1)
+    p = backend.probe()
+    stop_s = p.last_step_t - p.last_rx_t
+    drill_s = p.drill_off_t - p.last_rx_t
+    assert not p.drill_on and p.steps < 20000
+    # watchdog time + deceleration (v/a) + one firmware loop / sim tick of slack
+    assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.05
+    assert 0.25 <= drill_s <= 0.30
+    s = status(lk)
+    assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
+    lk.command('RESET')
+    assert status(lk).state is State.IDLE
+
+
+def AlarmRaisedSeen(events: Events) -> bool:
+    return P.AlarmRaised(Alarm.COMM_WATCHDOG) in events
+
+
+def test_reset_mid_move_is_seen_and_nothing_is_resent(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    lk.command('DRILL', 320, 2000)
+    lk.command('MOVR', 8000, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 200, 2.0)
+    backend.reset()
+    assert wait_for(lambda: lk.lost_reason is not None, 2.0)
+    assert 'reset' in lk.lost_reason
+    with pytest.raises(DriveError, match='down'):
+        lk.command('HB')
+    at_reset = backend.probe().steps
+    time.sleep(0.3)
+    p = backend.probe()
+    assert p.steps == at_reset and not p.drill_on
+    lk.close()
+    lk.open()
+    lk.handshake()
+    s = status(lk)
+    assert (s.state, s.alarm, s.speed_sps) == (State.ALARM, Alarm.NOT_HOMED, 0)
+    time.sleep(0.2)
+    assert backend.probe().steps == at_reset
+
+
+def test_joystick_moves_only_when_not_locked(backend, link) -> None:
+    lk, _ = link
+    unlocked(lk)
+    lk.command('JOYLOCK', 1)
+    backend.set_joystick(1.0)
+    time.sleep(0.2)
+    assert backend.probe().steps == 0 and P.Flag.JOY_LOCKED in status(lk).flags
+    backend.set_joystick(0.0)
+    time.sleep(0.05)
+    lk.command('JOYLOCK', 0)
+    backend.set_joystick(1.0)
+    assert wait_for(lambda: backend.probe().steps > 20, 2.0)
+    assert status(lk).state is State.MOVING
+    lk.command('STOP')
+    assert wait_for(lambda: status(lk).state is State.IDLE, 2.0)
+
+
+# --- garbage ---------------------------------------------------------------------------------------
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(garbage=st.lists(st.binary(min_size=1, max_size=40), min_size=1, max_size=4))
+def test_garbage_on_the_line_never_moves_anything(backend, link, garbage: list[bytes]) -> None:
+    lk, _ = link
+    lk.command('ZERO')                              # unlocked: a valid motion frame would move
+    before = backend.probe()
+    ser = lk._serial
+    for chunk in garbage:
+        ser.write(chunk)
+    ser.write(b'\n')
+    time.sleep(0.05)
+    p = backend.probe()
+    assert p.steps == before.steps and not p.drill_on
+    lk.close()
+    lk.open()
+    lk.handshake()                                  # and the device still talks
+    s = status(lk)
+    assert s.speed_sps == 0 and s.rpm == 0
+    if s.state is State.ESTOP:                      # 0x18 in the garbage latched an e-stop
+        lk.command('RESET')
