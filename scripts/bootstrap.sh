@@ -48,8 +48,14 @@ stamp="$venv/.ctsdr-stamp$([ $want_test = 1 ] && echo -test)"
 digest="$(cat "$root/requirements.txt" "$reqs" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   say "installing pinned Python dependencies (first run takes a few minutes)"
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check -r "$reqs"
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$root"
+  # This machine's pip config may list local package folders that are absent; pip warns
+  # once per package about them. The lines are noise, so they are filtered.
+  pip_quiet() {
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check "$@" 2>&1 \
+      | { grep -v "^WARNING: Location '.*' is ignored" || true; }
+  }
+  pip_quiet -r "$reqs"
+  pip_quiet --no-deps -e "$root"
   echo "$digest" > "$stamp"
 fi
 

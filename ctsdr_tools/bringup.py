@@ -1,0 +1,121 @@
+"""Bringing up the rig's nodes as processes without `ros2 launch` (the venv has no launch).
+
+Native ROS installs use the launch files in `launch/`; the venv path (demo, trial
+automation, tests) uses `ProcessGroup`, which starts each node as its own process with
+`--ros-args`, keeps one log file per node, reports a node that died with the end of its
+log, and stops them in reverse order (SIGINT, then SIGTERM, then SIGKILL) so that the
+drive, started first, is stopped last, after everything that could command it.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Mapping
+
+
+class BringupError(RuntimeError):
+    """A node of the rig could not be started or died."""
+
+
+@dataclass
+class ManagedProcess:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+    log_file: IO[bytes]
+
+    def log_tail(self, lines: int = 15) -> str:
+        self.log_file.flush()
+        try:
+            text = self.log_path.read_text(errors='replace')
+        except OSError:
+            return ''
+        return '\n'.join(text.splitlines()[-lines:])
+
+
+def ros_parameter_args(parameters: Mapping[str, object]) -> list[str]:
+    """{'port': 5, 'ideal': True} -> ['-p', 'port:=5', '-p', 'ideal:=true']."""
+    args: list[str] = []
+    for name, value in parameters.items():
+        if isinstance(value, bool):
+            text = 'true' if value else 'false'
+        elif isinstance(value, str):
+            text = value if value else "''"
+        else:
+            text = repr(value)
+        args += ['-p', f'{name}:={text}']
+    return args
+
+
+def free_tcp_port(host: str = '127.0.0.1') -> int:
+    """A port that was free on `host` a moment ago (for a server we start next)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+class ProcessGroup:
+    """The rig's processes; use as a context manager so they always stop."""
+
+    def __init__(self, log_dir: Path, *, env: Mapping[str, str] | None = None) -> None:
+        self.log_dir = log_dir
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ if env is None else env)
+        self.env.setdefault('PYTHONUNBUFFERED', '1')
+        self.processes: list[ManagedProcess] = []
+
+    def start_node(self, name: str, module: str, parameters: Mapping[str, object] = {},
+                   *, extra_args: list[str] | None = None) -> ManagedProcess:
+        argv = [sys.executable, '-m', module, *(extra_args or []), '--ros-args',
+                '-r', f'__node:={name}', *ros_parameter_args(parameters)]
+        return self.start(name, argv)
+
+    def start(self, name: str, argv: list[str]) -> ManagedProcess:
+        log_path = self.log_dir / f'{name}.log'
+        log_file = open(log_path, 'wb')
+        try:
+            popen = subprocess.Popen(argv, env=self.env, stdout=log_file,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            log_file.close()
+            raise BringupError(f'cannot start {name} ({argv[0]}): {exc}') from None
+        process = ManagedProcess(name, popen, log_path, log_file)
+        self.processes.append(process)
+        return process
+
+    def check_alive(self) -> None:
+        for process in self.processes:
+            code = process.popen.poll()
+            if code is not None:
+                raise BringupError(f'{process.name} exited with {code}; end of its log '
+                                   f'({process.log_path}):\n{process.log_tail()}')
+
+    def stop(self, process: ManagedProcess, timeout_s: float = 10.0) -> int:
+        popen = process.popen
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if popen.poll() is not None:
+                break
+            popen.send_signal(sig)
+            try:
+                popen.wait(timeout=timeout_s / 2 if sig != signal.SIGKILL else None)
+            except subprocess.TimeoutExpired:
+                continue
+        process.log_file.close()
+        if process in self.processes:
+            self.processes.remove(process)
+        return int(popen.returncode)
+
+    def stop_all(self, timeout_s: float = 10.0) -> None:
+        for process in reversed(list(self.processes)):
+            self.stop(process, timeout_s)
+
+    def __enter__(self) -> 'ProcessGroup':
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.stop_all()
