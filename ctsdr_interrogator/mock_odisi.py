@@ -92,7 +92,8 @@ class DataSource:
         return np.zeros(self.sensor.gauge_count)
 
     def shortened(self, drop: int) -> 'DataSource':
-        raise NotImplementedError
+        """The source after a layout change (fault); sources that cannot change stay as are."""
+        return self
 
 
 class ModelSource(DataSource):

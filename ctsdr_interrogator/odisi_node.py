@@ -27,8 +27,6 @@ import array
 import dataclasses
 import threading
 import time
-from typing import Sequence
-
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -44,6 +42,7 @@ from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
                                         NotMeasuringPolicy, OdisiSession, RawFrameEvent,
                                         SessionConfig, StateEvent, StrainEvent, TareEvent)
+from ctsdr_interrogator.topics import channel_frame_id, channel_topic
 from ctsdr_interrogator.transport import TcpClient, TcpClientConfig
 from ctsdr_shape.strain_msg import frame_to_msg
 
@@ -56,14 +55,6 @@ def strain_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-
-
-def channel_topic(base: str, channel: int, channels: Sequence[int]) -> str:
-    return base if len(channels) == 1 else f'ch{channel}/{base}'
-
-
-def channel_frame_id(frame_id: str, channel: int, channels: Sequence[int]) -> str:
-    return frame_id if len(channels) == 1 else f'{frame_id}_ch{channel}'
 
 
 def _choice(value: str, enum_type, name: str):

@@ -1,0 +1,160 @@
+"""ODiSI export files: reader, writer, replay through the mock, and the bag round trip."""
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.export_file import (default_header, parse_timestamp_ns, read_export,
+                                            write_export)
+from ctsdr_interrogator.export_replay import ExportSource, sensor_from_export
+from ctsdr_interrogator.mock_odisi import MockConfig, MockOdisi
+from ctsdr_interrogator.session import OdisiSession, StrainEvent
+from ctsdr_tools import cli
+from ctsdr_tools.strain_bag import read_strain_bag
+from interrogator_helpers import STAMP_NS
+
+PERIOD_NS = 32_000_000
+
+
+def sample(n_rows: int = 5, n_gauges: int = 12, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    strain = np.round(rng.normal(0, 500, (n_rows, n_gauges)), 3)
+    strain[1, 3] = np.nan
+    strain[2, 0] = np.nan
+    stamps = STAMP_NS // 1000 * 1000 + np.arange(n_rows) * PERIOD_NS
+    return stamps, strain
+
+
+def gages_file(tmp_path, n_rows=5, name='t_2025-10-09_08-53-20_ch1_gages.tsv', channel=1):
+    stamps, strain = sample(n_rows)
+    x = np.concatenate([[0.1, 0.25], 0.4 + np.arange(10) * 0.65e-3])
+    names = ['g1', 'g2', *(f'tip[{i}]' for i in range(10))]
+    path = write_export(tmp_path / name, header=default_header(channel=channel), x_m=x,
+                        stamps_ns=stamps, strain_ue=strain, names=names,
+                        tare_ue=np.arange(12) * 0.1)
+    return path, x, stamps, strain
+
+
+def test_gages_file_read_back(tmp_path):
+    path, x, stamps, strain = gages_file(tmp_path)
+    export = read_export(path)
+    np.testing.assert_array_equal(export.x_m, x)
+    np.testing.assert_array_equal(export.stamps_ns, stamps)
+    np.testing.assert_array_equal(export.strain_ue, strain)
+    np.testing.assert_allclose(export.tare_ue, np.arange(12) * 0.1)
+    assert export.names[2] == 'tip[0]' and export.is_gages_file
+    assert (export.channel, export.rate_hz, export.units) == (1, 31.25, 'microstrain')
+    assert export.pitch_m == pytest.approx(0.65e-3) and export.warnings == ()
+
+
+def test_full_file_keys_in_any_case_nan_cells_and_offsets(tmp_path):
+    stamps, strain = sample(3, 6)
+    header = {k.upper(): v for k, v in default_header(channel=2).items()}
+    header['TIMEZONE'] = 'UTC-05:00'
+    path = write_export(tmp_path / 'x_ch2_full.tsv', header=header, x_m=np.arange(6) * 0.00065,
+                        stamps_ns=stamps, strain_ue=strain)
+    text = path.read_text().replace('\t\t', '\tnan\t', 1)
+    path.write_text(text)
+    export = read_export(path)
+    assert export.channel == 2 and not export.is_gages_file
+    np.testing.assert_array_equal(export.strain_ue, strain)
+    # the file's wall time is 5 h behind UTC
+    np.testing.assert_array_equal(export.stamps_ns, stamps + 5 * 3600 * 10**9)
+
+
+def test_reader_errors_and_warnings(tmp_path):
+    bad = tmp_path / 'bad.tsv'
+    bad.write_text('Channel:\t1\n')
+    with pytest.raises(InterrogatorError, match='no line of dashes'):
+        read_export(bad)
+    bad.write_text('Channel:\t1\n-----\nTare\t\t\t1\n')
+    with pytest.raises(InterrogatorError, match="no 'x-axis' row"):
+        read_export(bad)
+    bad.write_text('Timezone:\tPacific Standard Time\n-----\nx-axis\t\t\t0.1\n'
+                   '2025-01-01 00:00:00\tmeasurement\tstrain\tabc\n')
+    with pytest.raises(InterrogatorError, match=r'bad.tsv:4.*expected numbers'):
+        read_export(bad)
+    bad.write_text('Timezone:\tPacific Standard Time\n-----\nx-axis\t\t\t0.1\nwhat\t1\n')
+    assert len(read_export(bad).warnings) == 2
+    with pytest.raises(InterrogatorError, match='cannot read'):
+        read_export(tmp_path / 'missing.tsv')
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(min_value=0, max_value=4_000_000_000 * 10**9))
+def test_timestamp_format_round_trip(stamp_ns):
+    from ctsdr_interrogator.export_file import format_timestamp
+    micro_ns = stamp_ns // 1000 * 1000
+    assert parse_timestamp_ns(format_timestamp(micro_ns)) == micro_ns
+    assert parse_timestamp_ns('2025-10-09T08:53:20.5+02:00') == \
+        parse_timestamp_ns('2025-10-09 06:53:20.500000')
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.lists(st.one_of(st.none(), st.floats(-1e5, 1e5, allow_nan=False)),
+                         min_size=4, max_size=4), min_size=1, max_size=6))
+def test_any_values_round_trip_through_a_file(tmp_path, rows):
+    strain = np.array([[np.nan if v is None else v for v in row] for row in rows])
+    stamps = STAMP_NS + np.arange(len(rows)) * PERIOD_NS
+    path = write_export(tmp_path / 'h.tsv', header=default_header(), x_m=np.arange(4) * 0.001,
+                        stamps_ns=stamps // 1000 * 1000, strain_ue=strain)
+    np.testing.assert_array_equal(read_export(path).strain_ue, strain)
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_import_round_trip_export_to_bag(tmp_path, storage, capsys):
+    path, x, stamps, strain = gages_file(tmp_path)
+    bag = tmp_path / 'bag'
+    assert cli.main(['import-odisi', str(path), '-o', str(bag), '--storage', storage]) == 0
+    assert 'wrote 5 strain messages' in capsys.readouterr().out
+    messages = read_strain_bag(bag, 'strain')
+    assert [t for t, _ in messages] == list(stamps)
+    for (bag_time, frame), row in zip(messages, strain):
+        assert frame.stamp_ns == bag_time and frame.frame_id == 'ctsdr_fiber'
+        np.testing.assert_array_equal(frame.s_m, x.astype(np.float32))
+        np.testing.assert_array_equal(frame.strain_ue, row.astype(np.float32))
+    assert cli.main(['import-odisi', str(path), '-o', str(bag)]) == 1      # no overwrite
+    assert 'exists' in capsys.readouterr().err
+
+
+def test_import_two_channels_get_their_own_topics(tmp_path):
+    first, *_ = gages_file(tmp_path, name='a_ch1_gages.tsv', channel=1)
+    second, *_ = gages_file(tmp_path, n_rows=3, name='a_ch2_gages.tsv', channel=2)
+    bag = tmp_path / 'bag2'
+    assert cli.main(['import-odisi', str(first), str(second), '-o', str(bag)]) == 0
+    assert len(read_strain_bag(bag, 'ch1/strain')) == 5
+    frames = read_strain_bag(bag, 'ch2/strain')
+    assert len(frames) == 3 and frames[0][1].frame_id == 'ctsdr_fiber_ch2'
+    assert cli.main(['import-odisi', str(first), str(first), '-o', str(tmp_path / 'b3')]) == 1
+
+
+def test_export_replayed_through_the_mock(tmp_path):
+    path, x, stamps, strain = gages_file(tmp_path, n_rows=8)
+    export = read_export(path)
+    sensor = sensor_from_export(export)
+    np.testing.assert_allclose(sensor.positions_m(), x)
+    source = ExportSource(export, speed=8.0)
+    mock = MockOdisi(source, MockConfig(port=0, decimals=None)).start()
+    session = OdisiSession()
+    got = []
+    try:
+        with socket.create_connection(('127.0.0.1', mock.port), timeout=10) as sock:
+            session.on_connect()
+            deadline = time.monotonic() + 20
+            while len(got) < 8 and time.monotonic() < deadline:
+                data = sock.recv(1 << 16)
+                if not data:
+                    break
+                got += [e for e in session.feed(data) if isinstance(e, StrainEvent)]
+    finally:
+        mock.stop()
+    assert [e.frame.stamp_ns for e in got] == list(stamps)
+    for event, row in zip(got, strain):
+        np.testing.assert_array_equal(event.frame.strain_ue, row)
+        np.testing.assert_allclose(event.frame.s_m, x)
