@@ -56,7 +56,7 @@ class DriveLink:
         self._cond = threading.Condition()
         self._reply: P.DeviceLine | None = None
         self._waiting_seq: int | None = None
-        self._expect_banner = False
+        self._synced = False      # until the handshake, a banner is expected (the Nano resets on open)
         self._lost: str | None = None
         self._reader: threading.Thread | None = None
         self._write_lock = threading.Lock()
@@ -79,6 +79,7 @@ class DriveLink:
             raise DriveError(f'cannot open {self.port}: {exc}') from None
         self._lost = None
         self._closing = False
+        self._synced = False
         self._reader = threading.Thread(target=self._read_loop, name=f'drive-link {self.port}', daemon=True)
         self._reader.start()
 
@@ -102,8 +103,8 @@ class DriveLink:
         """
         deadline = time.monotonic() + timeout_s
         last_error: DriveError | None = None
+        self._synced = False
         while time.monotonic() < deadline:
-            self._expect_banner = True
             self.banner = None
             try:
                 self._transact(0, 'HELLO', (), retries=0)
@@ -112,14 +113,13 @@ class DriveLink:
                 if self._lost is not None:
                     raise
                 continue
-            finally:
-                self._expect_banner = False
             if self.banner is None:
                 raise DriveError('HELLO acknowledged without a banner')
             if self.banner.protocol != P.PROTOCOL_VERSION:
                 raise DriveError(f'device speaks protocol {self.banner.protocol}, '
                                  f'this host speaks {P.PROTOCOL_VERSION}')
             self._seq = 0
+            self._synced = True
             return self.banner
         raise DriveError(f'no banner from {self.port} within {timeout_s} s ({last_error})')
 
@@ -234,7 +234,7 @@ class DriveLink:
                 self._on_status(item, now)
             return
         if isinstance(item, P.Banner):
-            if self._expect_banner:
+            if not self._synced:
                 self.banner = item
                 return
             self.stats.unexpected_banners += 1

@@ -1,0 +1,101 @@
+"""DriveLink against sim_stage's injected faults: lost and late replies, unplug, device-side garbage."""
+from __future__ import annotations
+
+import time
+from typing import Iterator
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ctsdr_drive import protocol as P
+from ctsdr_drive.link import DriveLink
+from ctsdr_drive.protocol import Alarm, DriveError, ErrorCode, State
+from ctsdr_drive.sim_stage import SimStage
+from drive_backends import wait_for
+
+
+@pytest.fixture
+def sim() -> Iterator[SimStage]:
+    s = SimStage()
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def link(sim: SimStage) -> Iterator[tuple[DriveLink, list]]:
+    events: list = []
+    lost: list[str] = []
+    lk = DriveLink(sim.port, reply_timeout_s=0.1, retries=3, on_event=events.append, on_lost=lost.append)
+    lk.open()
+    lk.handshake()
+    lk.command('ZERO')
+    lk.lost_events = lost
+    try:
+        yield lk, events
+    finally:
+        lk.close()
+
+
+def test_lost_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> None:
+    lk, events = link
+    sim.drop_replies(1)
+    ack = lk.command('MOVR', 400, 2000, 40000)
+    assert lk.stats.retries == 1
+    assert wait_for(lambda: P.Done(ack.seq, ErrorCode.OK) in events, 2.0)
+    time.sleep(0.1)
+    assert sim.physical.steps_emitted == 400
+    assert sum(isinstance(e, P.Done) for e in events) == 1
+
+
+def test_late_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> None:
+    lk, events = link
+    sim.delay_replies(0.15)
+    ack = lk.command('MOVR', 400, 2000, 40000)
+    sim.delay_replies(0.0)
+    assert lk.stats.retries >= 1
+    assert wait_for(lambda: P.Done(ack.seq, ErrorCode.OK) in events, 2.0)
+    lk.command('HB')                                # the late duplicate oks do not confuse it
+    time.sleep(0.2)
+    assert sim.physical.steps_emitted == 400
+
+
+def test_silent_device_is_a_lost_link(sim: SimStage, link) -> None:
+    lk, _ = link
+    sim.drop_replies(100)
+    with pytest.raises(DriveError, match='no reply to HB .* after 4 attempts'):
+        lk.command('HB')
+    assert lk.lost_reason is not None and lk.lost_events
+
+
+def test_unplug_mid_move_stops_and_reconnect_finds_a_fresh_board(sim: SimStage, link) -> None:
+    lk, _ = link
+    lk.command('DRILL', 320, 2000)
+    lk.command('MOVR', 8000, 2000, 20000)
+    assert wait_for(lambda: sim.physical.steps_emitted > 100, 2.0)
+    sim.unplug()
+    assert wait_for(lambda: lk.lost_reason is not None, 2.0)
+    stopped = sim.physical.steps_emitted
+    time.sleep(0.2)
+    assert sim.physical.steps_emitted == stopped < 8000 and sim.physical.drill_output_rpm == 0
+    lk.close()
+    with pytest.raises(DriveError, match='cannot open'):
+        lk.open()
+    sim.replug()
+    lk.open()
+    lk.handshake()
+    lk.command('Q')
+    assert (lk.last_status.state, lk.last_status.alarm) == (State.ALARM, Alarm.NOT_HOMED)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(min_size=1, max_size=200))
+def test_garbage_from_the_device_is_counted_never_obeyed(sim: SimStage, link, garbage: bytes) -> None:
+    lk, events = link
+    n_events = len(events)
+    sim.inject_garbage(garbage + b'\n')
+    lk.command('Q')
+    assert lk.is_open and lk.last_status.state is State.IDLE
+    assert all(not isinstance(e, P.Done) for e in events[n_events:])
