@@ -208,3 +208,22 @@ def test_two_channels_each_get_their_frame_id():
     assert [(e.channel, e.frame.frame_id, e.frame.size) for e in strain(events)] == [
         (1, 'fiber_a', 20), (2, 'fiber_b', 8)]
     assert [e.frame.frame_id for e in events if isinstance(e, TareEvent)] == ['fiber_b']
+
+
+def test_full_size_receive_path_stays_far_inside_a_frame():
+    """A regression guard, not a benchmark (python -m ctsdr_interrogator.bench is): 10x slack."""
+    import time as _time
+
+    from ctsdr_interrogator.bench import make_stream
+    from ctsdr_shape.strain_msg import frame_to_msg
+
+    meta, frames = make_stream(25_800, 5)
+    session = OdisiSession()
+    session.feed(meta, 0)
+    times = []
+    for frame in frames:
+        started = _time.perf_counter()
+        (event,) = session.feed(frame, 1)
+        frame_to_msg(event.frame)
+        times.append(_time.perf_counter() - started)
+    assert sorted(times)[2] < 0.032

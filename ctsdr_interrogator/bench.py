@@ -1,0 +1,110 @@
+"""Decode benchmark: orjson against the stdlib json, measured in the same run.
+
+    python -m ctsdr_interrogator.bench [--repeat N]
+
+For 460 gauges (a 30 cm sensor) and 25,800 gauges (a 16.8 m ODiSI 6104 sensor
+at 0.65 mm, ~200 KB of JSON) it times, per measurement message:
+- the JSON parse alone;
+- the whole receive path: framer, CRC-16 check, decode and validation, strain
+  frame, PointCloud2 build (`frame_to_msg`), i.e. what odisi_node does before
+  publish. The budget is one frame at 31.25 Hz: 32 ms.
+Messages come from the mock's sensing model (noise, null gauges, 2 decimals).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from typing import Callable
+
+import orjson
+
+from ctsdr_interrogator.mock_odisi import ModelConfig, build_model
+from ctsdr_interrogator.protocol import (FrameFormat, Instrument, SystemStatus, dumps,
+                                         measurement_document, metadata_document,
+                                         values_for_json)
+from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
+from ctsdr_shape.strain_msg import frame_to_msg
+
+FRAME_BUDGET_MS = 1000.0 / 31.25
+PARSERS: dict[str, Callable] = {'json (stdlib)': json.loads, 'orjson': orjson.loads}
+
+
+def make_stream(gauges: int, count: int) -> tuple[bytes, list[bytes]]:
+    """(metadata frame, measurement frames) for a sensor of `gauges` gauges."""
+    from ctsdr_interrogator.mock_odisi import ModelSource
+
+    model = build_model(ModelConfig(gauge_count=gauges))
+    source = ModelSource(model, channel=1, rate_hz=31.25, insertion_m=lambda t: 0.045)
+    fmt = FrameFormat()
+    instrument = Instrument()
+    meta = fmt.encode(dumps(metadata_document(status=SystemStatus.MEASURING,
+                                              sensors=(source.sensor,), rate_hz=31.25,
+                                              instrument=instrument)))
+    frames = []
+    for i in range(count):
+        frame = source.frame(0.0)
+        doc = measurement_document(sequence=i, stamp_ns=1_760_000_000_000_000_000 + i * 32_000_000,
+                                   channel=1, data=values_for_json(frame.strain_ue, 2),
+                                   quality=values_for_json(frame.quality, 3),
+                                   instrument=instrument)
+        frames.append(fmt.encode(dumps(doc)))
+    return meta, frames
+
+
+def _time_ms(fn: Callable[[bytes], object], items: list[bytes], repeat: int) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        for item in items:
+            started = time.perf_counter()
+            fn(item)
+            out.append((time.perf_counter() - started) * 1e3)
+    return out
+
+
+def _summary(times: list[float]) -> tuple[float, float]:
+    ordered = sorted(times)
+    return statistics.median(ordered), ordered[int(0.95 * (len(ordered) - 1))]
+
+
+def bench(gauges: int, repeat: int) -> None:
+    meta, frames = make_stream(gauges, 20)
+    texts = [f[:f.rindex(b'\r\n')] for f in frames]
+    print(f'\n{gauges} gauges: {len(frames[0]) / 1024:.0f} KiB per message, '
+          f'{len(frames) * repeat} messages per figure')
+    results = {}
+    for name, loads in PARSERS.items():
+        parse = _summary(_time_ms(loads, texts, repeat))
+        session = OdisiSession(SessionConfig(loads=loads))
+        session.on_connect()
+        session.feed(meta)
+
+        def receive(frame: bytes, session=session) -> None:
+            for event in session.feed(frame):
+                if isinstance(event, StrainEvent):
+                    frame_to_msg(event.frame)
+
+        full = _summary(_time_ms(receive, frames, repeat))
+        assert session.stats.dropped == 0
+        results[name] = (parse, full)
+        print(f'  {name:14s} parse {parse[0]:7.3f} ms (p95 {parse[1]:7.3f})   '
+              f'receive path {full[0]:7.3f} ms (p95 {full[1]:7.3f})   '
+              f'= {100 * full[0] / FRAME_BUDGET_MS:4.1f} % of a 32 ms frame')
+    std, fast = results['json (stdlib)'], results['orjson']
+    print(f'  orjson speed-up: parse x{std[0][0] / fast[0][0]:.1f}, '
+          f'receive path x{std[1][0] / fast[1][0]:.1f}')
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='python -m ctsdr_interrogator.bench',
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument('--repeat', type=int, default=5)
+    args = parser.parse_args(argv)
+    for gauges in (460, 25_800):
+        bench(gauges, args.repeat)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
