@@ -223,7 +223,7 @@ def test_full_size_receive_path_stays_far_inside_a_frame():
     times = []
     for frame in frames:
         started = _time.perf_counter()
-        (event,) = session.feed(frame, 1)
+        (event,) = strain(session.feed(frame, 1))
         frame_to_msg(event.frame)
         times.append(_time.perf_counter() - started)
     assert sorted(times)[2] < 0.032
