@@ -125,6 +125,8 @@ class OdisiNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._publish_times_s: list[float] = []
+        self._internal_errors = 0
+        self._drops_logged = 0
         self._last_diag = (time.monotonic(), 0, 0)
         self._client = TcpClient(
             TcpClientConfig(host=host, port=port, connect_timeout_s=connect_timeout,
@@ -171,9 +173,13 @@ class OdisiNode(Node):
         self._publish(events)
 
     def _on_bytes(self, data: bytes, received_ns: int) -> None:
-        with self._lock:
-            events = self._session.feed(data, received_ns)
-        self._publish(events)
+        try:
+            with self._lock:
+                events = self._session.feed(data, received_ns)
+            self._publish(events)
+        except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
+            self._internal_errors += 1
+            self.get_logger().error(f'receive path failed: {exc!r}', throttle_duration_sec=5.0)
 
     def _publish(self, events: list[Event]) -> None:
         for event in events:
@@ -232,6 +238,8 @@ class OdisiNode(Node):
             }
             for reason, count in sorted(stats.drops.items()):
                 values[f'drop {reason}'] = count
+            values['internal errors'] = self._internal_errors
+            dropped, drops = stats.dropped, dict(stats.drops)
             state = s.state
             hardware_id = (f'{s.product} s/n {s.serial_number}' if s.serial_number
                            else f'odisi@{self._endpoint}')
@@ -245,6 +253,10 @@ class OdisiNode(Node):
                 values[f'{name} time mean/p95/max (ms)'] = (
                     f'{times.mean():.2f}/{np.percentile(times, 95):.2f}/{times.max():.2f}')
         self._last_diag = (now, measurements, published)
+        if dropped > self._drops_logged:
+            self._drops_logged = dropped
+            self.get_logger().warning(f'dropped ODiSI messages so far: {drops}',
+                                      throttle_duration_sec=10.0)
 
         if state is LinkState.DISCONNECTED:
             level, message = DiagnosticStatus.ERROR, 'not connected'
@@ -274,6 +286,8 @@ def main(args=None) -> None:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except InterrogatorError as exc:
+        print(f'odisi_node: {exc}')
     finally:
         if node is not None:
             node.destroy_node()

@@ -75,7 +75,10 @@ class TcpClient:
                 backoff = min(backoff * 2.0, self.config.backoff_max_s)
                 continue
             backoff = self.config.backoff_initial_s
-            reason = self._serve(sock)
+            try:
+                reason = self._serve(sock)
+            except Exception as exc:  # noqa: BLE001 - a callback bug must not end the link
+                reason = f'internal error: {exc!r}'
             self.last_error = reason
             # a server that accepts and drops at once must not be hammered either
             self._stop.wait(self.config.backoff_initial_s)

@@ -268,3 +268,31 @@ def _deployed_curvature(s_m: np.ndarray, insertion_m: float) -> np.ndarray:
     exit_s = 0.445 - min(max(insertion_m, 0.0), 0.045)
     kappa = JTrajectory(0.015, 0.039).curvature_per_m(s_m - exit_s)
     return np.where(s_m >= exit_s - 1e-9, kappa, 0.0)
+
+
+@pytest.mark.parametrize('yaml_name, module, cls', [
+    ('odisi_node.yaml', 'ctsdr_interrogator.odisi_node', 'OdisiNode'),
+    ('mock_odisi.yaml', 'ctsdr_interrogator.mock_odisi_node', 'MockOdisiNode')])
+def test_config_files_match_the_declared_parameters(rclpy_context, yaml_name, module, cls):
+    import importlib
+
+    import yaml
+    from rclpy.parameter import Parameter
+
+    from conftest import REPO_ROOT
+
+    doc = yaml.safe_load((REPO_ROOT / 'config' / yaml_name).read_text())
+    (node_name, body), = doc.items()
+    params = dict(body['ros__parameters'])
+    params['port'] = free_port()
+    node = getattr(importlib.import_module(module), cls)(
+        context=rclpy_context,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    try:
+        assert node.get_name() == node_name
+        declared = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
+        assert declared == set(params)
+        for key, value in params.items():
+            assert node.get_parameter(key).value == value, key
+    finally:
+        node.destroy_node()

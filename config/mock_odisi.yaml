@@ -1,0 +1,33 @@
+# mock_odisi: simulated ODiSI streaming server measuring the CT-SDR sensing assembly.
+# Defaults match shape_node: 0.65 mm pitch, trajectory base at s = 0.400 m, 45 mm region.
+mock_odisi:
+  ros__parameters:
+    host: 127.0.0.1
+    port: 50000
+    channel: 1
+    rate_hz: 31.25
+    gauge_count: 1000            # up to 38500; 25800 = a 16.8 m ODiSI 6104 sensor
+    gauge_pitch_m: 0.00065
+    first_gauge_s_m: 0.0
+    lead_in_m: 0.25
+    base_s_m: 0.400              # steel-tube exit at full insertion = trajectory arc 0
+    length_m: 0.045              # deployable instrument length; tip at 0.445 m
+    straight_m: 0.015
+    tube_radius_m: 0.050         # R39 0.039, R50 0.050, R117 0.117, 0 = straight
+    bend_sign: 1
+    calibration_file: ''         # empty: the paper's calibration
+    ideal: false                 # true: no sensitivity loss, ramp, noise or nulls
+    sensitivity: 0.9             # loose fit: reconstructed radius = R / sensitivity
+    transition_m: 0.010          # linear strain ramp instead of a step
+    noise_ue: 3.0
+    null_probability: 0.001
+    insertion_zero_m: 0.0
+    seed: 0
+    joint_name: ctsdr_insertion
+    joint_states_timeout_s: 1.0
+    insertion_m: 0.045           # used without joint_states; full insertion
+    profile_period_s: 0.0        # > 0: scripted triangle insertion instead
+    faults: ['']                 # e.g. ['garbage@100', 'disconnect@300']
+    inject_fault: ''
+    sequence_start: -1           # -1: follow the wall clock, as the instrument does
+    decimals: 2
