@@ -31,3 +31,5 @@ mock_odisi:
     inject_fault: ''
     sequence_start: -1           # -1: follow the wall clock, as the instrument does
     decimals: 2
+    export_file: ''              # an ODiSI export (.tsv) to stream instead of the model
+    replay_speed: 1.0

@@ -238,9 +238,10 @@ class MockOdisi:
                     pass   # the client left; listen again like the instrument
 
     def _send_doc(self, conn: socket.socket, doc: dict, *, checksum: int | None = None) -> None:
-        conn.sendall(self.format.encode(dumps(doc), checksum=checksum))
-        if self._on_sent is not None:
+        frame = self.format.encode(dumps(doc), checksum=checksum)
+        if self._on_sent is not None:   # before sending, so an observer never lags the client
             self._on_sent(doc)
+        conn.sendall(frame)
 
     def _metadata(self, conn: socket.socket, status: SystemStatus) -> None:
         self._send_doc(conn, metadata_document(

@@ -76,12 +76,19 @@ class MockOdisiNode(Node):
         p('inject_fault', '', 'set to a fault kind to apply it at the next measurement')
         sequence_start = p('sequence_start', -1, '-1: sequence = periods since the epoch', True)
         decimals = p('decimals', 2, 'strain decimals on the wire; -1 = full precision', True)
+        export_file = p('export_file', '', 'stream this ODiSI export (.tsv) instead of the '
+                        'model', True)
+        replay_speed = p('replay_speed', 1.0, 'export replay rate / file rate', True)
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
         self._full_m = model_cfg.length_m + model_cfg.insertion_zero_m
-        source: DataSource = ModelSource(build_model(model_cfg), channel=model_cfg.channel,
-                                         rate_hz=model_cfg.rate_hz, insertion_m=self._insertion)
+        if export_file:
+            from ctsdr_interrogator.export_replay import ExportSource
+            source: DataSource = ExportSource.from_file(export_file, speed=replay_speed)
+        else:
+            source = ModelSource(build_model(model_cfg), channel=model_cfg.channel,
+                                 rate_hz=model_cfg.rate_hz, insertion_m=self._insertion)
         config = MockConfig(host=host, port=port, sequence_start=sequence_start,
                             decimals=None if decimals < 0 else decimals,
                             faults=tuple(ScheduledFault.parse(f) for f in faults if f))

@@ -147,18 +147,19 @@ def test_node_publishes_what_the_mock_sent(ros):
 
 def test_node_survives_every_injected_fault_and_reports_it(ros):
     context, executor, add = ros
-    faults = ['garbage@5', 'truncated@10', 'bad_checksum@15', 'sequence_gap@20',
-              'empty_data@25', 'view_mode@30', 'metadata_change@50', 'disconnect@60']
+    # late enough that discovery is long done when the layout changes at 80
+    faults = ['garbage@35', 'truncated@40', 'bad_checksum@45', 'sequence_gap@50',
+              'empty_data@55', 'view_mode@60', 'metadata_change@80', 'disconnect@90']
     mock, _ = ideal_mock(faults=faults, gauges=300)
     try:
         probe = Probe(context)
         add(probe.node)
         add(start_odisi_node(context, mock.port))
         widths = lambda: {m.width for _, m in probe.strain}
-        assert spin_until(executor, lambda: mock.stats.clients >= 2 and len(probe.strain) > 80,
+        assert spin_until(executor, lambda: mock.stats.clients >= 2 and len(probe.strain) > 100,
                           TIMEOUT_S * 2), (mock.stats, len(probe.strain))
         assert spin_until(executor, lambda: int(probe.diag().get('strain published', 0))
-                          >= len(probe.strain) > 80, TIMEOUT_S)
+                          >= len(probe.strain) > 100, TIMEOUT_S)
         diag = probe.diag()
         assert set(mock.stats.faults_done) == {f.split('@')[0] for f in faults}
         assert int(diag['drop framing']) >= 3          # garbage, truncated, cut by disconnect
@@ -296,3 +297,39 @@ def test_config_files_match_the_declared_parameters(rclpy_context, yaml_name, mo
             assert node.get_parameter(key).value == value, key
     finally:
         node.destroy_node()
+
+
+def test_raw_frames_re_parse_to_the_published_strain(ros):
+    from std_msgs.msg import UInt8MultiArray
+
+    from ctsdr_interrogator.session import OdisiSession
+
+    context, executor, add = ros
+    mock, _ = ideal_mock(gauges=200, metadata_period_s=0.5)
+    try:
+        probe = Probe(context)
+        raw: list[bytes] = []
+        probe.node.create_subscription(UInt8MultiArray, 'odisi_node/raw',
+                                       lambda m: raw.append(bytes(m.data)), 100)
+        add(probe.node)
+        add(start_odisi_node(context, mock.port, publish_raw=True))
+        replayed: dict[int, object] = {}
+
+        def replay() -> bool:
+            # a bag of raw frames replays through a fresh session into the same strain
+            # (discovery may miss the first frames; the mock repeats its metadata)
+            session = OdisiSession()
+            events = session.feed(b''.join(frame + b'\x00' for frame in raw), 0)
+            replayed.update({e.frame.stamp_ns: e.frame for e in events
+                             if hasattr(e, 'sequence')})
+            published = {stamp_to_ns(m.header.stamp) for _, m in probe.strain}
+            return len(published & set(replayed)) >= 5
+
+        assert spin_until(executor, replay, TIMEOUT_S)
+        matched = [m for _, m in probe.strain if stamp_to_ns(m.header.stamp) in replayed]
+        for msg in matched:
+            frame = msg_to_frame(msg)
+            np.testing.assert_array_equal(
+                frame.strain_ue, replayed[frame.stamp_ns].strain_ue.astype(np.float32))
+    finally:
+        mock.stop()
