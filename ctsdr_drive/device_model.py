@@ -32,6 +32,7 @@ class Physical:
     drill_output_rpm: float = 0.0           # what the PWM output commands the drill to do
     drill_off_t: float = math.nan           # when the drill output last went to 0
     last_rx_t: float = math.nan             # when the last byte from the host arrived
+    last_line_t: float = math.nan           # when the last newline (end of a frame) arrived
     estop_button: bool = False
     joystick: float = 0.0                   # -1..1, 0 = centre
 
@@ -130,13 +131,15 @@ class DeviceModel:
             flags |= Flag.WATCHDOG_ARMED
         if abs(self.physical.joystick) > 0.5:
             flags |= Flag.JOY_ACTIVE
-        return P.Status(self.state, self.position, round(self.motion.speed) if self.motion.running else 0,
+        return P.Status(self.state, self.position, round(self.motion.speed) * self.motion.direction if self.motion.running else 0,
                         round(self.rpm), round(self.rpm_target), self.limits(), flags, self.alarm)
 
     def receive(self, data: bytes, now: float) -> bytes:
         """Bytes from the host; returns what the device answers."""
         if data:
             self.physical.last_rx_t = now
+            if b'\n' in data:
+                self.physical.last_line_t = now
         for item in self._assembler.feed(data):
             if item == P.OOB_STATUS:
                 self._out += P.format_status(self.status())

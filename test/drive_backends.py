@@ -37,6 +37,7 @@ class Probe:
     drill_on: bool          # drill enabled or PWM duty > 0
     drill_off_t: float      # last time the drill output went off
     last_rx_t: float        # last byte the device received from the host
+    last_line_t: float      # last newline it received: the end of the host's last frame
 
 
 def firmware_missing() -> str | None:
@@ -131,7 +132,7 @@ class FirmwareBackend:
         duty_on = f['duty'] > 0
         drill_off = max(f['en_fall'], f['duty_off'])
         return Probe(f['t'], int(f['steps']), int(f['pos']), _nan(f['first']), _nan(f['last']),
-                     bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']))
+                     bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']), _nan(f['nl']))
 
     def now(self) -> float:
         return self.probe().t
@@ -177,7 +178,8 @@ class SimBackend:
         with self.sim._lock:
             p = self.sim.physical
             return Probe(self.sim.now(), p.steps_emitted, p.position_steps, p.first_step_t, p.last_step_t,
-                         p.drill_output_rpm > 0 or self.sim.model.rpm_target > 0, p.drill_off_t, p.last_rx_t)
+                         p.drill_output_rpm > 0 or self.sim.model.rpm_target > 0, p.drill_off_t, p.last_rx_t,
+                         p.last_line_t)
 
     def now(self) -> float:
         return self.sim.now()

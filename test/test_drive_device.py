@@ -350,8 +350,8 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     assert wait_for(lambda: AlarmRaisedSeen(events), 0.5)
     time.sleep(0.1)
     p = backend.probe()
-    stop_s = p.last_step_t - p.last_rx_t
-    drill_s = p.drill_off_t - p.last_rx_t
+    stop_s = p.last_step_t - p.last_line_t
+    drill_s = p.drill_off_t - p.last_line_t
     assert not p.drill_on and p.steps < 20000
     # watchdog time + deceleration (v/a) + one firmware loop / sim tick of slack
     assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.05

@@ -66,7 +66,7 @@ def test_device_line_parser_is_total(data: bytes) -> None:
         pass
 
 
-@given(st.builds(P.Status, st.sampled_from(State), ints32, st.integers(0, 5000), st.integers(0, 1000),
+@given(st.builds(P.Status, st.sampled_from(State), ints32, st.integers(-5000, 5000), st.integers(0, 1000),
                  st.integers(0, 1000), st.builds(P.LimitBit, st.integers(0, 7)),
                  st.builds(P.Flag, st.integers(0, 31)), st.sampled_from(Alarm)))
 def test_status_round_trip(status: P.Status) -> None:

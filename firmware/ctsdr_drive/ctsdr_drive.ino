@@ -152,10 +152,10 @@ void send_status() {
   if (joy_pushed) flags |= F_JOY_ACTIVE;
   noInterrupts();
   int32_t p = pos;
-  uint32_t v = running ? (v_q16 + 32768UL) >> 16 : 0;
+  long v = running ? (long)((v_q16 + 32768UL) >> 16) * dir : 0;   // signed: + = insertion
   interrupts();
-  snprintf(tx, sizeof tx, "st %s p=%ld v=%lu r=%d t=%d l=%u f=%u a=%u", STATE_NAMES[state], (long)p,
-           (unsigned long)v, (int)(rpm + 0.5f), rpm_target, limit_bits(), flags, alarm);
+  snprintf(tx, sizeof tx, "st %s p=%ld v=%ld r=%d t=%d l=%u f=%u a=%u", STATE_NAMES[state], (long)p,
+           v, (int)(rpm + 0.5f), rpm_target, limit_bits(), flags, alarm);
   send_sealed(tx);
 }
 

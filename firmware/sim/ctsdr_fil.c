@@ -10,7 +10,8 @@
  *   ctsdr_fil FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]
  *
  * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit
- * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never).
+ * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never;
+ *         rx = last byte received, nl = last newline received, i.e. the end of the last frame).
  *
  * Build: gcc -O2 -o ctsdr_fil ctsdr_fil.c $(pkg-config --cflags --libs simavr simavrparts) -lpthread
  */
@@ -48,7 +49,7 @@ static long start_steps = 2000, max_switch = 32400;
 static int dir_level = 0, step_level = 0, en_level = 0;
 static unsigned long steps = 0;
 static long net = 0;
-static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1;
+static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1, last_nl = -1;
 static int duty = 0, min_level = -1, max_level = -1, estop_pressed = 0;
 
 static double sim_s(long long cycle) { return cycle < 0 ? -1.0 : (double)cycle / F_CPU; }
@@ -101,9 +102,11 @@ static void en_hook(avr_irq_t *irq, uint32_t value, void *param) {
   en_level = v;
 }
 
+/* Every byte the firmware receives; a newline ends a frame (out-of-band bytes never are one). */
 static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
-  (void)irq; (void)value; (void)param;
+  (void)irq; (void)param;
   last_rx = (long long)avr->cycle;
+  if ((value & 0xFF) == '\n') last_nl = (long long)avr->cycle;
 }
 
 /* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
@@ -114,9 +117,9 @@ static int read_duty(void) {
 
 static void print_stat(double wall) {
   printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
-         "duty_off=%.6f rx=%.6f wall=%.6f\n",
+         "duty_off=%.6f rx=%.6f nl=%.6f wall=%.6f\n",
          sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
-         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), wall);
+         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl), wall);
   fflush(stdout);
 }
 

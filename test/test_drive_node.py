@@ -1,0 +1,249 @@
+"""drive_node over real DDS: in process against sim_stage, and as a process that gets killed.
+
+The kill -9 and SIGTERM tests run against both sim_stage and the firmware in simavr and
+measure, from the STEP edges and the drill output, how fast everything stops.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import Iterator
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+from ctsdr_drive import protocol as P
+from drive_backends import make_backend, wait_for
+from ros_helpers import spin_until
+
+pytestmark = pytest.mark.ros
+SPM = P.STEPS_PER_MM * 1000.0     # steps per metre
+
+
+class Client:
+    """A test-side node: joint_states, services, joint_command."""
+
+    def __init__(self, context, executor, namespace_node: str = '/drive_node') -> None:
+        from rclpy.node import Node
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.node = Node('drive_test_client', context=context)
+        self.executor = executor
+        executor.add_node(self.node)
+        self.joints: list[tuple[float, JointState]] = []
+        self.diags: list = []
+        self.node.create_subscription(JointState, 'joint_states',
+                                      lambda m: self.joints.append((time.monotonic(), m)), 10)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self.cmd_pub = self.node.create_publisher(JointState, f'{namespace_node}/joint_command', 10)
+        self.ns = namespace_node
+
+    def call(self, name: str, value: bool | None = None, timeout_s: float = 5.0):
+        srv_type = Trigger if value is None else SetBool
+        client = self.node.create_client(srv_type, f'{self.ns}/{name}')
+        assert spin_until(self.executor, client.service_is_ready, timeout_s), f'{name} not ready'
+        req = srv_type.Request() if value is None else SetBool.Request(data=value)
+        future = client.call_async(req)
+        assert spin_until(self.executor, future.done, timeout_s), f'{name} no response'
+        self.node.destroy_client(client)
+        return future.result()
+
+    def latest(self) -> JointState | None:
+        return self.joints[-1][1] if self.joints else None
+
+    def spin(self, condition, timeout_s: float) -> bool:
+        return spin_until(self.executor, condition, timeout_s)
+
+
+@pytest.fixture
+def sim_backend() -> Iterator[object]:
+    b = make_backend('sim')
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@pytest.fixture
+def in_process(rclpy_context, sim_backend) -> Iterator[tuple[object, Client, object]]:
+    from ctsdr_drive.drive_node import DriveNode
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    node = DriveNode(context=rclpy_context, parameter_overrides=[
+        Parameter('port', value=sim_backend.port), Parameter('reconnect_period_s', value=0.2),
+        Parameter('reply_timeout_s', value=0.1)])
+    executor.add_node(node)
+    client = Client(rclpy_context, executor)
+    try:
+        yield node, client, sim_backend
+    finally:
+        node.safe_stop()
+        node.close()
+        executor.remove_node(node)
+        node.destroy_node()
+        client.node.destroy_node()
+        executor.shutdown()
+
+
+def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0), 'no joint_states'
+    js = c.latest()
+    assert list(js.name) == ['ctsdr_insertion', 'ctsdr_drill']
+    assert c.call('zero').success
+    assert c.call('drill', True).success
+    assert c.spin(lambda: abs(c.latest().velocity[1] - 320 * 2 * math.pi / 60) < 0.05, 3.0)
+    node.set_parameters([Parameter('step_m', value=0.002)])
+    assert c.call('step_forward').success
+    assert c.spin(lambda: round(c.latest().position[0] * SPM) == 800 and c.latest().velocity[0] == 0, 5.0)
+    assert backend.probe().steps == 800
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.001], velocity=[0.004]))
+    assert c.spin(lambda: round(c.latest().position[0] * SPM) == 400 and c.latest().velocity[0] == 0, 5.0)
+    assert backend.probe().steps == 1200
+    assert c.call('stop').success
+    assert c.spin(lambda: c.latest().velocity[1] == 0.0, 2.0)
+    stamps = [t for t, _ in c.joints[-20:]]
+    assert len(stamps) == 20 and (stamps[-1] - stamps[0]) / 19 < 0.1       # ~50 Hz, generous
+    assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
+
+
+def test_node_validates_before_sending(in_process) -> None:
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    node.set_parameters([Parameter('step_m', value=0.070)])
+    res = c.call('step_forward')
+    assert not res.success and 'outside soft limits' in res.message
+    res = c.call('step_backward')
+    assert not res.success and 'outside soft limits' in res.message
+    for cmd in (JointState(name=['ctsdr_insertion'], position=[0.07]),
+                JointState(name=['ctsdr_insertion'], position=[math.nan]),
+                JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[0.5]),
+                JointState(name=['ctsdr_drill'], velocity=[-1.0]),
+                JointState(name=['ctsdr_drill'], velocity=[100.0]),
+                JointState(name=['elbow'], position=[0.0])):
+        c.cmd_pub.publish(cmd)
+    assert c.spin(lambda: node._rejected >= 8, 3.0)
+    frames_before = node.link.stats.frames_sent
+    c.spin(lambda: False, 0.3)
+    assert backend.probe().steps == 0 and not backend.probe().drill_on
+    # nothing but heartbeats went out for the rejected commands
+    assert node.link.stats.frames_sent - frames_before <= 6
+    assert 'rpm' not in node._last_error and node._last_error.startswith('joint_command')
+
+
+def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> None:
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.02], velocity=[0.005]))
+    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    backend.sim.unplug()
+    assert c.spin(lambda: node.state.value == 'FAULT', 3.0)
+    stopped = backend.probe().steps
+    n = len(c.joints)
+    c.spin(lambda: False, 0.5)
+    assert len(c.joints) - n <= 2       # at most what was already in flight
+    assert any(s.level == DiagnosticStatus.ERROR for d in c.diags for s in d.status)
+    backend.sim.replug()
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
+    assert c.spin(lambda: len(c.joints) > n + 10, 3.0)
+    c.spin(lambda: False, 0.3)
+    assert backend.probe().steps == stopped < 8000        # the move was not resent
+    assert c.latest().position[0] == 0.0                  # fresh board: position unknown, 0
+    res = c.call('step_forward')
+    assert not res.success and 'LOCKED' in res.message
+
+
+# --- the node as a process --------------------------------------------------------------------
+
+@pytest.fixture(params=['sim', pytest.param('firmware', marks=pytest.mark.firmware)])
+def any_backend(request) -> Iterator[object]:
+    b = make_backend(request.param)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+def _start_node(port: str, ros_env: dict[str, str]) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, '-m', 'ctsdr_drive.drive_node', '--ros-args', '-p', f'port:={port}',
+         '-p', 'watchdog_ms:=250', '-p', 'insertion_speed_mps:=0.005', '-p', 'accel_mps2:=0.05',
+         '--log-level', 'warn'],
+        env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _drive_until_moving(c: Client, backend) -> None:
+    assert c.spin(lambda: c.latest() is not None, 20.0), 'drive_node never published joint_states'
+    assert c.call('zero').success
+    assert c.call('drill', True).success
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.05]))
+    assert c.spin(lambda: backend.probe().steps > 400, 5.0)
+
+
+@pytest.mark.slow
+def test_kill_9_of_the_node_trips_the_device_watchdog(any_backend, rclpy_context, ros_env) -> None:
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    c = Client(rclpy_context, executor)
+    proc = _start_node(any_backend.port, ros_env)
+    try:
+        _drive_until_moving(c, any_backend)
+        t_kill = any_backend.probe().t
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5)
+        assert wait_for(lambda: (lambda p: not p.drill_on and math.isfinite(p.last_step_t)
+                                 and any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
+        p = any_backend.probe()
+        stop_s, drill_s = p.last_step_t - p.last_line_t, p.drill_off_t - p.last_line_t
+        speed, accel = 0.005 * SPM, 0.05 * SPM
+        print(f'\n[{any_backend.name}] kill -9: last STEP {1000 * stop_s:.1f} ms, drill off '
+              f'{1000 * drill_s:.1f} ms after the last frame from the host '
+              f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms after the kill)')
+        # watchdog 250 ms, then the controlled stop: v/a = 100 ms; slack for the 1 ms loop tick
+        assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.03
+        assert 0.25 <= drill_s <= 0.27
+        assert p.last_step_t - t_kill <= 0.25 + speed / accel + 0.03
+        assert p.steps < 0.05 * SPM
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        c.node.destroy_node()
+        executor.shutdown()
+
+
+@pytest.mark.slow
+def test_sigterm_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env) -> None:
+    from ctsdr_drive.link import DriveLink
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    c = Client(rclpy_context, executor)
+    proc = _start_node(any_backend.port, ros_env)
+    try:
+        _drive_until_moving(c, any_backend)
+        t_term = any_backend.probe().t
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0 or proc.returncode in (0, -signal.SIGTERM)
+        assert wait_for(lambda: (lambda p: not p.drill_on and
+                                 any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
+        p = any_backend.probe()
+        assert p.drill_off_t - t_term < 0.2 and p.last_step_t - t_term < 0.2 + 0.1
+        lk = DriveLink(any_backend.port)
+        lk.open()
+        lk.handshake()
+        lk.command('Q')
+        assert lk.last_status.state is P.State.IDLE     # stopped by the node, not by the watchdog
+        assert lk.last_status.alarm is P.Alarm.NONE
+        lk.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        c.node.destroy_node()
+        executor.shutdown()
