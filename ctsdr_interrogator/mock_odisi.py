@@ -31,13 +31,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
 from ctsdr_interrogator.checksum import Coverage
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Gage, Instrument, Segment,
+from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Instrument, Segment,
                                          SensorConfig, SystemStatus, dumps, measurement_document,
                                          metadata_document, tare_document, values_for_json)
 from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,

@@ -233,6 +233,8 @@ class OdisiNode(Node):
                 'checksum variant': f'{s.config.checksum_variant}/{s.config.checksum_coverage.value}',
                 'checksum checked': stats.checksum_checked,
                 'checksum mismatches': stats.checksum_mismatches,
+                'checksum candidates matching': ', '.join(
+                    f'{k} x{v}' for k, v in stats.checksum_candidates.most_common()) or 'none',
                 'garbage bytes': stats.leading_garbage_bytes + s.framer.stats.overflow_bytes,
                 'buffered bytes': s.framer.buffered_bytes,
             }

@@ -27,7 +27,7 @@ from typing import Callable, Iterable, NamedTuple, Union
 import numpy as np
 import orjson
 
-from ctsdr_interrogator.checksum import ChecksumMode, Coverage, DEFAULT_VARIANT
+from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import DEFAULT_MAX_BUFFER_BYTES, Framer, split_frame
 from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
@@ -160,6 +160,8 @@ class SessionStats:
     drops: collections.Counter = field(default_factory=collections.Counter)
     checksum_checked: int = 0
     checksum_mismatches: int = 0
+    # on a mismatch, which other (variant, coverage) candidates would have matched
+    checksum_candidates: collections.Counter = field(default_factory=collections.Counter)
     leading_garbage_bytes: int = 0
     published: collections.Counter = field(default_factory=collections.Counter)
     released_from_hold: int = 0
@@ -203,6 +205,10 @@ class OdisiSession:
         self._layouts: dict[int, _Layout] = {}
         self._held: collections.deque[StrainEvent] = collections.deque()
         self._overflows_seen = 0
+        self._candidate_formats = [FrameFormat(v, c) for v in sorted(VARIANTS) for c in Coverage
+                                   if (v, c) != (self.config.checksum_variant,
+                                                 self.config.checksum_coverage)]
+        self._candidate_budget = 50
 
     # -- link events -----------------------------------------------------------------
     def on_connect(self) -> list[Event]:
@@ -246,8 +252,10 @@ class OdisiSession:
         self.stats.leading_garbage_bytes += parts.leading_bytes
         if self.config.checksum_mode is not ChecksumMode.OFF:
             self.stats.checksum_checked += 1
-            if self.format.checksum(parts.json_text) != parse_checksum(parts.checksum_hex):
+            received = parse_checksum(parts.checksum_hex)
+            if self.format.checksum(parts.json_text) != received:
                 self.stats.checksum_mismatches += 1
+                self._probe_candidates(parts.json_text, received)
                 if self.config.checksum_mode is ChecksumMode.DROP:
                     self.stats.drop(DropReason.CHECKSUM)
                     return []
@@ -267,6 +275,15 @@ class OdisiSession:
         except DecodeError as exc:
             self.stats.drop(exc.reason)
             return []
+
+    def _probe_candidates(self, json_text: bytes, received: int) -> None:
+        """Tell which other CRC reading the instrument uses (the guide leaves it open)."""
+        if self._candidate_budget <= 0:
+            return
+        self._candidate_budget -= 1
+        for fmt in self._candidate_formats:
+            if fmt.checksum(json_text) == received:
+                self.stats.checksum_candidates[f'{fmt.variant}/{fmt.coverage.value}'] += 1
 
     def _acknowledgement(self, _: Acknowledgement) -> list[Event]:
         self._discard_held()

@@ -1,14 +1,11 @@
 """odisi_node against mock_odisi over real TCP and DDS."""
 from __future__ import annotations
 
-import math
-import os
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections import defaultdict
 
 import numpy as np
 import pytest

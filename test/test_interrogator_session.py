@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ctsdr_interrogator.checksum import ChecksumMode
 from ctsdr_interrogator.errors import InterrogatorError
@@ -81,6 +83,22 @@ def test_checksum_policies():
         assert len(strain(session.feed(corrupt, 1))) == published
         assert session.stats.drops['checksum'] == dropped
         assert session.stats.checksum_mismatches == (0 if mode is ChecksumMode.OFF else 1)
+
+
+def test_a_mismatch_names_the_crc_reading_that_would_have_matched():
+    from ctsdr_interrogator.checksum import Coverage
+    from ctsdr_interrogator.protocol import FrameFormat
+
+    other = FrameFormat('umts', Coverage.JSON)
+    text = split_json(measurement_frame(5))
+    session = started()
+    session.feed(other.encode(text), 1)
+    assert session.stats.checksum_mismatches == 1
+    assert dict(session.stats.checksum_candidates) == {'umts/json': 1}
+
+
+def split_json(frame: bytes) -> bytes:
+    return frame[:frame.rindex(b'\r\n')]
 
 
 def _frame_of(json_text: bytes) -> bytes:
@@ -227,3 +245,19 @@ def test_full_size_receive_path_stays_far_inside_a_frame():
         frame_to_msg(event.frame)
         times.append(_time.perf_counter() - started)
     assert sorted(times)[2] < 0.032
+
+
+@settings(max_examples=150, deadline=None)
+@given(garbage=st.lists(st.binary(min_size=1, max_size=200).filter(lambda b: b'\x00' not in b),
+                        min_size=1, max_size=6),
+       cut=st.integers(min_value=1, max_value=500))
+def test_garbage_frames_between_messages_are_dropped_and_the_rest_comes_through(garbage, cut):
+    frames = [measurement_frame(i) for i in range(len(garbage))]
+    stream = session_stream(0) + b''.join(g + b'\x00' + f for g, f in zip(garbage, frames))
+    session = OdisiSession()
+    session.on_connect()
+    out = []
+    for i in range(0, len(stream), cut):
+        out += strain(session.feed(stream[i:i + cut], 1))
+    assert [e.sequence for e in out] == list(range(len(garbage)))
+    assert session.stats.dropped == len(garbage)
