@@ -229,9 +229,9 @@ def _get(doc: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
 
 
 def _get_int(doc: Mapping[str, Any], key: str, lo: int, hi: int, default: Any = ...) -> int:
-    value = _get(doc, key, int, default)
-    if value is default and default is not ...:
-        return value
+    if key not in doc and default is not ...:
+        return default
+    value = _get(doc, key, int)
     if not lo <= value <= hi:
         raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' = {value}; expected "
                           f'{lo}..{hi}')
@@ -239,9 +239,9 @@ def _get_int(doc: Mapping[str, Any], key: str, lo: int, hi: int, default: Any = 
 
 
 def _get_number(doc: Mapping[str, Any], key: str, default: Any = ...) -> float:
-    value = _get(doc, key, (int, float), default)
-    if value is default and default is not ...:
-        return value
+    if key not in doc and default is not ...:
+        return default
+    value = _get(doc, key, (int, float))
     if not math.isfinite(value):
         raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' = {value}; expected finite")
     return float(value)

@@ -331,12 +331,12 @@ class OdisiSession:
         return layout
 
     def _measurement(self, m: Measurement) -> list[Event]:
-        events = self._identity(m.product, m.serial_number)
         tracker = self.sequences.get(m.channel)
         if tracker is None:
             raise DecodeError(DropReason.OTHER_CHANNEL, f'channel {m.channel} not configured')
         tracker.update(m.sequence)
         layout = self._layout_for(m.channel, m.gauge_count)
+        events = self._identity(m.product, m.serial_number)
         frame = StrainFrame(stamp_ns=m.stamp_ns, frame_id=self._frame_ids[m.channel],
                             s_m=layout.positions_m, strain_ue=m.strain_ue, quality=m.quality)
         event = StrainEvent(m.channel, m.sequence, frame, m.received_ns)
@@ -354,10 +354,10 @@ class OdisiSession:
         return events
 
     def _tare(self, tare: Tare) -> list[Event]:
-        events = self._identity(tare.product, tare.serial_number)
         if tare.channel not in self._frame_ids:
             raise DecodeError(DropReason.OTHER_CHANNEL, f'channel {tare.channel} not configured')
         layout = self._layout_for(tare.channel, tare.gauge_count)
+        events = self._identity(tare.product, tare.serial_number)
         frame = StrainFrame(stamp_ns=tare.received_ns, frame_id=self._frame_ids[tare.channel],
                             s_m=layout.positions_m, strain_ue=tare.strain_ue,
                             quality=np.full(tare.gauge_count, np.nan))
