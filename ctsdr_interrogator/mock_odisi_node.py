@@ -15,7 +15,7 @@ import threading
 import time
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -32,12 +32,13 @@ class MockOdisiNode(Node):
         d = ModelConfig()
         p = self._declare
         host = p('host', '127.0.0.1', 'address to bind (loopback by default)', True)
-        port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', True)
+        port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', True,
+                 int_range=(0, 65535))
         model_cfg = ModelConfig(
-            channel=p('channel', d.channel, 'ODiSI channel 1..8', True),
+            channel=p('channel', d.channel, 'ODiSI channel 1..8', True, int_range=(1, 8)),
             rate_hz=p('rate_hz', d.rate_hz, 'measurement rate [Hz]', True),
             gauge_count=p('gauge_count', d.gauge_count, 'gauges, 1..38500 (25800 = 16.8 m '
-                          'ODiSI 6104 sensor)', True),
+                          'ODiSI 6104 sensor)', True, int_range=(1, 38_500)),
             pitch_m=p('gauge_pitch_m', d.pitch_m, 'gauge pitch [m]', True),
             first_gauge_s_m=p('first_gauge_s_m', d.first_gauge_s_m, 'position of gauge 0 '
                               '[m]', True),
@@ -97,10 +98,13 @@ class MockOdisiNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(f'mock ODiSI listening on {host}:{self.mock.port}')
 
-    def _declare(self, name: str, default, description: str, read_only: bool = False):
-        return self.declare_parameter(
-            name, default, ParameterDescriptor(description=description,
-                                               read_only=read_only)).value
+    def _declare(self, name: str, default, description: str, read_only: bool = False, *,
+                 int_range: tuple[int, int] | None = None):
+        descriptor = ParameterDescriptor(description=description, read_only=read_only)
+        if int_range is not None:
+            descriptor.integer_range = [IntegerRange(from_value=int_range[0],
+                                                     to_value=int_range[1], step=1)]
+        return self.declare_parameter(name, default, descriptor).value
 
     def _on_joint_states(self, msg: JointState) -> None:
         if self._joint_name in msg.name:

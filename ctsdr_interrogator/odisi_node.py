@@ -30,7 +30,7 @@ import time
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -70,7 +70,8 @@ class OdisiNode(Node):
         super().__init__('odisi_node', **kwargs)
         p = self._declare
         host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', True)
-        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', True)
+        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', True,
+                 int_range=(1, 65535))
         channels = p('channels', [1], 'active channels 1..8; one strain topic each', True)
         frame_id = p('frame_id', 'ctsdr_fiber', 'header.frame_id of strain; _ch<N> appended '
                      'when several channels are configured', True)
@@ -90,7 +91,8 @@ class OdisiNode(Node):
         honor_tz = p('honor_time_zone', False, "apply the measurement's 'time zone' offset "
                      '(the guide says stamps are UTC; default ignores the field)', True)
         self._publish_raw = p('publish_raw', False, 'publish every frame on ~/raw', True)
-        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', True)
+        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', True,
+                  int_range=(1, 10000))
         connect_timeout = p('connect_timeout_s', 1.0, 'TCP connect timeout [s]', True)
         backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', True)
         stale = p('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
@@ -138,10 +140,13 @@ class OdisiNode(Node):
         self.get_logger().info(f'streaming from ODiSI at {self._endpoint}, channels '
                                f'{list(self._channels)}')
 
-    def _declare(self, name: str, default, description: str, read_only: bool = False):
-        return self.declare_parameter(
-            name, default, ParameterDescriptor(description=description,
-                                               read_only=read_only)).value
+    def _declare(self, name: str, default, description: str, read_only: bool = False, *,
+                 int_range: tuple[int, int] | None = None):
+        descriptor = ParameterDescriptor(description=description, read_only=read_only)
+        if int_range is not None:
+            descriptor.integer_range = [IntegerRange(from_value=int_range[0],
+                                                     to_value=int_range[1], step=1)]
+        return self.declare_parameter(name, default, descriptor).value
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
