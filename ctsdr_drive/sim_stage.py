@@ -197,13 +197,24 @@ class SimStage:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description='Simulated ctsdr drive Arduino on a pseudo-terminal.')
+    parser.add_argument('--config', help='YAML with link / start_mm (config/sim_stage.yaml)')
     parser.add_argument('--link', help='path of the symlink to the pty (default: a temporary one)')
-    parser.add_argument('--start-mm', type=float, default=5.0,
-                        help='carriage position above the min switch at power-up, mm')
+    parser.add_argument('--start-mm', type=float, default=None,
+                        help='carriage position above the min switch at power-up, mm (default 5)')
     args = parser.parse_args(argv)
+    options: dict[str, object] = {}
+    if args.config:
+        import yaml
+        try:
+            options = yaml.safe_load(Path(args.config).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            print(f'sim_stage: cannot read {args.config}: {exc}', file=sys.stderr)
+            return 1
+    link = args.link or options.get('link')
+    start_mm = args.start_mm if args.start_mm is not None else float(options.get('start_mm', 5.0))
     from ctsdr_drive.protocol import STEPS_PER_MM
     try:
-        sim = SimStage(link=args.link, physical=Physical(start_steps=round(args.start_mm * STEPS_PER_MM)))
+        sim = SimStage(link=link, physical=Physical(start_steps=round(start_mm * STEPS_PER_MM)))
     except (OSError, DriveError) as exc:
         print(f'sim_stage: {exc}', file=sys.stderr)
         return 1

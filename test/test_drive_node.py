@@ -247,3 +247,28 @@ def test_sigterm_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env
         proc.wait()
         c.node.destroy_node()
         executor.shutdown()
+
+
+def test_config_file_declares_only_known_parameters(rclpy_context) -> None:
+    """config/drive_node.yaml loads into the node with the types it declares."""
+    import yaml
+    from ctsdr_drive.drive_node import DriveNode
+    from drive_backends import REPO_ROOT
+    config = REPO_ROOT / 'config' / 'drive_node.yaml'
+    values = yaml.safe_load(config.read_text())['drive_node']['ros__parameters']
+    node = DriveNode(context=rclpy_context, cli_args=['--ros-args', '--params-file', str(config),
+                                                      '-p', 'port:=/nonexistent/ttyCTSDR'])
+    try:
+        for name, value in values.items():
+            if name != 'port':
+                assert node.get_parameter(name).value == pytest.approx(value), name
+        assert node.get_parameter('port').value == '/nonexistent/ttyCTSDR'
+        assert node.state.value == 'DISCONNECTED'
+        res = node.set_parameters([Parameter('port', value='/dev/other')])[0]
+        assert not res.successful                       # read-only
+        res = node.set_parameters([Parameter('soft_limit_min_m', value=0.07)])[0]
+        assert not res.successful and 'soft_limit_min_m' in res.reason
+    finally:
+        node.safe_stop()
+        node.close()
+        node.destroy_node()

@@ -1,0 +1,98 @@
+"""Drive link figures (not a test): round-trip latency, watchdog stop time, step accuracy.
+
+    .venv/bin/python test/bench_drive.py [--backend sim|firmware|both]
+
+For each back-end (sim_stage, the firmware under simavr): the round trip of one framed
+command (median / p95 / max over 300 HB frames), the move of 10.00 mm at 1.5 mm/s
+(STEP edges counted and the duration against the trapezoid model), and the time from the
+host's last frame until the last STEP edge and the drill output going off when the host
+goes silent mid-move (the comm watchdog).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from ctsdr_drive import protocol as P  # noqa: E402
+from ctsdr_drive.link import DriveLink  # noqa: E402
+from drive_backends import FirmwareBackend, SimBackend, cached_firmware_build, firmware_missing, wait_for  # noqa: E402
+
+
+def _open(backend) -> tuple[DriveLink, list]:
+    events: list = []
+    lk = DriveLink(backend.port, on_event=events.append)
+    lk.open()
+    lk.handshake()
+    lk.command('ZERO')
+    return lk, events
+
+
+def bench(backend) -> None:
+    name = backend.name
+    lk, events = _open(backend)
+    rtt = []
+    for _ in range(300):
+        t0 = time.perf_counter()
+        lk.command('HB')
+        rtt.append(time.perf_counter() - t0)
+    rtt.sort()
+    print(f'[{name}] round trip (HB frame -> ok): median {1000 * statistics.median(rtt):.2f} ms, '
+          f'p95 {1000 * rtt[int(0.95 * len(rtt))]:.2f} ms, max {1000 * rtt[-1]:.2f} ms')
+
+    steps, speed, accel = 4000, 600, 4000
+    backend.clear()
+    ack = lk.command('MOVR', steps, speed, accel)
+    while not any(isinstance(e, P.Done) and e.seq == ack.seq for e in events):
+        lk.command('HB')
+        time.sleep(0.05)
+    p = backend.probe()
+    model = steps / speed + (speed - P.MIN_SPEED_SPS) ** 2 / (accel * speed)
+    duration = p.last_step_t - p.first_step_t
+    print(f'[{name}] 10.00 mm at 1.5 mm/s, 10 mm/s^2: {p.steps} STEP edges (expected {steps}, error '
+          f'{p.steps - steps}); first-to-last edge {duration:.4f} s vs model {model:.4f} s '
+          f'({100 * (duration - model) / model:+.2f} %)')
+
+    lk.command('WDT', 250)
+    lk.command('DRILL', 320, 2000)
+    base = backend.probe().steps
+    lk.command('MOVR', 8000, 2000, 20000)                          # the host's last frame
+    wait_for(lambda: backend.probe().steps > base + 100, 3.0, 0.005)
+    wait_for(lambda: not backend.probe().drill_on and backend.probe().t - backend.probe().last_step_t > 0.3,
+             3.0)
+    p = backend.probe()
+    print(f'[{name}] host silent mid-move (2000 steps/s, 20000 steps/s^2, watchdog 250 ms): last STEP '
+          f'{1000 * (p.last_step_t - p.last_line_t):.1f} ms, drill off {1000 * (p.drill_off_t - p.last_line_t):.1f} ms '
+          f'after the last frame (model 250 + v/a {1000 * 2000 / 20000:.0f} ms)')
+    lk.close()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--backend', choices=('sim', 'firmware', 'both'), default='both')
+    args = parser.parse_args()
+    if args.backend in ('sim', 'both'):
+        b = SimBackend()
+        try:
+            bench(b)
+        finally:
+            b.close()
+    if args.backend in ('firmware', 'both'):
+        reason = firmware_missing()
+        if reason:
+            print(f'[firmware] skipped: {reason}')
+            return 0
+        b = FirmwareBackend(cached_firmware_build())
+        try:
+            bench(b)
+        finally:
+            b.close()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
