@@ -384,9 +384,24 @@ class DeviceModel:
             self._start(target, JOY_SPEED_SPS, JOY_ACCEL_SPS2, 0, host=False, state=State.MOVING)
         self.joy_was_pushed = pushed
 
+    def _limit_stop(self, now: float) -> bool:
+        """Like the firmware's step interrupt: switches are looked at before every step."""
+        m = self.motion
+        lim = self.limits()
+        if m.homing and LimitBit.MIN in lim:
+            self.position, self.homed = 0, True
+            self.alarm, self.state = Alarm.NONE, State.IDLE
+            self._finish(ErrorCode.OK, keep_state=True)
+            return True
+        if (m.direction < 0 and LimitBit.MIN in lim) or (m.direction > 0 and LimitBit.MAX in lim):
+            self._finish(ErrorCode.LIMIT_HIT, keep_state=True)
+            self._raise_alarm(Alarm.HARD_LIMIT, now)
+            return True
+        return False
+
     def _step(self, now: float, dt: float) -> None:
         m = self.motion
-        if not m.running:
+        if not m.running or self._limit_stop(now):
             return
         remaining = (m.target - self.position) * m.direction
         if m.stopping or remaining <= m.speed * m.speed / (2.0 * m.accel):
@@ -406,22 +421,14 @@ class DeviceModel:
             if math.isnan(phys.first_step_t):
                 phys.first_step_t = now
             phys.last_step_t = now
-            lim = self.limits()
-            if m.homing and LimitBit.MIN in lim:
-                self.position, self.homed = 0, True
-                self.alarm, self.state = Alarm.NONE, State.IDLE
-                self._finish(ErrorCode.OK, keep_state=True)
-                return
-            if (m.direction < 0 and LimitBit.MIN in lim) or (m.direction > 0 and LimitBit.MAX in lim):
-                self._finish(ErrorCode.LIMIT_HIT, keep_state=True)
-                self._raise_alarm(Alarm.HARD_LIMIT, now)
-                return
             if self.position == m.target:
                 if m.homing:
                     self._finish(ErrorCode.HOMING_FAILED, keep_state=True)
                     self._raise_alarm(Alarm.HOMING_FAILED, now)
                 else:
                     self._finish(ErrorCode.OK)
+                return
+            if self._limit_stop(now):
                 return
 
     def _stop_code(self) -> ErrorCode:

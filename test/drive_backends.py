@@ -213,6 +213,7 @@ def wait_for(condition, timeout_s: float, poll_s: float = 0.01) -> bool:
 
 
 _BUILD: FirmwareBuild | None = None
+_WARNED = False
 _BUILD_DIR: tempfile.TemporaryDirectory[str] | None = None
 
 
@@ -229,8 +230,14 @@ def make_backend(name: str, *, start_steps: int = 2000):
     """'sim' or 'firmware'; skips the test (pytest) when the firmware tools are absent."""
     if name == 'sim':
         return SimBackend(start_steps=start_steps)
+    import warnings
+
     import pytest
     reason = firmware_missing()
     if reason is not None:
+        global _WARNED
+        if not _WARNED:         # shows in pytest's warnings summary, not only with -rs
+            warnings.warn(f'firmware-in-the-loop tests SKIPPED: {reason}', stacklevel=2)
+            _WARNED = True
         pytest.skip(reason)
     return FirmwareBackend(cached_firmware_build(), start_steps=start_steps)

@@ -306,10 +306,13 @@ def test_estop_byte_mid_move_latches(backend, link) -> None:
     lk.command('DRILL', 320, 2000)
     ack = lk.command('MOVR', 8000, 2000, 20000)
     assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
+    t_estop = backend.probe().t
     lk.send_oob(P.OOB_ESTOP)
     assert wait_for(lambda: events.done(ack.seq) is not None, 1.0)
     assert events.done(ack.seq).code is ErrorCode.ESTOPPED
     stopped_at = backend.probe()
+    assert stopped_at.last_step_t - t_estop < 0.02         # at once, no deceleration ramp
+    assert stopped_at.drill_off_t - t_estop < 0.02
     time.sleep(0.2)
     after = backend.probe()
     assert after.steps == stopped_at.steps < 8000 and not after.drill_on
@@ -388,6 +391,48 @@ def test_reset_mid_move_is_seen_and_nothing_is_resent(backend, link) -> None:
     assert (s.state, s.alarm, s.speed_sps) == (State.ALARM, Alarm.NOT_HOMED, 0)
     time.sleep(0.2)
     assert backend.probe().steps == at_reset
+
+
+@pytest.fixture(params=BACKENDS)
+def near_max_switch(request: pytest.FixtureRequest) -> Iterator[object]:
+    # carriage 1400 steps (3.5 mm) below the max switch at power-up
+    b = make_backend(request.param, start_steps=P.TRAVEL_STEPS + 400 - 1400)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+def test_hard_limit_stops_at_the_switch(near_max_switch) -> None:
+    backend = near_max_switch
+    events = Events()
+    lk = DriveLink(backend.port, on_event=events.append)
+    lk.open()
+    try:
+        lk.handshake()
+        unlocked(lk)
+        lk.command('DRILL', 320, 2000)
+        ack = lk.command('MOVR', 4000, 4000, 40000)
+        assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 3.0)
+        assert events.done(ack.seq).code is ErrorCode.LIMIT_HIT
+        p = backend.probe()
+        assert p.steps == 1400 and p.position_steps == P.TRAVEL_STEPS + 400    # not one step past it
+        assert not p.drill_on
+        s = status(lk)
+        assert (s.state, s.alarm, s.position_steps) == (State.ALARM, Alarm.HARD_LIMIT, 1400)
+        assert P.LimitBit.MAX in s.limits
+        with pytest.raises(DriveError, match='LOCKED'):
+            lk.command('MOVR', -100, 1000, 4000)
+        lk.command('RESET')
+        ack = lk.command('MOVR', 10, 1000, 4000)        # further into the switch: stopped at once
+        assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 2.0)
+        assert events.done(ack.seq).code is ErrorCode.LIMIT_HIT and backend.probe().steps == 1400
+        lk.command('RESET')
+        ack = lk.command('MOVR', -400, 2000, 20000)     # away from it: allowed
+        assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 2.0)
+        assert events.done(ack.seq).code is ErrorCode.OK and backend.probe().steps == 1800
+    finally:
+        lk.close()
 
 
 def test_joystick_moves_only_when_not_locked(backend, link) -> None:

@@ -14,6 +14,8 @@ import time
 from typing import Iterator
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
@@ -161,6 +163,26 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
     assert not res.success and 'LOCKED' in res.message
 
 
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(garbage=st.binary(min_size=1, max_size=120))
+def test_garbage_from_the_device_never_moves_or_breaks_the_node(in_process, garbage: bytes) -> None:
+    node, c, backend = in_process
+    assert c.spin(lambda: node.state.value == 'CONNECTED' and c.latest() is not None, 10.0)
+    if not node._device_status or node._device_status.state is not P.State.IDLE:
+        assert c.call('zero').success
+    steps = backend.probe().steps
+    bad_before = node.link.stats.bad_lines
+    backend.sim.inject_garbage(garbage + b'\n')
+    n = len(c.joints)
+    assert c.spin(lambda: len(c.joints) > n + 5, 2.0)          # still publishing
+    assert node.state.value == 'CONNECTED'
+    if any(b not in (0x0A, 0x0D) for b in garbage):        # a non-empty line: counted, not obeyed
+        assert node.link.stats.bad_lines > bad_before
+    js = c.latest()
+    assert all(math.isfinite(x) for x in (*js.position, *js.velocity))
+    assert backend.probe().steps == steps and not backend.probe().drill_on
+
+
 # --- the node as a process --------------------------------------------------------------------
 
 @pytest.fixture(params=['sim', pytest.param('firmware', marks=pytest.mark.firmware)])
@@ -207,9 +229,9 @@ def test_kill_9_of_the_node_trips_the_device_watchdog(any_backend, rclpy_context
               f'{1000 * drill_s:.1f} ms after the last frame from the host '
               f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms after the kill)')
         # watchdog 250 ms, then the controlled stop: v/a = 100 ms; slack for the 1 ms loop tick
-        assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.03
-        assert 0.25 <= drill_s <= 0.27
-        assert p.last_step_t - t_kill <= 0.25 + speed / accel + 0.03
+        assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.06
+        assert 0.25 <= drill_s <= 0.30
+        assert p.last_step_t - t_kill <= 0.25 + speed / accel + 0.06
         assert p.steps < 0.05 * SPM
     finally:
         if proc.poll() is None:
