@@ -174,6 +174,8 @@ class OdisiNode(Node):
     def _on_disconnect(self, reason: str) -> None:
         with self._lock:
             events = self._session.on_disconnect()
+        if not self.context.ok():
+            return
         self.get_logger().warning(f'ODiSI link lost ({reason}); reconnecting')
         self._publish(events)
 
@@ -183,10 +185,16 @@ class OdisiNode(Node):
                 events = self._session.feed(data, received_ns)
             self._publish(events)
         except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
+            if not self.context.ok():
+                return  # shutting down: the context went away under a publish
             self._internal_errors += 1
             self.get_logger().error(f'receive path failed: {exc!r}', throttle_duration_sec=5.0)
 
     def _publish(self, events: list[Event]) -> None:
+        # SIGINT shuts the context down before main() can stop the reader thread;
+        # whatever it still has then is not an error to report.
+        if not self.context.ok():
+            return
         for event in events:
             if isinstance(event, StrainEvent):
                 started = time.perf_counter()

@@ -1,106 +1,164 @@
-"""The demo's own node: feeds strain frames to the rig and collects what comes out."""
+"""The demo's own node: drives the simulated rig and collects what comes out of it.
+
+It talks to the other nodes only through their public interfaces (drive_node's
+`~/joint_command`, `~/home` and `~/drill`, `joint_states`, shape_node's `shape`,
+`tip_error`, `shape_error`), exactly as trial automation on the real rig would.
+"""
 from __future__ import annotations
 
+import math
 import time
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
-from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
 
-from ctsdr_shape.strain import StrainFrame
-from ctsdr_shape.strain_msg import frame_to_msg, stamp_to_ns
-
-
-class StreamOutcome(NamedTuple):
-    frames: int
-    tip_error_m: float
-    shape_error_m: float
-    last_shape_xy_m: np.ndarray
+INSERTION_JOINT = 'ctsdr_insertion'
+DRILL_JOINT = 'ctsdr_drill'
 
 
 class RigError(RuntimeError):
-    """The simulated rig did not behave (a node missing or silent)."""
+    """The simulated rig did not do what it was asked in time."""
 
 
-class ShapeRig:
-    def __init__(self, context) -> None:
+class Recording(NamedTuple):
+    """What the shape pipeline produced while the rig stood still."""
+
+    frames: int
+    tip_error_m: float
+    shape_error_m: float
+    tip_xy_m: np.ndarray
+    shape_xy_m: np.ndarray
+
+
+class RigClient:
+    def __init__(self, context, *, drive_node: str = '/drive_node') -> None:
         self.node = rclpy.create_node('ctsdr_demo', context=context)
-        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self._strain_pub = self.node.create_publisher(PointCloud2, 'strain', qos)
-        self.shapes: dict[int, Path] = {}
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.joint: JointState | None = None
+        self.shapes: list[Path] = []
         self.tip_errors: list[float] = []
         self.shape_errors: list[float] = []
-        self._diagnostics: DiagnosticArray | None = None
-        self.node.create_subscription(
-            Path, 'shape', lambda m: self.shapes.__setitem__(stamp_to_ns(m.header.stamp), m), qos)
+        self.node.create_subscription(JointState, 'joint_states', self._on_joint, reliable)
+        self.node.create_subscription(Path, 'shape', self.shapes.append, reliable)
         self.node.create_subscription(Float64, 'tip_error',
-                                      lambda m: self.tip_errors.append(m.data), qos)
+                                      lambda m: self.tip_errors.append(m.data), reliable)
         self.node.create_subscription(Float64, 'shape_error',
-                                      lambda m: self.shape_errors.append(m.data), qos)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, qos)
-        self._set_params = self.node.create_client(SetParameters, '/shape_node/set_parameters')
+                                      lambda m: self.shape_errors.append(m.data), reliable)
+        self._command_pub = self.node.create_publisher(JointState, f'{drive_node}/joint_command',
+                                                       reliable)
+        self._home = self.node.create_client(Trigger, f'{drive_node}/home')
+        self._stop = self.node.create_client(Trigger, f'{drive_node}/stop')
+        self._drill = self.node.create_client(SetBool, f'{drive_node}/drill')
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self.node)
+        self._joint_monotonic = -math.inf
 
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        if any(s.name.startswith('shape_node') for s in msg.status):
-            self._diagnostics = msg
+    def _on_joint(self, msg: JointState) -> None:
+        self.joint = msg
+        self._joint_monotonic = time.monotonic()
 
-    def spin_until(self, condition, timeout_s: float) -> bool:
+    # -- waiting ----------------------------------------------------------------------------
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str,
+                   check: Callable[[], None] | None = None) -> None:
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not condition():
+        while not condition():
+            if time.monotonic() > deadline:
+                raise RigError(f'timed out after {timeout_s:.0f} s waiting for {what}')
+            if check is not None:
+                check()
             self._executor.spin_once(timeout_sec=0.02)
-        return condition()
 
-    def wait_for_shape_node(self, timeout_s: float) -> None:
-        if not self.spin_until(lambda: self.node.count_subscribers('/strain') > 0
-                               and self.node.count_publishers('/shape') > 0
-                               and self._set_params.service_is_ready(), timeout_s):
-            raise RigError(f'shape_node did not appear within {timeout_s} s')
+    def spin_for(self, duration_s: float) -> None:
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            self._executor.spin_once(timeout_sec=0.02)
 
-    def set_plan_radius(self, radius_m: float) -> None:
-        request = SetParameters.Request(parameters=[ParameterMsg(
-            name='planned_radius_m',
-            value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=radius_m))])
-        future = self._set_params.call_async(request)
-        if not self.spin_until(future.done, 10.0) or not future.result().results[0].successful:
-            raise RigError(f'shape_node refused planned_radius_m = {radius_m}')
+    def joint_value(self, name: str, field: str) -> float:
+        msg = self.joint
+        if msg is None or name not in msg.name:
+            return math.nan
+        values = getattr(msg, field)
+        index = msg.name.index(name)
+        return float(values[index]) if index < len(values) else math.nan
 
-    def stream(self, frames: list[StrainFrame], *, rate_hz: float) -> StreamOutcome:
-        """Publish frames at `rate_hz`, wait for their shapes, average the node's errors."""
-        tips_before, shapes_before = len(self.tip_errors), len(self.shape_errors)
-        period = 1.0 / rate_hz
-        start = time.monotonic()
-        for index, frame in enumerate(frames):
-            self.spin_until(lambda: time.monotonic() >= start + index * period, period + 1.0)
-            self._strain_pub.publish(frame_to_msg(frame))
-        stamps = [f.stamp_ns for f in frames]
-        self.spin_until(lambda: all(s in self.shapes for s in stamps)
-                        and len(self.tip_errors) - tips_before >= len(stamps), 10.0)
-        received = [s for s in stamps if s in self.shapes]
-        if not received:
-            raise RigError('shape_node published no shape for the frames sent')
-        last = self.shapes[received[-1]]
-        xy = np.array([[p.pose.position.x, p.pose.position.y] for p in last.poses])
-        return StreamOutcome(frames=len(received),
-                             tip_error_m=float(np.mean(self.tip_errors[tips_before:])),
-                             shape_error_m=float(np.mean(self.shape_errors[shapes_before:])),
-                             last_shape_xy_m=xy)
+    @property
+    def insertion_m(self) -> float:
+        return self.joint_value(INSERTION_JOINT, 'position')
 
-    def diagnostics_summary(self) -> str:
-        self.spin_until(lambda: self._diagnostics is not None, 3.0)
-        if self._diagnostics is None:
-            return 'no diagnostics received'
-        status = next(s for s in self._diagnostics.status if s.name.startswith('shape_node'))
-        values = {kv.key: kv.value for kv in status.values}
-        keys = ('frames in', 'shapes published', 'frames refused', 'processing time mean (ms)',
-                'processing time max (ms)')
-        return ', '.join(f'{k} {values.get(k, "?")}' for k in keys)
+    @property
+    def drill_rad_s(self) -> float:
+        return self.joint_value(DRILL_JOINT, 'velocity')
+
+    # -- commands ---------------------------------------------------------------------------
+    def _call(self, client, request, what: str, check=None):
+        self.spin_until(client.service_is_ready, 30.0, f'{client.srv_name}', check)
+        future = client.call_async(request)
+        self.spin_until(future.done, 10.0, f'{what} to answer', check)
+        response = future.result()
+        if not response.success:
+            raise RigError(f'{what} refused: {response.message}')
+        return response
+
+    def wait_for_drive(self, check=None) -> None:
+        self.spin_until(lambda: time.monotonic() - self._joint_monotonic < 0.5, 30.0,
+                        'joint_states from drive_node', check)
+
+    def home(self, check=None) -> None:
+        self._call(self._home, Trigger.Request(), 'homing', check)
+        self.wait_motion_done(0.0, 120.0, check)
+
+    def stop(self) -> None:
+        if self._stop.service_is_ready():
+            self._call(self._stop, Trigger.Request(), 'stop')
+
+    def set_drill(self, on: bool, check=None) -> None:
+        self._call(self._drill, SetBool.Request(data=on), 'drill on' if on else 'drill off',
+                   check)
+
+    def wait_drill(self, target_rad_s: float, check=None) -> None:
+        tolerance = max(0.5, 0.02 * target_rad_s)
+        self.spin_until(lambda: abs(self.drill_rad_s - target_rad_s) <= tolerance, 30.0,
+                        f'drill at {target_rad_s:.1f} rad/s', check)
+
+    def move_to(self, target_m: float, speed_mps: float, check=None) -> None:
+        self._command_pub.publish(JointState(name=[INSERTION_JOINT], position=[target_m],
+                                             velocity=[speed_mps]))
+        distance = abs(target_m - self.insertion_m) if math.isfinite(self.insertion_m) else 0.08
+        self.wait_motion_done(target_m, 10.0 + 2.0 * distance / speed_mps, check)
+
+    def wait_motion_done(self, target_m: float, timeout_s: float, check=None) -> None:
+        def arrived() -> bool:
+            speed = self.joint_value(INSERTION_JOINT, 'velocity')
+            return abs(self.insertion_m - target_m) < 2e-5 and abs(speed) < 1e-6
+        self.spin_until(arrived, timeout_s, f'the stage at {target_m * 1e3:.2f} mm', check)
+
+    # -- shape ------------------------------------------------------------------------------
+    def wait_for_shapes(self, check=None) -> None:
+        count = len(self.shapes)
+        self.spin_until(lambda: len(self.shapes) > count + 3, 30.0, 'shapes from shape_node',
+                        check)
+
+    def record(self, duration_s: float) -> Recording:
+        shapes0, tips0, errs0 = len(self.shapes), len(self.tip_errors), len(self.shape_errors)
+        self.spin_for(duration_s)
+        shapes = self.shapes[shapes0:]
+        if not shapes:
+            raise RigError(f'no shape arrived in {duration_s} s of recording')
+        xy = np.array([[p.pose.position.x, p.pose.position.y] for p in shapes[-1].poses])
+        tips = np.array([[s.poses[-1].pose.position.x, s.poses[-1].pose.position.y]
+                         for s in shapes])
+        tip_errors, shape_errors = self.tip_errors[tips0:], self.shape_errors[errs0:]
+        return Recording(frames=len(shapes),
+                         tip_error_m=float(np.mean(tip_errors)) if tip_errors else math.nan,
+                         shape_error_m=float(np.mean(shape_errors)) if shape_errors else math.nan,
+                         tip_xy_m=tips.mean(axis=0), shape_xy_m=xy)
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
