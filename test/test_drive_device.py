@@ -67,6 +67,8 @@ def keep_alive_until(lk: DriveLink, condition, timeout_s: float) -> bool:
 
 def unlocked(lk: DriveLink) -> None:
     lk.command('ZERO')
+    # Tests that are not about the watchdog must not trip it when the machine is loaded.
+    lk.command('WDT', 1000)
     assert status(lk).state is State.IDLE
 
 
@@ -167,23 +169,25 @@ def test_sequence_errors_are_refused(backend, raw) -> None:
 def test_retried_frame_is_answered_again_but_executed_once(backend, raw) -> None:
     raw.send(P.encode_frame(1, 'ZERO'))
     raw.wait(lambda x: x == P.Ack(1))
-    move = P.encode_frame(2, 'MOVR', 400, 2000, 40000)
+    raw.send(P.encode_frame(2, 'WDT', 2000))
+    raw.wait(lambda x: x == P.Ack(2))
+    move = P.encode_frame(3, 'MOVR', 400, 2000, 40000)
     raw.send(move)
-    raw.wait(lambda x: x == P.Ack(2))
+    raw.wait(lambda x: x == P.Ack(3))
     raw.send(move)                                  # the host's retry after a "lost" ok
-    raw.wait(lambda x: x == P.Ack(2))
-    raw.wait(lambda x: x == P.Done(2, ErrorCode.OK), 3.0)
+    raw.wait(lambda x: x == P.Ack(3))
+    raw.wait(lambda x: x == P.Done(3, ErrorCode.OK), 3.0)
     raw.send(move)                                  # even after the move finished
-    raw.wait(lambda x: x == P.Ack(2))
+    raw.wait(lambda x: x == P.Ack(3))
     time.sleep(0.2)
     raw.pump()
     assert not [x for x in raw.got if isinstance(x, P.Done)]
     assert backend.probe().steps == 400
-    bad = P.encode_frame(3, 'MOVR', 1, 1, 1)       # a rejected frame is replayed as rejected
+    bad = P.encode_frame(4, 'MOVR', 1, 1, 1)       # a rejected frame is replayed as rejected
     raw.send(bad)
-    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(3, ErrorCode.SPEED_LIMIT)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(4, ErrorCode.SPEED_LIMIT)
     raw.send(bad)
-    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(3, ErrorCode.SPEED_LIMIT)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(4, ErrorCode.SPEED_LIMIT)
 
 
 @pytest.mark.parametrize('payload, code', [
@@ -277,6 +281,7 @@ def test_stop_hold_resume(backend, link) -> None:
 
 def test_home_finds_the_min_switch(backend, link) -> None:
     lk, events = link
+    lk.command('WDT', 1000)
     ack = lk.command('HOME', 4000)                  # allowed while locked: it is the way out
     assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 3.0)
     assert events.done(ack.seq).code is ErrorCode.OK

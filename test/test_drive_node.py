@@ -79,7 +79,7 @@ def in_process(rclpy_context, sim_backend) -> Iterator[tuple[object, Client, obj
     executor = SingleThreadedExecutor(context=rclpy_context)
     node = DriveNode(context=rclpy_context, parameter_overrides=[
         Parameter('port', value=sim_backend.port), Parameter('reconnect_period_s', value=0.2),
-        Parameter('reply_timeout_s', value=0.1)])
+        Parameter('reply_timeout_s', value=0.1), Parameter('watchdog_ms', value=1000)])
     executor.add_node(node)
     client = Client(rclpy_context, executor)
     try:

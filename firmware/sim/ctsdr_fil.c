@@ -5,7 +5,8 @@
  * /tmp/simavr-uart0, which every instance overwrites) at it. It plays the machine around the
  * Nano: counts STEP edges with DIR, opens the limit switches from the carriage position the
  * steps imply, holds the e-stop button and joystick, and reads the drill output (PWM duty of
- * OC0A and the DRILL_EN pin). Simulated time is paced to the wall clock unless --free.
+ * OC0A and the DRILL_EN pin). Simulated time is paced to the wall clock unless --free, and never
+ * runs faster than real time (after a stall it falls behind rather than catching up).
  *
  *   ctsdr_fil FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]
  *
@@ -243,6 +244,10 @@ int main(int argc, char **argv) {
       if (ahead > 0.0005) {
         struct timespec ts = {0, (long)(ahead * 1e9)};
         nanosleep(&ts, NULL);
+      } else if (ahead < -0.01) {
+        /* We were descheduled: never race to catch up. Running faster than real time would
+         * squeeze the host's heartbeats apart in simulated time and trip the watchdog. */
+        t0 += -ahead - 0.01;
       }
     }
     for (;;) {
