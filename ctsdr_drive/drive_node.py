@@ -173,6 +173,10 @@ class DriveNode(Node):
         link.open()
         try:
             self._banner = link.handshake()
+            # Safe state before anything else: after a lost link the host has lost track of
+            # what the device did meanwhile (the handshake itself fed its watchdog).
+            link.command('DSTOP')
+            link.command('STOP')
             link.command('WDT', int(self.get_parameter('watchdog_ms').value))
             link.command('JOYLOCK', int(bool(self.get_parameter('lock_joystick').value)))
             try:

@@ -279,6 +279,32 @@ def test_stop_hold_resume(backend, link) -> None:
     assert backend.probe().position_steps == 2000 + s.position_steps
 
 
+def test_framed_mova_hold_and_estop(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    ack = lk.command('MOVA', 1200, 4000, 40000)
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 2.0)
+    assert events.done(ack.seq).code is ErrorCode.OK
+    assert status(lk).position_steps == 1200 and backend.probe().steps == 1200
+    ack = lk.command('MOVA', 200, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 1400, 2.0)
+    lk.command('HOLD')
+    assert keep_alive_until(lk, lambda: status(lk).state is State.HOLD and status(lk).speed_sps == 0, 2.0)
+    with pytest.raises(DriveError, match='BUSY'):
+        lk.command('MOVA', 0, 2000, 20000)
+    lk.command('ESTOP')
+    assert wait_for(lambda: events.done(ack.seq) is not None, 1.0)
+    assert events.done(ack.seq).code is ErrorCode.ESTOPPED and status(lk).state is State.ESTOP
+    held_at = backend.probe().steps
+    with pytest.raises(DriveError, match='LOCKED'):
+        lk.command('RESUME')
+    lk.command('RESET')
+    ack = lk.command('MOVA', 200, 4000, 40000)      # nothing was remembered: a fresh move
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 2.0)
+    assert status(lk).position_steps == 200
+    assert backend.probe().steps == held_at + (1200 - (held_at - 1200)) - 200
+
+
 def test_home_finds_the_min_switch(backend, link) -> None:
     lk, events = link
     lk.command('WDT', 1000)

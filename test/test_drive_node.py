@@ -163,6 +163,24 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
     assert not res.success and 'LOCKED' in res.message
 
 
+def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
+    """Replies lost while the device still obeys: on reconnect the node stops it first."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    assert c.call('drill', True).success
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.05], velocity=[0.002]))
+    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    backend.sim.drop_replies(10**6)
+    assert c.spin(lambda: node.state.value == 'FAULT', 3.0)
+    backend.sim.drop_replies(0)
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
+    assert c.spin(lambda: backend.probe().t - backend.probe().last_step_t > 0.3, 3.0)
+    p = backend.probe()
+    assert not p.drill_on and p.steps < 0.05 * SPM
+    assert c.spin(lambda: list(c.latest().velocity) == [0.0, 0.0], 2.0)
+
+
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(garbage=st.binary(min_size=1, max_size=120))
 def test_garbage_from_the_device_never_moves_or_breaks_the_node(in_process, garbage: bytes) -> None:
