@@ -163,6 +163,21 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
     assert not res.success and 'LOCKED' in res.message
 
 
+def test_device_reset_mid_move_is_a_fault_and_nothing_is_resent(in_process) -> None:
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.02], velocity=[0.005]))
+    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    backend.reset()
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'reset' in node._last_error, 3.0)
+    stopped = backend.probe().steps
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
+    c.spin(lambda: False, 0.3)
+    assert backend.probe().steps == stopped
+    assert node._device_status.alarm is P.Alarm.NOT_HOMED
+
+
 def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     """Replies lost while the device still obeys: on reconnect the node stops it first."""
     node, c, backend = in_process
@@ -260,7 +275,8 @@ def test_kill_9_of_the_node_trips_the_device_watchdog(any_backend, rclpy_context
 
 
 @pytest.mark.slow
-def test_sigterm_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env) -> None:
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT], ids=['SIGTERM', 'SIGINT'])
+def test_signal_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env, signum) -> None:
     from ctsdr_drive.link import DriveLink
     executor = SingleThreadedExecutor(context=rclpy_context)
     c = Client(rclpy_context, executor)
@@ -268,8 +284,8 @@ def test_sigterm_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env
     try:
         _drive_until_moving(c, any_backend)
         t_term = any_backend.probe().t
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0 or proc.returncode in (0, -signal.SIGTERM)
+        proc.send_signal(signum)
+        assert proc.wait(timeout=10) == 0, proc.stdout.read()
         assert wait_for(lambda: (lambda p: not p.drill_on and
                                  any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
         p = any_backend.probe()
