@@ -64,6 +64,18 @@ class Client:
         return spin_until(self.executor, condition, timeout_s)
 
 
+def start_insertion(c: Client, backend, *, target_m: float, speed_mps: float | None, drill: bool = False,
+                    min_steps: int = 100, timeout_s: float = 10.0) -> None:
+    """Wait for drive_node, zero it, (drill on,) and start an insertion; returns once it moves."""
+    assert c.spin(lambda: c.latest() is not None, timeout_s), 'drive_node never published joint_states'
+    assert c.call('zero').success
+    if drill:
+        assert c.call('drill', True).success
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[target_m],
+                                 velocity=[] if speed_mps is None else [speed_mps]))
+    assert c.spin(lambda: backend.probe().steps > min_steps, 5.0)
+
+
 @pytest.fixture
 def sim_backend() -> Iterator[object]:
     b = make_backend('sim')
@@ -142,10 +154,7 @@ def test_node_validates_before_sending(in_process) -> None:
 
 def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> None:
     node, c, backend = in_process
-    assert c.spin(lambda: c.latest() is not None, 10.0)
-    assert c.call('zero').success
-    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.02], velocity=[0.005]))
-    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    start_insertion(c, backend, target_m=0.02, speed_mps=0.005)
     backend.sim.unplug()
     assert c.spin(lambda: node.state.value == 'FAULT', 3.0)
     stopped = backend.probe().steps
@@ -165,10 +174,7 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
 
 def test_device_reset_mid_move_is_a_fault_and_nothing_is_resent(in_process) -> None:
     node, c, backend = in_process
-    assert c.spin(lambda: c.latest() is not None, 10.0)
-    assert c.call('zero').success
-    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.02], velocity=[0.005]))
-    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    start_insertion(c, backend, target_m=0.02, speed_mps=0.005)
     backend.reset()
     assert c.spin(lambda: node.state.value == 'FAULT' and 'reset' in node._last_error, 3.0)
     stopped = backend.probe().steps
@@ -181,11 +187,7 @@ def test_device_reset_mid_move_is_a_fault_and_nothing_is_resent(in_process) -> N
 def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     """Replies lost while the device still obeys: on reconnect the node stops it first."""
     node, c, backend = in_process
-    assert c.spin(lambda: c.latest() is not None, 10.0)
-    assert c.call('zero').success
-    assert c.call('drill', True).success
-    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.05], velocity=[0.002]))
-    assert c.spin(lambda: backend.probe().steps > 100, 3.0)
+    start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
     backend.sim.drop_replies(10**6)
     assert c.spin(lambda: node.state.value == 'FAULT', 3.0)
     backend.sim.drop_replies(0)
@@ -227,82 +229,75 @@ def any_backend(request) -> Iterator[object]:
         b.close()
 
 
-def _start_node(port: str, ros_env: dict[str, str]) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, '-m', 'ctsdr_drive.drive_node', '--ros-args', '-p', f'port:={port}',
+def _drive_until_moving(c: Client, backend) -> None:
+    start_insertion(c, backend, target_m=0.05, speed_mps=None, drill=True, min_steps=400, timeout_s=20.0)
+
+
+@pytest.fixture
+def node_process(any_backend, rclpy_context, ros_env) -> Iterator[tuple[subprocess.Popen, Client, object]]:
+    """drive_node as its own process on the back-end's port, and a test client."""
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    c = Client(rclpy_context, executor)
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'ctsdr_drive.drive_node', '--ros-args', '-p', f'port:={any_backend.port}',
          '-p', 'watchdog_ms:=250', '-p', 'insertion_speed_mps:=0.005', '-p', 'accel_mps2:=0.05',
          '--log-level', 'warn'],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _drive_until_moving(c: Client, backend) -> None:
-    assert c.spin(lambda: c.latest() is not None, 20.0), 'drive_node never published joint_states'
-    assert c.call('zero').success
-    assert c.call('drill', True).success
-    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.05]))
-    assert c.spin(lambda: backend.probe().steps > 400, 5.0)
-
-
-@pytest.mark.slow
-def test_kill_9_of_the_node_trips_the_device_watchdog(any_backend, rclpy_context, ros_env) -> None:
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    c = Client(rclpy_context, executor)
-    proc = _start_node(any_backend.port, ros_env)
     try:
-        _drive_until_moving(c, any_backend)
-        t_kill = any_backend.probe().t
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=5)
-        assert wait_for(lambda: (lambda p: not p.drill_on and math.isfinite(p.last_step_t)
-                                 and any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
-        p = any_backend.probe()
-        stop_s, drill_s = p.last_step_t - p.last_line_t, p.drill_off_t - p.last_line_t
-        speed, accel = 0.005 * SPM, 0.05 * SPM
-        print(f'\n[{any_backend.name}] kill -9: last STEP {1000 * stop_s:.1f} ms, drill off '
-              f'{1000 * drill_s:.1f} ms after the last frame from the host '
-              f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms after the kill)')
-        # watchdog 250 ms, then the controlled stop: v/a = 100 ms; slack for the 1 ms loop tick
-        assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.06
-        assert 0.25 <= drill_s <= 0.30
-        assert p.last_step_t - t_kill <= 0.25 + speed / accel + 0.06
-        assert p.steps < 0.05 * SPM
+        yield proc, c, any_backend
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait()
+        proc.stdout.close()
         c.node.destroy_node()
         executor.shutdown()
+
+
+@pytest.mark.slow
+def test_kill_9_of_the_node_trips_the_device_watchdog(node_process) -> None:
+    proc, c, any_backend = node_process
+    _drive_until_moving(c, any_backend)
+    t_kill = any_backend.probe().t
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=5)
+    assert wait_for(lambda: (lambda p: not p.drill_on and math.isfinite(p.last_step_t)
+                             and any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
+    p = any_backend.probe()
+    stop_s, drill_s = p.last_step_t - p.last_line_t, p.drill_off_t - p.last_line_t
+    speed, accel = 0.005 * SPM, 0.05 * SPM
+    print(f'\n[{any_backend.name}] kill -9: last STEP {1000 * stop_s:.1f} ms, drill off '
+          f'{1000 * drill_s:.1f} ms after the last frame from the host '
+          f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms after the kill)')
+    # watchdog 250 ms, then the controlled stop: v/a = 100 ms; slack for the 1 ms loop tick
+    assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.06
+    assert 0.25 <= drill_s <= 0.30
+    assert p.last_step_t - t_kill <= 0.25 + speed / accel + 0.06
+    assert p.steps < 0.05 * SPM
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT], ids=['SIGTERM', 'SIGINT'])
-def test_signal_stops_drill_and_stage_first(any_backend, rclpy_context, ros_env, signum) -> None:
+def test_signal_stops_drill_and_stage_first(node_process, signum) -> None:
     from ctsdr_drive.link import DriveLink
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    c = Client(rclpy_context, executor)
-    proc = _start_node(any_backend.port, ros_env)
+    proc, c, any_backend = node_process
+    _drive_until_moving(c, any_backend)
+    t_term = any_backend.probe().t
+    proc.send_signal(signum)
+    assert proc.wait(timeout=10) == 0, proc.stdout.read()
+    assert wait_for(lambda: (lambda p: not p.drill_on and
+                             any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
+    p = any_backend.probe()
+    assert p.drill_off_t - t_term < 0.2 and p.last_step_t - t_term < 0.2 + 0.1
+    lk = DriveLink(any_backend.port)
+    lk.open()
     try:
-        _drive_until_moving(c, any_backend)
-        t_term = any_backend.probe().t
-        proc.send_signal(signum)
-        assert proc.wait(timeout=10) == 0, proc.stdout.read()
-        assert wait_for(lambda: (lambda p: not p.drill_on and
-                                 any_backend.probe().t - p.last_step_t > 0.2)(any_backend.probe()), 3.0)
-        p = any_backend.probe()
-        assert p.drill_off_t - t_term < 0.2 and p.last_step_t - t_term < 0.2 + 0.1
-        lk = DriveLink(any_backend.port)
-        lk.open()
         lk.handshake()
         lk.command('Q')
         assert lk.last_status.state is P.State.IDLE     # stopped by the node, not by the watchdog
         assert lk.last_status.alarm is P.Alarm.NONE
-        lk.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        c.node.destroy_node()
-        executor.shutdown()
+        lk.close()
 
 
 def test_config_file_declares_only_known_parameters(rclpy_context) -> None:
