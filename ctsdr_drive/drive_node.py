@@ -22,7 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
@@ -65,6 +65,8 @@ class DriveNode(Node):
         self._joint_pub = self.create_publisher(JointState, 'joint_states', reliable)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._state_pub = self.create_publisher(String, '~/state', reliable)
+        # Raw device lines (checksums included) so a bag can be re-parsed; loss is acceptable.
+        self._raw_pub = self.create_publisher(String, '~/raw_rx', qos_profile_sensor_data)
         self.create_subscription(JointState, '~/joint_command', self._on_joint_command, reliable)
         self.create_subscription(Float64, '~/insertion_position_cmd', self._on_position_cmd, reliable)
         for name, srv_type, handler in (
@@ -169,7 +171,8 @@ class DriveNode(Node):
     def _connect(self) -> None:
         link = DriveLink(self.port, baud=self.get_parameter('baud').value,
                          reply_timeout_s=self._p('reply_timeout_s'), retries=self.get_parameter('retries').value,
-                         on_status=self._on_status, on_event=self._on_event, on_lost=self._on_lost)
+                         on_status=self._on_status, on_event=self._on_event, on_lost=self._on_lost,
+                         on_raw=self._on_raw)
         link.open()
         try:
             self._banner = link.handshake()
@@ -257,6 +260,9 @@ class DriveNode(Node):
             self.get_logger().info(f'device {status.state.name} alarm {status.alarm.name}')
             if status.alarm is not P.Alarm.NONE:
                 self._publish_diagnostics()
+
+    def _on_raw(self, line: bytes, _t_mono: float) -> None:
+        self._safe_publish(self._raw_pub, String(data=line.decode('ascii', 'backslashreplace')))
 
     def _on_event(self, item: P.DeviceLine) -> None:
         if isinstance(item, P.Done) and item.code is not P.ErrorCode.OK:

@@ -38,7 +38,8 @@ class DriveLink:
                  retries: int = 3,
                  on_status: Callable[[P.Status, float], None] | None = None,
                  on_event: Callable[[P.DeviceLine], None] | None = None,
-                 on_lost: Callable[[str], None] | None = None) -> None:
+                 on_lost: Callable[[str], None] | None = None,
+                 on_raw: Callable[[bytes, float], None] | None = None) -> None:
         self.port = port
         self.baud = baud
         self.reply_timeout_s = reply_timeout_s
@@ -50,6 +51,7 @@ class DriveLink:
         self._on_status = on_status
         self._on_event = on_event
         self._on_lost = on_lost
+        self._on_raw = on_raw       # every received line as it came, for bags that can be re-parsed
         self._serial: serial.Serial | None = None
         self._seq = 0
         self._request_lock = threading.Lock()     # one outstanding frame
@@ -208,6 +210,8 @@ class DriveLink:
                     if line is None:
                         self.stats.bad_lines += 1
                     continue
+                if self._on_raw is not None:
+                    self._on_raw(line, now)
                 try:
                     item = P.parse_device_line(line)
                 except DriveError:

@@ -44,6 +44,11 @@ class Client:
         self.node.create_subscription(JointState, 'joint_states',
                                       lambda m: self.joints.append((time.monotonic(), m)), 10)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        from rclpy.qos import qos_profile_sensor_data
+        from std_msgs.msg import String
+        self.raw: list = []
+        self.node.create_subscription(String, f'{namespace_node}/raw_rx', self.raw.append,
+                                      qos_profile_sensor_data)
         self.cmd_pub = self.node.create_publisher(JointState, f'{namespace_node}/joint_command', 10)
         self.ns = namespace_node
 
@@ -125,6 +130,9 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     stamps = [t for t, _ in c.joints[-20:]]
     assert len(stamps) == 20 and (stamps[-1] - stamps[0]) / 19 < 0.1       # ~50 Hz, generous
     assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
+    assert c.raw and all(isinstance(P.parse_device_line(m.data.encode()), (P.Status, P.Ack, P.Done,
+                                                                           P.Banner, P.Rejected))
+                         for m in c.raw[-50:])
 
 
 def test_node_validates_before_sending(in_process) -> None:
