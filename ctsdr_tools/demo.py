@@ -69,6 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='insertion targets in mm; the last is the full 45 mm')
     parser.add_argument('--record-s', type=float, default=1.0,
                         help='strain recorded at rest after each step, s')
+    parser.add_argument('--watchdog-ms', type=int, default=1000,
+                        help='drive communication watchdog for the simulated rig, ms')
     parser.add_argument('--out', type=FsPath, default=FsPath('out/demo'),
                         help='folder for the PNG and the node logs')
 
@@ -98,8 +100,12 @@ def run(args: argparse.Namespace) -> int:
             group.start('sim_stage', [sys.executable, '-m', 'ctsdr_drive.sim_stage',
                                       '--link', str(link)])
             _wait_for_path(link, group)
+            # Six Python processes share this machine's cores with the simulated Arduino, so
+            # heartbeats can be late by more than the real rig's 250 ms; the demo's watchdog
+            # is looser so a busy machine does not trip it. The lab config keeps 250 ms.
             group.start_node('drive_node', 'ctsdr_drive.drive_node',
-                             {'port': str(link), 'insertion_speed_mps': args.speed_mps})
+                             {'port': str(link), 'insertion_speed_mps': args.speed_mps,
+                              'watchdog_ms': args.watchdog_ms})
             rig = RigClient(context)
             rig.wait_for_drive(group.check_alive)
             print('[demo] homing the stage', flush=True)

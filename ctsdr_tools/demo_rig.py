@@ -12,6 +12,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -46,6 +47,10 @@ class RigClient:
         self.tip_errors: list[float] = []
         self.shape_errors: list[float] = []
         self.node.create_subscription(JointState, 'joint_states', self._on_joint, reliable)
+        # drive_node reports the device state (IDLE, HOMING, ...) on /diagnostics
+        self._device: tuple[float, dict[str, str]] = (-math.inf, {})
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                      reliable)
         self.node.create_subscription(Path, 'shape', self.shapes.append, reliable)
         self.node.create_subscription(Float64, 'tip_error',
                                       lambda m: self.tip_errors.append(m.data), reliable)
@@ -64,6 +69,15 @@ class RigClient:
         self.joint = msg
         self._joint_monotonic = time.monotonic()
 
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith('ctsdr_drive'):
+                self._device = (time.monotonic(), {kv.key: kv.value for kv in status.values})
+
+    def device_state_since(self, since_monotonic: float) -> str:
+        received, values = self._device
+        return values.get('device_state', '') if received > since_monotonic else ''
+
     # -- waiting ----------------------------------------------------------------------------
     def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str,
                    check: Callable[[], None] | None = None) -> None:
@@ -73,6 +87,10 @@ class RigClient:
                 raise RigError(f'timed out after {timeout_s:.0f} s waiting for {what}')
             if check is not None:
                 check()
+            state = self._device[1]
+            if state.get('device_state') in ('ALARM', 'ESTOP'):
+                raise RigError(f"drive in {state['device_state']} ({state.get('alarm')}) while "
+                               f'waiting for {what}')
             self._executor.spin_once(timeout_sec=0.02)
 
     def spin_for(self, duration_s: float) -> None:
@@ -112,7 +130,10 @@ class RigClient:
 
     def home(self, check=None) -> None:
         self._call(self._home, Trigger.Request(), 'homing', check)
-        self.wait_motion_done(0.0, 120.0, check)
+        accepted = time.monotonic()
+        self.spin_until(lambda: self.device_state_since(accepted) == 'IDLE', 120.0,
+                        'homing to finish (device IDLE)', check)
+        self.wait_motion_done(0.0, 10.0, check)
 
     def stop(self) -> None:
         if self._stop.service_is_ready():

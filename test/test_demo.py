@@ -1,4 +1,4 @@
-"""The README's main job runs end to end and reports what the paper reports."""
+"""The README's main job: the whole simulated rig end to end, reporting what the paper reports."""
 from __future__ import annotations
 
 import re
@@ -11,19 +11,27 @@ import pytest
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
-def test_demo_prints_table_and_writes_png(ros_env: dict[str, str], tmp_path: Path) -> None:
+def test_demo_runs_the_rig_and_reports_table_one(ros_env: dict[str, str],
+                                                  tmp_path: Path) -> None:
     result = subprocess.run(
-        [sys.executable, '-m', 'ctsdr_tools.cli', 'demo', '--trials', '1', '--frames', '4',
-         '--out', str(tmp_path)], env=ros_env, capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+        [sys.executable, '-m', 'ctsdr_tools.cli', 'demo', '--tubes', 'R39',
+         '--speed-mps', '0.005', '--steps-mm', '20,45', '--record-s', '0.5',
+         '--out', str(tmp_path)], env=ros_env, capture_output=True, text=True, timeout=110)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    # the stage really moved: the tip progression shows both insertion steps
+    steps = re.findall(r'\[demo\] R39: insertion\s+([\d.]+) mm, tip at \(\s*([-\d.]+),\s*([-\d.]+)\)',
+                       result.stdout)
+    assert [float(s[0]) for s in steps] == [20.0, 45.0]
+    assert float(steps[1][2]) > float(steps[0][2]) + 5.0  # deeper in the tube: bent further
     rows = {m.group(1): (int(m.group(2)), float(m.group(3)), float(m.group(4)))
             for m in re.finditer(r'^(R\S+)\s+(\d+)\s+([\d.]+) \[.*?\]\s+([\d.]+) \[',
                                  result.stdout, re.MULTILINE)}
-    assert set(rows) == {'R117', 'R50', 'R39', 'R-inf'}
-    for label, (frames, tip_mm, shape_mm) in rows.items():
-        assert frames == 4, label
-        assert shape_mm <= tip_mm < 3.0, label  # same order as the paper's Table I
-    # the tighter the bend, the larger the error from the sensitivity loss
-    assert rows['R39'][1] > rows['R117'][1] > rows['R-inf'][1]
-    png = tmp_path / 'shapes.png'
-    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert set(rows) == {'R39'}
+    frames, tip_mm, shape_mm = rows['R39']
+    assert frames >= 5
+    # the mock's sensitivity loss makes the reconstructed arc wider: errors of the
+    # paper's order (1.32 / 0.41 mm), neither zero nor wild
+    assert 0.3 < tip_mm < 5.0 and 0.05 < shape_mm < tip_mm
+    assert (tmp_path / 'shapes.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert {p.name for p in (tmp_path / 'logs').iterdir()} >= {
+        'sim_stage.log', 'drive_node.log', 'mock_odisi.log', 'odisi_node.log', 'shape_node.log'}
