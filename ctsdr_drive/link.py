@@ -170,6 +170,10 @@ class DriveLink:
                 del self.stats.round_trip_s[:-1000]
                 return reply
             if isinstance(reply, P.Rejected):
+                if reply.code is P.ErrorCode.SEQUENCE:
+                    # Our numbering and the device's disagree: it reset (banner lost) or
+                    # another host talks to it. Either way we have lost track of it.
+                    self._mark_lost(f'sequence mismatch on {name} (device reset without banner?)')
                 raise DriveError(f'{name} {" ".join(map(str, args))} rejected by the device: '
                                  f'{reply.code.name}')
             if isinstance(reply, P.Resend):
@@ -226,9 +230,6 @@ class DriveLink:
                 matches = waiting is not None and (
                     isinstance(item, P.Resend) or item.seq == waiting)
                 if matches:
-                    self._reply = item
-                    self._cond.notify_all()
-                elif isinstance(item, P.Rejected) and item.code is P.ErrorCode.SEQUENCE:
                     self._reply = item
                     self._cond.notify_all()
             return

@@ -70,6 +70,20 @@ def test_silent_device_is_a_lost_link(sim: SimStage, link) -> None:
     assert lk.lost_reason is not None and lk.lost_events
 
 
+def test_reset_with_lost_banner_is_caught_by_the_sequence_check(sim: SimStage, link) -> None:
+    lk, _ = link
+    lk.command('MOVR', 8000, 2000, 20000)
+    assert wait_for(lambda: sim.physical.steps_emitted > 100, 2.0)
+    sim.drop_replies(1)
+    sim.reset()                                     # the banner is lost on the way
+    with pytest.raises(DriveError, match='SEQUENCE'):
+        lk.command('HB')
+    assert lk.lost_reason is not None and 'sequence' in lk.lost_reason
+    steps = sim.physical.steps_emitted
+    time.sleep(0.1)
+    assert sim.physical.steps_emitted == steps
+
+
 def test_unplug_mid_move_stops_and_reconnect_finds_a_fresh_board(sim: SimStage, link) -> None:
     lk, _ = link
     lk.command('DRILL', 320, 2000)
