@@ -146,6 +146,13 @@ class FirmwareBackend:
     def set_estop_button(self, pressed: bool) -> None:
         self._ask(f'estop {int(pressed)}')
 
+    def unplug(self) -> None:
+        """The USB cable is pulled: the board loses power and its port disappears."""
+        self._proc.kill()
+        self._proc.wait()
+        if os.path.lexists(self.port):
+            os.unlink(self.port)
+
     def set_joystick(self, x: float) -> None:
         self._ask(f'adc {round(2500 + 2500 * max(-1.0, min(1.0, x)))}')
 
@@ -193,6 +200,9 @@ class SimBackend:
 
     def set_estop_button(self, pressed: bool) -> None:
         self.sim.set_estop_button(pressed)
+
+    def unplug(self) -> None:
+        self.sim.unplug()
 
     def set_joystick(self, x: float) -> None:
         self.sim.set_joystick(x)

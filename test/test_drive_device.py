@@ -466,6 +466,20 @@ def test_hard_limit_stops_at_the_switch(near_max_switch) -> None:
         lk.close()
 
 
+def test_unplug_mid_move_is_a_lost_link(backend, link) -> None:
+    lk, _ = link
+    unlocked(lk)
+    lk.command('MOVR', 8000, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 200, 2.0)
+    backend.unplug()
+    assert wait_for(lambda: lk.lost_reason is not None, 2.0)
+    with pytest.raises(DriveError, match='down'):
+        lk.command('HB')
+    lk.close()
+    with pytest.raises(DriveError, match='cannot open'):
+        lk.open()
+
+
 def test_joystick_moves_only_when_not_locked(backend, link) -> None:
     lk, _ = link
     unlocked(lk)
