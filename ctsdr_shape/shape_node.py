@@ -46,6 +46,7 @@ from ctsdr_shape.trajectory import JTrajectory
 
 MAX_MARKER_POINTS = 256
 MALFORMED = 'malformed_message'
+INTERNAL_ERROR = 'internal_error'
 
 
 def _describe(text: str, *, read_only: bool = False, float_range: tuple[float, float] | None = None,
@@ -217,6 +218,11 @@ class ShapeNode(Node):
         except FrameRefused as exc:
             self._last_refusal = str(exc)
             self.get_logger().warning(f'strain frame refused: {exc}', throttle_duration_sec=5.0)
+            return
+        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
+            self.pipeline.count_refusal(INTERNAL_ERROR)
+            self._last_refusal = f'{INTERNAL_ERROR}: {exc!r}'
+            self.get_logger().error(f'strain frame failed: {exc!r}', throttle_duration_sec=5.0)
             return
         shape = result.shape
         self._shape_pub.publish(serialize_planar_path(

@@ -43,6 +43,26 @@ def test_strain_message_round_trips_through_the_wire() -> None:
     np.testing.assert_allclose(back.quality, frame.quality, rtol=1e-6)
 
 
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=False)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(_F32, _F32), min_size=0, max_size=60),
+       st.integers(0, (2 ** 31 - 1) * 1_000_000_000))
+def test_any_frame_round_trips(values: list[tuple[float, float]], stamp_ns: int) -> None:
+    n = len(values)
+    strain = np.array([v[0] for v in values], dtype=np.float64)
+    quality = np.array([v[1] for v in values], dtype=np.float64)
+    frame = StrainFrame.create(stamp_ns=stamp_ns, frame_id='fiber', s_m=np.arange(n) * 0.00065,
+                               strain_ue=strain, quality=quality)
+    msg = deserialize_message(serialize_message(frame_to_msg(frame)), PointCloud2)
+    back = msg_to_frame(msg)
+    assert back.stamp_ns == stamp_ns and back.size == n
+    np.testing.assert_array_equal(back.strain_ue, strain)  # f32 values survive exactly
+    np.testing.assert_array_equal(back.quality, quality)
+    assert msg.is_dense == bool(np.isfinite(strain).all())
+
+
 @pytest.mark.parametrize('bigendian', [False, True])
 def test_reader_accepts_float64_fields_in_any_order_and_byte_order(bigendian: bool) -> None:
     order = '>' if bigendian else '<'
