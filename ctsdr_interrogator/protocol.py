@@ -30,6 +30,11 @@ from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
 UINT32_MODULUS = 1 << 32
 MAX_CHANNEL = 8
 MEASUREMENT_VERSION = 2
+# Gauges one sensor may describe: 26x the largest legal sensor (~38,500), so a hostile
+# metadata cannot make the receiver allocate more than 8 MB of positions per channel.
+MAX_GAUGES_PER_SENSOR = 1_000_000
+# Strain leaves as float32 (PointCloud2): larger magnitudes would be published as inf.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 JsonLoads = Callable[[Union[bytes, str]], Any]
 
@@ -101,7 +106,7 @@ class SensorConfig:
     @property
     def gauge_count(self) -> int:
         if not self.gages and not self.segments:
-            return len(self._fallback_positions())
+            return self.fallback_gauge_count()
         return len(self.gages) + sum(seg.size for seg in self.segments)
 
     def positions_m(self) -> np.ndarray:
@@ -118,11 +123,15 @@ class SensorConfig:
                          * self.gage_pitch_m)
         return np.concatenate(parts)
 
+    def fallback_gauge_count(self) -> int:
+        """Gauges of the full-fiber reading; 0 when length or pitch is missing or unusable."""
+        pitch, length = self.gage_pitch_m, self.length_m
+        if not (math.isfinite(pitch) and pitch > 0.0 and math.isfinite(length) and length > 0.0):
+            return 0
+        return int(math.floor(length / pitch + 1e-9))
+
     def _fallback_positions(self) -> np.ndarray:
-        if self.gage_pitch_m <= 0.0:
-            return np.empty(0)
-        count = int(math.floor(self.length_m / self.gage_pitch_m + 1e-9))
-        return np.arange(count, dtype=np.float64) * self.gage_pitch_m
+        return np.arange(self.fallback_gauge_count(), dtype=np.float64) * self.gage_pitch_m
 
 
 @dataclass(frozen=True)
@@ -269,9 +278,14 @@ def float_array(values: Any, key: str) -> np.ndarray:
         raise DecodeError(DropReason.WRONG_TYPE, f"field '{key}' holds {', '.join(bad)}; "
                           'expected numbers or null')
     try:
-        return np.array(values, dtype=np.float64)
+        array = np.array(values, dtype=np.float64)
     except (OverflowError, ValueError, TypeError) as exc:
         raise DecodeError(DropReason.BAD_VALUE, f"field '{key}': {exc}") from None
+    # NaN compares false, so null gauges pass
+    if array.size and (np.abs(array) > FLOAT32_MAX).any():
+        raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' holds a value beyond "
+                          f'+-{FLOAT32_MAX:.3g}; expected a float32 number')
+    return array
 
 
 def measurement_stamp_ns(doc: Mapping[str, Any], *, honor_time_zone: bool = False) -> int:
@@ -327,7 +341,7 @@ def _channel(doc: Mapping[str, Any]) -> int:
 
 
 def _gauge_data(doc: Mapping[str, Any]) -> tuple[int, np.ndarray]:
-    count = _get_int(doc, 'number of gages', 0, 10_000_000)
+    count = _get_int(doc, 'number of gages', 0, MAX_GAUGES_PER_SENSOR)
     data = float_array(_get(doc, 'data', list), 'data')
     if data.size == 0:
         raise DecodeError(DropReason.EMPTY_DATA, f"'data' is empty; 'number of gages' = {count}")
@@ -401,12 +415,17 @@ def _sensor(doc: Any) -> SensorConfig:
     if segments and not (math.isfinite(pitch_mm) and pitch_mm > 0.0):
         raise DecodeError(DropReason.BAD_VALUE, f"'gage pitch (mm)' = {pitch_mm}; segments "
                           'need a pitch > 0')
-    return SensorConfig(
+    sensor = SensorConfig(
         channel=_channel(doc), sensor_name=str(_get(doc, 'sensor name', (str, int), default='')),
         sensor_type=str(_get(doc, 'sensor type', (str, int), default='')),
         length_m=_get_number(doc, 'length (m)', default=math.nan),
         gage_pitch_m=pitch_mm * 1e-3, units=str(_get(doc, 'units', str, default='')),
         gages=tuple(gages), segments=tuple(segments))
+    if sensor.gauge_count > MAX_GAUGES_PER_SENSOR:
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} '
+                          f'describes {sensor.gauge_count} gauges; expected at most '
+                          f'{MAX_GAUGES_PER_SENSOR}')
+    return sensor
 
 
 def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:

@@ -169,6 +169,9 @@ def _mutated(**changes) -> dict:
     (_mutated(data=[1, '2', 3, 4]), DropReason.WRONG_TYPE),
     (_mutated(data=[1, True, 3, 4]), DropReason.WRONG_TYPE),
     (_mutated(data=[1, [2], 3, 4]), DropReason.WRONG_TYPE),
+    # finite in float64, infinite in the float32 PointCloud2: never published as inf
+    (_mutated(data=[1, 1e39, 3, 4]), DropReason.BAD_VALUE),
+    (_mutated(quality_factor=[1, 2, -1e300, 4]), DropReason.BAD_VALUE),
     (_mutated(data='1,2,3,4'), DropReason.WRONG_TYPE),
     (_mutated(data=KeyError), DropReason.MISSING_FIELD),
     (_mutated(sequence_number=KeyError), DropReason.MISSING_FIELD),

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import orjson
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -261,3 +262,30 @@ def test_garbage_frames_between_messages_are_dropped_and_the_rest_comes_through(
         out += strain(session.feed(stream[i:i + cut], 1))
     assert [e.sequence for e in out] == list(range(len(garbage)))
     assert session.stats.dropped == len(garbage)
+
+
+def _metadata_with(*sensors: dict) -> bytes:
+    return FMT.encode(orjson.dumps({'message type': 'metadata', 'system status': 'measuring',
+                                    'sensors': list(sensors)}))
+
+
+def test_a_sensor_without_layout_or_pitch_is_survived():
+    """No gages, no segments, no pitch: no positions, so its measurements are dropped."""
+    session = started()
+    events = session.feed(_metadata_with({'channel': 1}) + measurement_frame(2), 1)
+    assert strain(events) == []
+    assert dict(session.stats.drops) == {'metadata_mismatch': 1}
+
+
+@pytest.mark.parametrize('sensor', [
+    {'channel': 1, 'length (m)': 1e9, 'gage pitch (mm)': 0.65},
+    {'channel': 1, 'gage pitch (mm)': 0.65,
+     'segments': [{'segment name': 'a', 'location (mm)': 0, 'size': 5_000_000}]},
+])
+def test_a_metadata_describing_absurdly_many_gauges_is_dropped(sensor):
+    """A hostile metadata must not make the node allocate gigabytes of positions."""
+    session = started()
+    assert session.feed(_metadata_with(sensor), 1) == []
+    assert dict(session.stats.drops) == {'bad_value': 1}
+    # the layout from before stays in force
+    assert len(strain(session.feed(measurement_frame(3), 2))) == 1
