@@ -75,9 +75,16 @@ class ExportFile:
         return bool(self.names)
 
     def frames(self, frame_id: str) -> Iterator[StrainFrame]:
+        """One strain frame per measurement row, columns sorted by position.
+
+        A gages file lists its gages before its segments, wherever they lie; the
+        strain contract wants s increasing.
+        """
+        order = np.argsort(self.x_m, kind='stable')
+        s_m = self.x_m[order]
         for stamp, row in zip(self.stamps_ns, self.strain_ue):
-            yield StrainFrame.create(stamp_ns=int(stamp), frame_id=frame_id, s_m=self.x_m,
-                                     strain_ue=row)
+            yield StrainFrame.create(stamp_ns=int(stamp), frame_id=frame_id, s_m=s_m,
+                                     strain_ue=row[order])
 
 
 def _number(text: str, key: str) -> float:

@@ -180,8 +180,27 @@ class SessionStats:
 
 
 class _Layout(NamedTuple):
+    """A channel's gauge positions, sorted: the strain contract wants s increasing.
+
+    The wire orders values gages first, then each segment, and gages may lie beyond
+    the segments; `order` (None when the wire order already increases) puts each
+    message's values into the order of `positions_m`.
+    """
+
     sensor: SensorConfig
     positions_m: np.ndarray
+    order: np.ndarray | None
+
+    @classmethod
+    def of(cls, sensor: SensorConfig) -> '_Layout':
+        positions = sensor.positions_m()
+        if positions.size < 2 or bool(np.all(np.diff(positions) > 0.0)):
+            return cls(sensor, positions, None)
+        order = np.argsort(positions, kind='stable')
+        return cls(sensor, positions[order], order)
+
+    def arrange(self, values: np.ndarray) -> np.ndarray:
+        return values if self.order is None else values[self.order]
 
 
 # ---------------------------------------------------------------------------- session
@@ -301,7 +320,7 @@ class OdisiSession:
                 continue
             if old is None or old.sensor != sensor:
                 layout_changed = True
-                self._layouts[channel] = _Layout(sensor, sensor.positions_m())
+                self._layouts[channel] = _Layout.of(sensor)
         if layout_changed:
             self.stats.layout_changes += 1
         self.metadata = metadata
@@ -338,7 +357,8 @@ class OdisiSession:
         layout = self._layout_for(m.channel, m.gauge_count)
         events = self._identity(m.product, m.serial_number)
         frame = StrainFrame(stamp_ns=m.stamp_ns, frame_id=self._frame_ids[m.channel],
-                            s_m=layout.positions_m, strain_ue=m.strain_ue, quality=m.quality)
+                            s_m=layout.positions_m, strain_ue=layout.arrange(m.strain_ue),
+                            quality=layout.arrange(m.quality))
         event = StrainEvent(m.channel, m.sequence, frame, m.received_ns)
         policy = self.config.not_measuring_policy
         if self.state is LinkState.MEASURING or policy is NotMeasuringPolicy.PUBLISH:
@@ -359,7 +379,7 @@ class OdisiSession:
         layout = self._layout_for(tare.channel, tare.gauge_count)
         events = self._identity(tare.product, tare.serial_number)
         frame = StrainFrame(stamp_ns=tare.received_ns, frame_id=self._frame_ids[tare.channel],
-                            s_m=layout.positions_m, strain_ue=tare.strain_ue,
+                            s_m=layout.positions_m, strain_ue=layout.arrange(tare.strain_ue),
                             quality=np.full(tare.gauge_count, np.nan))
         events.append(TareEvent(tare.channel, frame))
         return events

@@ -158,3 +158,18 @@ def test_export_replayed_through_the_mock(tmp_path):
     for event, row in zip(got, strain):
         np.testing.assert_array_equal(event.frame.strain_ue, row)
         np.testing.assert_allclose(event.frame.s_m, x)
+
+
+def test_gages_file_with_a_gage_beyond_the_segment_imports_in_increasing_s(tmp_path):
+    """Gages come first in the file; the strain contract wants s increasing."""
+    stamps, strain = sample(3, 5)
+    x = np.array([0.9, 0.05, 0.4, 0.40065, 0.4013])
+    path = write_export(tmp_path / 'o_ch1_gages.tsv', header=default_header(), x_m=x,
+                        stamps_ns=stamps, strain_ue=strain,
+                        names=['far', 'near', 'tip[0]', 'tip[1]', 'tip[2]'])
+    bag = tmp_path / 'bag'
+    assert cli.main(['import-odisi', str(path), '-o', str(bag)]) == 0
+    order = [1, 2, 3, 4, 0]
+    for (_, frame), row in zip(read_strain_bag(bag, 'strain'), strain):
+        np.testing.assert_array_equal(frame.s_m, x[order].astype(np.float32))
+        np.testing.assert_array_equal(frame.strain_ue, row[order].astype(np.float32))

@@ -289,3 +289,24 @@ def test_a_metadata_describing_absurdly_many_gauges_is_dropped(sensor):
     assert dict(session.stats.drops) == {'bad_value': 1}
     # the layout from before stays in force
     assert len(strain(session.feed(measurement_frame(3), 2))) == 1
+
+
+def test_gages_placed_after_the_segments_are_published_in_increasing_s():
+    """The wire orders gages first, then segments; the strain contract wants s increasing."""
+    from ctsdr_interrogator.protocol import Gage, Segment, SensorConfig
+
+    sensor = SensorConfig(channel=1, sensor_name='f', sensor_type='HD65', length_m=1.0,
+                          gage_pitch_m=0.65e-3, units='microstrain',
+                          gages=(Gage('far', 0.9, 0), Gage('near', 0.05, 1)),
+                          segments=(Segment('tip', 0.4, 3, 2),))
+    session = OdisiSession()
+    events = session.feed(metadata_frame(SystemStatus.MEASURING, (sensor,))
+                          + tare_frame(5) + measurement_frame(1, count=5), 0)
+    (event,) = strain(events)
+    order = [1, 2, 3, 4, 0]          # near, tip[0..2], far
+    np.testing.assert_allclose(event.frame.s_m, sensor.positions_m()[order])
+    assert np.all(np.diff(event.frame.s_m) > 0)
+    np.testing.assert_array_equal(event.frame.strain_ue, strain_values(5, 1)[order])
+    np.testing.assert_array_equal(event.frame.quality, np.full(5, 0.9))
+    (tare,) = [e for e in events if isinstance(e, TareEvent)]
+    np.testing.assert_array_equal(tare.frame.strain_ue, (np.arange(5) * 0.5)[order])
