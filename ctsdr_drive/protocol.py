@@ -230,10 +230,11 @@ def encode_frame(seq: int, command: str, *args: int) -> bytes:
 def parse_frame_payload(payload: str) -> HostFrame:
     """Parse a host frame payload (checksum already checked); raises DriveError with an ErrorCode."""
     tokens = payload.split(' ')
-    if len(tokens) < 2 or not tokens[0].startswith('N') or not tokens[0][1:].isdigit() \
-            or len(tokens[0]) > 5:
+    if not tokens[0].startswith('N') or not tokens[0][1:].isdigit() or len(tokens[0]) > 5:
         raise FrameError(ErrorCode.BAD_FRAME, f'no N<seq> at the start of {payload!r}')
     seq = int(tokens[0][1:])
+    if len(tokens) < 2 or not tokens[1]:
+        raise FrameError(ErrorCode.BAD_FRAME, f'no command after N{seq} in {payload!r}', seq)
     command = tokens[1]
     if command not in COMMAND_ARGS:
         raise FrameError(ErrorCode.UNKNOWN_COMMAND, f'unknown command {command!r}', seq)

@@ -17,6 +17,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import serial
+
+from ctsdr_drive import protocol as P
+from ctsdr_drive.protocol import DriveError
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE_DIR = REPO_ROOT / 'firmware' / 'ctsdr_drive'
 HARNESS_SRC = REPO_ROOT / 'firmware' / 'sim' / 'ctsdr_fil.c'
@@ -251,3 +256,47 @@ def make_backend(name: str, *, start_steps: int = 2000):
             _WARNED = True
         pytest.skip(reason)
     return FirmwareBackend(cached_firmware_build(), start_steps=start_steps)
+
+
+class RawPort:
+    """Bytes in, parsed lines out: for checksum, sequence and duplicate tests."""
+
+    def __init__(self, port: str) -> None:
+        self.ser = serial.Serial(port, P.BAUD_RATE, timeout=0.02)
+        self.asm = P.LineAssembler(take_oob=False, max_len=P.MAX_LINE_LEN)
+        self.got: list[P.DeviceLine] = []
+
+    def send(self, data: bytes) -> None:
+        self.ser.write(data)
+
+    def pump(self) -> None:
+        for line in self.asm.feed(self.ser.read(self.ser.in_waiting or 1)):
+            if line:
+                try:
+                    self.got.append(P.parse_device_line(line))
+                except DriveError:
+                    pass
+
+    def wait(self, predicate, timeout_s: float = 2.0) -> P.DeviceLine:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.pump()
+            for i, item in enumerate(self.got):
+                if predicate(item):
+                    return self.got.pop(i)
+        raise AssertionError(f'no matching line within {timeout_s} s; got {self.got}')
+
+    def hello(self) -> None:
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            self.send(P.encode_frame(0, 'HELLO'))
+            try:
+                self.wait(lambda x: x == P.Ack(0), 0.3)
+                self.got.clear()
+                return
+            except AssertionError:
+                continue
+        raise AssertionError('no HELLO ack')
+
+    def close(self) -> None:
+        self.ser.close()

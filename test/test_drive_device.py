@@ -5,19 +5,17 @@ edges, drill output), not on what the device reports.
 """
 from __future__ import annotations
 
-import math
 import time
 from typing import Iterator
 
 import pytest
-import serial
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ctsdr_drive import protocol as P
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import Alarm, DriveError, ErrorCode, State
-from drive_backends import make_backend, wait_for
+from drive_backends import RawPort, make_backend, wait_for
 
 BACKENDS = ['sim', pytest.param('firmware', marks=pytest.mark.firmware)]
 
@@ -70,50 +68,6 @@ def unlocked(lk: DriveLink) -> None:
     # Tests that are not about the watchdog must not trip it when the machine is loaded.
     lk.command('WDT', 1000)
     assert status(lk).state is State.IDLE
-
-
-class RawPort:
-    """Bytes in, parsed lines out: for checksum, sequence and duplicate tests."""
-
-    def __init__(self, port: str) -> None:
-        self.ser = serial.Serial(port, P.BAUD_RATE, timeout=0.02)
-        self.asm = P.LineAssembler(take_oob=False, max_len=P.MAX_LINE_LEN)
-        self.got: list[P.DeviceLine] = []
-
-    def send(self, data: bytes) -> None:
-        self.ser.write(data)
-
-    def pump(self) -> None:
-        for line in self.asm.feed(self.ser.read(4096)):
-            if line:
-                try:
-                    self.got.append(P.parse_device_line(line))
-                except DriveError:
-                    pass
-
-    def wait(self, predicate, timeout_s: float = 2.0) -> P.DeviceLine:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self.pump()
-            for i, item in enumerate(self.got):
-                if predicate(item):
-                    return self.got.pop(i)
-        raise AssertionError(f'no matching line within {timeout_s} s; got {self.got}')
-
-    def hello(self) -> None:
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:
-            self.send(P.encode_frame(0, 'HELLO'))
-            try:
-                self.wait(lambda x: x == P.Ack(0), 0.3)
-                self.got.clear()
-                return
-            except AssertionError:
-                continue
-        raise AssertionError('no HELLO ack')
-
-    def close(self) -> None:
-        self.ser.close()
 
 
 @pytest.fixture

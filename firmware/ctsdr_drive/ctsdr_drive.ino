@@ -416,6 +416,11 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
   } else {
     speed = a[1];
     accel = a[2];
+    if (strcmp(c, "MOVA") && (a[0] > TRAVEL_STEPS || a[0] < -TRAVEL_STEPS)) {
+      if (speed < MIN_SPEED_SPS || speed > MAX_SPEED_SPS || accel < MIN_ACCEL_SPS2 || accel > MAX_ACCEL_SPS2)
+        return E_SPEED_LIMIT;
+      return E_SOFT_LIMIT;                 // and pos + a[0] cannot overflow below
+    }
     tgt = !strcmp(c, "MOVA") ? a[0] : pos + a[0];
   }
   if (speed < MIN_SPEED_SPS || speed > MAX_SPEED_SPS || accel < MIN_ACCEL_SPS2 || accel > MAX_ACCEL_SPS2)
