@@ -3,8 +3,10 @@
 The instrument is the server and only sends. The thread connects with a timeout,
 reads with a short timeout (so stop() is prompt), hands every chunk with its
 receive time to `on_bytes`, and after any failure waits a capped exponential
-backoff before the next attempt. It never exits on a failed connect, and the
-callbacks run on this thread, never on the ROS executor.
+backoff before the next attempt. The backoff resets only once a link carried
+data, so a server that accepts and drops at once is treated as absent. It never
+exits on a failed connect, and the callbacks run on this thread, never on the
+ROS executor.
 """
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ class TcpClient:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name='odisi-tcp', daemon=True)
         self.connected = False
+        self._got_data = False
         self.attempts = 0
         self.last_error = ''
 
@@ -74,14 +77,17 @@ class TcpClient:
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2.0, self.config.backoff_max_s)
                 continue
-            backoff = self.config.backoff_initial_s
+            self._got_data = False
             try:
                 reason = self._serve(sock)
             except Exception as exc:  # noqa: BLE001 - a callback bug must not end the link
                 reason = f'internal error: {exc!r}'
             self.last_error = reason
-            # a server that accepts and drops at once must not be hammered either
-            self._stop.wait(self.config.backoff_initial_s)
+            if self._got_data:
+                backoff = self.config.backoff_initial_s
+            self._stop.wait(backoff)
+            if not self._got_data:
+                backoff = min(backoff * 2.0, self.config.backoff_max_s)
 
     def _serve(self, sock: socket.socket) -> str:
         with sock:
@@ -108,6 +114,7 @@ class TcpClient:
                         reason = 'closed by the instrument'
                         break
                     last_data = time.monotonic()
+                    self._got_data = True
                     self._on_bytes(data, time.time_ns())
             finally:
                 self.connected = False

@@ -1,0 +1,101 @@
+"""TcpClient: the reader thread's reconnect backoff, against real loopback sockets."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+from ctsdr_interrogator.transport import TcpClient, TcpClientConfig
+
+
+class Server:
+    """Accepts, optionally sends `payload`, closes; records when each client came."""
+
+    def __init__(self, payload: bytes = b'') -> None:
+        self.payload = payload
+        self.accepted: list[float] = []
+        self._sock = socket.socket()
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind(('127.0.0.1', 0))
+        self._sock.listen(8)
+        self._sock.settimeout(0.1)
+        self.port = self._sock.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except socket.timeout:
+                continue
+            self.accepted.append(time.monotonic())
+            with conn:
+                if self.payload:
+                    conn.sendall(self.payload)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._sock.close()
+
+
+def wait_for(condition, timeout_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def client(port: int, received: list | None = None) -> TcpClient:
+    return TcpClient(TcpClientConfig(port=port, backoff_initial_s=0.1, backoff_max_s=1.0),
+                     on_connect=lambda: None,
+                     on_bytes=lambda data, _: received.append(data) if received is not None
+                     else None,
+                     on_disconnect=lambda reason: None)
+
+
+def test_a_server_that_accepts_and_drops_at_once_gets_the_growing_backoff():
+    """Accept-then-close is as absent as a refused connect: no 10 Hz reconnect forever."""
+    server = Server()
+    tcp = client(server.port)
+    try:
+        tcp.start()
+        assert wait_for(lambda: len(server.accepted) >= 5)
+        # 0.1 + 0.2 + 0.4 + 0.8 s of backoff between the first and the fifth connect
+        assert server.accepted[4] - server.accepted[0] >= 1.2, server.accepted
+    finally:
+        tcp.stop()
+        server.close()
+
+
+def test_a_link_that_carried_data_reconnects_at_once():
+    server = Server(payload=b'{}\r\n0000\x00')
+    received: list[bytes] = []
+    tcp = client(server.port, received)
+    try:
+        tcp.start()
+        assert wait_for(lambda: len(server.accepted) >= 5)
+        # data came every time: each reconnect waits only the initial backoff
+        gaps = [b - a for a, b in zip(server.accepted, server.accepted[1:5])]
+        assert max(gaps) < 0.9, gaps
+        assert received
+    finally:
+        tcp.stop()
+        server.close()
+
+
+def test_stop_is_prompt_while_backing_off():
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        port = sock.getsockname()[1]        # nothing listens here
+    tcp = client(port)
+    tcp.start()
+    assert wait_for(lambda: tcp.attempts >= 3)
+    started = time.monotonic()
+    tcp.stop()
+    assert time.monotonic() - started < 1.5
+    assert 'connect to 127.0.0.1' in tcp.last_error
