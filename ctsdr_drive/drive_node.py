@@ -15,13 +15,15 @@ import enum
 import math
 import statistics
 import threading
-import time
+from typing import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
@@ -42,7 +44,7 @@ class NodeState(enum.Enum):
 
 
 class DriveNode(Node):
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: object) -> None:
         super().__init__('drive_node', **kwargs)
         self._declare_parameters()
         gp = self.get_parameter
@@ -84,7 +86,7 @@ class DriveNode(Node):
 
     # --- parameters --------------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
-        def d(name: str, default, description: str, *, read_only: bool = False,
+        def d(name: str, default: str | int | float | bool, description: str, *, read_only: bool = False,
               lo: float | None = None, hi: float | None = None) -> None:
             desc = ParameterDescriptor(description=description, read_only=read_only)
             if lo is not None:
@@ -118,7 +120,7 @@ class DriveNode(Node):
         d('drill_accel_rad_s2', 640.0 / RPM_PER_RAD_S, 'drill ramp, rad/s^2 (320 rpm in 0.5 s)',
           lo=0.1, hi=P.MAX_RPM_RAMP / RPM_PER_RAD_S)
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         values = {p.name: p.value for p in params}
         lo = values.get('soft_limit_min_m', self.get_parameter('soft_limit_min_m').value)
         hi = values.get('soft_limit_max_m', self.get_parameter('soft_limit_max_m').value)
@@ -156,7 +158,7 @@ class DriveNode(Node):
         self._safe_publish(self._state_pub, String(data=state.value))
         self._publish_diagnostics()
 
-    def _safe_publish(self, pub, msg) -> None:
+    def _safe_publish(self, pub: Publisher, msg: object) -> None:
         # Called from the link's threads too; after SIGTERM the context may already be gone.
         try:
             pub.publish(msg)
@@ -371,7 +373,8 @@ class DriveNode(Node):
         except DriveError as exc:
             self._reject('insertion_position_cmd', exc)
 
-    def _trigger(self, response, action, what: str):
+    def _trigger(self, response: Trigger.Response | SetBool.Response, action: Callable[[], None],
+                 what: str) -> Trigger.Response | SetBool.Response:
         try:
             action()
             response.success, response.message = True, what
@@ -380,13 +383,13 @@ class DriveNode(Node):
             response.success, response.message = False, str(exc)
         return response
 
-    def _srv_stop(self, _req, res):
+    def _srv_stop(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         def stop() -> None:
             self._command('STOP')
             self._command('DSTOP')
         return self._trigger(res, stop, 'stage and drill stopped')
 
-    def _srv_estop(self, _req, res):
+    def _srv_estop(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         def estop() -> None:
             link = self.link
             if link is None or not link.is_open:
@@ -395,27 +398,27 @@ class DriveNode(Node):
             link.command('ESTOP')
         return self._trigger(res, estop, 'e-stop latched')
 
-    def _srv_reset(self, _req, res):
+    def _srv_reset(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         return self._trigger(res, lambda: self._command('RESET'), 'alarm reset')
 
-    def _srv_home(self, _req, res):
+    def _srv_home(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         speed = max(P.MIN_SPEED_SPS, round(self._p('homing_speed_mps') * self._steps_per_m()))
         return self._trigger(res, lambda: self._command('HOME', speed), 'homing started')
 
-    def _srv_zero(self, _req, res):
+    def _srv_zero(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         return self._trigger(res, lambda: self._command('ZERO'), 'present position is now 0 m')
 
-    def _srv_step_forward(self, _req, res):
+    def _srv_step_forward(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         return self._trigger(res, lambda: self.move_by(self._p('step_m')), 'step forward started')
 
-    def _srv_step_backward(self, _req, res):
+    def _srv_step_backward(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
         return self._trigger(res, lambda: self.move_by(-self._p('step_m')), 'step backward started')
 
-    def _srv_drill(self, req, res):
+    def _srv_drill(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         speed = self._p('drill_speed_rad_s') if req.data else 0.0
         return self._trigger(res, lambda: self.set_drill(speed), f'drill ramping to {speed:.2f} rad/s')
 
-    def _srv_hold(self, req, res):
+    def _srv_hold(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         def hold() -> None:
             if req.data:
                 self._command('HOLD')

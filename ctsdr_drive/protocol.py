@@ -335,7 +335,7 @@ def _int(text: str) -> int:
     return int(text)
 
 
-def _enum(cls, value: int | str):
+def _enum(cls: type[enum.IntEnum], value: int | str) -> enum.IntEnum:
     try:
         return cls[value] if isinstance(value, str) else cls(value)
     except (KeyError, ValueError):
