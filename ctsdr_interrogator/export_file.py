@@ -105,6 +105,12 @@ def _values(cells: Sequence[str], where: str) -> np.ndarray:
         raise InterrogatorError(f'{where}: {exc}; expected numbers, empty or nan') from None
 
 
+def _placed(index: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The indices of a row whose column has a position; cells past the x-axis row stay."""
+    n = min(index.size, keep.size)
+    return np.concatenate([index[:n][keep[:n]], index[keep.size:]]).astype(np.intp)
+
+
 def parse_timestamp_ns(text: str, offset_s: int = 0) -> int:
     """Export timestamp (wall time `offset_s` east of UTC) -> UTC ns since the epoch."""
     text = text.strip()
@@ -177,6 +183,16 @@ def read_export(path: str | Path) -> ExportFile:
             warnings.append(f'{where}: row {cells[0][:30]!r} not understood; skipped')
     if x is None:
         raise InterrogatorError(f"{path}: no 'x-axis' row; gauge positions are unknown")
+    # A column without a position (a trailing tab, most often) is no gauge.
+    unplaced = np.flatnonzero(~np.isfinite(x))
+    if unplaced.size:
+        if unplaced[0] < x.size - unplaced.size:
+            warnings.append(f'{unplaced.size} columns have no x-axis value; dropped')
+        keep = np.isfinite(x)
+        x = x[keep]
+        names = tuple(np.array(names, dtype=object)[_placed(np.arange(len(names)), keep)])
+        tare = None if tare is None else tare[_placed(np.arange(tare.size), keep)]
+        rows = [row[_placed(np.arange(row.size), keep)] for row in rows]
     width = x.size
     for i, row in enumerate(rows):
         if row.size != width:

@@ -173,3 +173,16 @@ def test_gages_file_with_a_gage_beyond_the_segment_imports_in_increasing_s(tmp_p
     for (_, frame), row in zip(read_strain_bag(bag, 'strain'), strain):
         np.testing.assert_array_equal(frame.s_m, x[order].astype(np.float32))
         np.testing.assert_array_equal(frame.strain_ue, row[order].astype(np.float32))
+
+
+def test_trailing_tabs_do_not_become_a_gauge_without_position(tmp_path):
+    """A column with no x-axis value is not a gauge: it must not reach a frame as s = NaN."""
+    path, x, stamps, strain = gages_file(tmp_path)
+    lines = path.read_text().splitlines()
+    body = lines.index('-' * 40) + 1
+    path.write_text('\n'.join(lines[:body] + [line + '\t' for line in lines[body:]]) + '\n')
+    export = read_export(path)
+    np.testing.assert_array_equal(export.x_m, x)
+    np.testing.assert_array_equal(export.strain_ue, strain)
+    assert len(export.names) == x.size and export.tare_ue.size == x.size
+    assert all(np.isfinite(frame.s_m).all() for frame in export.frames('f'))
