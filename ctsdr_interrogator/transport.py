@@ -28,6 +28,11 @@ class TcpClientConfig:
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 1.0
     stale_timeout_s: float = 0.0      # > 0: reconnect after this long without a byte
+    # TCP keepalive: a dead peer (cable pulled, PC crashed: no FIN) is found after
+    # idle + interval * count = 5 s even while a stopped instrument sends nothing.
+    keepalive_idle_s: int = 2
+    keepalive_interval_s: int = 1
+    keepalive_count: int = 3
     recv_bytes: int = 1 << 18
 
     def __post_init__(self) -> None:
@@ -92,7 +97,7 @@ class TcpClient:
     def _serve(self, sock: socket.socket) -> str:
         with sock:
             sock.settimeout(self.config.recv_timeout_s)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+            _enable_keepalive(sock, self.config)
             self.connected = True
             self._on_connect()
             last_data = time.monotonic()
@@ -120,3 +125,13 @@ class TcpClient:
                 self.connected = False
                 self._on_disconnect(reason)
             return reason
+
+
+def _enable_keepalive(sock: socket.socket, config: TcpClientConfig) -> None:
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (('TCP_KEEPIDLE', config.keepalive_idle_s),
+                        ('TCP_KEEPINTVL', config.keepalive_interval_s),
+                        ('TCP_KEEPCNT', config.keepalive_count)):
+        option = getattr(socket, name, None)   # Linux names; elsewhere the OS default
+        if option is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, option, value)

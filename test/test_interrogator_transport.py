@@ -99,3 +99,37 @@ def test_stop_is_prompt_while_backing_off():
     tcp.stop()
     assert time.monotonic() - started < 1.5
     assert 'connect to 127.0.0.1' in tcp.last_error
+
+
+def test_a_dead_peer_is_noticed_in_seconds_by_tcp_keepalive(monkeypatch):
+    """A pulled cable sends no FIN and the instrument may be silent while stopped:
+    keepalive probes must find the dead link in seconds, not the kernel's 2 hours."""
+    import pytest
+
+    if not hasattr(socket, 'TCP_KEEPIDLE'):
+        pytest.skip('no per-socket keepalive timing on this platform')
+    made: list[socket.socket] = []
+    real = socket.create_connection
+
+    def capture(*args, **kwargs):
+        sock = real(*args, **kwargs)
+        made.append(sock)
+        return sock
+
+    monkeypatch.setattr(socket, 'create_connection', capture)
+    server = Server(payload=b'x')
+    opts: list[tuple[int, int, int, int]] = []
+    tcp = TcpClient(TcpClientConfig(port=server.port), on_connect=lambda: opts.append((
+        made[-1].getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE),
+        made[-1].getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE),
+        made[-1].getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPINTVL),
+        made[-1].getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPCNT))),
+        on_bytes=lambda data, _: None, on_disconnect=lambda reason: None)
+    try:
+        tcp.start()
+        assert wait_for(lambda: bool(opts))
+    finally:
+        tcp.stop()
+        server.close()
+    keepalive, idle_s, interval_s, count = opts[0]
+    assert keepalive and idle_s + interval_s * count <= 10
