@@ -43,8 +43,11 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 
 reqs="$root/requirements.txt"
-[ $want_test = 1 ] && reqs="$root/requirements-test.txt"
-stamp="$venv/.ctsdr-stamp$([ $want_test = 1 ] && echo -test)"
+stamp="$venv/.ctsdr-stamp"
+if [ $want_test = 1 ]; then
+  reqs="$root/requirements-test.txt"
+  stamp="$venv/.ctsdr-stamp-test"
+fi
 digest="$(cat "$root/requirements.txt" "$reqs" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   say "installing pinned Python dependencies (first run takes a few minutes)"

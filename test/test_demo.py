@@ -35,3 +35,12 @@ def test_demo_runs_the_rig_and_reports_table_one(ros_env: dict[str, str],
     assert (tmp_path / 'shapes.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert {p.name for p in (tmp_path / 'logs').iterdir()} >= {
         'sim_stage.log', 'drive_node.log', 'mock_odisi.log', 'odisi_node.log', 'shape_node.log'}
+
+
+def test_readme_main_command_sets_itself_up(ros_env: dict[str, str]) -> None:
+    # The README's main command, as a newcomer types it (help only: the rig run is above).
+    from conftest import REPO_ROOT
+    result = subprocess.run([str(REPO_ROOT / 'scripts' / 'demo.sh'), '--help'], env=ros_env,
+                            capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert 'usage: ctsdr demo' in result.stdout and '--tubes' in result.stdout
