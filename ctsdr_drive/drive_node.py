@@ -15,6 +15,7 @@ import enum
 import math
 import statistics
 import threading
+import time
 from typing import Callable
 
 import rclpy
@@ -58,6 +59,7 @@ class DriveNode(Node):
         self._drill_angle = 0.0
         self._last_status_t = math.nan
         self._published = 0
+        self._rate_mark = (time.monotonic(), 0)
         self._device_status: P.Status | None = None
         self._banner: P.Banner | None = None
         self._stop_event = threading.Event()
@@ -285,7 +287,11 @@ class DriveNode(Node):
             d.message = f'device {status.state.name} {status.alarm.name}' if status else 'connected, no status yet'
         else:
             d.level, d.message = DiagnosticStatus.ERROR, f'{self._state.value}: {self._last_error}'
+        now = time.monotonic()
+        rate_hz = (self._published - self._rate_mark[1]) / max(now - self._rate_mark[0], 1e-3)
+        self._rate_mark = (now, self._published)
         values = {'node_state': self._state.value, 'rejected_commands': self._rejected,
+                  'joint_states_rate_hz': round(rate_hz, 1),
                   'connects': self._connects, 'joint_states_published': self._published,
                   'last_error': self._last_error}
         if status is not None:

@@ -142,6 +142,11 @@ class FirmwareBackend:
     def now(self) -> float:
         return self.probe().t
 
+    def register(self, name: str) -> int:
+        """An MCU register the harness reports (e.g. 'wdtcsr')."""
+        fields = dict(kv.split('=', 1) for kv in self._ask('stat').split()[1:])
+        return int(fields[name])
+
     def clear(self) -> None:
         self._ask('clear')
 

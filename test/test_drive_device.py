@@ -483,3 +483,14 @@ def test_missing_firmware_tools_are_named(monkeypatch: pytest.MonkeyPatch, tmp_p
     reason = drive_backends.firmware_missing()
     assert reason is not None
     assert 'arduino-mk' in reason and 'libsimavr-dev' in reason and 'scripts/apt-packages.txt' in reason
+
+
+@pytest.mark.firmware
+def test_firmware_arms_the_avr_watchdog_at_250_ms() -> None:
+    backend = make_backend('firmware')
+    try:
+        wdtcsr = backend.register('wdtcsr')
+        wde, wdp = 1 << 3, (wdtcsr & 0b111) | ((wdtcsr >> 2) & 0b1000)
+        assert wdtcsr & wde and wdp == 0b0100, f'WDTCSR=0x{wdtcsr:02X}: expected WDE and 250 ms'
+    finally:
+        backend.close()

@@ -130,6 +130,11 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     stamps = [t for t, _ in c.joints[-20:]]
     assert len(stamps) == 20 and (stamps[-1] - stamps[0]) / 19 < 0.1       # ~50 Hz, generous
     assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
+    ok = [s for d in c.diags for s in d.status if s.level == DiagnosticStatus.OK][-1]
+    values = {kv.key: kv.value for kv in ok.values}
+    assert values['device_state'] in P.State.__members__ and ok.hardware_id.startswith(backend.port)
+    assert c.spin(lambda: float({kv.key: kv.value for kv in c.diags[-1].status[0].values}
+                                ['joint_states_rate_hz']) > 25, 3.0)
     assert c.raw and all(isinstance(P.parse_device_line(m.data.encode()), (P.Status, P.Ack, P.Done,
                                                                            P.Banner, P.Rejected))
                          for m in c.raw[-50:])

@@ -41,6 +41,7 @@
 #define REG_PORTD 0x2B
 #define REG_TCCR0A 0x44
 #define REG_OCR0A 0x47
+#define REG_WDTCSR 0x60
 
 static avr_t *avr;
 static uart_pty_t uart;
@@ -118,9 +119,9 @@ static int read_duty(void) {
 
 static void print_stat(double wall) {
   printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
-         "duty_off=%.6f rx=%.6f nl=%.6f wall=%.6f\n",
+         "duty_off=%.6f rx=%.6f nl=%.6f wdtcsr=%u wall=%.6f\n",
          sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
-         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl), wall);
+         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl), avr->data[REG_WDTCSR], wall);
   fflush(stdout);
 }
 
