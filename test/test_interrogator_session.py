@@ -310,3 +310,30 @@ def test_gages_placed_after_the_segments_are_published_in_increasing_s():
     np.testing.assert_array_equal(event.frame.quality, np.full(5, 0.9))
     (tare,) = [e for e in events if isinstance(e, TareEvent)]
     np.testing.assert_array_equal(tare.frame.strain_ue, (np.arange(5) * 0.5)[order])
+
+
+_ANY_NUMBER = (st.none() | st.booleans() | st.integers(-10**12, 10**12)
+               | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=3))
+_ENTRY = st.fixed_dictionaries({}, optional={
+    'gage name': st.text(max_size=3), 'segment name': st.text(max_size=3),
+    'location (mm)': _ANY_NUMBER, 'size': _ANY_NUMBER, 'index': _ANY_NUMBER})
+_SENSOR = st.fixed_dictionaries({'channel': st.sampled_from([1, 1, 2, 0]) | _ANY_NUMBER}, optional={
+    'length (m)': _ANY_NUMBER, 'gage pitch (mm)': _ANY_NUMBER,
+    'gages': st.lists(_ENTRY, max_size=3) | _ANY_NUMBER,
+    'segments': st.lists(_ENTRY, max_size=3) | _ANY_NUMBER})
+
+
+@settings(max_examples=300, deadline=None)
+@given(sensors=st.lists(_SENSOR, max_size=3),
+       status=st.sampled_from(['measuring', 'stopped', '', 'x']))
+def test_any_metadata_then_a_measurement_never_raises_out_of_the_session(sensors, status):
+    """Whatever the metadata says, the session drops or keeps it; it never raises."""
+    session = started()
+    doc = {'message type': 'metadata', 'system status': status, 'sensors': sensors}
+    try:
+        text = orjson.dumps(doc)
+    except TypeError:   # an integer orjson cannot write: not a wire message
+        return
+    session.feed(FMT.encode(text) + measurement_frame(4) + tare_frame(), 1)
+    for layout in session._layouts.values():
+        assert layout.positions_m.size <= 1_000_000
