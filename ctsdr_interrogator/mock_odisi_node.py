@@ -10,19 +10,19 @@ Without ROS: `python -m ctsdr_interrogator.mock_odisi`.
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
 
-import rclpy
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.mock_odisi import (DataSource, Fault, MockConfig, MockOdisi, ModelConfig,
                                           ModelSource, ScheduledFault, build_model)
+from ctsdr_interrogator.ros_node import declare, run
 from ctsdr_interrogator.sensing_model import scripted_insertion_m
 
 
@@ -30,7 +30,7 @@ class MockOdisiNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__('mock_odisi', **kwargs)
         d = ModelConfig()
-        p = self._declare
+        p = functools.partial(declare, self)
         host = p('host', '127.0.0.1', 'address to bind (loopback by default)', True)
         port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', True,
                  int_range=(0, 65535))
@@ -98,14 +98,6 @@ class MockOdisiNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(f'mock ODiSI listening on {host}:{self.mock.port}')
 
-    def _declare(self, name: str, default, description: str, read_only: bool = False, *,
-                 int_range: tuple[int, int] | None = None):
-        descriptor = ParameterDescriptor(description=description, read_only=read_only)
-        if int_range is not None:
-            descriptor.integer_range = [IntegerRange(from_value=int_range[0],
-                                                     to_value=int_range[1], step=1)]
-        return self.declare_parameter(name, default, descriptor).value
-
     def _on_joint_states(self, msg: JointState) -> None:
         if self._joint_name in msg.name:
             i = msg.name.index(self._joint_name)
@@ -146,19 +138,7 @@ class MockOdisiNode(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = MockOdisiNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (InterrogatorError, OSError) as exc:
-        print(f'mock_odisi: {exc}')
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run(MockOdisiNode, 'mock_odisi', (InterrogatorError, OSError), args)
 
 
 if __name__ == '__main__':

@@ -24,14 +24,15 @@ capped reconnect backoff) to topics. Topics (relative names, remappable):
 from __future__ import annotations
 
 import array
+import collections
 import dataclasses
+import functools
 import threading
 import time
+
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -39,6 +40,7 @@ from std_msgs.msg import String, UInt8MultiArray
 
 from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage
 from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.ros_node import declare, run
 from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
                                         NotMeasuringPolicy, OdisiSession, RawFrameEvent,
                                         SessionConfig, StateEvent, StrainEvent, TareEvent)
@@ -68,7 +70,7 @@ def _choice(value: str, enum_type, name: str):
 class OdisiNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__('odisi_node', **kwargs)
-        p = self._declare
+        p = functools.partial(declare, self)
         host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', True)
         port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', True,
                  int_range=(1, 65535))
@@ -126,7 +128,7 @@ class OdisiNode(Node):
         self._publish_state(LinkState.DISCONNECTED)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self._publish_times_s: list[float] = []
+        self._publish_times_s: collections.deque[float] = collections.deque(maxlen=512)
         self._internal_errors = 0
         self._drops_logged = 0
         self._last_diag = (time.monotonic(), 0, 0)
@@ -139,14 +141,6 @@ class OdisiNode(Node):
         self._client.start()
         self.get_logger().info(f'streaming from ODiSI at {self._endpoint}, channels '
                                f'{list(self._channels)}')
-
-    def _declare(self, name: str, default, description: str, read_only: bool = False, *,
-                 int_range: tuple[int, int] | None = None):
-        descriptor = ParameterDescriptor(description=description, read_only=read_only)
-        if int_range is not None:
-            descriptor.integer_range = [IntegerRange(from_value=int_range[0],
-                                                     to_value=int_range[1], step=1)]
-        return self.declare_parameter(name, default, descriptor).value
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
@@ -227,8 +221,7 @@ class OdisiNode(Node):
             measurements = stats.messages['measurement']
             published = sum(stats.published.values())
             parse = np.array(stats.parse_times_s) * 1e3
-            publish = np.array(self._publish_times_s[-512:]) * 1e3
-            self._publish_times_s = self._publish_times_s[-512:]
+            publish = np.array(self._publish_times_s) * 1e3
             values = {
                 'endpoint': self._endpoint, 'state': s.state.value,
                 'connected': str(self._client.connected), 'connects': stats.connects,
@@ -294,19 +287,7 @@ class OdisiNode(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = OdisiNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except InterrogatorError as exc:
-        print(f'odisi_node: {exc}')
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run(OdisiNode, 'odisi_node', (InterrogatorError,), args)
 
 
 if __name__ == '__main__':

@@ -1,0 +1,37 @@
+"""What the interrogator's two nodes share: typed parameter declaration and the main idiom."""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import rclpy
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+
+def declare(node: Node, name: str, default: Any, description: str, read_only: bool = False, *,
+            int_range: tuple[int, int] | None = None) -> Any:
+    """Declare `name` with a descriptor (description with units, optional integer range)."""
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if int_range is not None:
+        descriptor.integer_range = [IntegerRange(from_value=int_range[0],
+                                                 to_value=int_range[1], step=1)]
+    return node.declare_parameter(name, default, descriptor).value
+
+
+def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],
+        args: list[str] | None = None) -> None:
+    """Spin the node until shutdown; a configuration error in `errors` is printed, not raised."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except errors as exc:
+        print(f'{prog}: {exc}')
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
