@@ -161,6 +161,8 @@ class MockOdisi:
 
     def __init__(self, source: DataSource, config: MockConfig | None = None, *,
                  on_sent: Callable[[dict], None] | None = None) -> None:
+        if not (math.isfinite(source.rate_hz) and source.rate_hz > 0.0):
+            raise InterrogatorError(f'rate_hz = {source.rate_hz}: expected a finite rate > 0')
         self.config = config or MockConfig()
         self.source = source
         self.format = FrameFormat(self.config.checksum_variant, self.config.checksum_coverage)

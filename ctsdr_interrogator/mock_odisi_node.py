@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import threading
 import time
 
@@ -137,9 +138,9 @@ class MockOdisiNode(Node):
         super().destroy_node()
 
 
-def main(args=None) -> None:
-    run(MockOdisiNode, 'mock_odisi', (InterrogatorError, OSError), args)
+def main(args=None) -> int:
+    return run(MockOdisiNode, 'mock_odisi', (InterrogatorError, OSError), args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -27,6 +27,7 @@ import array
 import collections
 import dataclasses
 import functools
+import sys
 import threading
 import time
 
@@ -99,7 +100,9 @@ class OdisiNode(Node):
         backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', True)
         stale = p('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
                   'disables (a stopped instrument may send nothing)', True)
-        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s]', True)
+        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s], > 0', True)
+        if not period > 0.0:   # a 0 s timer would keep the executor busy forever
+            raise InterrogatorError(f'diagnostics_period_s = {period}: expected > 0')
 
         self._channels = tuple(int(c) for c in channels)
         frame_ids = tuple(channel_frame_id(frame_id, c, self._channels) for c in self._channels)
@@ -286,9 +289,9 @@ class OdisiNode(Node):
         super().destroy_node()
 
 
-def main(args=None) -> None:
-    run(OdisiNode, 'odisi_node', (InterrogatorError,), args)
+def main(args=None) -> int:
+    return run(OdisiNode, 'odisi_node', (InterrogatorError,), args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -20,10 +20,15 @@ def declare(node: Node, name: str, default: Any, description: str, read_only: bo
 
 
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],
-        args: list[str] | None = None) -> None:
-    """Spin the node until shutdown; a configuration error in `errors` is printed, not raised."""
+        args: list[str] | None = None) -> int:
+    """Spin the node until shutdown; returns the exit code.
+
+    A configuration error in `errors` is printed, not raised, and exits with 1 so a
+    launch file or the demo sees the node fail.
+    """
     rclpy.init(args=args)
     node = None
+    code = 0
     try:
         node = make_node()
         rclpy.spin(node)
@@ -31,7 +36,9 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
         pass
     except errors as exc:
         print(f'{prog}: {exc}')
+        code = 1
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    return code

@@ -105,3 +105,13 @@ def test_model_configuration_is_validated():
 def test_scripted_profile_is_a_triangle():
     values = [scripted_insertion_m(t, full_m=0.045, period_s=4.0) for t in (0, 1, 2, 3, 4)]
     np.testing.assert_allclose(values, [0.0, 0.0225, 0.045, 0.0225, 0.0])
+
+
+@pytest.mark.parametrize('rate_hz', [0.0, -31.25, math.inf, math.nan])
+def test_the_mock_refuses_a_rate_it_cannot_pace(rate_hz):
+    from ctsdr_interrogator.mock_odisi import MockOdisi
+
+    source = ModelSource(build_model(ModelConfig(gauge_count=10)), channel=1, rate_hz=rate_hz,
+                         insertion_m=lambda t: 0.0)
+    with pytest.raises(InterrogatorError, match='rate_hz'):
+        MockOdisi(source)

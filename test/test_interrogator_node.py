@@ -330,3 +330,21 @@ def test_raw_frames_re_parse_to_the_published_strain(ros):
                 frame.strain_ue, replayed[frame.stamp_ns].strain_ue.astype(np.float32))
     finally:
         mock.stop()
+
+
+def test_a_non_positive_diagnostics_period_is_refused(rclpy_context):
+    """A 0 s timer would spin the executor hot; the node refuses to start instead."""
+    from ctsdr_interrogator.errors import InterrogatorError
+
+    for period_s in (0.0, -1.0):
+        with pytest.raises(InterrogatorError, match='diagnostics_period_s'):
+            start_odisi_node(rclpy_context, free_port(), diagnostics_period_s=period_s)
+
+
+def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env):
+    """A launch file or the demo must see a refused configuration as a failure."""
+    result = subprocess.run(
+        [sys.executable, '-m', 'ctsdr_interrogator.odisi_node', '--ros-args', '-p',
+         'channels:=[1, 1]'], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1, (result.returncode, result.stdout, result.stderr)
+    assert 'channel numbers 1..8' in result.stdout + result.stderr
