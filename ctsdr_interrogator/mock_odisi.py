@@ -351,23 +351,25 @@ class MockOdisi:
 
 @dataclass
 class ModelConfig:
+    """Everything the mock's model is built from; layout and effect defaults are theirs."""
+
     channel: int = 1
     rate_hz: float = 31.25
-    gauge_count: int = 1000
-    pitch_m: float = 0.65e-3
-    first_gauge_s_m: float = 0.0
-    lead_in_m: float = 0.250
-    base_s_m: float = 0.400
-    length_m: float = 0.045
+    gauge_count: int = FiberLayout.gauge_count
+    pitch_m: float = FiberLayout.pitch_m
+    first_gauge_s_m: float = FiberLayout.first_gauge_s_m
+    lead_in_m: float = FiberLayout.lead_in_m
+    base_s_m: float = FiberLayout.base_s_m
+    length_m: float = FiberLayout.length_m
     straight_m: float = 0.015
     tube_radius_m: float = 0.050
     bend_sign: int = 1
     calibration_file: str = ''
     ideal: bool = False
-    sensitivity: float = 0.9
-    transition_m: float = 0.010
-    noise_ue: float = 3.0
-    null_probability: float = 0.001
+    sensitivity: float = Effects.sensitivity
+    transition_m: float = Effects.transition_m
+    noise_ue: float = Effects.noise_ue
+    null_probability: float = Effects.null_probability
     insertion_zero_m: float = 0.0
     seed: int = 0
 
