@@ -68,6 +68,7 @@ class ProcessGroup:
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault('PYTHONUNBUFFERED', '1')
         self.processes: list[ManagedProcess] = []
+        self._starts: dict[str, int] = {}
 
     def start_node(self, name: str, module: str, parameters: Mapping[str, object] = {},
                    *, extra_args: list[str] | None = None) -> ManagedProcess:
@@ -76,7 +77,11 @@ class ProcessGroup:
         return self.start(name, argv)
 
     def start(self, name: str, argv: list[str]) -> ManagedProcess:
-        log_path = self.log_dir / f'{name}.log'
+        # A node started again (e.g. the interrogator after a tube swap) keeps the earlier
+        # run's log: name.log, name.2.log, ...
+        self._starts[name] = self._starts.get(name, 0) + 1
+        count = self._starts[name]
+        log_path = self.log_dir / (f'{name}.log' if count == 1 else f'{name}.{count}.log')
         log_file = open(log_path, 'wb')
         try:
             popen = subprocess.Popen(argv, env=self.env, stdout=log_file,
