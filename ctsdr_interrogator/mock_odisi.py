@@ -5,9 +5,12 @@ As a ROS node (insertion from joint_states): mock_odisi (mock_odisi_node.py).
 
 Behaviour, as the real instrument (../shared/reference/odisi-streaming.md):
 binds 127.0.0.1:50000 by default, serves one client at a time; on connect it
-sends the acknowledgement, then (Arm) metadata `stopped`, a tare per channel,
-(Start) metadata `measuring`, then measurements at `rate_hz` and metadata every
-`metadata_period_s`. Frames are JSON + CRLF + 4 hex checksum + NUL. The
+sends the acknowledgement. The first client then sees the user press Arm
+(metadata `stopped`, a tare per channel) and Start (metadata `measuring`);
+measurements follow at `rate_hz`, metadata every `metadata_period_s`. Arm and
+Start are not repeated per connection: a client that reconnects gets the
+acknowledgement and then the running stream, whose next periodic metadata says
+`measuring` (the reported quirk: measurements before any `measuring` metadata). Frames are JSON + CRLF + 4 hex checksum + NUL. The
 instrument measures whether or not a client listens: sequence numbers and
 stamps follow the wall clock (by default the sequence number is the count of
 measurement periods since the Unix epoch, mod 2^32), so a client that
@@ -178,6 +181,8 @@ class MockOdisi:
         self._faults_done: list[str] = []
         self._server: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._measuring = False             # the instrument's state, across clients
+        self._last_metadata_s = 0.0         # monotonic time of the last `measuring` metadata
         self._start_s = time.time()
         self.port = self.config.port
 
@@ -246,6 +251,9 @@ class MockOdisi:
         conn.sendall(frame)
 
     def _metadata(self, conn: socket.socket, status: SystemStatus) -> None:
+        self._measuring = status is SystemStatus.MEASURING
+        if self._measuring:
+            self._last_metadata_s = time.monotonic()
         self._send_doc(conn, metadata_document(
             status=status, sensors=(self.source.sensor,), rate_hz=self.source.rate_hz,
             instrument=self.config.instrument, test_name=self.config.test_name))
@@ -260,9 +268,9 @@ class MockOdisi:
     def _session(self, conn: socket.socket) -> None:
         self._send_doc(conn, metadata_document(status=SystemStatus.ACKNOWLEDGED, sensors=(),
                                                rate_hz=0, instrument=self.config.instrument))
-        self._arm_and_start(conn)
+        if not self._measuring:
+            self._arm_and_start(conn)
         period = 1.0 / self.source.rate_hz
-        last_metadata = time.monotonic()
         tick = self._tick_now()
         view_left = 0
         while not self._stop.is_set():
@@ -298,10 +306,9 @@ class MockOdisi:
                 view_left -= 1
                 if view_left == 0:
                     self._arm_and_start(conn)
-            if time.monotonic() - last_metadata >= self.config.metadata_period_s:
-                last_metadata = time.monotonic()
-                if not view_left:
-                    self._metadata(conn, SystemStatus.MEASURING)
+            if not view_left and (time.monotonic() - self._last_metadata_s
+                                  >= self.config.metadata_period_s):
+                self._metadata(conn, SystemStatus.MEASURING)
 
     def _next_fault(self) -> Fault | None:
         with self._lock:

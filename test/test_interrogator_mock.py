@@ -115,3 +115,52 @@ def test_the_mock_refuses_a_rate_it_cannot_pace(rate_hz):
                          insertion_m=lambda t: 0.0)
     with pytest.raises(InterrogatorError, match='rate_hz'):
         MockOdisi(source)
+
+
+def _read_session(port: int, session, until, timeout_s: float = 20.0) -> list:
+    """Connect, feed what arrives to `session` until `until(events)` holds, then hang up."""
+    import socket
+    import time
+
+    events: list = []
+    with socket.create_connection(('127.0.0.1', port), timeout=10) as sock:
+        events += session.on_connect()
+        deadline = time.monotonic() + timeout_s
+        while not until(events) and time.monotonic() < deadline:
+            data = sock.recv(1 << 16)
+            if not data:
+                break
+            events += session.feed(data)
+    events += session.on_disconnect()
+    return events
+
+
+def test_a_client_that_reconnects_finds_the_instrument_still_measuring():
+    """Arm and Start are user actions, not per connection: after a drop the instrument
+    acknowledges and streams on, its next periodic metadata says `measuring`."""
+    from ctsdr_interrogator.mock_odisi import MockConfig, MockOdisi
+    from ctsdr_interrogator.session import (LinkState, OdisiSession, StateEvent, StrainEvent,
+                                            TareEvent)
+
+    source = ModelSource(build_model(ModelConfig(gauge_count=50, ideal=True)), channel=1,
+                         rate_hz=31.25, insertion_m=lambda t: 0.045)
+    mock = MockOdisi(source, MockConfig(port=0, metadata_period_s=0.5)).start()
+    session = OdisiSession()
+
+    def strain_count(n):
+        return lambda events: sum(isinstance(e, StrainEvent) for e in events) >= n
+    try:
+        first = _read_session(mock.port, session, strain_count(3))
+        again = _read_session(mock.port, session, strain_count(3))
+    finally:
+        mock.stop()
+    states = lambda events: [e.state for e in events if isinstance(e, StateEvent)]
+    assert states(first)[:4] == [LinkState.CONNECTED, LinkState.ACKNOWLEDGED,
+                                 LinkState.STOPPED, LinkState.MEASURING]
+    assert any(isinstance(e, TareEvent) for e in first)
+    # second link: no Arm (no `stopped`, no tare); measuring again from the periodic metadata
+    assert states(again)[:3] == [LinkState.CONNECTED, LinkState.ACKNOWLEDGED,
+                                 LinkState.MEASURING]
+    assert not any(isinstance(e, TareEvent) for e in again)
+    # what came before that metadata was held, then published: nothing lost to the policy
+    assert session.stats.released_from_hold > 0 and session.stats.drops['not_measuring'] == 0

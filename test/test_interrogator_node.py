@@ -147,7 +147,7 @@ def test_node_survives_every_injected_fault_and_reports_it(ros):
     # late enough that discovery is long done when the layout changes at 80
     faults = ['garbage@35', 'truncated@40', 'bad_checksum@45', 'sequence_gap@50',
               'empty_data@55', 'view_mode@60', 'metadata_change@80', 'disconnect@90']
-    mock, _ = ideal_mock(faults=faults, gauges=300)
+    mock, _ = ideal_mock(faults=faults, gauges=300, metadata_period_s=1.0)
     try:
         probe = Probe(context)
         add(probe.node)
@@ -167,6 +167,9 @@ def test_node_survives_every_injected_fault_and_reports_it(ros):
         assert int(diag['layout changes']) == 2 and widths() == {300, 270}
         assert int(diag['disconnects']) >= 1 and int(diag['connects']) >= 2
         assert 'disconnected' in probe.states and probe.states[-1] == 'measuring'
+        # back on a running instrument: measurements before its periodic metadata are held,
+        # then published
+        assert int(diag['released from hold']) > 0
     finally:
         mock.stop()
 
