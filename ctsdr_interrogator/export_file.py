@@ -28,7 +28,7 @@ from typing import Iterator, Mapping, Sequence
 import numpy as np
 
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.protocol import utc_offset_s
+from ctsdr_interrogator.protocol import FLOAT32_MAX, utc_offset_s
 from ctsdr_shape.strain import StrainFrame
 
 _DASHES = re.compile(r'^\s*-{3,}\s*$')
@@ -99,10 +99,14 @@ def _number(text: str, key: str) -> float:
 
 def _values(cells: Sequence[str], where: str) -> np.ndarray:
     try:
-        return np.array([c if c.strip() not in _NAN_CELLS else 'nan' for c in cells],
-                        dtype=np.float64)
+        values = np.array([c if c.strip() not in _NAN_CELLS else 'nan' for c in cells],
+                          dtype=np.float64)
     except ValueError as exc:
         raise InterrogatorError(f'{where}: {exc}; expected numbers, empty or nan') from None
+    if (np.abs(values) > FLOAT32_MAX).any():   # inf too: the strain message is float32
+        raise InterrogatorError(f'{where}: a value beyond +-{FLOAT32_MAX:.3g}; expected a '
+                                'float32 number, empty or nan')
+    return values
 
 
 def _placed(index: np.ndarray, keep: np.ndarray) -> np.ndarray:

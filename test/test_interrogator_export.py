@@ -80,6 +80,9 @@ def test_reader_errors_and_warnings(tmp_path):
                    '2025-01-01 00:00:00\tmeasurement\tstrain\tabc\n')
     with pytest.raises(InterrogatorError, match=r'bad.tsv:4.*expected numbers'):
         read_export(bad)
+    bad.write_text('-----\nx-axis\t\t\t0.1\n2025-01-01 00:00:00\tmeasurement\tstrain\t1e39\n')
+    with pytest.raises(InterrogatorError, match=r'bad.tsv:3.*float32'):   # not a bag of inf
+        read_export(bad)
     bad.write_text('Timezone:\tPacific Standard Time\n-----\nx-axis\t\t\t0.1\nwhat\t1\n')
     assert len(read_export(bad).warnings) == 2
     with pytest.raises(InterrogatorError, match='cannot read'):
