@@ -10,9 +10,11 @@ odisi_node.py), so all of this is tested without sockets or DDS.
 Policy for measurements while not `measuring` (`NotMeasuringPolicy`):
 - `publish`: publish everything (the instrument's View mode data too);
 - `drop`: publish only while the latest metadata says `measuring`;
-- `hold` (default): keep them, bounded by `hold_s` and `hold_max_frames`; a
-  `measuring` metadata releases them (a real run whose first measurements came
-  before its metadata, a reported quirk); `stopped`, an acknowledgement, the
+- `hold` (default): keep them as received, bounded by `hold_s` and
+  `hold_max_frames`; a `measuring` metadata releases them on the layout it
+  describes (a real run whose first measurements came before its metadata, a
+  reported quirk, also when no metadata was seen yet on this link or the
+  set-up changed while it was down); `stopped`, an acknowledgement, the
   link dropping or age beyond `hold_s` discards them as `not_measuring` (View
   mode: disarmed, no `measuring` metadata ever comes; Arm sends `stopped`).
 """
@@ -222,7 +224,7 @@ class OdisiSession:
         self.sequences = {c: SequenceTracker() for c in self.config.channels}
         self._frame_ids = dict(zip(self.config.channels, self.config.frame_ids))
         self._layouts: dict[int, _Layout] = {}
-        self._held: collections.deque[StrainEvent] = collections.deque()
+        self._held: collections.deque[Measurement] = collections.deque()
         self._overflows_seen = 0
         self._candidate_formats = [FrameFormat(v, c) for v in sorted(VARIANTS) for c in Coverage
                                    if (v, c) != (self.config.checksum_variant,
@@ -354,23 +356,29 @@ class OdisiSession:
         if tracker is None:
             raise DecodeError(DropReason.OTHER_CHANNEL, f'channel {m.channel} not configured')
         tracker.update(m.sequence)
+        policy = self.config.not_measuring_policy
+        if self.state is LinkState.MEASURING or policy is NotMeasuringPolicy.PUBLISH:
+            return self._strain(m)
+        if policy is NotMeasuringPolicy.DROP:
+            self.stats.drop(DropReason.NOT_MEASURING)
+            return []
+        # Held as received: the metadata that releases it may be the first to describe
+        # its layout (connected to a running instrument) or a new one (reconnected).
+        self._held.append(m)
+        while len(self._held) > self.config.hold_max_frames:
+            self._held.popleft()
+            self.stats.drop(DropReason.NOT_MEASURING)
+        return []
+
+    def _strain(self, m: Measurement) -> list[Event]:
+        """The strain event of `m` on its channel's current layout; DecodeError if none fits."""
         layout = self._layout_for(m.channel, m.gauge_count)
         events = self._identity(m.product, m.serial_number)
         frame = StrainFrame(stamp_ns=m.stamp_ns, frame_id=self._frame_ids[m.channel],
                             s_m=layout.positions_m, strain_ue=layout.arrange(m.strain_ue),
                             quality=layout.arrange(m.quality))
-        event = StrainEvent(m.channel, m.sequence, frame, m.received_ns)
-        policy = self.config.not_measuring_policy
-        if self.state is LinkState.MEASURING or policy is NotMeasuringPolicy.PUBLISH:
-            self.stats.published[m.channel] += 1
-            events.append(event)
-        elif policy is NotMeasuringPolicy.DROP:
-            self.stats.drop(DropReason.NOT_MEASURING)
-        else:
-            self._held.append(event)
-            while len(self._held) > self.config.hold_max_frames:
-                self._held.popleft()
-                self.stats.drop(DropReason.NOT_MEASURING)
+        self.stats.published[m.channel] += 1
+        events.append(StrainEvent(m.channel, m.sequence, frame, m.received_ns))
         return events
 
     def _tare(self, tare: Tare) -> list[Event]:
@@ -386,16 +394,19 @@ class OdisiSession:
 
     # -- hold policy -----------------------------------------------------------------
     def _release_held(self, now: int) -> Iterable[Event]:
-        released = []
+        released: list[Event] = []
         horizon = now - int(self.config.hold_s * 1e9)
         while self._held:
-            event = self._held.popleft()
-            if event.received_ns < horizon:
+            m = self._held.popleft()
+            if m.received_ns < horizon:
                 self.stats.drop(DropReason.NOT_MEASURING)
                 continue
-            self.stats.published[event.channel] += 1
+            try:
+                released.extend(self._strain(m))
+            except DecodeError as exc:   # the releasing metadata does not describe it
+                self.stats.drop(exc.reason)
+                continue
             self.stats.released_from_hold += 1
-            released.append(event)
         return released
 
     def _expire_held(self, now: int) -> None:

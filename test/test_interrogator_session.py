@@ -127,11 +127,40 @@ def test_every_malformed_frame_is_dropped_and_counted(frame, reason):
     assert dict(session.stats.drops) == {reason: 1}
 
 
-def test_measurement_before_any_metadata_is_dropped():
-    session = OdisiSession()
+def test_measurement_before_any_metadata_is_dropped_when_it_cannot_wait():
+    session = OdisiSession(SessionConfig(not_measuring_policy=NotMeasuringPolicy.PUBLISH))
     session.on_connect()
     session.feed(ack_frame() + measurement_frame(1), 0)
     assert session.stats.drops['no_metadata'] == 1
+
+
+def test_hold_keeps_measurements_that_come_before_any_metadata():
+    """Connecting to a running instrument: ack, measurements, then (within ~5 s) the
+    periodic metadata. Those first measurements have no layout yet; hold keeps them."""
+    session = OdisiSession()
+    session.on_connect()
+    assert strain(session.feed(ack_frame() + measurement_frame(1) + measurement_frame(2),
+                               1 * S)) == []
+    assert session.held == 2 and session.stats.dropped == 0
+    events = session.feed(metadata_frame(SystemStatus.MEASURING), 2 * S)
+    out = strain(events)
+    assert [e.sequence for e in out] == [1, 2]
+    np.testing.assert_allclose(out[0].frame.s_m, np.arange(20) * 0.65e-3)
+    np.testing.assert_array_equal(out[1].frame.strain_ue, strain_values(20, 2))
+    assert session.stats.dropped == 0
+
+
+def test_held_measurements_take_the_layout_of_the_metadata_that_releases_them():
+    """Reconnected after the set-up changed: the old layout must not be stamped on them."""
+    session = started()
+    session.on_disconnect()
+    session.on_connect()
+    moved = (full_sensor(10, start_mm=100.0),)
+    session.feed(ack_frame() + measurement_frame(1, count=10), 1 * S)
+    out = strain(session.feed(metadata_frame(SystemStatus.MEASURING, moved), 2 * S))
+    assert [e.sequence for e in out] == [1]
+    np.testing.assert_allclose(out[0].frame.s_m, 0.1 + np.arange(10) * 0.65e-3)
+    assert session.stats.dropped == 0
 
 
 def test_buffer_overflow_counted_as_drop():
