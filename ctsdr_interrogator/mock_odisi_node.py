@@ -2,7 +2,8 @@
 
 Its one ROS input is the insertion: sensor_msgs/JointState on `joint_states`,
 joint `joint_name` (default `ctsdr_insertion`), position in metres, as the drive
-node publishes it. Without a fresh joint state (`joint_states_timeout_s`) the
+node publishes it; subscribed best effort, so reliable and best-effort
+publishers both match. Without a fresh joint state (`joint_states_timeout_s`) the
 insertion comes from the `insertion_m` parameter, or from a scripted triangle
 profile when `profile_period_s` > 0. Faults: the `faults` parameter schedules
 `kind@N`; setting `inject_fault` to a kind applies it at the next measurement.
@@ -18,6 +19,7 @@ import time
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 
 from ctsdr_interrogator.errors import InterrogatorError
@@ -95,7 +97,10 @@ class MockOdisiNode(Node):
                             decimals=None if decimals < 0 else decimals,
                             faults=tuple(ScheduledFault.parse(f) for f in faults if f))
         self.mock = MockOdisi(source, config).start()
-        self.create_subscription(JointState, 'joint_states', self._on_joint_states, 10)
+        # best effort matches reliable and best-effort publishers alike; a stale joint
+        # state times out anyway (joint_states_timeout_s)
+        self.create_subscription(JointState, 'joint_states', self._on_joint_states,
+                                 qos_profile_sensor_data)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(f'mock ODiSI listening on {host}:{self.mock.port}')
 

@@ -227,9 +227,12 @@ def test_kill_and_restart_mock_node_resumes_within_two_seconds(ros, ros_env, cap
             p.stdout.close()
 
 
-def test_mock_node_follows_joint_states(ros):
+@pytest.mark.parametrize('reliability', ['reliable', 'best_effort'])
+def test_mock_node_follows_joint_states(ros, reliability):
+    """Whatever reliability the joint state publisher offers, the mock follows it."""
     from rclpy.node import Node
     from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
     from ctsdr_interrogator.mock_odisi_node import MockOdisiNode
@@ -242,7 +245,8 @@ def test_mock_node_follows_joint_states(ros):
     add(probe.node)
     add(start_odisi_node(context, mock_node.mock.port))
     driver = add(Node('fake_drive', context=context))
-    joints = driver.create_publisher(JointState, 'joint_states', 10)
+    joints = driver.create_publisher(JointState, 'joint_states', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy[reliability.upper()]))
 
     def region_strain(insertion_m: float) -> np.ndarray:
         def ready() -> bool:
