@@ -18,12 +18,13 @@ by `write_export`.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -75,16 +76,8 @@ class ExportFile:
         return bool(self.names)
 
     def frames(self, frame_id: str) -> Iterator[StrainFrame]:
-        """One strain frame per measurement row, columns sorted by position.
-
-        A gages file lists its gages before its segments, wherever they lie; the
-        strain contract wants s increasing.
-        """
-        order = np.argsort(self.x_m, kind='stable')
-        s_m = self.x_m[order]
-        for stamp, row in zip(self.stamps_ns, self.strain_ue):
-            yield StrainFrame.create(stamp_ns=int(stamp), frame_id=frame_id, s_m=s_m,
-                                     strain_ue=row[order])
+        """One strain frame per measurement row, columns sorted by position."""
+        return _frames(self.x_m, zip(self.stamps_ns, self.strain_ue), frame_id)
 
 
 def _number(text: str, key: str) -> float:
@@ -138,23 +131,61 @@ def parse_timestamp_ns(text: str, offset_s: int = 0) -> int:
     return (micros - offset_s * 1_000_000) * 1000
 
 
-def read_export(path: str | Path) -> ExportFile:
-    """Read a full-fiber or gages export. Raises InterrogatorError naming the line at fault."""
+class ExportStream(NamedTuple):
+    """An export opened for reading row by row: lab files run to gigabytes.
+
+    `info` has the header, positions, names and tare, and no rows; `rows` yields
+    (stamp_ns, strain_ue) per measurement in file order, reading the file as it
+    goes (the file closes when the rows are exhausted); `warnings` grows while
+    they are read.
+    """
+
+    info: ExportFile
+    rows: Iterator[tuple[int, np.ndarray]]
+    warnings: list[str]
+
+    def frames(self, frame_id: str) -> Iterator[StrainFrame]:
+        return _frames(self.info.x_m, self.rows, frame_id)
+
+
+def _frames(x_m: np.ndarray, rows: Iterable[tuple[int, np.ndarray]],
+            frame_id: str) -> Iterator[StrainFrame]:
+    # A gages file lists its gages before its segments, wherever they lie; the strain
+    # contract wants s increasing.
+    order = np.argsort(x_m, kind='stable')
+    s_m = x_m[order]
+    for stamp, row in rows:
+        yield StrainFrame.create(stamp_ns=int(stamp), frame_id=frame_id, s_m=s_m,
+                                 strain_ue=row[order])
+
+
+def open_export(path: str | Path) -> ExportStream:
+    """Read the header and label rows of an export; its measurements stream from `rows`.
+
+    Raises InterrogatorError naming the line at fault (for rows: when they are read).
+    """
     path = Path(path)
     try:
-        lines = path.read_text(encoding='utf-8', errors='replace').splitlines()
+        handle = path.open(encoding='utf-8', errors='replace')
     except OSError as exc:
         raise InterrogatorError(f'cannot read ODiSI export {str(path)!r}: {exc}') from None
+    lines = enumerate((line.rstrip('\r\n') for line in handle), start=1)
+    try:
+        return _open_body(path, handle, lines)
+    except BaseException:
+        handle.close()
+        raise
+
+
+def _open_body(path: Path, handle, lines: Iterator[tuple[int, str]]) -> ExportStream:
     header: dict[str, str] = {}
-    body_start = None
-    for number, line in enumerate(lines):
+    for _, line in lines:
         if _DASHES.match(line):
-            body_start = number + 1
             break
         key, sep, value = line.partition(':')
         if sep and key.strip():
             header[key.strip().lower()] = value.strip()
-    if body_start is None:
+    else:
         raise InterrogatorError(f'{path}: no line of dashes ends the header block')
     warnings: list[str] = []
     zone = header.get('timezone', '')
@@ -166,9 +197,8 @@ def read_export(path: str | Path) -> ExportFile:
 
     names: tuple[str, ...] = ()
     tare = x = None
-    stamps: list[int] = []
-    rows: list[np.ndarray] = []
-    for number, line in enumerate(lines[body_start:], start=body_start + 1):
+    first: tuple[int, list[str]] | None = None     # the first measurement row
+    for number, line in lines:
         if not line.strip():
             continue
         cells = line.split('\t')
@@ -180,40 +210,80 @@ def read_export(path: str | Path) -> ExportFile:
             tare = _values(cells[3:], where)
         elif label == 'x-axis':
             x = _values(cells[3:], where) * x_unit_scale
-        elif len(cells) > 1 and cells[1].strip().lower() == 'measurement':
-            stamps.append(parse_timestamp_ns(cells[0], offset_s))
-            rows.append(_values(cells[3:], where))
+        elif _is_measurement(cells):
+            first = (number, cells)
+            break
         else:
             warnings.append(f'{where}: row {cells[0][:30]!r} not understood; skipped')
     if x is None:
-        raise InterrogatorError(f"{path}: no 'x-axis' row; gauge positions are unknown")
+        raise InterrogatorError(f"{path}: no 'x-axis' row before the measurements; gauge "
+                                'positions are unknown')
     # A column without a position (a trailing tab, most often) is no gauge.
-    unplaced = np.flatnonzero(~np.isfinite(x))
-    if unplaced.size:
+    keep = np.isfinite(x)
+    if not keep.all():
+        unplaced = np.flatnonzero(~keep)
         if unplaced[0] < x.size - unplaced.size:
             warnings.append(f'{unplaced.size} columns have no x-axis value; dropped')
-        keep = np.isfinite(x)
         x = x[keep]
         names = tuple(np.array(names, dtype=object)[_placed(np.arange(len(names)), keep)])
         tare = None if tare is None else tare[_placed(np.arange(tare.size), keep)]
-        rows = [row[_placed(np.arange(row.size), keep)] for row in rows]
     width = x.size
-    for i, row in enumerate(rows):
-        if row.size != width:
-            # trailing tabs trimmed by an editor, or a short last line of a live file
-            if row.size < width:
-                row = np.concatenate([row, np.full(width - row.size, np.nan)])
-            else:
-                raise InterrogatorError(f'{path}: measurement {i} has {row.size} values; the '
-                                        f'x-axis row has {width}')
-            rows[i] = row
     if names and len(names) != width:
         raise InterrogatorError(f'{path}: {len(names)} gage/segment names for {width} x-axis '
                                 'values')
-    strain = np.vstack(rows) if rows else np.empty((0, width))
-    return ExportFile(path=path, header=header, x_m=x, names=names, tare_ue=tare,
-                      stamps_ns=np.array(stamps, dtype=np.int64), strain_ue=strain,
-                      warnings=tuple(warnings))
+
+    def row_of(number: int, cells: list[str], index: int) -> tuple[int, np.ndarray]:
+        where = f'{path}:{number}'
+        row = _values(cells[3:], where)
+        if not keep.all():
+            row = row[_placed(np.arange(row.size), keep)]
+        if row.size < width:   # trailing tabs trimmed by an editor, or a live file's last line
+            row = np.concatenate([row, np.full(width - row.size, np.nan)])
+        elif row.size > width:
+            raise InterrogatorError(f'{path}: measurement {index} has {row.size} values; the '
+                                    f'x-axis row has {width}')
+        return parse_timestamp_ns(cells[0], offset_s), row
+
+    def rows() -> Iterator[tuple[int, np.ndarray]]:
+        with handle:
+            if first is None:
+                return
+            index = 0
+            yield row_of(*first, index)
+            for number, line in lines:
+                if not line.strip():
+                    continue
+                cells = line.split('\t')
+                if _is_measurement(cells):
+                    index += 1
+                    yield row_of(number, cells, index)
+                else:
+                    warnings.append(f'{path}:{number}: row {cells[0][:30]!r} not understood; '
+                                    'skipped')
+
+    info = ExportFile(path=path, header=header, x_m=x, names=names, tare_ue=tare,
+                      stamps_ns=np.empty(0, dtype=np.int64), strain_ue=np.empty((0, width)),
+                      warnings=())
+    return ExportStream(info, rows(), warnings)
+
+
+def _is_measurement(cells: Sequence[str]) -> bool:
+    return len(cells) > 1 and cells[1].strip().lower() == 'measurement'
+
+
+def read_export(path: str | Path) -> ExportFile:
+    """Read a full-fiber or gages export whole. Raises InterrogatorError naming the line at fault."""
+    stream = open_export(path)
+    stamps: list[int] = []
+    rows: list[np.ndarray] = []
+    for stamp, row in stream.rows:
+        stamps.append(stamp)
+        rows.append(row)
+    width = stream.info.x_m.size
+    return dataclasses.replace(
+        stream.info, stamps_ns=np.array(stamps, dtype=np.int64),
+        strain_ue=np.vstack(rows) if rows else np.empty((0, width)),
+        warnings=tuple(stream.warnings))
 
 
 def format_timestamp(stamp_ns: int) -> str:

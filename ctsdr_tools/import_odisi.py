@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.export_file import read_export
+from ctsdr_interrogator.export_file import open_export
 from ctsdr_interrogator.topics import channel_frame_id, channel_topic
 from ctsdr_tools.strain_bag import STORAGES, write_strain_bag
 
@@ -31,19 +31,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Streamed row by row: a lab export can be larger than memory.
     try:
-        exports = [read_export(path) for path in args.files]
+        exports = [open_export(path) for path in args.files]
     except InterrogatorError as exc:
         print(f'import-odisi: {exc}', file=sys.stderr)
         return 1
-    channels = [e.channel for e in exports]
+    channels = [e.info.channel for e in exports]
     if len(set(channels)) != len(channels):
         print(f'import-odisi: the files cover channels {channels}; expected one file per '
               'channel', file=sys.stderr)
         return 1
-    for export in exports:
-        for warning in export.warnings:
-            print(f'import-odisi: {export.path.name}: {warning}', file=sys.stderr)
+    for export in (e.info for e in exports):
         if export.units and export.units.strip().lower() != 'microstrain':
             print(f"import-odisi: {export.path.name}: units {export.units!r}, not "
                   'microstrain; values are written as they are', file=sys.stderr)
@@ -53,11 +52,26 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 1
         shutil.rmtree(args.output)
-    streams = {channel_topic(args.topic, e.channel, channels):
-               e.frames(channel_frame_id(args.frame_id, e.channel, channels)) for e in exports}
-    count = write_strain_bag(args.output, streams, storage=args.storage)
+    counts = {e.info.path: 0 for e in exports}
+
+    def counted(export):
+        channel = export.info.channel
+        for frame in export.frames(channel_frame_id(args.frame_id, channel, channels)):
+            counts[export.info.path] += 1
+            yield frame
+
+    streams = {channel_topic(args.topic, e.info.channel, channels): counted(e)
+               for e in exports}
+    try:
+        count = write_strain_bag(args.output, streams, storage=args.storage)
+    except InterrogatorError as exc:   # a bad row deep in a file: no half bag left behind
+        shutil.rmtree(args.output, ignore_errors=True)
+        print(f'import-odisi: {exc}; no bag written', file=sys.stderr)
+        return 1
     for topic, export in zip(streams, exports):
-        print(f'{export.path.name}: {export.strain_ue.shape[0]} measurements x '
-              f'{export.x_m.size} gauges -> {topic}')
+        for warning in export.warnings:
+            print(f'import-odisi: {export.info.path.name}: {warning}', file=sys.stderr)
+        print(f'{export.info.path.name}: {counts[export.info.path]} measurements x '
+              f'{export.info.x_m.size} gauges -> {topic}')
     print(f'wrote {count} strain messages to {args.output} ({args.storage})')
     return 0

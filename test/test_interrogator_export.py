@@ -189,3 +189,38 @@ def test_trailing_tabs_do_not_become_a_gauge_without_position(tmp_path):
     np.testing.assert_array_equal(export.strain_ue, strain)
     assert len(export.names) == x.size and export.tare_ue.size == x.size
     assert all(np.isfinite(frame.s_m).all() for frame in export.frames('f'))
+
+
+def test_import_streams_the_file_instead_of_loading_it_whole(tmp_path, capsys):
+    """Lab exports run to gigabytes: peak memory must stay near a row, not the file."""
+    import tracemalloc
+
+    n_rows, n_gauges = 200, 3000
+    strain = np.round(np.random.default_rng(3).normal(0, 500, (n_rows, n_gauges)), 2)
+    path = write_export(tmp_path / 'big_ch1_full.tsv', header=default_header(),
+                        x_m=np.arange(n_gauges) * 0.65e-3,
+                        stamps_ns=STAMP_NS // 1000 * 1000 + np.arange(n_rows) * PERIOD_NS,
+                        strain_ue=strain)
+    file_bytes = path.stat().st_size
+    tracemalloc.start()
+    try:
+        assert cli.main(['import-odisi', str(path), '-o', str(tmp_path / 'bag')]) == 0
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert f'wrote {n_rows} strain messages' in capsys.readouterr().out
+    assert peak < file_bytes / 2, (peak, file_bytes)    # whole-file reading needs > 2x
+    frames = read_strain_bag(tmp_path / 'bag', 'strain')
+    np.testing.assert_array_equal(frames[-1][1].strain_ue, strain[-1].astype(np.float32))
+
+
+def test_a_bad_row_deep_in_the_file_leaves_no_half_bag(tmp_path, capsys):
+    path, *_ = gages_file(tmp_path)
+    lines = path.read_text().splitlines()
+    lines[-2] = lines[-2].rsplit('\t', 1)[0] + '\tabc'
+    path.write_text('\n'.join(lines) + '\n')
+    bag = tmp_path / 'bag'
+    assert cli.main(['import-odisi', str(path), '-o', str(bag)]) == 1
+    err = capsys.readouterr().err
+    assert f'{path.name}:{len(lines) - 1}' in err and 'no bag written' in err
+    assert not bag.exists()
