@@ -176,7 +176,7 @@ class SimStage:
                 if due:
                     self._delayed = [d for d in self._delayed if d[0] > now]
                     for _, data in due:
-                        os.write(self._master, data)
+                        self._write(data, raw=True)
 
     def close(self) -> None:
         self._stop.set()

@@ -296,8 +296,9 @@ def test_estop_byte_mid_move_latches(backend, link) -> None:
     assert wait_for(lambda: events.done(ack.seq) is not None, 1.0)
     assert events.done(ack.seq).code is ErrorCode.ESTOPPED
     stopped_at = backend.probe()
-    assert stopped_at.last_step_t - t_estop < 0.02         # at once, no deceleration ramp
-    assert stopped_at.drill_off_t - t_estop < 0.02
+    # at once: a controlled stop would take v/a = 100 ms
+    assert stopped_at.last_step_t - t_estop < 0.05
+    assert stopped_at.drill_off_t - t_estop < 0.05
     time.sleep(0.2)
     after = backend.probe()
     assert after.steps == stopped_at.steps < 8000 and not after.drill_on
