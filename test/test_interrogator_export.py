@@ -202,7 +202,7 @@ def test_import_streams_the_file_instead_of_loading_it_whole(tmp_path, capsys):
                         stamps_ns=STAMP_NS // 1000 * 1000 + np.arange(n_rows) * PERIOD_NS,
                         strain_ue=strain)
     file_bytes = path.stat().st_size
-    small, *_ = gages_file(tmp_path, n_rows=2)   # first-use imports and caches off the books
+    small, *_ = gages_file(tmp_path, n_rows=3)   # first-use imports and caches off the books
     assert cli.main(['import-odisi', str(small), '-o', str(tmp_path / 'warm')]) == 0
     tracemalloc.start()
     try:
