@@ -13,7 +13,8 @@
 //   D4 STEP -> R86 PUL+ (pulse 100 us, rising edge steps)   D5 DIR -> R86 DIR+ (high = +)
 //   D6 DRILL_PWM (OC0A, 976 Hz) -> RC filter -> drill speed input, 0..5 V = 0..MAX_RPM
 //   D8 DRILL_EN (high = drill relay on)
-//   D9 LIMIT_MIN, D10 LIMIT_MAX, D12 ESTOP button: inputs with pull-up, active LOW (NC switches)
+//   D9 LIMIT_MIN, D10 LIMIT_MAX, D12 ESTOP button: inputs with pull-up, switches normally closed
+//      to GND; a HIGH pin (switch open, or a broken wire) is active: fail-safe
 //   A0 joystick axis (centre 512; beyond +-256 = one 10 mm move at 1.5 mm/s)
 // STEP is deliberately not on D2/D3 (INT0/INT1).
 
@@ -92,7 +93,7 @@ ISR(TIMER1_COMPA_vect) {
   PORTD &= ~STEP_BIT;                 // end of the previous pulse (100 us wide)
   if (!running) return;
   uint8_t pinb = PINB;
-  uint8_t min_hit = !(pinb & LIMIT_MIN_BIT), max_hit = !(pinb & LIMIT_MAX_BIT);
+  uint8_t min_hit = (pinb & LIMIT_MIN_BIT) != 0, max_hit = (pinb & LIMIT_MAX_BIT) != 0;
   if (homing && min_hit) { running = 0; v_q16 = 0; isr_event = EV_HOMED; return; }
   if ((dir < 0 && min_hit) || (dir > 0 && max_hit)) {
     running = 0; v_q16 = 0; isr_event = EV_LIMIT; return;
@@ -135,9 +136,9 @@ void send_sealed(const char *payload) {
 
 uint8_t limit_bits() {
   uint8_t pinb = PINB, bits = 0;
-  if (!(pinb & LIMIT_MIN_BIT)) bits |= LIM_MIN;
-  if (!(pinb & LIMIT_MAX_BIT)) bits |= LIM_MAX;
-  if (!(pinb & ESTOP_BIT)) bits |= LIM_ESTOP_BUTTON;
+  if (pinb & LIMIT_MIN_BIT) bits |= LIM_MIN;          // NC switches: HIGH = open = active
+  if (pinb & LIMIT_MAX_BIT) bits |= LIM_MAX;
+  if (pinb & ESTOP_BIT) bits |= LIM_ESTOP_BUTTON;
   return bits;
 }
 

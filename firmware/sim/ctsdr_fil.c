@@ -63,13 +63,13 @@ static void declare_external(void) {
   avr_ioport_external_t ext;
   ext.name = 'B';
   ext.mask = (1 << 1) | (1 << 2) | (1 << 4);
-  ext.value = (min_level > 0 ? 1 << 1 : 0) | (max_level > 0 ? 1 << 2 : 0) | (estop_pressed ? 0 : 1 << 4);
+  ext.value = (min_level > 0 ? 1 << 1 : 0) | (max_level > 0 ? 1 << 2 : 0) | (estop_pressed ? 1 << 4 : 0);
   avr_ioctl(avr, AVR_IOCTL_IOPORT_SET_EXTERNAL('B'), &ext);
 }
 
 static void drive_switches(void) {
   long phys = start_steps + net;
-  int min_now = phys <= 0 ? 0 : 1, max_now = phys >= max_switch ? 0 : 1;   /* active low */
+  int min_now = phys <= 0, max_now = phys >= max_switch;   /* NC switch opens: pin HIGH = active */
   if (min_now != min_level || max_now != max_level) {
     min_level = min_now;
     max_level = max_now;
@@ -140,12 +140,12 @@ static void force_pin(avr_irq_t *irq, int level) {
 
 static void set_inputs_idle(void) {
   long phys = start_steps + net;
-  min_level = phys <= 0 ? 0 : 1;
-  max_level = phys >= max_switch ? 0 : 1;
+  min_level = phys <= 0;
+  max_level = phys >= max_switch;
   declare_external();
   force_pin(pin_limit_min, min_level);
   force_pin(pin_limit_max, max_level);
-  force_pin(pin_estop, estop_pressed ? 0 : 1);
+  force_pin(pin_estop, estop_pressed);
   avr_raise_irq(adc0, 2500);          /* joystick centred */
 }
 
@@ -155,7 +155,7 @@ static int handle_command(char *line, double wall) {
   else if (sscanf(line, "estop %d", &v) == 1) {
     estop_pressed = v != 0;
     declare_external();
-    avr_raise_irq(pin_estop, estop_pressed ? 0 : 1);
+    avr_raise_irq(pin_estop, estop_pressed);
     printf("ok\n"); fflush(stdout);
   } else if (sscanf(line, "adc %d", &v) == 1) {
     avr_raise_irq(adc0, (uint32_t)v);
