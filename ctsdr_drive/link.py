@@ -59,6 +59,7 @@ class DriveLink:
         self._reply: P.DeviceLine | None = None
         self._waiting_seq: int | None = None
         self._synced = False      # until the handshake, a banner is expected (the Nano resets on open)
+        self._stale_hellos = 0
         self._lost: str | None = None
         self._reader: threading.Thread | None = None
         self._write_lock = threading.Lock()
@@ -106,10 +107,12 @@ class DriveLink:
         deadline = time.monotonic() + timeout_s
         last_error: DriveError | None = None
         self._synced = False
+        hellos = 0
         while time.monotonic() < deadline:
             self.banner = None
+            hellos += 1
             try:
-                self._transact(0, 'HELLO', (), retries=0)
+                self._transact(0, 'HELLO', (), retries=0, lose_link=False)
             except DriveError as exc:
                 last_error = exc
                 if self._lost is not None:
@@ -121,6 +124,9 @@ class DriveLink:
                 raise DriveError(f'device speaks protocol {self.banner.protocol}, '
                                  f'this host speaks {P.PROTOCOL_VERSION}')
             self._seq = 0
+            # HELLOs that timed out may still be answered (banner + ok 0) on a slow machine;
+            # those banners are not resets. A real reset is still caught by the sequence check.
+            self._stale_hellos = hellos - 1
             self._synced = True
             return self.banner
         raise DriveError(f'no banner from {self.port} within {timeout_s} s ({last_error})')
@@ -149,7 +155,8 @@ class DriveLink:
             self._seq = P.next_seq(self._seq)
             return self._transact(self._seq, name, args, retries=self.retries)
 
-    def _transact(self, seq: int, name: str, args: tuple[int, ...], *, retries: int) -> P.Ack:
+    def _transact(self, seq: int, name: str, args: tuple[int, ...], *, retries: int,
+                  lose_link: bool = True) -> P.Ack:
         frame = P.encode_frame(seq, name, *args)
         attempts = 0
         while True:
@@ -180,7 +187,8 @@ class DriveLink:
                 self.stats.resends_requested += 1
             attempts += 1
             if attempts > retries:
-                self._mark_lost(f'no reply to {name} after {attempts} attempts')
+                if lose_link:
+                    self._mark_lost(f'no reply to {name} after {attempts} attempts')
                 raise DriveError(f'no reply to {name} from {self.port} after {attempts} attempts '
                                  f'of {self.reply_timeout_s} s')
             self.stats.retries += 1
@@ -239,7 +247,8 @@ class DriveLink:
                 self._on_status(item, now)
             return
         if isinstance(item, P.Banner):
-            if not self._synced:
+            if not self._synced or self._stale_hellos > 0:
+                self._stale_hellos = max(0, self._stale_hellos - 1) if self._synced else 0
                 self.banner = item
                 return
             self.stats.unexpected_banners += 1

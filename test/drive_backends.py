@@ -264,12 +264,17 @@ def make_backend(name: str, *, start_steps: int = 2000):
 
 
 class RawPort:
-    """Bytes in, parsed lines out: for checksum, sequence and duplicate tests."""
+    """Bytes in, parsed lines out: for checksum, sequence and duplicate tests.
+
+    Banners and the answers to repeated HELLOs (a HELLO that was answered late on a loaded
+    machine is sent again) are dropped, so that they can never pass for another reply.
+    """
 
     def __init__(self, port: str) -> None:
         self.ser = serial.Serial(port, P.BAUD_RATE, timeout=0.02)
         self.asm = P.LineAssembler(take_oob=False, max_len=P.MAX_LINE_LEN)
         self.got: list[P.DeviceLine] = []
+        self._in_hello = False
 
     def send(self, data: bytes) -> None:
         self.ser.write(data)
@@ -278,9 +283,12 @@ class RawPort:
         for line in self.asm.feed(self.ser.read(self.ser.in_waiting or 1)):
             if line:
                 try:
-                    self.got.append(P.parse_device_line(line))
+                    item = P.parse_device_line(line)
                 except DriveError:
-                    pass
+                    continue
+                if isinstance(item, P.Banner) or (item == P.Ack(0) and not self._in_hello):
+                    continue
+                self.got.append(item)
 
     def wait(self, predicate, timeout_s: float = 2.0) -> P.DeviceLine:
         deadline = time.monotonic() + timeout_s
@@ -292,15 +300,19 @@ class RawPort:
         raise AssertionError(f'no matching line within {timeout_s} s; got {self.got}')
 
     def hello(self) -> None:
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:
-            self.send(P.encode_frame(0, 'HELLO'))
-            try:
-                self.wait(lambda x: x == P.Ack(0), 0.3)
-                self.got.clear()
-                return
-            except AssertionError:
-                continue
+        deadline = time.monotonic() + 5.0
+        self._in_hello = True
+        try:
+            while time.monotonic() < deadline:
+                self.send(P.encode_frame(0, 'HELLO'))
+                try:
+                    self.wait(lambda x: x == P.Ack(0), 1.0)
+                    self.got.clear()
+                    return
+                except AssertionError:
+                    continue
+        finally:
+            self._in_hello = False
         raise AssertionError('no HELLO ack')
 
     def close(self) -> None:

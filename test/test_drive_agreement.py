@@ -53,11 +53,12 @@ command = st.one_of(
 step = st.tuples(command, st.sampled_from(['next'] * 6 + ['same', 'skip', 'corrupt', 'oob_status', 'oob_estop']))
 
 
-def _exchange(port: RawPort, data: bytes, expect_reply: bool) -> list:
+def _exchange(port: RawPort, data: bytes, seq: int | None) -> list:
     """Send `data`; return what came back up to its reply (or up to a status line), normalised."""
     port.send(data)
-    if expect_reply:
-        last = port.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend)), 2.0)
+    if seq is not None:
+        last = port.wait(lambda x: isinstance(x, P.Resend) or (
+            isinstance(x, (P.Ack, P.Rejected)) and x.seq == seq), 2.0)
     else:
         last = port.wait(lambda x: isinstance(x, P.Status), 2.0)
     lines = port.got + [last]
@@ -84,25 +85,25 @@ def test_sim_stage_and_firmware_answer_alike(pair, steps) -> None:
         port.hello()
         for i, cmd in enumerate(SETUP, start=1):
             port.send(P.encode_frame(i, *cmd))
-            port.wait(lambda x: isinstance(x, (P.Ack, P.Rejected)), 2.0)
+            port.wait(lambda x: isinstance(x, (P.Ack, P.Rejected)) and x.seq == i, 2.0)
         port.got.clear()
     seq = len(SETUP)
     for cmd, mode in steps:
         if mode == 'oob_status':
-            data, expect_reply = bytes([P.OOB_STATUS]), False
+            data, n = bytes([P.OOB_STATUS]), None
         elif mode == 'oob_estop':
-            data, expect_reply = bytes([P.OOB_ESTOP, P.OOB_STATUS]), False
+            data, n = bytes([P.OOB_ESTOP, P.OOB_STATUS]), None
         else:
             n = {'next': P.next_seq(seq), 'same': seq, 'skip': P.next_seq(P.next_seq(seq)),
                  'corrupt': P.next_seq(seq)}[mode]
-            data, expect_reply = _frame(n, cmd), True
+            data = _frame(n, cmd)
             if mode == 'corrupt':
                 data = data[:-3] + (b'00' if data[-3:-1] != b'00' else b'FF') + b'\n'
-        answers = [_exchange(port, data, expect_reply) for port in pair]
+        answers = [_exchange(port, data, n) for port in pair]
         assert answers[0] == answers[1], f'{data!r}: sim {answers[0]} != firmware {answers[1]}'
         last = answers[0][-1] if answers[0] else None
         if isinstance(last, (P.Ack, P.Rejected)) and not (
                 isinstance(last, P.Rejected) and last.code is P.ErrorCode.SEQUENCE):
             seq = last.seq
-    final = [_exchange(port, bytes([P.OOB_STATUS]), False) for port in pair]
+    final = [_exchange(port, bytes([P.OOB_STATUS]), None) for port in pair]
     assert final[0] == final[1], f'final state: sim {final[0]} != firmware {final[1]}'

@@ -62,6 +62,36 @@ def test_late_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> No
     assert sim.physical.steps_emitted == 400
 
 
+def test_late_hello_answers_are_not_taken_for_a_reset(sim: SimStage) -> None:
+    lk = DriveLink(sim.port, reply_timeout_s=0.1)
+    lk.open()
+    try:
+        sim.delay_replies(0.15)                     # the first HELLO is answered too late
+        lk.handshake()
+        sim.delay_replies(0.0)
+        time.sleep(0.4)                             # every late banner has arrived by now
+        lk.command('HB')
+        assert lk.is_open and lk.stats.unexpected_banners == 0
+    finally:
+        lk.close()
+
+
+def test_handshake_waits_out_a_booting_board(sim: SimStage) -> None:
+    """A real Nano resets when the port opens and says nothing for about 1.5 s (bootloader)."""
+    import threading
+    sim.drop_replies(10**6)
+    threading.Timer(1.0, sim.drop_replies, args=(0,)).start()
+    lk = DriveLink(sim.port)
+    lk.open()
+    try:
+        t0 = time.monotonic()
+        assert lk.handshake(timeout_s=3.0).protocol == P.PROTOCOL_VERSION
+        assert 1.0 <= time.monotonic() - t0 < 2.0 and lk.is_open
+        lk.command('HB')
+    finally:
+        lk.close()
+
+
 def test_silent_device_is_a_lost_link(sim: SimStage, link) -> None:
     lk, _ = link
     sim.drop_replies(100)
