@@ -200,25 +200,46 @@ class DriveNode(Node):
     def _supervise(self) -> None:
         period = self._p('heartbeat_period_s')
         while not self._stop_event.is_set():
-            link = self.link
-            if link is None or link.lost_reason is not None:
-                if link is not None:
-                    link.close()
-                    self.link = None
-                try:
-                    self._connect()
-                    continue
-                except DriveError as exc:
-                    if self._state is NodeState.CONNECTED or self._connects > 0:
-                        self._set_state(NodeState.FAULT, str(exc))
-                    self._last_error = str(exc)
-                    self._stop_event.wait(self._p('reconnect_period_s'))
-                    continue
             try:
-                link.command('HB')
+                self._supervise_once(period)
+            except Exception as exc:  # noqa: BLE001 - a bug here must not leave the rig running
+                self.get_logger().error(f'drive supervisor failed: {exc!r}; stopping drill and stage')
+                self._emergency_stop()
+                self._set_state(NodeState.FAULT, f'internal error: {exc!r}')
+                self._stop_event.wait(self._p('reconnect_period_s'))
+
+    def _emergency_stop(self) -> None:
+        link = self.link
+        if link is None:
+            return
+        try:
+            link.send_oob(P.OOB_ESTOP)
+        except DriveError:
+            pass                # link gone: the device watchdog stops it
+        link.close()
+        self.link = None
+
+    def _supervise_once(self, period: float) -> None:
+        """One round: (re)connect, or one heartbeat."""
+        link = self.link
+        if link is None or link.lost_reason is not None:
+            if link is not None:
+                link.close()
+                self.link = None
+            try:
+                self._connect()
+                return
             except DriveError as exc:
+                if self._state is NodeState.CONNECTED or self._connects > 0:
+                    self._set_state(NodeState.FAULT, str(exc))
                 self._last_error = str(exc)
-            self._stop_event.wait(period)
+                self._stop_event.wait(self._p('reconnect_period_s'))
+                return
+        try:
+            link.command('HB')
+        except DriveError as exc:
+            self._last_error = str(exc)
+        self._stop_event.wait(period)
 
     # --- device -> ROS -------------------------------------------------------------------------------
     def _steps_per_m(self) -> float:

@@ -28,6 +28,8 @@ class LinkStats:
     resends_requested: int = 0
     bad_lines: int = 0
     unexpected_banners: int = 0
+    callback_errors: int = 0
+    last_callback_error: str = ''
     round_trip_s: list[float] = field(default_factory=list)
 
 
@@ -222,14 +224,19 @@ class DriveLink:
                     if line is None:
                         self.stats.bad_lines += 1
                     continue
-                if self._on_raw is not None:
-                    self._on_raw(line, now)
                 try:
                     item = P.parse_device_line(line)
                 except DriveError:
+                    item = None
                     self.stats.bad_lines += 1
-                    continue
-                self._dispatch(item, now)
+                try:
+                    if self._on_raw is not None:
+                        self._on_raw(line, now)
+                    if item is not None:
+                        self._dispatch(item, now)
+                except Exception as exc:  # noqa: BLE001 - a user callback must not kill the reader
+                    self.stats.callback_errors += 1
+                    self.stats.last_callback_error = repr(exc)
 
     def _dispatch(self, item: P.DeviceLine, now: float) -> None:
         if isinstance(item, (P.Ack, P.Rejected, P.Resend)):

@@ -92,6 +92,21 @@ def test_handshake_waits_out_a_booting_board(sim: SimStage) -> None:
         lk.close()
 
 
+def test_a_failing_callback_does_not_stop_the_reader(sim: SimStage) -> None:
+    def broken(_status, _t) -> None:
+        raise RuntimeError('bug in a status callback')
+    lk = DriveLink(sim.port, on_status=broken)
+    lk.open()
+    try:
+        lk.handshake()
+        for _ in range(3):
+            lk.command('Q')
+        assert lk.stats.callback_errors == 3 and 'bug in a status callback' in lk.stats.last_callback_error
+        assert lk.is_open
+    finally:
+        lk.close()
+
+
 def test_silent_device_is_a_lost_link(sim: SimStage, link) -> None:
     lk, _ = link
     sim.drop_replies(100)

@@ -197,6 +197,22 @@ def test_device_reset_mid_move_is_a_fault_and_nothing_is_resent(in_process) -> N
     assert node._device_status.alarm is P.Alarm.NOT_HOMED
 
 
+def test_internal_error_in_the_supervisor_stops_drill_and_stage(in_process, monkeypatch) -> None:
+    node, c, backend = in_process
+    start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
+
+    def bug(_period: float) -> None:
+        monkeypatch.undo()                          # fail once, then supervise normally again
+        raise RuntimeError('injected bug')
+    monkeypatch.setattr(node, '_supervise_once', bug)
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'injected bug' in node._last_error, 3.0)
+    assert c.spin(lambda: backend.probe().t - backend.probe().last_step_t > 0.2, 3.0)
+    p = backend.probe()
+    assert not p.drill_on and p.steps < 0.05 * SPM
+    assert backend.sim.model.state is P.State.ESTOP
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
+
+
 def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     """Replies lost while the device still obeys: on reconnect the node stops it first."""
     node, c, backend = in_process
