@@ -161,8 +161,7 @@ class SimStage:
                 if master != self._master:
                     continue
                 now = self.now()
-                out = bytearray(self.model.advance(now, now - last))
-                last = now
+                out = bytearray()
                 if ready:
                     try:
                         data = os.read(master, 4096)
@@ -170,7 +169,12 @@ class SimStage:
                         data = b''
                     except OSError:
                         data = b''      # EIO: no process has the slave open; keep serving
+                    # Input first: if this thread was starved (a loaded host), the frames
+                    # waiting in the pty arrived in time, as a UART interrupt would have
+                    # taken them; advancing first would trip the watchdog on a live host.
                     out += self.model.receive(data, now)
+                out += self.model.advance(now, now - last)
+                last = now
                 self._write(bytes(out))
                 due = [d for d in self._delayed if d[0] <= now]
                 if due:
