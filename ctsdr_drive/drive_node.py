@@ -18,10 +18,8 @@ import threading
 import time
 from typing import Callable
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -33,6 +31,7 @@ from std_srvs.srv import SetBool, Trigger
 from ctsdr_drive import protocol as P
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import DriveError
+from ctsdr_shape.ros_node import run
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
@@ -477,22 +476,16 @@ class DriveNode(Node):
             self.link.close()
             self.link = None
 
+    def destroy_node(self) -> None:
+        # Every way out of main() ends here: the drill and the stage stop first.
+        self.safe_stop()
+        self.close()
+        super().destroy_node()
 
-def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DriveNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.safe_stop()
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+def main(args: list[str] | None = None) -> int:
+    return run(DriveNode, 'drive_node', (DriveError,), args)
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.mock_odisi import (DataSource, Fault, MockConfig, MockOdisi, ModelConfig,
                                           ModelSource, ScheduledFault, build_model)
-from ctsdr_interrogator.ros_node import declare, run
+from ctsdr_shape.ros_node import declare, run
 from ctsdr_interrogator.sensing_model import scripted_insertion_m
 
 

@@ -41,7 +41,7 @@ from std_msgs.msg import String, UInt8MultiArray
 
 from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.ros_node import declare, run
+from ctsdr_shape.ros_node import declare, run
 from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
                                         NotMeasuringPolicy, OdisiSession, RawFrameEvent,
                                         SessionConfig, StateEvent, StrainEvent, TareEvent)

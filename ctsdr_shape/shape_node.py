@@ -19,13 +19,11 @@ import math
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -39,6 +37,7 @@ from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibra
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
+from ctsdr_shape.ros_node import run
 from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
                                         TipDirection)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
@@ -310,21 +309,7 @@ class ShapeNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ShapeNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ShapeError as exc:
-        rclpy.logging.get_logger('shape_node').fatal(f'cannot start: {exc}')
-        return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run(ShapeNode, 'shape_node', (ShapeError,), args)
 
 
 if __name__ == '__main__':

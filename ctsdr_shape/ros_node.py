@@ -1,6 +1,13 @@
-"""What the interrogator's two nodes share: typed parameter declaration and the main idiom."""
+"""What every ctsdr node shares: typed parameter declaration and the main idiom.
+
+It lives in ctsdr_shape because every wing may import ctsdr_shape (never each other).
+A node that drives hardware puts it into a safe state in `destroy_node`, which `run`
+calls on every way out: normal shutdown, SIGINT/SIGTERM, a configuration error and an
+unhandled exception.
+"""
 from __future__ import annotations
 
+import sys
 from typing import Any, Callable
 
 import rclpy
@@ -35,7 +42,7 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except errors as exc:
-        print(f'{prog}: {exc}')
+        print(f'{prog}: {exc}', file=sys.stderr)
         code = 1
     finally:
         if node is not None:
