@@ -38,7 +38,8 @@ def test_colcon_build_install_tree(tmp_path: Path) -> None:
     assert (share / 'ctsdr' / 'package.xml').is_file()
     configs = {p.name for p in (share / 'ctsdr' / 'config').glob('*.yaml')}
     assert 'shape_node.yaml' in configs
-    assert (share / 'ctsdr' / 'launch' / 'shape.launch.py').is_file()
+    for launch_file in ('shape', 'drive', 'interrogator', 'rig'):
+        assert (share / 'ctsdr' / 'launch' / f'{launch_file}.launch.py').is_file()
     site = next((install / 'lib').glob('python3*/site-packages'))
     assert (site / 'ctsdr_shape' / 'data' / 'paper_calibration.yaml').is_file()
     # the installed entry point runs from the install tree, not from this checkout
@@ -46,3 +47,13 @@ def test_colcon_build_install_tree(tmp_path: Path) -> None:
                          env=dict(env, PYTHONPATH=str(site)), capture_output=True, text=True,
                          timeout=60, cwd=tmp_path)
     assert run.returncode == 0 and 'calibrate' in run.stdout, run.stderr
+
+
+def test_launch_files_are_valid_python_with_a_description() -> None:
+    # `launch` is not on PyPI, so the files cannot run here; at least they must parse and
+    # define the entry point ros2 launch calls.
+    import ast
+    for path in sorted((REPO_ROOT / 'launch').glob('*.launch.py')):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        names = {node.name for node in tree.body if isinstance(node, ast.FunctionDef)}
+        assert 'generate_launch_description' in names, path.name
