@@ -164,14 +164,14 @@ class DeviceModel:
         if len(head) < 2 or len(head) > 5 or head[0] != 'N' or not head[1:].isdigit():
             self._out += P.seal(f'rs {P.next_seq(self.last_seq)}')
             return
-        self.last_frame_t = now
         seq = int(head[1:])
         command = tokens[1] if len(tokens) > 1 else ''
-        if command == 'HELLO' and seq == 0:
+        if command == 'HELLO' and seq == 0:     # does not feed the watchdog (see the firmware)
             self.last_seq = 0
             self.cached_reply = None
             self._out += self.banner() + P.seal('ok 0')
             return
+        self.last_frame_t = now
         if seq == self.last_seq and self.cached_reply is not None:
             self._out += self.cached_reply     # a retry: answer again, never execute twice
             return

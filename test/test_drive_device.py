@@ -351,6 +351,24 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     assert status(lk).state is State.IDLE
 
 
+def test_hellos_alone_do_not_feed_the_watchdog(backend, link) -> None:
+    """A host that lost track and only re-handshakes must not keep the stage and drill going."""
+    lk, events = link
+    unlocked(lk)
+    lk.command('WDT', 250)
+    lk.command('DRILL', 320, 2000)
+    lk.command('MOVR', 20000, 2000, 20000)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
+    deadline = time.monotonic() + 1.2
+    while time.monotonic() < deadline:
+        lk.handshake()
+        time.sleep(0.05)
+    p = backend.probe()
+    assert not p.drill_on and p.t - p.last_step_t > 0.3 and p.steps < 20000
+    s = status(lk)
+    assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
+
+
 def AlarmRaisedSeen(events: Events) -> bool:
     return P.AlarmRaised(Alarm.COMM_WATCHDOG) in events
 

@@ -453,19 +453,21 @@ void handle_line(char *line, uint8_t len) {
   uint16_t seq = 0;
   while (line[i] >= '0' && line[i] <= '9' && i <= 4) { seq = seq * 10 + (line[i] - '0'); ++i; }
   if (i == 1 || (line[i] != ' ' && line[i] != 0)) { send_resend(); return; }
-  last_frame_ms = millis();
   char *cmd = line + i + (line[i] == ' ' ? 1 : 0);
   char *end = cmd;
   while (*end && *end != ' ') ++end;
   char saved = *end;
   *end = 0;
   if (!strcmp(cmd, "HELLO") && seq == 0) {
+    // HELLO does not feed the watchdog: a host that keeps failing its handshake has lost
+    // track of the device, and its HELLOs must not keep a move or the drill alive.
     last_seq = 0;
     have_cache = 0;
     send_banner();
     send_code("ok", 0, -1);
     return;
   }
+  last_frame_ms = millis();
   if (seq == last_seq && have_cache) {          // a retry: answer again, never execute twice
     if (cache_code == E_OK) send_code("ok", seq, -1); else send_code("err", seq, cache_code);
     return;
