@@ -256,7 +256,7 @@ class DeviceModel:
             self._start(held.target, held.speed_max, held.accel, held.seq, host=held.host,
                         state=State.MOVING)
             return ErrorCode.OK
-        if self._moving():
+        if self._moving() or self.motion.running:     # running: the stop after a watchdog alarm
             return ErrorCode.BUSY
         if c == 'ZERO':
             self.position, self.homed = 0, True
@@ -422,7 +422,8 @@ class DeviceModel:
                 phys.first_step_t = now
             phys.last_step_t = now
             if self.position == m.target:
-                if m.homing:
+                if m.homing:            # position not trusted: ESTOP + RESET must not unlock it
+                    self.homed = False
                     self._finish(ErrorCode.HOMING_FAILED, keep_state=True)
                     self._raise_alarm(Alarm.HOMING_FAILED, now)
                 else:

@@ -157,3 +157,26 @@ def test_model_garbage_never_moves(garbage: bytes) -> None:
     m.receive(garbage, 0.0)
     _run(m, 0.0, 0.05, dt=0.005)
     assert m.physical.steps_emitted == 0 and m.rpm_target == 0 and m.physical.drill_output_rpm == 0
+
+
+def test_model_failed_homing_stays_locked_through_estop_and_reset() -> None:
+    """No switch found: the position is not trusted, and ESTOP + RESET is no way round that."""
+    from ctsdr_drive.device_model import Physical
+    m = DeviceModel(physical=Physical(start_steps=60000))     # the min switch is out of reach
+    frames = [('ZERO',), ('WDT', 5000), ('HOME', 4000)]
+    for seq, (cmd, *args) in enumerate(frames, 1):
+        assert _lines(m.receive(P.encode_frame(seq, cmd, *args), 0.0))[-1] == P.Ack(seq)
+    t, out, seq = 0.0, bytearray(), len(frames)
+    while P.Done(3, ErrorCode.HOMING_FAILED) not in _lines(bytes(out)) and t < 15:
+        t += 0.001
+        out += m.advance(t, 0.001)
+        if round(t * 1000) % 1000 == 0:
+            seq = P.next_seq(seq)
+            m.receive(P.encode_frame(seq, 'HB'), t)
+    assert (m.state, m.alarm) == (State.ALARM, Alarm.HOMING_FAILED)
+    for cmd in ('ESTOP', 'RESET'):
+        seq = P.next_seq(seq)
+        m.receive(P.encode_frame(seq, cmd), t)
+    assert m.state is State.ALARM and not m.homed
+    seq = P.next_seq(seq)
+    assert _lines(m.receive(P.encode_frame(seq, 'MOVR', 400, 1000, 4000), t)) == [P.Rejected(seq, ErrorCode.LOCKED)]

@@ -272,7 +272,9 @@ void handle_isr_event() {
   interrupts();
   switch (ev) {
     case EV_TARGET:
-      if (homing) { finish(E_HOMING_FAILED, 1); raise_alarm(AL_HOMING_FAILED); }
+      // no switch within 1.25 x travel: the position is not trusted, so no RESET (also not
+      // ESTOP + RESET) unlocks it; only HOME or ZERO
+      if (homing) { homed = 0; finish(E_HOMING_FAILED, 1); raise_alarm(AL_HOMING_FAILED); }
       else finish(E_OK, 0);
       break;
     case EV_STOPPED:
@@ -385,7 +387,8 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
     start_move(held.target, held.speed, held.accel, held.seq, held.host, ST_MOVING, 0);
     return E_OK;
   }
-  if (moving_state()) return E_BUSY;
+  // running without a moving state: the controlled stop after a watchdog alarm
+  if (moving_state() || running) return E_BUSY;
   if (!strcmp(c, "ZERO")) {
     noInterrupts(); pos = 0; interrupts();
     homed = 1;
