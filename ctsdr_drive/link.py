@@ -240,6 +240,10 @@ class DriveLink:
 
     def _dispatch(self, item: P.DeviceLine, now: float) -> None:
         if isinstance(item, (P.Ack, P.Rejected, P.Resend)):
+            if not isinstance(item, P.Resend) and item.seq != 0:
+                # The device answers in order: once a numbered frame sent after the handshake
+                # is answered, every late HELLO answer has arrived; a banner now is a reset.
+                self._stale_hellos = 0
             with self._cond:
                 waiting = self._waiting_seq
                 matches = waiting is not None and (

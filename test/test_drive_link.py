@@ -76,6 +76,23 @@ def test_late_hello_answers_are_not_taken_for_a_reset(sim: SimStage) -> None:
         lk.close()
 
 
+def test_unanswered_hellos_do_not_hide_a_later_reset(sim: SimStage) -> None:
+    """HELLOs lost in the bootloader are never answered; a reset banner after them still counts."""
+    lk = DriveLink(sim.port, reply_timeout_s=0.1)
+    lk.open()
+    try:
+        lk.handshake()                              # the boot banner is out of the way
+        sim.drop_replies(4)                         # two HELLOs lost: banner + ok 0 each
+        lk.handshake()
+        assert lk.stats.frames_sent == 4
+        lk.command('HB')
+        sim.reset()
+        assert wait_for(lambda: lk.lost_reason is not None, 1.0)    # no frame needed to see it
+        assert 'reset' in lk.lost_reason and lk.stats.unexpected_banners == 1
+    finally:
+        lk.close()
+
+
 def test_handshake_waits_out_a_booting_board(sim: SimStage) -> None:
     """A real Nano resets when the port opens and says nothing for about 1.5 s (bootloader)."""
     import threading
