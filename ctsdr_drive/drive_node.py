@@ -146,6 +146,8 @@ class DriveNode(Node):
 
     def _set_state(self, state: NodeState, reason: str = '') -> None:
         with self._state_lock:
+            if state is not NodeState.CONNECTED:
+                self._device_status = None      # whatever it said is no longer known to hold
             if state is self._state:
                 return
             self._state = state
@@ -167,7 +169,6 @@ class DriveNode(Node):
             pass
 
     def _on_lost(self, reason: str) -> None:
-        self._device_status = None
         self._set_state(NodeState.FAULT, f'link lost: {reason}')
 
     # --- supervisor thread: connect, heartbeat, reconnect ---------------------------------------------
@@ -234,6 +235,10 @@ class DriveNode(Node):
                 self._last_error = str(exc)
                 self._stop_event.wait(self._p('reconnect_period_s'))
                 return
+        if link.stats.callback_errors:
+            # A bug in a callback on the reader thread: the node no longer tracks the device
+            # although the link is up and the heartbeats would keep it going.
+            raise RuntimeError(f'callback failed on the link reader: {link.stats.last_callback_error}')
         try:
             link.command('HB')
         except DriveError as exc:
@@ -264,12 +269,13 @@ class DriveNode(Node):
             pass            # the supervisor notices and reconnects
 
     def _on_status(self, status: P.Status, t_mono: float) -> None:
-        if self._state is not NodeState.CONNECTED:
-            return          # no stale or half-synchronised positions
+        with self._state_lock:      # a FAULT set by another thread wins over this line
+            if self._state is not NodeState.CONNECTED:
+                return          # no stale or half-synchronised positions
+            prev = self._device_status
+            self._device_status = status
         dt = t_mono - self._last_status_t if math.isfinite(self._last_status_t) else 0.0
         self._last_status_t = t_mono
-        prev = self._device_status
-        self._device_status = status
         drill_rad_s = status.rpm / RPM_PER_RAD_S
         self._drill_angle += drill_rad_s * min(dt, 0.5)     # accumulated angle of a continuous joint
         msg = JointState()

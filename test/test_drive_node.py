@@ -213,6 +213,21 @@ def test_internal_error_in_the_supervisor_stops_drill_and_stage(in_process, monk
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
 
 
+def test_failing_status_callback_stops_drill_and_stage(in_process, monkeypatch) -> None:
+    """A bug on the link's reader thread: the node no longer tracks the device, so it stops it."""
+    node, c, backend = in_process
+    start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
+    monkeypatch.setattr(node, '_joint_names', None)        # _on_status now raises
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'callback' in node._last_error, 3.0)
+    assert node._device_status is None
+    assert c.spin(lambda: backend.probe().t - backend.probe().last_step_t > 0.2, 3.0)
+    p = backend.probe()
+    assert not p.drill_on and p.steps < 0.05 * SPM
+    assert backend.sim.model.state is P.State.ESTOP
+    monkeypatch.undo()
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
+
+
 def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     """Replies lost while the device still obeys: on reconnect the node stops it first."""
     node, c, backend = in_process
