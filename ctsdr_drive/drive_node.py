@@ -342,10 +342,15 @@ class DriveNode(Node):
         link.command(name, *args)
 
     def _check_target(self, target_m: float) -> int:
-        lo, hi = self._p('soft_limit_min_m'), self._p('soft_limit_max_m')
-        if not math.isfinite(target_m) or not lo - 1e-9 <= target_m <= hi + 1e-9:
-            raise DriveError(f'insertion target {target_m!r} m outside soft limits [{lo}, {hi}] m')
-        return round(target_m * self._steps_per_m())
+        # Checked on the step the device will get, against the steps sent with LIM, so the
+        # node and the firmware agree to the step at the edges.
+        lo_m, hi_m = self._p('soft_limit_min_m'), self._p('soft_limit_max_m')
+        lo, hi = self._soft_limits_steps()
+        steps = round(target_m * self._steps_per_m()) if math.isfinite(target_m) else None
+        if steps is None or not lo <= steps <= hi:
+            raise DriveError(f'insertion target {target_m!r} m outside soft limits [{lo_m}, {hi_m}] m '
+                             f'(steps {lo}..{hi})')
+        return steps
 
     def _speed_args(self, speed_mps: float | None) -> tuple[int, int]:
         speed = self._p('insertion_speed_mps') if speed_mps is None else speed_mps
@@ -364,9 +369,9 @@ class DriveNode(Node):
         status = self._device_status
         if status is None:
             raise DriveError('no device status yet: position unknown')
-        target_m = status.position_steps / self._steps_per_m() + delta_m
-        self._check_target(target_m)
-        self._command('MOVR', round(delta_m * self._steps_per_m()), *self._speed_args(speed_mps))
+        delta = round(delta_m * self._steps_per_m()) if math.isfinite(delta_m) else 0
+        self._check_target((status.position_steps + delta) / self._steps_per_m())
+        self._command('MOVR', delta, *self._speed_args(speed_mps))
 
     def set_drill(self, speed_rad_s: float) -> None:
         vmax = self._p('max_drill_speed_rad_s')

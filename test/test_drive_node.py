@@ -228,6 +228,21 @@ def test_failing_status_callback_stops_drill_and_stage(in_process, monkeypatch) 
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
 
 
+def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
+    """A limit between two steps: the node refuses what the firmware would, before sending it."""
+    node, c, backend = in_process
+    assert c.spin(lambda: node.state.value == 'CONNECTED' and c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    assert node.set_parameters([Parameter('soft_limit_max_m', value=0.0200013)])[0].successful
+    for target in (0.0200013, 0.0200013 + 1e-9):          # 8000.52 steps: the device allows 8000
+        before = node._rejected
+        c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[target]))
+        assert c.spin(lambda: node._rejected > before, 3.0)
+        assert 'outside soft limits' in node._last_error, node._last_error
+    c.spin(lambda: False, 0.2)
+    assert backend.probe().steps == 0
+
+
 def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     """Replies lost while the device still obeys: on reconnect the node stops it first."""
     node, c, backend = in_process
