@@ -109,8 +109,9 @@ class DriveNode(Node):
         d('lock_joystick', True, 'lock the joystick out while the node drives', read_only=True)
         d('soft_limit_min_m', 0.0, 'lowest insertion the node accepts, m', lo=0.0, hi=0.08)
         d('soft_limit_max_m', 0.065, 'highest insertion the node accepts, m', lo=0.0, hi=0.08)
-        d('max_speed_mps', 0.005, 'fastest insertion speed accepted, m/s', lo=0.0001, hi=0.01)
-        d('insertion_speed_mps', 0.0015, 'default insertion speed, m/s (paper: 1.5 mm/s)', lo=0.0001, hi=0.01)
+        vmin = P.MIN_SPEED_SPS / (P.STEPS_PER_MM * 1000.0)   # the device's slowest speed, m/s
+        d('max_speed_mps', 0.005, 'fastest insertion speed accepted, m/s', lo=vmin, hi=0.01)
+        d('insertion_speed_mps', 0.0015, 'default insertion speed, m/s (paper: 1.5 mm/s)', lo=vmin, hi=0.01)
         d('accel_mps2', 0.01, 'insertion acceleration, m/s^2', lo=0.0005, hi=0.1)
         d('homing_speed_mps', 0.002, 'homing speed, m/s', lo=0.0005, hi=0.01)
         d('step_m', 0.010, 'travel of step_forward / step_backward, m (paper: 10 mm)', lo=0.0, hi=0.08)
@@ -355,9 +356,11 @@ class DriveNode(Node):
     def _speed_args(self, speed_mps: float | None) -> tuple[int, int]:
         speed = self._p('insertion_speed_mps') if speed_mps is None else speed_mps
         vmax = self._p('max_speed_mps')
-        if not math.isfinite(speed) or not 0 < speed <= vmax + 1e-12:
-            raise DriveError(f'insertion speed {speed!r} m/s outside (0, {vmax}] m/s')
         spm = self._steps_per_m()
+        vmin = P.MIN_SPEED_SPS / spm        # the device's start/stop speed: it never runs slower
+        if not math.isfinite(speed) or not vmin - 1e-12 <= speed <= vmax + 1e-12:
+            # below vmin: refused, never silently sped up to the device's slowest speed
+            raise DriveError(f'insertion speed {speed!r} m/s outside [{vmin}, {vmax}] m/s')
         speed_sps = max(P.MIN_SPEED_SPS, round(speed * spm))
         return speed_sps, max(P.MIN_ACCEL_SPS2, min(P.MAX_ACCEL_SPS2, round(self._p('accel_mps2') * spm)))
 

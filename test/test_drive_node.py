@@ -144,6 +144,9 @@ def test_node_validates_before_sending(in_process) -> None:
     node, c, backend = in_process
     assert c.spin(lambda: c.latest() is not None, 10.0)
     assert c.call('zero').success
+    sent: list[str] = []
+    link_command = node.link.command
+    node.link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
     node.set_parameters([Parameter('step_m', value=0.070)])
     res = c.call('step_forward')
     assert not res.success and 'outside soft limits' in res.message
@@ -152,16 +155,16 @@ def test_node_validates_before_sending(in_process) -> None:
     for cmd in (JointState(name=['ctsdr_insertion'], position=[0.07]),
                 JointState(name=['ctsdr_insertion'], position=[math.nan]),
                 JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[0.5]),
+                # slower than the device's 0.25 mm/s start speed: refused, not sped up
+                JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[0.0001]),
                 JointState(name=['ctsdr_drill'], velocity=[-1.0]),
                 JointState(name=['ctsdr_drill'], velocity=[100.0]),
                 JointState(name=['elbow'], position=[0.0])):
         c.cmd_pub.publish(cmd)
-    assert c.spin(lambda: node._rejected >= 8, 3.0)
-    frames_before = node.link.stats.frames_sent
+    assert c.spin(lambda: node._rejected >= 9, 3.0)
     c.spin(lambda: False, 0.3)
     assert backend.probe().steps == 0 and not backend.probe().drill_on
-    # nothing but heartbeats went out for the rejected commands
-    assert node.link.stats.frames_sent - frames_before <= 6
+    assert set(sent) == {'HB'}          # nothing but heartbeats went out for the rejected commands
     assert 'rpm' not in node._last_error and node._last_error.startswith('joint_command')
 
 
