@@ -32,6 +32,9 @@ def test_firmware_uses_only_codes_from_the_header() -> None:
     commands = re.findall(r'\{"(\w+)", (\d)\}', sketch)
     assert dict((name, int(n)) for name, n in commands) == P.COMMAND_ARGS
     assert '#include "protocol_codes.h"' in sketch
+    bare = re.findall(r'return [0-9]+;|\b(?:state|alarm|cause|code) ?[!=]?= ?[0-9]+\b|'
+                      r'send_code\([^)]*, [0-9]+\)|raise_alarm\([0-9]+\)', sketch)
+    assert bare == [], f'codes as bare numbers in the sketch: {bare}'
 
 
 @given(seq=st.integers(0, P.SEQ_MODULO - 1), command=st.sampled_from(P.COMMANDS), data=st.data())
