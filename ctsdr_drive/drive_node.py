@@ -476,11 +476,14 @@ class DriveNode(Node):
         try:
             link.command('DSTOP')
             link.command('STOP')
-        except DriveError:
+        except (DriveError, KeyboardInterrupt) as exc:
+            # KeyboardInterrupt: a second Ctrl-C while stopping; the e-stop byte goes out first
             try:
                 link.send_oob(P.OOB_ESTOP)
             except DriveError:
                 pass        # link gone: the device watchdog stops it
+            if isinstance(exc, KeyboardInterrupt):
+                raise
         self._set_state(NodeState.SHUTDOWN)
 
     def close(self) -> None:
@@ -492,9 +495,11 @@ class DriveNode(Node):
 
     def destroy_node(self) -> None:
         # Every way out of main() ends here: the drill and the stage stop first.
-        self.safe_stop()
-        self.close()
-        super().destroy_node()
+        try:
+            self.safe_stop()
+        finally:
+            self.close()
+            super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:

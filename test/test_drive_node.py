@@ -231,6 +231,21 @@ def test_failing_status_callback_stops_drill_and_stage(in_process, monkeypatch) 
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
 
 
+def test_second_ctrl_c_while_stopping_still_stops_drill_and_stage(in_process, monkeypatch) -> None:
+    """Ctrl-C again while destroy_node sends DSTOP/STOP: the e-stop byte still goes out."""
+    node, c, backend = in_process
+    start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
+
+    def interrupted(*_args: object) -> None:
+        raise KeyboardInterrupt
+    monkeypatch.setattr(node.link, 'command', interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        node.safe_stop()
+    monkeypatch.undo()
+    assert wait_for(lambda: backend.sim.model.state is P.State.ESTOP, 1.0)
+    assert wait_for(lambda: not backend.probe().drill_on, 1.0)
+
+
 def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
     """A limit between two steps: the node refuses what the firmware would, before sending it."""
     node, c, backend = in_process
