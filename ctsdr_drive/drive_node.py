@@ -194,6 +194,10 @@ class DriveNode(Node):
         except DriveError:
             link.close()
             raise
+        if self._stop_event.is_set():
+            # close() gave up waiting for this connect: nobody would heartbeat or close it
+            link.close()
+            return
         self.link = link
         self._connects += 1
         self._set_state(NodeState.CONNECTED)

@@ -23,6 +23,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
+from ctsdr_drive.drive_node import NodeState
 from drive_backends import make_backend, wait_for
 from ros_helpers import spin_until
 
@@ -244,6 +245,16 @@ def test_second_ctrl_c_while_stopping_still_stops_drill_and_stage(in_process, mo
     monkeypatch.undo()
     assert wait_for(lambda: backend.sim.model.state is P.State.ESTOP, 1.0)
     assert wait_for(lambda: not backend.probe().drill_on, 1.0)
+
+
+def test_a_connect_that_ends_after_close_leaves_no_link(in_process) -> None:
+    """close() waits 3 s for the supervisor; a handshake can take longer. What it opens then is closed."""
+    node, c, backend = in_process
+    assert c.spin(lambda: node.state.value == 'CONNECTED', 10.0)
+    node.safe_stop()
+    node.close()
+    node._connect()                                     # the supervisor finishing late
+    assert node.link is None and node.state is not NodeState.CONNECTED
 
 
 def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
