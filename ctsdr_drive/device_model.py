@@ -291,6 +291,8 @@ class DeviceModel:
                 return ErrorCode.SPEED_LIMIT
             if not self.soft_lo <= target <= self.soft_hi:
                 return ErrorCode.SOFT_LIMIT
+            if c == 'JOG' and (target < self.position if a[0] > 0 else target > self.position):
+                return ErrorCode.SOFT_LIMIT     # beyond that limit already: never the other way
             self._start(target, speed, accel, f.seq, host=True,
                         state=State.JOG if c == 'JOG' else State.MOVING)
             return ErrorCode.OK

@@ -383,6 +383,20 @@ def test_no_zero_while_the_stage_still_stops_after_a_watchdog_alarm(backend, lin
     assert events.done(ack.seq) is None                 # all refused while it was still stopping
 
 
+def test_jog_beyond_its_soft_limit_never_runs_the_other_way(backend, link) -> None:
+    lk, events = link
+    unlocked(lk)
+    ack = lk.command('MOVR', 800, 4000, 40000)
+    assert keep_alive_until(lk, lambda: events.done(ack.seq) is not None, 3.0)
+    lk.command('LIM', 0, 400)                           # the stage is now above soft_hi
+    steps = backend.probe().steps
+    with pytest.raises(DriveError, match='SOFT_LIMIT'):
+        lk.command('JOG', 1000, 4000)                   # + towards soft_hi would mean going down
+    time.sleep(0.1)
+    assert backend.probe().steps == steps
+    assert status(lk).state is State.IDLE
+
+
 def AlarmRaisedSeen(events: Events) -> bool:
     return P.AlarmRaised(Alarm.COMM_WATCHDOG) in events
 

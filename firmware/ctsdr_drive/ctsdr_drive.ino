@@ -430,6 +430,8 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
   if (speed < MIN_SPEED_SPS || speed > MAX_SPEED_SPS || accel < MIN_ACCEL_SPS2 || accel > MAX_ACCEL_SPS2)
     return E_SPEED_LIMIT;
   if (tgt < soft_lo || tgt > soft_hi) return E_SOFT_LIMIT;
+  // beyond the limit it jogs towards (LIM narrowed): never run the other way instead
+  if (!strcmp(c, "JOG") && (a[0] > 0 ? tgt < pos : tgt > pos)) return E_SOFT_LIMIT;
   start_move(tgt, speed, accel, seq, 1, !strcmp(c, "JOG") ? ST_JOG : ST_MOVING, 0);
   return E_OK;
 }
