@@ -3,7 +3,7 @@ drive_node:
   ros__parameters:
     port: /dev/ttyUSB0            # read-only; sim_stage prints its own port path
     baud: 115200
-    reply_timeout_s: 0.25
+    reply_timeout_s: 0.1
     retries: 3
     heartbeat_period_s: 0.1
     watchdog_ms: 250              # device comm watchdog

@@ -47,6 +47,7 @@ class DriveNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('drive_node', **kwargs)
         self._declare_parameters()
+        self._check_link_timing()
         gp = self.get_parameter
         self.port: str = gp('port').value
         self._joint_names = [gp('insertion_joint').value, gp('drill_joint').value]
@@ -96,7 +97,8 @@ class DriveNode(Node):
 
         d('port', '/dev/ttyUSB0', 'serial device of the drive Arduino', read_only=True)
         d('baud', P.BAUD_RATE, 'serial baud rate', read_only=True)
-        d('reply_timeout_s', 0.25, 'time to wait for one reply before a retry, s', read_only=True,
+        d('reply_timeout_s', 0.1, 'time to wait for one reply before a retry, s (heartbeat '
+          'period + this must stay below watchdog_ms)', read_only=True,
           lo=0.01, hi=5.0)
         d('retries', 3, 'retries of one frame before the link counts as lost', read_only=True)
         d('heartbeat_period_s', 0.1, 'heartbeat period, s (well below watchdog_ms)', read_only=True,
@@ -121,6 +123,25 @@ class DriveNode(Node):
           lo=0.0, hi=P.MAX_RPM / RPM_PER_RAD_S)
         d('drill_accel_rad_s2', 640.0 / RPM_PER_RAD_S, 'drill ramp, rad/s^2 (320 rpm in 0.5 s)',
           lo=0.1, hi=P.MAX_RPM_RAMP / RPM_PER_RAD_S)
+
+    def _check_link_timing(self) -> None:
+        """Refuse a configuration in which one lost frame would trip the device watchdog.
+
+        A heartbeat whose frame is lost is sent again after `reply_timeout_s`, so the device
+        hears the host at most `heartbeat_period_s + reply_timeout_s` apart. If that is not
+        below the watchdog time, one lost frame mid-move aborts the trial (safely, but for
+        no reason).
+        """
+        heartbeat_s, reply_s = self._p('heartbeat_period_s'), self._p('reply_timeout_s')
+        watchdog_ms = int(self.get_parameter('watchdog_ms').value)
+        if not P.WATCHDOG_MIN_MS <= watchdog_ms <= P.WATCHDOG_MAX_MS:
+            raise DriveError(f'watchdog_ms = {watchdog_ms}: expected {P.WATCHDOG_MIN_MS}..'
+                             f'{P.WATCHDOG_MAX_MS} (the device refuses other values)')
+        if heartbeat_s + reply_s >= watchdog_ms / 1000.0:
+            raise DriveError(
+                f'heartbeat_period_s {heartbeat_s} + reply_timeout_s {reply_s} = '
+                f'{heartbeat_s + reply_s:.3f} s must be below watchdog_ms {watchdog_ms} ms: a '
+                'single lost frame would otherwise trip the device watchdog mid-move')
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         values = {p.name: p.value for p in params}

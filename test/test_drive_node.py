@@ -24,6 +24,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
 from ctsdr_drive.drive_node import NodeState
+from ctsdr_drive.protocol import DriveError
 from drive_backends import make_backend, wait_for
 from ros_helpers import spin_until
 
@@ -410,4 +411,30 @@ def test_config_file_declares_only_known_parameters(rclpy_context) -> None:
     finally:
         node.safe_stop()
         node.close()
+        node.destroy_node()
+
+
+@pytest.mark.parametrize(('overrides', 'message'), [
+    ({'reply_timeout_s': 0.25}, r'0\.350 s must be below watchdog_ms 250 ms'),
+    ({'heartbeat_period_s': 0.2, 'watchdog_ms': 300}, r'must be below watchdog_ms 300 ms'),
+    ({'watchdog_ms': 20}, r'watchdog_ms = 20: expected 50\.\.5000'),
+])
+def test_link_timing_that_would_trip_the_watchdog_is_refused(rclpy_context, overrides,
+                                                             message) -> None:
+    from ctsdr_drive.drive_node import DriveNode
+    params = [Parameter('port', value='/nonexistent/ttyCTSDR')] + [
+        Parameter(name, value=value) for name, value in overrides.items()]
+    with pytest.raises(DriveError, match=message):
+        DriveNode(context=rclpy_context, parameter_overrides=params)
+
+
+def test_default_link_timing_survives_one_lost_frame(rclpy_context) -> None:
+    from ctsdr_drive.drive_node import DriveNode
+    node = DriveNode(context=rclpy_context,
+                     parameter_overrides=[Parameter('port', value='/nonexistent/ttyCTSDR')])
+    try:
+        gap_s = node.get_parameter('heartbeat_period_s').value \
+            + node.get_parameter('reply_timeout_s').value
+        assert gap_s < node.get_parameter('watchdog_ms').value / 1000.0
+    finally:
         node.destroy_node()
