@@ -23,7 +23,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.drive_node import NodeState
+from ctsdr_drive.controller import DriveState
 from ctsdr_drive.protocol import DriveError
 from drive_backends import make_backend, wait_for
 from ros_helpers import spin_until
@@ -70,6 +70,18 @@ class Client:
     def spin(self, condition, timeout_s: float) -> bool:
         return spin_until(self.executor, condition, timeout_s)
 
+    def diag_values(self, index: int = -1) -> dict[str, str]:
+        return {kv.key: kv.value for kv in self.diags[index].status[0].values}
+
+    def caught_up(self, node, *, frames: int = 2, joints: int = 5, timeout_s: float = 5.0) -> bool:
+        """'Nothing else happened', observed: the node's link sent `frames` more frames (one is
+        outstanding at a time, so everything sent before them was answered) and `joints` more
+        joint_states arrived (the device reported its state after that)."""
+        link = node.controller.link
+        f0, n0 = link.stats.frames_sent, len(self.joints)
+        return self.spin(lambda: link.stats.frames_sent >= f0 + frames and len(self.joints) >= n0 + joints,
+                         timeout_s)
+
 
 def start_insertion(c: Client, backend, *, target_m: float, speed_mps: float | None, drill: bool = False,
                     min_steps: int = 100, timeout_s: float = 10.0) -> None:
@@ -115,9 +127,9 @@ def in_process(rclpy_context, sim_backend) -> Iterator[tuple[object, Client, obj
 def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     node, c, backend = in_process
     assert c.spin(lambda: c.latest() is not None, 10.0), 'no joint_states'
-    js = c.latest()
-    assert list(js.name) == ['ctsdr_insertion', 'ctsdr_drill']
+    assert list(c.latest().name) == ['ctsdr_drill']       # not homed: no insertion position
     assert c.call('zero').success
+    assert c.spin(lambda: list(c.latest().name) == ['ctsdr_insertion', 'ctsdr_drill'], 3.0)
     assert c.call('drill', True).success
     assert c.spin(lambda: abs(c.latest().velocity[1] - 320 * 2 * math.pi / 60) < 0.05, 3.0)
     node.set_parameters([Parameter('step_m', value=0.002)])
@@ -147,8 +159,8 @@ def test_node_validates_before_sending(in_process) -> None:
     assert c.spin(lambda: c.latest() is not None, 10.0)
     assert c.call('zero').success
     sent: list[str] = []
-    link_command = node.link.command
-    node.link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
+    link_command = node.controller.link.command
+    node.controller.link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
     node.set_parameters([Parameter('step_m', value=0.070)])
     res = c.call('step_forward')
     assert not res.success and 'outside soft limits' in res.message
@@ -163,11 +175,99 @@ def test_node_validates_before_sending(in_process) -> None:
                 JointState(name=['ctsdr_drill'], velocity=[100.0]),
                 JointState(name=['elbow'], position=[0.0])):
         c.cmd_pub.publish(cmd)
-    assert c.spin(lambda: node._rejected >= 9, 3.0)
-    c.spin(lambda: False, 0.3)
+    assert c.spin(lambda: node.controller.rejected >= 9, 3.0)
+    assert c.caught_up(node)
     assert backend.probe().steps == 0 and not backend.probe().drill_on
     assert set(sent) == {'HB'}          # nothing but heartbeats went out for the rejected commands
-    assert 'rpm' not in node._last_error and node._last_error.startswith('joint_command')
+    assert 'rpm' not in node.controller.last_error and node.controller.last_error.startswith('joint_command')
+
+
+def _levels(c: Client, start: int) -> list[tuple[int, str]]:
+    return [(ord(x.status[0].level), x.status[0].message) for x in c.diags[start:]]
+
+
+def test_joint_states_leave_out_the_insertion_until_homed_or_zeroed(in_process) -> None:
+    """Before HOME or ZERO the position is unknown: no insertion joint, WARN on /diagnostics."""
+    node, c, backend = in_process
+    assert c.spin(lambda: len(c.joints) > 5, 10.0)
+    assert all(list(m.name) == ['ctsdr_drill'] and len(m.position) == len(m.velocity) == 1
+               for _, m in c.joints)
+    d = len(c.diags)
+    assert c.spin(lambda: any(level == 1 and 'not homed: position unknown' in text
+                              for level, text in _levels(c, d)), 3.0)
+    assert all(level != 0 for level, _ in _levels(c, 0)), 'OK while the position is unknown'
+    assert c.diag_values()['homed'] == 'false'
+    assert c.call('zero').success
+    assert c.spin(lambda: list(c.latest().name) == ['ctsdr_insertion', 'ctsdr_drill'], 3.0)
+    assert c.latest().position[0] == 0.0
+    d = len(c.diags)
+    assert c.spin(lambda: any(level == 0 for level, _ in _levels(c, d)), 3.0)
+    assert c.diag_values()['homed'] == 'true'
+
+
+def test_stop_service_turns_the_drill_off_first(in_process) -> None:
+    """~/stop, shutdown and connect share one stop order: DSTOP, then STOP."""
+    node, c, backend = in_process
+    start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
+    link = node.controller.link
+    sent: list[str] = []
+    link_command = link.command
+    link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
+    assert c.call('stop').success
+    assert [x for x in sent if x != 'HB'] == ['DSTOP', 'STOP']
+    assert c.spin(lambda: not backend.probe().drill_on and c.latest().velocity[0] == 0.0, 3.0)
+    sent.clear()
+    node.safe_stop()
+    assert [x for x in sent if x != 'HB'] == ['DSTOP', 'STOP']
+
+
+def test_diagnostics_from_several_threads_are_serialised(in_process, monkeypatch) -> None:
+    """Timer, supervisor and link reader all publish /diagnostics: one at a time, one rate window."""
+    import threading
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    assert c.spin(lambda: bool(c.diags) and float(c.diag_values()['joint_states_rate_hz']) > 25, 5.0)
+    inside, overlaps = [0], [0]
+    publish = node._diag_pub.publish
+
+    def slow_publish(msg) -> None:
+        inside[0] += 1
+        overlaps[0] = max(overlaps[0], inside[0])
+        time.sleep(0.02)
+        inside[0] -= 1
+        publish(msg)
+    monkeypatch.setattr(node._diag_pub, 'publish', slow_publish)
+    d = len(c.diags)
+    threads = [threading.Thread(target=node._publish_diagnostics) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5.0)
+    assert overlaps[0] == 1
+    # on-change reports a few ms apart do not shrink the rate window to nothing
+    assert c.spin(lambda: len(c.diags) >= d + 3, 3.0)
+    rates = [float(c.diag_values(i)['joint_states_rate_hz']) for i in range(d, d + 3)]
+    assert all(25 < r < 100 for r in rates), rates
+
+
+def test_connected_without_fresh_device_status_is_an_error(in_process, monkeypatch) -> None:
+    """The link is up and heartbeats go through, but no status comes: nothing useful, so ERROR."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    d = len(c.diags)
+    assert c.spin(lambda: any(level == 0 for level, _ in _levels(c, d)), 3.0)
+    link = node.controller.link
+    send_oob = link.send_oob
+    monkeypatch.setattr(link, 'send_oob', lambda byte: None if byte == P.OOB_STATUS else send_oob(byte))
+    d = len(c.diags)
+    assert c.spin(lambda: any(level == 2 and 'no fresh device status' in text
+                              for level, text in _levels(c, d)), 4.0), _levels(c, d)
+    assert node.state.value == 'CONNECTED'
+    monkeypatch.undo()
+    d = len(c.diags)
+    assert c.spin(lambda: any(level == 0 for level, _ in _levels(c, d)), 3.0)
 
 
 def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> None:
@@ -176,16 +276,18 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
     backend.sim.unplug()
     assert c.spin(lambda: node.state.value == 'FAULT', 3.0)
     stopped = backend.probe().steps
-    n = len(c.joints)
-    c.spin(lambda: False, 0.5)
+    n, d = len(c.joints), len(c.diags)
+    # the node lives on: its 1 Hz /diagnostics keep coming (at ERROR), its joint_states do not
+    assert c.spin(lambda: sum(c.diag_values(i)['node_state'] == 'FAULT'
+                              for i in range(d, len(c.diags))) >= 2, 5.0)
     assert len(c.joints) - n <= 2       # at most what was already in flight
-    assert any(s.level == DiagnosticStatus.ERROR for d in c.diags for s in d.status)
+    assert all(x.status[0].level == DiagnosticStatus.ERROR for x in c.diags[d:])
     backend.sim.replug()
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
     assert c.spin(lambda: len(c.joints) > n + 10, 3.0)
-    c.spin(lambda: False, 0.3)
+    assert c.caught_up(node)
     assert backend.probe().steps == stopped < 8000        # the move was not resent
-    assert c.latest().position[0] == 0.0                  # fresh board: position unknown, 0
+    assert list(c.latest().name) == ['ctsdr_drill']       # fresh board: position unknown, left out
     res = c.call('step_forward')
     assert not res.success and 'LOCKED' in res.message
 
@@ -194,12 +296,12 @@ def test_device_reset_mid_move_is_a_fault_and_nothing_is_resent(in_process) -> N
     node, c, backend = in_process
     start_insertion(c, backend, target_m=0.02, speed_mps=0.005)
     backend.reset()
-    assert c.spin(lambda: node.state.value == 'FAULT' and 'reset' in node._last_error, 3.0)
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'reset' in node.controller.last_error, 3.0)
     stopped = backend.probe().steps
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
-    c.spin(lambda: False, 0.3)
+    assert c.caught_up(node)
     assert backend.probe().steps == stopped
-    assert node._device_status.alarm is P.Alarm.NOT_HOMED
+    assert node.controller.device_status.alarm is P.Alarm.NOT_HOMED
 
 
 def test_internal_error_in_the_supervisor_stops_drill_and_stage(in_process, monkeypatch) -> None:
@@ -209,8 +311,8 @@ def test_internal_error_in_the_supervisor_stops_drill_and_stage(in_process, monk
     def bug(_period: float) -> None:
         monkeypatch.undo()                          # fail once, then supervise normally again
         raise RuntimeError('injected bug')
-    monkeypatch.setattr(node, '_supervise_once', bug)
-    assert c.spin(lambda: node.state.value == 'FAULT' and 'injected bug' in node._last_error, 3.0)
+    monkeypatch.setattr(node.controller, '_supervise_once', bug)
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'injected bug' in node.controller.last_error, 3.0)
     assert c.spin(lambda: backend.probe().t - backend.probe().last_step_t > 0.2, 3.0)
     p = backend.probe()
     assert not p.drill_on and p.steps < 0.05 * SPM
@@ -223,8 +325,8 @@ def test_failing_status_callback_stops_drill_and_stage(in_process, monkeypatch) 
     node, c, backend = in_process
     start_insertion(c, backend, target_m=0.05, speed_mps=0.002, drill=True)
     monkeypatch.setattr(node, '_joint_names', None)        # _on_status now raises
-    assert c.spin(lambda: node.state.value == 'FAULT' and 'callback' in node._last_error, 3.0)
-    assert node._device_status is None
+    assert c.spin(lambda: node.state.value == 'FAULT' and 'callback' in node.controller.last_error, 3.0)
+    assert node.controller.device_status is None
     assert c.spin(lambda: backend.probe().t - backend.probe().last_step_t > 0.2, 3.0)
     p = backend.probe()
     assert not p.drill_on and p.steps < 0.05 * SPM
@@ -240,7 +342,7 @@ def test_second_ctrl_c_while_stopping_still_stops_drill_and_stage(in_process, mo
 
     def interrupted(*_args: object) -> None:
         raise KeyboardInterrupt
-    monkeypatch.setattr(node.link, 'command', interrupted)
+    monkeypatch.setattr(node.controller.link, 'command', interrupted)
     with pytest.raises(KeyboardInterrupt):
         node.safe_stop()
     monkeypatch.undo()
@@ -254,8 +356,8 @@ def test_a_connect_that_ends_after_close_leaves_no_link(in_process) -> None:
     assert c.spin(lambda: node.state.value == 'CONNECTED', 10.0)
     node.safe_stop()
     node.close()
-    node._connect()                                     # the supervisor finishing late
-    assert node.link is None and node.state is not NodeState.CONNECTED
+    node.controller._connect()                                     # the supervisor finishing late
+    assert node.controller.link is None and node.state is not DriveState.CONNECTED
 
 
 def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
@@ -265,11 +367,11 @@ def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
     assert c.call('zero').success
     assert node.set_parameters([Parameter('soft_limit_max_m', value=0.0200013)])[0].successful
     for target in (0.0200013, 0.0200013 + 1e-9):          # 8000.52 steps: the device allows 8000
-        before = node._rejected
+        before = node.controller.rejected
         c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[target]))
-        assert c.spin(lambda: node._rejected > before, 3.0)
-        assert 'outside soft limits' in node._last_error, node._last_error
-    c.spin(lambda: False, 0.2)
+        assert c.spin(lambda: node.controller.rejected > before, 3.0)
+        assert 'outside soft limits' in node.controller.last_error, node.controller.last_error
+    assert c.caught_up(node)
     assert backend.probe().steps == 0
 
 
@@ -292,16 +394,16 @@ def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
 def test_garbage_from_the_device_never_moves_or_breaks_the_node(in_process, garbage: bytes) -> None:
     node, c, backend = in_process
     assert c.spin(lambda: node.state.value == 'CONNECTED' and c.latest() is not None, 10.0)
-    if not node._device_status or node._device_status.state is not P.State.IDLE:
+    if not node.controller.device_status or node.controller.device_status.state is not P.State.IDLE:
         assert c.call('zero').success
     steps = backend.probe().steps
-    bad_before = node.link.stats.bad_lines
+    bad_before = node.controller.link.stats.bad_lines
     backend.sim.inject_garbage(garbage + b'\n')
     n = len(c.joints)
     assert c.spin(lambda: len(c.joints) > n + 5, 2.0)          # still publishing
     assert node.state.value == 'CONNECTED'
     if any(b not in (0x0A, 0x0D) for b in garbage):        # a non-empty line: counted, not obeyed
-        assert node.link.stats.bad_lines > bad_before
+        assert node.controller.link.stats.bad_lines > bad_before
     js = c.latest()
     assert all(math.isfinite(x) for x in (*js.position, *js.velocity))
     assert backend.probe().steps == steps and not backend.probe().drill_on
