@@ -1,17 +1,23 @@
 """Drive link figures (not a test): round-trip latency, watchdog stop time, step accuracy.
 
-    .venv/bin/python test/bench_drive.py [--backend sim|firmware|both]
+    .venv/bin/python test/bench_drive.py [--backend sim|firmware|both] [--no-node]
 
 For each back-end (sim_stage, the firmware under simavr): the round trip of one framed
 command (median / p95 / max over 300 HB frames), the move of 10.00 mm at 1.5 mm/s
 (STEP edges counted and the duration against the trapezoid model), and the time from the
 host's last frame until the last STEP edge and the drill output going off when the host
-goes silent mid-move (the comm watchdog).
+goes silent mid-move (the comm watchdog). Then drive_node as a process, mid-insertion with
+the drill on (5 mm/s, 50 mm/s^2, watchdog 250 ms): kill -9 (the device watchdog stops
+everything) and SIGTERM (the node stops drill and stage itself). The pass/fail tests in
+test_drive_node.py assert these with generous bounds; the tight figures live here.
 """
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -71,9 +77,83 @@ def bench(backend) -> None:
     lk.close()
 
 
+def _node_stop(backend, signum: int) -> None:
+    """drive_node as a process mid-insertion with the drill on, then `signum`; prints the stop times."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import SetBool, Trigger
+
+    from ros_helpers import spin_until
+
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'ctsdr_drive.drive_node', '--ros-args', '-p', f'port:={backend.port}',
+         '-p', 'watchdog_ms:=250', '-p', 'insertion_speed_mps:=0.005', '-p', 'accel_mps2:=0.05',
+         '--log-level', 'warn'], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('bench_drive_client', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    joints: list[JointState] = []
+    node.create_subscription(JointState, 'joint_states', joints.append, 10)
+    cmd = node.create_publisher(JointState, '/drive_node/joint_command', 10)
+
+    def call(name: str, value: bool | None = None) -> None:
+        srv_type = Trigger if value is None else SetBool
+        client = node.create_client(srv_type, f'/drive_node/{name}')
+        if not spin_until(executor, client.service_is_ready, 20.0):
+            raise RuntimeError(f'{name} not ready')
+        future = client.call_async(srv_type.Request() if value is None else SetBool.Request(data=value))
+        if not spin_until(executor, future.done, 5.0) or not future.result().success:
+            raise RuntimeError(f'{name} failed')
+        node.destroy_client(client)
+    try:
+        if not spin_until(executor, lambda: bool(joints), 20.0):
+            raise RuntimeError('drive_node never published joint_states')
+        call('zero')
+        call('drill', True)
+        cmd.publish(JointState(name=['ctsdr_insertion'], position=[0.05]))
+        if not spin_until(executor, lambda: backend.probe().steps > 400, 10.0):
+            raise RuntimeError('the stage did not move')
+        t_signal = backend.probe().t
+        os.kill(proc.pid, signum)
+        proc.wait(timeout=10)
+        wait_for(lambda: (lambda p: not p.drill_on and backend.probe().t - p.last_step_t > 0.3)(backend.probe()),
+                 5.0)
+        p = backend.probe()
+        if signum == signal.SIGKILL:
+            print(f'[{backend.name}] drive_node kill -9 mid-insertion: last STEP {1000 * (p.last_step_t - p.last_line_t):.1f}'
+                  f' ms, drill off {1000 * (p.drill_off_t - p.last_line_t):.1f} ms after the last frame '
+                  f'({1000 * (p.last_step_t - t_signal):.1f} / {1000 * (p.drill_off_t - t_signal):.1f} ms after '
+                  'the kill; model 250 + v/a 100 ms)')
+        else:
+            print(f'[{backend.name}] drive_node SIGTERM mid-insertion: drill off {1000 * (p.drill_off_t - t_signal):.1f} ms,'
+                  f' last STEP {1000 * (p.last_step_t - t_signal):.1f} ms after the signal (exit code {proc.returncode})')
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_node()
+        executor.shutdown()
+        rclpy.try_shutdown(context=context)
+
+
+def bench_node(make) -> None:
+    for signum in (signal.SIGKILL, signal.SIGTERM):
+        backend = make()
+        try:
+            _node_stop(backend, signum)
+        finally:
+            backend.close()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--backend', choices=('sim', 'firmware', 'both'), default='both')
+    parser.add_argument('--no-node', action='store_true', help='skip the drive_node process figures')
     args = parser.parse_args()
     if args.backend in ('sim', 'both'):
         b = SimBackend()
@@ -81,6 +161,8 @@ def main() -> int:
             bench(b)
         finally:
             b.close()
+        if not args.no_node:
+            bench_node(SimBackend)
     if args.backend in ('firmware', 'both'):
         reason = firmware_missing()
         if reason:
@@ -91,6 +173,8 @@ def main() -> int:
             bench(b)
         finally:
             b.close()
+        if not args.no_node:
+            bench_node(lambda: FirmwareBackend(cached_firmware_build()))
     return 0
 
 

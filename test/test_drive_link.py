@@ -39,13 +39,21 @@ def link(sim: SimStage) -> Iterator[tuple[DriveLink, list]]:
         lk.close()
 
 
+def _assert_idle_at(lk: DriveLink, position_steps: int) -> None:
+    """What the device did is over: a status asked for now (answered after everything sent
+    before it) shows it standing at `position_steps`, so no second execution is running."""
+    lk.command('Q')
+    assert lk.last_status.state is State.IDLE and lk.last_status.speed_sps == 0
+    assert lk.last_status.position_steps == position_steps
+
+
 def test_lost_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> None:
     lk, events = link
     sim.drop_replies(1)
     ack = lk.command('MOVR', 400, 2000, 40000)
     assert lk.stats.retries == 1
     assert wait_for(lambda: P.Done(ack.seq, ErrorCode.OK) in events, 2.0)
-    time.sleep(0.1)
+    _assert_idle_at(lk, 400)
     assert sim.physical.steps_emitted == 400
     assert sum(isinstance(e, P.Done) for e in events) == 1
 
@@ -58,18 +66,23 @@ def test_late_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> No
     assert lk.stats.retries >= 1
     assert wait_for(lambda: P.Done(ack.seq, ErrorCode.OK) in events, 2.0)
     lk.command('HB')                                # the late duplicate oks do not confuse it
-    time.sleep(0.2)
+    _assert_idle_at(lk, 400)
     assert sim.physical.steps_emitted == 400
 
 
 def test_late_hello_answers_are_not_taken_for_a_reset(sim: SimStage) -> None:
-    lk = DriveLink(sim.port, reply_timeout_s=0.1)
+    hello_answers: list[bytes] = []                 # 'ok 0': one per HELLO, after its banner
+    lk = DriveLink(sim.port, reply_timeout_s=0.1,
+                   on_raw=lambda line, _t: hello_answers.append(line)
+                   if P.parse_device_line(line) == P.Ack(0) else None)
     lk.open()
     try:
         sim.delay_replies(0.15)                     # the first HELLO is answered too late
         lk.handshake()
         sim.delay_replies(0.0)
-        time.sleep(0.4)                             # every late banner has arrived by now
+        hellos = lk.stats.frames_sent
+        assert hellos >= 2
+        assert wait_for(lambda: len(hello_answers) >= hellos, 2.0)   # every late banner has arrived
         lk.command('HB')
         assert lk.is_open and lk.stats.unexpected_banners == 0
     finally:
@@ -142,7 +155,7 @@ def test_reset_with_lost_banner_is_caught_by_the_sequence_check(sim: SimStage, l
         lk.command('HB')
     assert lk.lost_reason is not None and 'sequence' in lk.lost_reason
     steps = sim.physical.steps_emitted
-    time.sleep(0.1)
+    assert not sim.model.motion.running             # the reset stopped it: no step can follow
     assert sim.physical.steps_emitted == steps
 
 
@@ -154,7 +167,7 @@ def test_unplug_mid_move_stops_and_reconnect_finds_a_fresh_board(sim: SimStage, 
     sim.unplug()
     assert wait_for(lambda: lk.lost_reason is not None, 2.0)
     stopped = sim.physical.steps_emitted
-    time.sleep(0.2)
+    assert not sim.model.motion.running             # power lost: no step can follow
     assert sim.physical.steps_emitted == stopped < 8000 and sim.physical.drill_output_rpm == 0
     lk.close()
     with pytest.raises(DriveError, match='cannot open'):
