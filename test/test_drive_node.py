@@ -206,6 +206,28 @@ def test_joint_states_leave_out_the_insertion_until_homed_or_zeroed(in_process) 
     assert c.diag_values()['homed'] == 'true'
 
 
+def test_mock_odisi_takes_no_insertion_from_a_drive_that_is_not_homed(in_process, rclpy_context) -> None:
+    """The mock ODiSI (our one joint_states consumer) falls back, never takes 0 m or NaN."""
+    from ctsdr_interrogator.mock_odisi_node import MockOdisiNode
+    node, c, backend = in_process
+    mock = MockOdisiNode(context=rclpy_context, parameter_overrides=[
+        Parameter('port', value=0), Parameter('insertion_m', value=0.03)])
+    try:
+        assert c.spin(lambda: len(c.joints) > 3, 10.0)
+        for _, msg in list(c.joints):                   # what drive_node publishes before ZERO
+            mock._on_joint_states(msg)
+        assert mock._insertion(0.0) == 0.03             # no fresh insertion: its fallback
+        mock._on_joint_states(JointState(name=['ctsdr_insertion', 'ctsdr_drill'],
+                                         position=[math.nan, 0.0], velocity=[0.0, 0.0]))
+        assert mock._insertion(0.0) == 0.03
+        assert c.call('zero').success
+        assert c.spin(lambda: 'ctsdr_insertion' in c.latest().name, 3.0)
+        mock._on_joint_states(c.latest())
+        assert mock._insertion(0.0) == 0.0
+    finally:
+        mock.destroy_node()
+
+
 def test_stop_service_turns_the_drill_off_first(in_process) -> None:
     """~/stop, shutdown and connect share one stop order: DSTOP, then STOP."""
     node, c, backend = in_process
