@@ -1,4 +1,4 @@
-"""The drive's ROS-free core: SI <-> steps, command validation, the link's state machine, health.
+"""The drive's ROS-free core: the link's state machine, the stop sequence, health.
 
 `DriveController` owns one `link.DriveLink` at a time and the supervisor thread that
 connects, sends heartbeats and reconnects. Explicit states (`DriveState`): DISCONNECTED ->
@@ -9,6 +9,7 @@ Every way of stopping goes through `stop_drill_and_stage` (drill first). Samples
 no insertion position until the device is homed or zeroed. `drive_health` says what a user
 should know about it in one level and one line.
 
+Commands are converted and checked by `commands` (SI <-> steps) before anything is sent.
 Nothing here imports rclpy: `drive_node` wires this to topics, services and /diagnostics,
 and tests drive it directly against sim_stage over a real pty.
 """
@@ -22,12 +23,11 @@ from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 from ctsdr_drive import protocol as P
+from ctsdr_drive.commands import (RPM_PER_RAD_S, MotionSettings, drill_args, homing_speed_sps, is_homed,
+                                  limits_to_steps, speed_args, steps_per_m, target_steps)
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import DriveError
 
-RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
-VMIN_MPS = P.MIN_SPEED_SPS / (P.STEPS_PER_MM * 1000.0)
-"""The device's start/stop speed in m/s: it never runs slower, so slower requests are refused."""
 REJECTION_WARN_S = 10.0
 """A refused command keeps /diagnostics at WARN this long (then it ages out)."""
 
@@ -83,87 +83,6 @@ class LinkSettings:
 
     def __post_init__(self) -> None:
         check_link_timing(self.heartbeat_period_s, self.reply_timeout_s, self.watchdog_ms)
-
-
-@dataclass(frozen=True)
-class MotionSettings:
-    """Limits and defaults of commands in SI units; may change while running."""
-
-    soft_limit_min_m: float = 0.0
-    soft_limit_max_m: float = 0.065
-    max_speed_mps: float = 0.005
-    insertion_speed_mps: float = 0.0015          # the paper's 1.5 mm/s
-    accel_mps2: float = 0.01
-    homing_speed_mps: float = 0.002
-    step_m: float = 0.010                        # the paper's 10 mm step
-    drill_speed_rad_s: float = 320.0 / RPM_PER_RAD_S
-    max_drill_speed_rad_s: float = 400.0 / RPM_PER_RAD_S
-    drill_accel_rad_s2: float = 640.0 / RPM_PER_RAD_S    # 320 rpm in 0.5 s
-
-    def __post_init__(self) -> None:
-        if self.soft_limit_min_m > self.soft_limit_max_m:
-            raise DriveError(f'soft_limit_min_m {self.soft_limit_min_m} > soft_limit_max_m '
-                             f'{self.soft_limit_max_m}')
-
-
-# --- SI <-> steps and validation (plain functions; the firmware checks everything again) ------------
-
-def steps_per_m(banner: P.Banner | None) -> float:
-    """The device's own scale once it told us (banner), the protocol's nominal one before."""
-    return (banner.steps_per_mm if banner is not None else P.STEPS_PER_MM) * 1000.0
-
-
-def limits_to_steps(lo_m: float, hi_m: float, spm: float) -> tuple[int, int]:
-    """Soft limits in whole steps inside them (what LIM sends), clipped to the travel."""
-    lo = max(0, math.ceil(lo_m * spm - 1e-6))
-    hi = min(P.TRAVEL_STEPS, math.floor(hi_m * spm + 1e-6))
-    return lo, hi
-
-
-def target_steps(target_m: float, motion: MotionSettings, spm: float) -> int:
-    """The step the device would get for `target_m`, checked against the steps LIM sent.
-
-    Checked on the rounded step, so node and firmware agree to the step at the edges.
-    """
-    lo_m, hi_m = motion.soft_limit_min_m, motion.soft_limit_max_m
-    lo, hi = limits_to_steps(lo_m, hi_m, spm)
-    steps = round(target_m * spm) if math.isfinite(target_m) else None
-    if steps is None or not lo <= steps <= hi:
-        raise DriveError(f'insertion target {target_m!r} m outside soft limits [{lo_m}, {hi_m}] m '
-                         f'(steps {lo}..{hi})')
-    return steps
-
-
-def speed_args(speed_mps: float | None, motion: MotionSettings, spm: float) -> tuple[int, int]:
-    """(speed steps/s, acceleration steps/s^2) of a move; None = `insertion_speed_mps`."""
-    speed = motion.insertion_speed_mps if speed_mps is None else speed_mps
-    vmax = motion.max_speed_mps
-    vmin = P.MIN_SPEED_SPS / spm        # the device's start/stop speed: it never runs slower
-    if not math.isfinite(speed) or not vmin - 1e-12 <= speed <= vmax + 1e-12:
-        # below vmin: refused, never silently sped up to the device's slowest speed
-        raise DriveError(f'insertion speed {speed!r} m/s outside [{vmin}, {vmax}] m/s')
-    speed_sps = max(P.MIN_SPEED_SPS, round(speed * spm))
-    accel = max(P.MIN_ACCEL_SPS2, min(P.MAX_ACCEL_SPS2, round(motion.accel_mps2 * spm)))
-    return speed_sps, accel
-
-
-def drill_args(speed_rad_s: float, motion: MotionSettings) -> tuple[int, int]:
-    """(rpm, ramp rpm/s) of a DRILL command; the drill turns one way only."""
-    vmax = motion.max_drill_speed_rad_s
-    if not math.isfinite(speed_rad_s) or not 0 <= speed_rad_s <= vmax + 1e-9:
-        raise DriveError(f'drill speed {speed_rad_s!r} rad/s outside [0, {vmax:.3f}] rad/s '
-                         '(the drill turns one way only)')
-    ramp = max(1, min(P.MAX_RPM_RAMP, round(motion.drill_accel_rad_s2 * RPM_PER_RAD_S)))
-    return round(speed_rad_s * RPM_PER_RAD_S), ramp
-
-
-def homing_speed_sps(motion: MotionSettings, spm: float) -> int:
-    return max(P.MIN_SPEED_SPS, round(motion.homing_speed_mps * spm))
-
-
-def is_homed(status: P.Status) -> bool:
-    """The device knows where it is (HOME found the switch, or ZERO declared it)."""
-    return bool(status.flags & P.Flag.HOMED)
 
 
 # --- stopping ----------------------------------------------------------------------------------------

@@ -1,8 +1,8 @@
 """drive_node: the insertion stage and the drill as ROS 2 interfaces in SI units.
 
-A thin node over `controller.DriveController`, which owns the link, its state machine
-(DISCONNECTED -> CONNECTED -> FAULT -> reconnect; SHUTDOWN), the SI <-> steps
-conversion and the command checks. This module only declares parameters and wires
+A thin node over `controller.DriveController`, which owns the link and its state machine
+(DISCONNECTED -> CONNECTED -> FAULT -> reconnect; SHUTDOWN), and `commands` (the SI <->
+steps conversion and the command checks). This module only declares parameters and wires
 topics, services and /diagnostics to it. Joint states are published only from fresh
 device status while the link is up, and without the insertion joint until the device is
 homed or zeroed (its position is unknown until then). On shutdown, SIGINT/SIGTERM or an
@@ -15,7 +15,7 @@ import math
 import statistics
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
@@ -28,8 +28,8 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.controller import (RPM_PER_RAD_S, VMIN_MPS, DriveController, DriveState, JointSample,
-                                    LinkSettings, MotionSettings)
+from ctsdr_drive.commands import RPM_PER_RAD_S, VMIN_MPS, MotionSettings
+from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings
 from ctsdr_drive.protocol import DriveError
 from ctsdr_shape.ros_node import run
 
@@ -37,7 +37,7 @@ MOTION_FIELDS = tuple(MotionSettings.__dataclass_fields__)
 
 
 class DriveNode(Node):
-    def __init__(self, **kwargs: object) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('drive_node', **kwargs)
         self._declare_parameters()
         gp = self.get_parameter

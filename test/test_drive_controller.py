@@ -1,4 +1,5 @@
-"""DriveController without ROS: conversions, checks, health, and the state machine on a real pty.
+"""The drive core without ROS: conversions and checks (commands), health, and the controller's
+state machine on a real pty.
 
 The controller runs against sim_stage behind a pseudo-terminal exactly as drive_node
 runs it; no rclpy is imported here (a subprocess proves the module does not need it).
@@ -14,9 +15,9 @@ from typing import Iterator
 import pytest
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.controller import (DriveController, DriveState, HealthLevel, JointSample, LinkSettings,
-                                    MotionSettings, drill_args, drive_health, limits_to_steps, speed_args,
-                                    steps_per_m, target_steps)
+from ctsdr_drive.commands import (MotionSettings, drill_args, limits_to_steps, speed_args, steps_per_m,
+                                  target_steps)
+from ctsdr_drive.controller import DriveController, DriveState, HealthLevel, JointSample, LinkSettings, drive_health
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import DriveError
 from drive_backends import SimBackend, wait_for
@@ -25,7 +26,7 @@ SPM = P.STEPS_PER_MM * 1000.0
 
 
 def test_controller_imports_without_rclpy() -> None:
-    code = 'import sys, ctsdr_drive.controller; sys.exit(int("rclpy" in sys.modules))'
+    code = 'import sys, ctsdr_drive.controller, ctsdr_drive.commands; sys.exit(int("rclpy" in sys.modules))'
     assert subprocess.run([sys.executable, '-c', code], timeout=60).returncode == 0
 
 
