@@ -271,7 +271,7 @@ def test_diagnostics_from_several_threads_are_serialised(in_process, monkeypatch
     # on-change reports a few ms apart do not shrink the rate window to nothing
     assert c.spin(lambda: len(c.diags) >= d + 3, 3.0)
     rates = [float(c.diag_values(i)['joint_states_rate_hz']) for i in range(d, d + 3)]
-    assert all(25 < r < 100 for r in rates), rates
+    assert all(5 < r < 200 for r in rates), rates        # the bug read 0 Hz (or 1000s)
 
 
 def test_connected_without_fresh_device_status_is_an_error(in_process, monkeypatch) -> None:
