@@ -206,8 +206,10 @@ class ShapeNode(Node):
         self._last_frame_monotonic = time.monotonic()
         self._window_frames += 1
         try:
+            # RMWError (a RuntimeError): bytes that are no PointCloud2, e.g. a truncated
+            # sample from any participant on the domain. It must not end the node.
             frame = msg_to_frame(deserialize_message(raw, PointCloud2))
-        except (ShapeError, ValueError, TypeError) as exc:
+        except (ShapeError, ValueError, TypeError, RuntimeError) as exc:
             self.pipeline.count_refusal(MALFORMED)
             self._last_refusal = f'{MALFORMED}: {exc}'
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)

@@ -165,3 +165,23 @@ def test_shape_node_in_another_process(shape_process, rclpy_context, tmp_path: F
                                atol=1e-12)
     assert shape_process.poll() is None, 'shape_node exited'
     peer.node.destroy_node()
+
+
+def test_truncated_serialized_sample_is_counted_and_the_node_goes_on(shape_process,
+                                                                      rclpy_context) -> None:
+    """Any participant can publish bytes that do not deserialize: count them, never exit."""
+    from rclpy.serialization import serialize_message
+
+    peer = Peer(rclpy_context)
+    assert peer.wait(lambda: peer.node.count_subscribers('/strain') > 0
+                     and peer.node.count_publishers('/shape') > 0, timeout_s=30.0), \
+        'shape_node did not come up'
+    whole = serialize_message(frame_to_msg(strain_frame(1_765_000_000_000_000_001,
+                                                        paper_calibration())))
+    for cut in (len(whole) // 2, 40, 7):
+        peer.strain_pub.publish(whole[:cut])   # bytes: rclpy publishes them raw
+    after = peer.shape_for(strain_frame(1_765_000_000_000_000_009, paper_calibration()))
+    assert after.header.stamp.nanosec == 9
+    assert peer.wait(lambda: peer.diagnostic_value('refused: malformed_message') == '3')
+    assert shape_process.poll() is None, 'shape_node exited'
+    peer.node.destroy_node()
