@@ -13,6 +13,7 @@ odisi_node:
     not_measuring_policy: hold   # publish | drop | hold (View-mode data is never released)
     hold_s: 6.0                  # > the ~5 s metadata period
     hold_max_frames: 400
+    hold_max_bytes: 100663296    # 96 MiB of held strain + quality (16 B per gauge)
     max_buffer_bytes: 4194304    # framer bound; a few times the largest legal message
     honor_time_zone: false       # the guide says measurement times are UTC
     publish_raw: false           # exact frames on ~/raw for later re-parse

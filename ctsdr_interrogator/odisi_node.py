@@ -89,6 +89,9 @@ class OdisiNode(Node):
                    'measuring metadata within hold_s); runtime-settable')
         hold_s = p('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]', True)
         hold_max = p('hold_max_frames', 400, 'hold policy: most frames kept', True)
+        hold_bytes = p('hold_max_bytes', 96 * 1024 * 1024, 'hold policy: most bytes of '
+                       'strain and quality kept (16 per gauge) [bytes]', True,
+                       int_range=(1, 2**40))
         max_buffer = p('max_buffer_bytes', 4 * 1024 * 1024, 'framer bound [bytes]; a longer '
                        'unterminated run is discarded and counted', True)
         honor_tz = p('honor_time_zone', False, "apply the measurement's 'time zone' offset "
@@ -113,7 +116,8 @@ class OdisiNode(Node):
             checksum_variant=variant,
             checksum_coverage=_choice(coverage, Coverage, 'checksum_coverage'),
             not_measuring_policy=_choice(policy, NotMeasuringPolicy, 'not_measuring_policy'),
-            hold_s=hold_s, hold_max_frames=hold_max, max_buffer_bytes=max_buffer,
+            hold_s=hold_s, hold_max_frames=hold_max, hold_max_bytes=hold_bytes,
+            max_buffer_bytes=max_buffer,
             honor_time_zone=honor_tz, emit_raw=self._publish_raw))
         self._endpoint = f'{host}:{port}'
 
@@ -236,6 +240,7 @@ class OdisiNode(Node):
                 'sequence restarts': sum(t.restarts for t in s.sequences.values()),
                 'frames': stats.frames, 'bytes received': stats.bytes_received,
                 'dropped': stats.dropped, 'held (not measuring)': s.held,
+                'held bytes': s.held_bytes,
                 'released from hold': stats.released_from_hold,
                 'layout changes': stats.layout_changes,
                 'checksum mode': s.config.checksum_mode.value,

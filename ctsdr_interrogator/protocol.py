@@ -26,6 +26,8 @@ import orjson
 from ctsdr_interrogator.checksum import Coverage, covered_bytes, crc16_function, format_checksum
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.strain import NS_PER_S, split_stamp_ns
 
 UINT32_MODULUS = 1 << 32
 MAX_CHANNEL = 8
@@ -57,6 +59,8 @@ class DropReason(enum.Enum):
     EMPTY_DATA = 'empty_data'
     NOT_MEASURING = 'not_measuring'
     OTHER_CHANNEL = 'other_channel'
+    BAD_STAMP = 'bad_stamp'               # a time the ROS stamp (int32 s) cannot hold
+    INTERNAL_ERROR = 'internal_error'     # a bug met by one frame; the rest goes on
 
 
 class DecodeError(InterrogatorError):
@@ -124,11 +128,18 @@ class SensorConfig:
         return np.concatenate(parts)
 
     def fallback_gauge_count(self) -> int:
-        """Gauges of the full-fiber reading; 0 when length or pitch is missing or unusable."""
+        """Gauges of the full-fiber reading; 0 when length or pitch is missing or unusable.
+
+        Saturates at MAX_GAUGES_PER_SENSOR + 1 (length / pitch may be infinite or beyond
+        any integer worth allocating), so the decoder's bound check refuses it.
+        """
         pitch, length = self.gage_pitch_m, self.length_m
         if not (math.isfinite(pitch) and pitch > 0.0 and math.isfinite(length) and length > 0.0):
             return 0
-        return int(math.floor(length / pitch + 1e-9))
+        ratio = length / pitch
+        if not ratio <= MAX_GAUGES_PER_SENSOR:   # also inf
+            return MAX_GAUGES_PER_SENSOR + 1
+        return int(math.floor(ratio + 1e-9))
 
     def _fallback_positions(self) -> np.ndarray:
         return np.arange(self.fallback_gauge_count(), dtype=np.float64) * self.gage_pitch_m
@@ -319,7 +330,13 @@ def measurement_stamp_ns(doc: Mapping[str, Any], *, honor_time_zone: bool = Fals
     epoch_s = calendar.timegm((year, month, day, hours, minutes, seconds, 0, 0, 0))
     if honor_time_zone:
         epoch_s -= utc_offset_s(doc.get('time zone'))
-    return epoch_s * 1_000_000_000 + sub_us * 1000
+    stamp_ns = epoch_s * NS_PER_S + sub_us * 1000
+    try:
+        split_stamp_ns(stamp_ns)
+    except ShapeError as exc:
+        raise DecodeError(DropReason.BAD_STAMP, f'{year}-{month:02d}-{day:02d} '
+                          f'{hours:02d}:{minutes:02d}:{seconds:02d}: {exc}') from None
+    return stamp_ns
 
 
 _OFFSET = re.compile(r'^\s*(?:UTC|GMT)?\s*([+-])\s*(\d{1,2})(?::?(\d{2}))?\s*$', re.IGNORECASE)
@@ -425,7 +442,30 @@ def _sensor(doc: Any) -> SensorConfig:
         raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} '
                           f'describes {sensor.gauge_count} gauges; expected at most '
                           f'{MAX_GAUGES_PER_SENSOR}')
+    check_positions(sensor)
     return sensor
+
+
+def check_positions(sensor: SensorConfig) -> None:
+    """Refuse a layout whose positions, as published (float32), have no order along the fiber.
+
+    Strain is checked against float32 for the same reason: a location of 1e300 mm is a
+    finite float64 but an infinite `s` on the wire, and positions 10 nm apart 1 km out
+    are distinct in float64 but equal in float32.
+    """
+    with np.errstate(over='ignore', invalid='ignore'):
+        positions = np.sort(sensor.positions_m()).astype(np.float32)
+    if positions.size == 0:
+        return
+    if not np.isfinite(positions).all():
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel}: a gauge '
+                          'position is beyond the float32 range of the strain message')
+    steps = np.diff(positions)
+    if steps.size and not (steps > 0.0).all():
+        at = float(positions[int(np.argmin(steps > 0.0))])
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel}: two '
+                          f'gauges share the float32 position {at:.9g} m; expected strictly '
+                          'increasing positions')
 
 
 def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
@@ -491,7 +531,8 @@ def metadata_document(*, status: SystemStatus, sensors: Sequence[SensorConfig],
 
 
 def time_fields(stamp_ns: int) -> dict[str, int]:
-    seconds, sub_ns = divmod(int(stamp_ns), 1_000_000_000)
+    # Any date the wire can write (tests send 2100 on purpose), not only ROS-time ones.
+    seconds, sub_ns = divmod(int(stamp_ns), NS_PER_S)
     t = _dt.datetime.fromtimestamp(seconds, tz=_dt.timezone.utc)
     micros = sub_ns // 1000
     return {'year': t.year, 'month': t.month, 'day': t.day, 'hours': t.hour,

@@ -72,6 +72,9 @@ class SessionConfig:
     not_measuring_policy: NotMeasuringPolicy = NotMeasuringPolicy.HOLD
     hold_s: float = 6.0
     hold_max_frames: int = 400
+    # strain + quality as float64 = 16 B per gauge: 6 s of the 25,800-gauge sensor at
+    # 31.25 Hz is 78 MB, so 96 MiB holds a whole `hold_s` of the largest real sensor.
+    hold_max_bytes: int = 96 * 1024 * 1024
     max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES
     honor_time_zone: bool = False
     emit_raw: bool = False
@@ -88,6 +91,8 @@ class SessionConfig:
         if not self.hold_s > 0.0 or self.hold_max_frames < 1:
             raise InterrogatorError(f'hold_s = {self.hold_s}, hold_max_frames = '
                                     f'{self.hold_max_frames}: expected > 0 and >= 1')
+        if self.hold_max_bytes < 1:
+            raise InterrogatorError(f'hold_max_bytes = {self.hold_max_bytes}: expected >= 1')
 
 
 # ---------------------------------------------------------------------------- events
@@ -205,6 +210,10 @@ class _Layout(NamedTuple):
         return values if self.order is None else values[self.order]
 
 
+def _held_size(m: Measurement) -> int:
+    return int(m.strain_ue.nbytes + m.quality.nbytes)
+
+
 # ---------------------------------------------------------------------------- session
 
 class OdisiSession:
@@ -225,6 +234,10 @@ class OdisiSession:
         self._frame_ids = dict(zip(self.config.channels, self.config.frame_ids))
         self._layouts: dict[int, _Layout] = {}
         self._held: collections.deque[Measurement] = collections.deque()
+        self._held_bytes = 0
+        # channels whose layout came from a metadata received on this link: only those
+        # bound what may be held (a layout from before a reconnect may be out of date)
+        self._layouts_this_link: set[int] = set()
         self._overflows_seen = 0
         self._candidate_formats = [FrameFormat(v, c) for v in sorted(VARIANTS) for c in Coverage
                                    if (v, c) != (self.config.checksum_variant,
@@ -235,6 +248,7 @@ class OdisiSession:
     def on_connect(self) -> list[Event]:
         self.stats.connects += 1
         self.framer.reset()
+        self._layouts_this_link.clear()
         return self._set_state(LinkState.CONNECTED)
 
     def on_disconnect(self) -> list[Event]:
@@ -296,6 +310,9 @@ class OdisiSession:
         except DecodeError as exc:
             self.stats.drop(exc.reason)
             return []
+        except Exception:  # noqa: BLE001 - one frame's bug must not lose the rest of the read
+            self.stats.drop(DropReason.INTERNAL_ERROR)
+            return []
 
     def _probe_candidates(self, json_text: bytes, received: int) -> None:
         """Tell which other CRC reading the instrument uses (the guide leaves it open)."""
@@ -323,6 +340,7 @@ class OdisiSession:
             if old is None or old.sensor != sensor:
                 layout_changed = True
                 self._layouts[channel] = _Layout.of(sensor)
+            self._layouts_this_link.add(channel)
         if layout_changed:
             self.stats.layout_changes += 1
         self.metadata = metadata
@@ -364,9 +382,15 @@ class OdisiSession:
             return []
         # Held as received: the metadata that releases it may be the first to describe
         # its layout (connected to a running instrument) or a new one (reconnected).
+        # A layout this link's metadata describes is the instrument's present one: a
+        # measurement that disagrees with it could never be released, so it is not held.
+        if m.channel in self._layouts_this_link:
+            self._layout_for(m.channel, m.gauge_count)
         self._held.append(m)
-        while len(self._held) > self.config.hold_max_frames:
-            self._held.popleft()
+        self._held_bytes += _held_size(m)
+        while (len(self._held) > self.config.hold_max_frames
+               or self._held_bytes > self.config.hold_max_bytes):
+            self._pop_held()
             self.stats.drop(DropReason.NOT_MEASURING)
         return []
 
@@ -397,7 +421,7 @@ class OdisiSession:
         released: list[Event] = []
         horizon = now - int(self.config.hold_s * 1e9)
         while self._held:
-            m = self._held.popleft()
+            m = self._pop_held()
             if m.received_ns < horizon:
                 self.stats.drop(DropReason.NOT_MEASURING)
                 continue
@@ -412,17 +436,28 @@ class OdisiSession:
     def _expire_held(self, now: int) -> None:
         horizon = now - int(self.config.hold_s * 1e9)
         while self._held and self._held[0].received_ns < horizon:
-            self._held.popleft()
+            self._pop_held()
             self.stats.drop(DropReason.NOT_MEASURING)
 
     def _discard_held(self) -> None:
         for _ in range(len(self._held)):
             self.stats.drop(DropReason.NOT_MEASURING)
         self._held.clear()
+        self._held_bytes = 0
+
+    def _pop_held(self) -> Measurement:
+        m = self._held.popleft()
+        self._held_bytes -= _held_size(m)
+        return m
 
     @property
     def held(self) -> int:
         return len(self._held)
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of strain and quality the held measurements keep."""
+        return self._held_bytes
 
     def _set_state(self, state: LinkState) -> list[Event]:
         if state is self.state:

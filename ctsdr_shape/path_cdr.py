@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ctsdr_shape.strain import split_stamp_ns
+
 _ENCAPSULATION_CDR_LE = b'\x00\x01\x00\x00'
 
 
@@ -42,7 +44,7 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
     """
     x = np.asarray(x_m, dtype=np.float64)
     n = x.size
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nanosec = split_stamp_ns(stamp_ns)
     frame = frame_id.encode('utf-8')
     out = bytearray(_header_bytes(sec, nanosec, frame))
     out += b'\x00' * _pad(len(out), 4)

@@ -13,6 +13,24 @@ import numpy as np
 
 from ctsdr_shape.errors import ShapeError
 
+NS_PER_S = 1_000_000_000
+# builtin_interfaces/Time holds seconds as int32: the last stamp it can carry is
+# 2038-01-19 03:14:07.999999999 UTC. Later (or negative) stamps would wrap silently.
+STAMP_NS_MAX = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
+
+
+def split_stamp_ns(stamp_ns: int) -> tuple[int, int]:
+    """Integer ns since the epoch -> (sec, nanosec) of a ROS time; ShapeError if it cannot hold it.
+
+    The one place every writer of a ROS stamp (strain messages, paths, the mock's time
+    fields) splits nanoseconds, so none of them can wrap past 2038 on its own.
+    """
+    value = int(stamp_ns)
+    if not 0 <= value <= STAMP_NS_MAX:
+        raise ShapeError(f'stamp {value} ns is outside what a ROS time holds (int32 seconds): '
+                         f'expected 0..{STAMP_NS_MAX} (1970 to 2038-01-19 03:14:07 UTC)')
+    return divmod(value, NS_PER_S)
+
 
 @dataclass(frozen=True)
 class StrainFrame:
@@ -43,8 +61,7 @@ class StrainFrame:
             raise ShapeError(
                 f'strain frame arrays disagree in length: s_m {s.size}, strain_ue {e.size}, '
                 f'quality {q.size}; expected equal lengths')
-        if int(stamp_ns) < 0:
-            raise ShapeError(f'strain frame stamp_ns {stamp_ns} is negative; expected >= 0')
+        split_stamp_ns(stamp_ns)   # raises ShapeError for a stamp a ROS time cannot hold
         return cls(int(stamp_ns), str(frame_id), s, e, q)
 
     @property

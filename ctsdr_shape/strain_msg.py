@@ -16,7 +16,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from ctsdr_shape.errors import ShapeError
-from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain import NS_PER_S, StrainFrame, split_stamp_ns
 
 FIELD_NAMES = ('s', 'strain', 'quality')
 _POINT_DTYPE = np.dtype([('s', '<f4'), ('strain', '<f4'), ('quality', '<f4')])
@@ -31,12 +31,15 @@ def _fields() -> list[PointField]:
 
 def stamp_to_ns(stamp) -> int:
     """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def set_stamp_ns(stamp, stamp_ns: int) -> None:
-    """Write integer nanoseconds into a builtin_interfaces/Time in place."""
-    stamp.sec, stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    """Write integer nanoseconds into a builtin_interfaces/Time in place.
+
+    Raises ShapeError for a stamp int32 seconds cannot hold (before 1970, after 2038).
+    """
+    stamp.sec, stamp.nanosec = split_stamp_ns(stamp_ns)
 
 
 def frame_to_msg(frame: StrainFrame) -> PointCloud2:

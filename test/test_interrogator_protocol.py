@@ -143,8 +143,10 @@ def test_time_zone_offset_applied_only_when_asked():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(min_value=0, max_value=(2**33) * 10**9))
+@given(st.integers(min_value=0, max_value=(2**31) * 10**9 - 1))
 def test_time_fields_round_trip(stamp_ns):
+    """Every time a ROS stamp holds (int32 s) survives the wire; later ones are refused
+    (test_interrogator_hostile.py)."""
     stamp_us = stamp_ns // 1000 * 1000
     assert measurement_stamp_ns(time_fields(stamp_us)) == stamp_us
 
