@@ -9,6 +9,7 @@ shape_node:
     max_bridge_gauges: 3
     max_invalid_fraction: 0.2
     smoothing_window: 1           # gauges; 1 = off
+    max_abs_strain_ue: 20000.0    # plausibility bound; a fiber breaks long before 2 %
     planned_enabled: false
     planned_straight_m: 0.015     # paper: 15 mm straight, then the arc
     planned_radius_m: 0.0         # 0 = straight (R-infinity); R39 = 0.039

@@ -43,6 +43,7 @@ class RefusalReason(enum.Enum):
     TOO_MANY_INVALID = 'too_many_invalid_gauges'
     GAP_TOO_LONG = 'invalid_gap_too_long'
     BAD_POSITIONS = 'bad_gauge_positions'
+    IMPLAUSIBLE_STRAIN = 'implausible_strain'
 
 
 class FrameRefused(ShapeError):
@@ -76,12 +77,18 @@ class ReconstructionOptions:
     max_invalid_fraction: a frame with a larger share of invalid gauges is refused.
     smoothing_window: moving-average width in gauges over curvature (1 = off).
     min_gauges: fewest gauges the region must hold.
+    max_abs_strain_ue: plausibility bound. A silica fiber is proof-tested to 1 % (10,000
+        microstrain) and breaks at a few %; the tightest bend the CT-SDR sees (R35 on
+        the calibration jig) is about 4,300. A region gauge beyond 20,000 (2 %) in
+        magnitude, or infinite, is a broken producer: the frame is refused, never turned
+        into an absurd but finite shape.
     """
 
     max_bridge_gauges: int = 3
     max_invalid_fraction: float = 0.2
     smoothing_window: int = 1
     min_gauges: int = 3
+    max_abs_strain_ue: float = 20_000.0
 
     def __post_init__(self) -> None:
         if self.max_bridge_gauges < 0:
@@ -93,6 +100,9 @@ class ReconstructionOptions:
             raise ShapeError(f'smoothing_window = {self.smoothing_window}: expected >= 1')
         if self.min_gauges < 1:
             raise ShapeError(f'min_gauges = {self.min_gauges}: expected >= 1')
+        if not (math.isfinite(self.max_abs_strain_ue) and self.max_abs_strain_ue > 0.0):
+            raise ShapeError(f'max_abs_strain_ue = {self.max_abs_strain_ue}: expected a '
+                             'finite bound > 0 microstrain')
 
 
 class Shape(NamedTuple):
@@ -217,6 +227,13 @@ def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration
                            f'{arc.size} gauges in [{region.base_s_m}, +{region.length_m}] m '
                            f'({region.tip_direction.value}); need at least {options.min_gauges}')
     strain = np.asarray(strain_ue, dtype=np.float64)[window]
+    implausible = np.abs(strain) > options.max_abs_strain_ue   # NaN (invalid) compares False
+    if implausible.any():
+        worst = float(strain[implausible][np.argmax(np.abs(strain[implausible]))])
+        raise FrameRefused(RefusalReason.IMPLAUSIBLE_STRAIN,
+                           f'{int(implausible.sum())} gauges in the region read beyond '
+                           f'max_abs_strain_ue = {options.max_abs_strain_ue:g} microstrain '
+                           f'(largest {worst:.3g}); a fiber breaks long before that')
     if region.tip_direction is TipDirection.DECREASING_S:
         strain = strain[::-1]
     kappa, n_bridged = _bridge_invalid(arc, calibration.curvature_per_m(strain), options)

@@ -78,6 +78,9 @@ PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
     ('max_invalid_fraction', 0.2, _describe(
         'frames with a larger share of invalid gauges in the region are refused',
         float_range=(0.0, 1.0))),
+    ('max_abs_strain_ue', 20_000.0, _describe(
+        'plausibility bound [microstrain]: a frame with a region gauge beyond it is refused '
+        '(a fiber breaks long before 2 %)', float_range=(1.0, 1e6))),
     ('smoothing_window', 1, _describe(
         'moving-average width over curvature, in gauges (1 = off)', int_range=(1, 1001))),
     ('planned_enabled', False, _describe(
@@ -107,7 +110,8 @@ def config_from_values(values: dict[str, object]) -> ShapeConfig:
                               length_m=float(values['length_m']), tip_direction=tip)
     options = ReconstructionOptions(max_bridge_gauges=int(values['max_bridge_gauges']),
                                     max_invalid_fraction=float(values['max_invalid_fraction']),
-                                    smoothing_window=int(values['smoothing_window']))
+                                    smoothing_window=int(values['smoothing_window']),
+                                    max_abs_strain_ue=float(values['max_abs_strain_ue']))
     plan = None
     if values['planned_enabled']:
         radius = float(values['planned_radius_m'])

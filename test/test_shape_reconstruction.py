@@ -183,3 +183,30 @@ def test_j_trajectory_geometry() -> None:
     np.testing.assert_allclose(straight.points_m(np.array([0.045])), [[0.045, 0.0]])
     with pytest.raises(ShapeError, match='radius_m = -1'):
         JTrajectory(0.015, -1.0)
+
+
+@pytest.mark.parametrize('value', [1e30, 3.4e38, -2.5e4, np.inf, -np.inf])
+def test_strain_beyond_the_plausibility_bound_refuses_the_frame(value) -> None:
+    """A fiber breaks long before 2 % strain: such a reading is a broken producer, not a
+    shape, and must never become an absurd but finite pose."""
+    s = fiber()
+    strain = strain_for(np.full(s.size, 1 / 0.050))
+    strain[int(np.searchsorted(s, 0.1)) + 7] = value
+    with pytest.raises(FrameRefused) as info:
+        reconstruct(s, strain, CAL, RegionOfInterest(0.1, 0.045))
+    assert info.value.reason is RefusalReason.IMPLAUSIBLE_STRAIN
+    assert 'max_abs_strain_ue' in str(info.value)
+
+
+def test_the_plausibility_bound_is_the_region_only_and_configurable() -> None:
+    s = fiber()
+    strain = strain_for(np.full(s.size, 1 / 0.050))
+    strain[0] = 1e30                                       # outside the region: no matter
+    reconstruct(s, strain, CAL, RegionOfInterest(0.1, 0.045))
+    strain[int(np.searchsorted(s, 0.1)) + 7] = 19_000.0    # inside, under the bound
+    reconstruct(s, strain, CAL, RegionOfInterest(0.1, 0.045))
+    with pytest.raises(FrameRefused, match='implausible_strain'):
+        reconstruct(s, strain, CAL, RegionOfInterest(0.1, 0.045),
+                    options=ReconstructionOptions(max_abs_strain_ue=10_000.0))
+    with pytest.raises(ShapeError, match='max_abs_strain_ue'):
+        ReconstructionOptions(max_abs_strain_ue=0.0)
