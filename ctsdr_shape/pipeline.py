@@ -75,3 +75,7 @@ class ShapePipeline:
         """Count a frame refused before reconstruction (e.g. a malformed message)."""
         self.counters.frames_in += 1
         self.counters.refused[reason] += 1
+
+    def count_failure(self, reason: str) -> None:
+        """Count a frame `process` took in (frames_in) but failed on unexpectedly."""
+        self.counters.refused[reason] += 1

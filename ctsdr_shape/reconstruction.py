@@ -52,6 +52,7 @@ class FrameRefused(ShapeError):
     def __init__(self, reason: RefusalReason, detail: str) -> None:
         super().__init__(f'{reason.value}: {detail}')
         self.reason = reason
+        self.detail = detail
 
 
 @dataclass(frozen=True)

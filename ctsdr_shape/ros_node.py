@@ -1,4 +1,4 @@
-"""What every ctsdr node shares: typed parameter declaration and the main idiom.
+"""What every ctsdr node shares: typed parameter declaration, /diagnostics status, main idiom.
 
 It lives in ctsdr_shape because every wing may import ctsdr_shape (never each other).
 A node that drives hardware puts it into a safe state in `destroy_node`, which `run`
@@ -8,22 +8,52 @@ unhandled exception.
 from __future__ import annotations
 
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import rclpy
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from ctsdr_shape.health import HealthReport
 
-def declare(node: Node, name: str, default: Any, description: str, read_only: bool = False, *,
-            int_range: tuple[int, int] | None = None) -> Any:
-    """Declare `name` with a descriptor (description with units, optional integer range)."""
+
+def describe(description: str, *, read_only: bool = False,
+             float_range: tuple[float, float] | None = None,
+             int_range: tuple[int, int] | None = None) -> ParameterDescriptor:
+    """A ParameterDescriptor: description (with units), read_only, optional closed range.
+
+    A range is enforced by rclpy on every set, so a value outside it never reaches the
+    node's own validation.
+    """
     descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if float_range is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
     if int_range is not None:
-        descriptor.integer_range = [IntegerRange(from_value=int_range[0],
-                                                 to_value=int_range[1], step=1)]
+        descriptor.integer_range = [IntegerRange(from_value=int(int_range[0]),
+                                                 to_value=int(int_range[1]), step=1)]
+    return descriptor
+
+
+def declare(node: Node, name: str, default: Any, description: str, *, read_only: bool = False,
+            float_range: tuple[float, float] | None = None,
+            int_range: tuple[int, int] | None = None) -> Any:
+    """Declare `name` with a typed default and its descriptor; returns the value in force."""
+    descriptor = describe(description, read_only=read_only, float_range=float_range,
+                          int_range=int_range)
     return node.declare_parameter(name, default, descriptor).value
+
+
+def diagnostic_status(report: HealthReport, *, name: str, hardware_id: str,
+                      values: Mapping[str, object] | None = None) -> DiagnosticStatus:
+    """A FrameHealth report (plus the node's own `values`, same key style) as a status."""
+    merged = dict(report.values)
+    merged.update({k: str(v) for k, v in (values or {}).items()})
+    return DiagnosticStatus(level=bytes([int(report.level)]), name=name,
+                            message=report.message, hardware_id=hardware_id,
+                            values=[KeyValue(key=k, value=v) for k, v in merged.items()])
 
 
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],

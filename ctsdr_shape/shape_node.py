@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -35,9 +35,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
-from ctsdr_shape.ros_node import run
+from ctsdr_shape.ros_node import describe, diagnostic_status, run
 from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
                                         TipDirection)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
@@ -48,53 +49,41 @@ MALFORMED = 'malformed_message'
 INTERNAL_ERROR = 'internal_error'
 
 
-def _describe(text: str, *, read_only: bool = False, float_range: tuple[float, float] | None = None,
-              int_range: tuple[int, int] | None = None) -> ParameterDescriptor:
-    descriptor = ParameterDescriptor(description=text, read_only=read_only)
-    if float_range is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
-    if int_range is not None:
-        descriptor.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1],
-                                                 step=1)]
-    return descriptor
-
-
 PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
-    ('calibration_file', '', _describe(
+    ('calibration_file', '', describe(
         "calibration YAML (see README); '' = the paper's calibration shipped with ctsdr")),
-    ('base_s_m', 0.400, _describe(
+    ('base_s_m', 0.400, describe(
         'fiber position of the instrument base (origin of the shape frame) [m]')),
-    ('length_m', 0.045, _describe('instrument length reconstructed from the base [m]',
+    ('length_m', 0.045, describe('instrument length reconstructed from the base [m]',
                                   float_range=(1e-4, 100.0))),
-    ('tip_direction', 'increasing_s', _describe(
+    ('tip_direction', 'increasing_s', describe(
         "which way the tip lies along the fiber from the base: 'increasing_s' or "
         "'decreasing_s'")),
-    ('frame_id', 'ctsdr_base', _describe(
+    ('frame_id', 'ctsdr_base', describe(
         'frame of the shape: origin at the base, +x initial insertion direction, x-y bending '
         'plane')),
-    ('max_bridge_gauges', 3, _describe(
+    ('max_bridge_gauges', 3, describe(
         'longest run of invalid (NaN) gauges bridged by interpolation', int_range=(0, 1000))),
-    ('max_invalid_fraction', 0.2, _describe(
+    ('max_invalid_fraction', 0.2, describe(
         'frames with a larger share of invalid gauges in the region are refused',
         float_range=(0.0, 1.0))),
-    ('max_abs_strain_ue', 20_000.0, _describe(
+    ('max_abs_strain_ue', 20_000.0, describe(
         'plausibility bound [microstrain]: a frame with a region gauge beyond it is refused '
         '(a fiber breaks long before 2 %)', float_range=(1.0, 1e6))),
-    ('smoothing_window', 1, _describe(
+    ('smoothing_window', 1, describe(
         'moving-average width over curvature, in gauges (1 = off)', int_range=(1, 1001))),
-    ('planned_enabled', False, _describe(
+    ('planned_enabled', False, describe(
         'compare with a planned J-trajectory and publish tip_error / shape_error')),
-    ('planned_straight_m', 0.015, _describe(
+    ('planned_straight_m', 0.015, describe(
         'planned straight run before the arc [m]', float_range=(0.0, 100.0))),
-    ('planned_radius_m', 0.0, _describe(
+    ('planned_radius_m', 0.0, describe(
         'planned arc radius [m] (the NiTi tube); 0 = straight (R-infinity)',
         float_range=(0.0, 1000.0))),
-    ('planned_bend_sign', 1, _describe('planned bend toward +y (1) or -y (-1)',
+    ('planned_bend_sign', 1, describe('planned bend toward +y (1) or -y (-1)',
                                        int_range=(-1, 1))),
-    ('stale_timeout_s', 1.0, _describe(
+    ('stale_timeout_s', 1.0, describe(
         'diagnostics warn when no strain arrived for this long [s]', float_range=(0.01, 3600.0))),
-    ('diagnostics_period_s', 1.0, _describe('period of /diagnostics [s]', read_only=True,
+    ('diagnostics_period_s', 1.0, describe('period of /diagnostics [s]', read_only=True,
                                             float_range=(0.05, 60.0))),
 )
 
@@ -127,6 +116,16 @@ def calibration_from_value(path: str) -> Calibration:
     return paper_calibration() if not path else load_calibration(path)
 
 
+class _Pending(NamedTuple):
+    """A validated parameter set, applied in the post-set phase."""
+
+    config: ShapeConfig
+    calibration: Calibration | None   # None: the file did not change
+    calibration_file: str
+    frame_id: str
+    stale_timeout_s: float
+
+
 class ShapeNode(Node):
     """Reconstructs the drill's shape from every strain frame."""
 
@@ -139,7 +138,11 @@ class ShapeNode(Node):
         self.pipeline = ShapePipeline(calibration_from_value(self._calibration_file),
                                       config_from_values(values))
         self._frame_id = str(values['frame_id'])
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # ros2/demos set_parameters_callback: validate the whole set first, change state
+        # only once it is accepted, so the node and its parameters never disagree.
+        self._pending: _Pending | None = None
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -155,11 +158,8 @@ class ShapeNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
         self.create_service(Trigger, '~/reload_calibration', self._on_reload_calibration)
 
-        self._last_frame_monotonic: float | None = None
-        self._window_frames = 0
-        self._window_started = time.monotonic()
-        self._processing_s: list[float] = []
-        self._last_refusal = ''
+        self.health = FrameHealth(what='strain frames',
+                                  stale_timeout_s=float(values['stale_timeout_s']))
         self._last_errors: tuple[float, float] | None = None
         self._publish_plan()
         self.create_timer(float(values['diagnostics_period_s']), self._publish_diagnostics)
@@ -174,7 +174,8 @@ class ShapeNode(Node):
             values[param.name] = param.value
         return values
 
-    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+    def _validate_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Phase 1: build everything the set asks for; change nothing."""
         values = self._values(params)
         try:
             config = config_from_values(values)
@@ -182,16 +183,27 @@ class ShapeNode(Node):
             calibration = (calibration_from_value(new_file)
                            if new_file != self._calibration_file else None)
         except (ShapeError, TypeError, ValueError) as exc:
+            self._pending = None
             self.get_logger().error(f'parameter change rejected: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
-        if calibration is not None:
-            self.pipeline.calibration = calibration
-            self._calibration_file = new_file
-            self.get_logger().info(f"calibration swapped to {new_file or 'paper (shipped)'}")
-        self.pipeline.config = config
-        self._frame_id = str(values['frame_id'])
-        self._publish_plan()
+        self._pending = _Pending(config, calibration, new_file, str(values['frame_id']),
+                                 float(values['stale_timeout_s']))
         return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list[Parameter]) -> None:
+        """Phase 2: the set was accepted; swap in what phase 1 built."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        if pending.calibration is not None:
+            self.pipeline.calibration = pending.calibration
+            self._calibration_file = pending.calibration_file
+            self.get_logger().info(
+                f"calibration swapped to {pending.calibration_file or 'paper (shipped)'}")
+        self.pipeline.config = pending.config
+        self._frame_id = pending.frame_id
+        self.health.stale_timeout_s = pending.stale_timeout_s
+        self._publish_plan()
 
     def _on_reload_calibration(self, request: Trigger.Request,
                                response: Trigger.Response) -> Trigger.Response:
@@ -207,26 +219,24 @@ class ShapeNode(Node):
     # -- per frame --------------------------------------------------------------------------
     def _on_strain(self, raw: bytes) -> None:
         started = time.perf_counter()
-        self._last_frame_monotonic = time.monotonic()
-        self._window_frames += 1
         try:
             # RMWError (a RuntimeError): bytes that are no PointCloud2, e.g. a truncated
             # sample from any participant on the domain. It must not end the node.
             frame = msg_to_frame(deserialize_message(raw, PointCloud2))
         except (ShapeError, ValueError, TypeError, RuntimeError) as exc:
             self.pipeline.count_refusal(MALFORMED)
-            self._last_refusal = f'{MALFORMED}: {exc}'
+            self.health.refused(MALFORMED, str(exc))
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         try:
             result = self.pipeline.process(frame)
         except FrameRefused as exc:
-            self._last_refusal = str(exc)
+            self.health.refused(exc.reason.value, exc.detail)
             self.get_logger().warning(f'strain frame refused: {exc}', throttle_duration_sec=5.0)
             return
         except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
-            self.pipeline.count_refusal(INTERNAL_ERROR)
-            self._last_refusal = f'{INTERNAL_ERROR}: {exc!r}'
+            self.pipeline.count_failure(INTERNAL_ERROR)   # process() counted it in already
+            self.health.refused(INTERNAL_ERROR, repr(exc))
             self.get_logger().error(f'strain frame failed: {exc!r}', throttle_duration_sec=5.0)
             return
         shape = result.shape
@@ -246,7 +256,7 @@ class ShapeNode(Node):
             self._shape_error_pub.publish(Float64(data=result.errors.shape_error_m))
             self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
         # Whole callback, publishing included: this is what must fit in a frame period.
-        self._processing_s.append(time.perf_counter() - started)
+        self.health.accepted(time.perf_counter() - started)
 
     def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
         step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))
@@ -275,40 +285,22 @@ class ShapeNode(Node):
 
     # -- diagnostics ------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        now = time.monotonic()
-        elapsed = max(now - self._window_started, 1e-9)
-        rate_hz = self._window_frames / elapsed
-        self._window_frames, self._window_started = 0, now
-        times_ms = np.array(self._processing_s) * 1e3
-        self._processing_s = []
         counters = self.pipeline.counters
-        status = DiagnosticStatus(name=f'{self.get_name()}: shape reconstruction',
-                                  hardware_id=self._frame_id)
-        stale = (self._last_frame_monotonic is None
-                 or now - self._last_frame_monotonic > self.get_parameter('stale_timeout_s').value)
-        if stale:
-            status.level, status.message = DiagnosticStatus.WARN, 'no strain input'
-        elif counters.refused and self._last_refusal:
-            status.level, status.message = DiagnosticStatus.OK, 'reconstructing (some refused)'
-        else:
-            status.level, status.message = DiagnosticStatus.OK, 'reconstructing'
-        values = {
-            'input rate (Hz)': f'{rate_hz:.2f}',
-            'frames in': str(counters.frames_in),
-            'shapes published': str(counters.frames_out),
-            'frames refused': str(sum(counters.refused.values())),
-            'bridged gauges (total)': str(counters.bridged_gauges),
-            'processing time mean (ms)': f'{times_ms.mean():.3f}' if times_ms.size else 'n/a',
-            'processing time max (ms)': f'{times_ms.max():.3f}' if times_ms.size else 'n/a',
+        values: dict[str, object] = {
+            'frames in': counters.frames_in,
+            'shapes published': counters.frames_out,
+            'frames refused': sum(counters.refused.values()),
+            'bridged gauges': counters.bridged_gauges,
             'calibration': self._calibration_file or 'paper (shipped)',
-            'last refusal': self._last_refusal or 'none',
         }
         for reason, count in sorted(counters.refused.items()):
-            values[f'refused: {reason}'] = str(count)
+            values[f'refused {reason}'] = count
         if self._last_errors is not None:
-            values['tip error (mm)'] = f'{self._last_errors[0] * 1e3:.3f}'
-            values['shape error (mm)'] = f'{self._last_errors[1] * 1e3:.3f}'
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+            values['tip error [mm]'] = f'{self._last_errors[0] * 1e3:.3f}'
+            values['shape error [mm]'] = f'{self._last_errors[1] * 1e3:.3f}'
+        status = diagnostic_status(self.health.report(),
+                                   name=f'{self.get_name()}: shape reconstruction',
+                                   hardware_id=self._frame_id, values=values)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(array)

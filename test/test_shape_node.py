@@ -96,13 +96,30 @@ class Peer:
         return future.result().results[0]
 
     def diagnostic_value(self, key: str) -> str | None:
+        status = self.last_status()
+        for kv in status.values if status is not None else ():
+            if kv.key == key:
+                return kv.value
+        return None
+
+    def last_status(self):
         for array in reversed(self.diagnostics):
             for status in array.status:
                 if status.name.startswith('shape_node'):
-                    for kv in status.values:
-                        if kv.key == key:
-                            return kv.value
+                    return status
         return None
+
+    def level(self) -> int | None:
+        status = self.last_status()
+        return None if status is None else status.level[0]
+
+    def set_parameter(self, name: str, value: float):
+        request = SetParameters.Request(parameters=[ParameterMsg(
+            name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=value))])
+        future = self.set_params.call_async(request)
+        assert self.wait(future.done), 'set_parameters did not answer'
+        return future.result().results[0]
 
 
 def tip_of(path: Path) -> np.ndarray:
@@ -142,8 +159,8 @@ def test_shape_node_in_another_process(shape_process, rclpy_context, tmp_path: F
     peer.strain_pub.publish(frame_to_msg(nan_frame))
     after = peer.shape_for(strain_frame(1_765_000_000_000_000_002, paper_calibration()))
     assert after.header.stamp.nanosec == 2  # neither bad frame produced a shape
-    assert peer.wait(lambda: peer.diagnostic_value('refused: malformed_message') == '1'
-                     and peer.diagnostic_value('refused: too_many_invalid_gauges') == '1')
+    assert peer.wait(lambda: peer.diagnostic_value('refused malformed_message') == '1'
+                     and peer.diagnostic_value('refused too_many_invalid_gauges') == '1')
 
     # 3. calibration swap at run time: the new model is used from the next frame on
     good_file = tmp_path / 'linear.yaml'
@@ -182,6 +199,35 @@ def test_truncated_serialized_sample_is_counted_and_the_node_goes_on(shape_proce
         peer.strain_pub.publish(whole[:cut])   # bytes: rclpy publishes them raw
     after = peer.shape_for(strain_frame(1_765_000_000_000_000_009, paper_calibration()))
     assert after.header.stamp.nanosec == 9
-    assert peer.wait(lambda: peer.diagnostic_value('refused: malformed_message') == '3')
+    assert peer.wait(lambda: peer.diagnostic_value('refused malformed_message') == '3')
     assert shape_process.poll() is None, 'shape_node exited'
+    peer.node.destroy_node()
+
+
+def test_diagnostics_say_error_when_every_frame_is_refused_and_warn_when_some_are(
+        shape_process, rclpy_context) -> None:
+    """A node that publishes nothing must not look healthy (issue 8, review finding 1)."""
+    from ctsdr_shape.health import KEY_PATTERN
+
+    peer = Peer(rclpy_context)
+    assert peer.wait(lambda: peer.node.count_subscribers('/strain') > 0
+                     and peer.set_params.service_is_ready(), timeout_s=30.0)
+    assert peer.set_parameter('base_s_m', 5.0).successful      # off the 0.65 m fiber
+    shapes_before = len(peer.shapes)
+    for i in range(10):
+        peer.strain_pub.publish(frame_to_msg(strain_frame(1_765_000_000_000_000_000 + i,
+                                                          paper_calibration())))
+    assert peer.wait(lambda: peer.diagnostic_value('refused too_few_gauges') == '10'
+                     and peer.level() == 2), 'all refused did not become ERROR'
+    status = peer.last_status()
+    assert 'all 10 strain frames' in status.message and 'too_few_gauges' in status.message
+    assert len(peer.shapes) == shapes_before
+    assert all(KEY_PATTERN.match(kv.key) for kv in status.values), \
+        [kv.key for kv in status.values]
+
+    assert peer.set_parameter('base_s_m', 0.400).successful
+    peer.shape_for(strain_frame(1_765_000_000_000_000_100, paper_calibration()))
+    assert peer.wait(lambda: peer.level() == 1 and peer.diagnostic_value('shapes published')
+                     == '1'), 'some refused did not become WARN'
+    assert '10 of 11 strain frames' in peer.last_status().message
     peer.node.destroy_node()

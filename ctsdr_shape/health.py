@@ -1,0 +1,184 @@
+"""One health rule for every ctsdr node: rate, latency and outcome of recent frames, ROS-free.
+
+Shaped like diagnostic_updater's FrequencyStatus: the node calls `accepted()` or
+`refused()` once per input frame (from any thread), and `report()` on its /diagnostics
+timer. The report's level tells the truth about what the node does *now*:
+
+- ERROR when every frame of the last `window_s` seconds was refused (a node that
+  receives and publishes nothing is the worst failure in a lab: it looks alive);
+- WARN when some were refused, naming the last reason, or when no frame came for
+  `stale_timeout_s` (None: silence is normal for this input, e.g. a stopped instrument);
+- OK otherwise.
+
+Refusals older than `window_s` age out, so a node that recovered reports OK again.
+ROS-free so it is tested without DDS; `ctsdr_shape.ros_node.diagnostic_status` turns a
+report into a diagnostic_msgs/DiagnosticStatus.
+
+Key style, for every node's /diagnostics values: lowercase words, the unit in square
+brackets (`rate [Hz]`, `latency p95 [ms]`), counts without a unit, one counter per
+reason as `<counter> <reason>` (`refused implausible_strain`, `drop bad_stamp`).
+The keys this task writes:
+
+| key | meaning |
+|---|---|
+| `rate [Hz]` | frames (accepted + refused) per second over the window |
+| `accepted in window`, `refused in window` | counts over the last `window [s]` |
+| `window [s]` | the window length |
+| `accepted total`, `refused total` | since start |
+| `last refusal` | reason and detail of the latest refusal, or `none` |
+| `latency mean [ms]`, `latency p95 [ms]`, `latency max [ms]` | of the accepted frames in the window that reported one |
+"""
+from __future__ import annotations
+
+import collections
+import enum
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, NamedTuple
+
+
+# Lowercase words (a reason keeps its underscores), then optionally a unit in brackets.
+KEY_PATTERN = re.compile(r'^[a-z0-9_./-]+( [a-z0-9_./-]+)*( \[[^\]]+\])?$')
+
+
+class Level(enum.IntEnum):
+    """Same numbers as diagnostic_msgs/DiagnosticStatus levels."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+    STALE = 3
+
+
+@dataclass(frozen=True)
+class HealthReport:
+    """What a node puts on /diagnostics: a level, one line saying why, and key/values."""
+
+    level: Level
+    message: str
+    values: dict[str, str]
+
+
+class LatencySummary(NamedTuple):
+    """Milliseconds; every figure is NaN when there were no samples."""
+
+    count: int
+    mean_ms: float
+    median_ms: float
+    p95_ms: float
+    max_ms: float
+
+
+def summarize_ms(samples_s: Iterable[float]) -> LatencySummary:
+    """Mean, median, p95 (nearest rank below) and max of durations in seconds, in ms.
+
+    The one place benchmarks and nodes compute these figures, so they agree.
+    """
+    ordered = sorted(float(s) for s in samples_s)
+    if not ordered:
+        return LatencySummary(0, math.nan, math.nan, math.nan, math.nan)
+    n = len(ordered)
+    middle = n // 2
+    median = ordered[middle] if n % 2 else 0.5 * (ordered[middle - 1] + ordered[middle])
+    p95 = ordered[int(0.95 * (n - 1))]
+    return LatencySummary(n, 1e3 * sum(ordered) / n, 1e3 * median, 1e3 * p95, 1e3 * ordered[-1])
+
+
+def worst(*levels: Level) -> Level:
+    return Level(max(levels))
+
+
+class _Event(NamedTuple):
+    t_s: float
+    refused: bool
+    latency_s: float
+
+
+class FrameHealth:
+    """Sliding-window health of one input stream. Thread-safe; all times are `clock()` s."""
+
+    def __init__(self, *, what: str = 'frames', window_s: float = 5.0,
+                 stale_timeout_s: float | None = 1.0,
+                 clock: Callable[[], float] = time.monotonic,
+                 max_events: int = 100_000) -> None:
+        if not (math.isfinite(window_s) and window_s > 0.0):
+            raise ValueError(f'window_s = {window_s}: expected > 0')
+        if stale_timeout_s is not None and not stale_timeout_s > 0.0:
+            raise ValueError(f'stale_timeout_s = {stale_timeout_s}: expected > 0 or None')
+        self.what = what
+        self.window_s = float(window_s)
+        self.stale_timeout_s = stale_timeout_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        # bounded: a flood of frames cannot grow memory; the rate then reads low, not wrong
+        self._events: collections.deque[_Event] = collections.deque(maxlen=max_events)
+        self._started_s = clock()
+        self._last_s: float | None = None
+        self.accepted_total = 0
+        self.refused_total = 0
+        self._last_refusal = ''
+
+    def accepted(self, latency_s: float | None = None, *, now: float | None = None) -> None:
+        """One frame went through; `latency_s` is how long it took (input to output)."""
+        t = self._clock() if now is None else now
+        with self._lock:
+            self._events.append(_Event(t, False, math.nan if latency_s is None else latency_s))
+            self._last_s = t
+            self.accepted_total += 1
+
+    def refused(self, reason: str, detail: str = '', *, now: float | None = None) -> None:
+        """One frame was refused (dropped, counted) for `reason`."""
+        t = self._clock() if now is None else now
+        with self._lock:
+            self._events.append(_Event(t, True, math.nan))
+            self._last_s = t
+            self.refused_total += 1
+            self._last_refusal = f'{reason}: {detail}' if detail else reason
+
+    def report(self, *, now: float | None = None) -> HealthReport:
+        t = self._clock() if now is None else now
+        with self._lock:
+            horizon = t - self.window_s
+            while self._events and self._events[0].t_s < horizon:
+                self._events.popleft()
+            events = list(self._events)
+            last_s, last_refusal = self._last_s, self._last_refusal
+            accepted_total, refused_total = self.accepted_total, self.refused_total
+        refused = sum(1 for e in events if e.refused)
+        span = max(min(self.window_s, t - self._started_s), 1e-9)
+        rate_hz = len(events) / span
+        latency = summarize_ms(e.latency_s for e in events
+                               if not e.refused and not math.isnan(e.latency_s))
+        window = f'{self.window_s:g} s'
+        if (self.stale_timeout_s is not None
+                and (last_s is None or t - last_s > self.stale_timeout_s)):
+            level = Level.WARN
+            message = (f'no {self.what} yet' if last_s is None
+                       else f'no {self.what} for {t - last_s:.1f} s')
+        elif events and refused == len(events):
+            level = Level.ERROR
+            message = f'all {refused} {self.what} of the last {window} refused ({last_refusal})'
+        elif refused:
+            level = Level.WARN
+            message = (f'{refused} of {len(events)} {self.what} of the last {window} refused '
+                       f'({last_refusal})')
+        else:
+            level = Level.OK
+            message = f'{rate_hz:.1f} Hz' if events else f'no {self.what}'
+        values = {
+            'rate [Hz]': f'{rate_hz:.2f}',
+            'accepted in window': str(len(events) - refused),
+            'refused in window': str(refused),
+            'window [s]': f'{self.window_s:g}',
+            'accepted total': str(accepted_total),
+            'refused total': str(refused_total),
+            'last refusal': last_refusal or 'none',
+        }
+        if latency.count:
+            values['latency mean [ms]'] = f'{latency.mean_ms:.3f}'
+            values['latency p95 [ms]'] = f'{latency.p95_ms:.3f}'
+            values['latency max [ms]'] = f'{latency.max_ms:.3f}'
+        return HealthReport(level, message, values)

@@ -1,0 +1,61 @@
+"""shape_node in this process: counting on the internal-error path, parameter phases."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
+
+from ctsdr_shape.calibration import (Calibration, LinearBeamModel, Provenance, paper_calibration,
+                                     save_calibration)
+from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain_msg import frame_to_msg
+
+pytestmark = pytest.mark.ros
+
+S_M = np.arange(1000) * 0.00065
+
+
+@pytest.fixture
+def node(rclpy_context):
+    from ctsdr_shape.shape_node import ShapeNode
+
+    shape = ShapeNode(context=rclpy_context)
+    yield shape
+    shape.destroy_node()
+
+
+def raw_frame() -> bytes:
+    strain = paper_calibration().strain_ue(np.full(S_M.size, 1 / 0.05))
+    return serialize_message(frame_to_msg(StrainFrame.create(
+        stamp_ns=1, frame_id='f', s_m=S_M, strain_ue=strain)))
+
+
+class Exploding:
+    def curvature_per_m(self, strain):
+        raise ArithmeticError('simulated bug')
+
+
+def test_a_frame_that_fails_inside_the_pipeline_is_counted_in_once(node):
+    node.pipeline.calibration = Exploding()
+    node._on_strain(raw_frame())
+    counters = node.pipeline.counters
+    assert counters.frames_in == 1 and counters.refused == {'internal_error': 1}
+    assert node.health.report().values['refused total'] == '1'
+
+
+def test_a_rejected_atomic_set_changes_nothing(node, tmp_path):
+    good = tmp_path / 'linear.yaml'
+    save_calibration(Calibration(LinearBeamModel(2e-4), LinearBeamModel(2e-4),
+                                 Provenance('2026', 'test')), good)
+    before = node.pipeline.calibration
+    result = node.set_parameters_atomically([Parameter('calibration_file', value=str(good)),
+                                             Parameter('tip_direction', value='sideways')])
+    assert not result.successful and 'tip_direction' in result.reason
+    assert node.pipeline.calibration is before
+    assert node.get_parameter('calibration_file').value == ''
+    result = node.set_parameters_atomically([Parameter('calibration_file', value=str(good)),
+                                             Parameter('stale_timeout_s', value=3.0)])
+    assert result.successful
+    assert isinstance(node.pipeline.calibration.positive, LinearBeamModel)
+    assert node.health.stale_timeout_s == 3.0
