@@ -33,3 +33,4 @@ mock_odisi:
     decimals: 2
     export_file: ''              # an ODiSI export (.tsv) to stream instead of the model
     replay_speed: 1.0
+    diagnostics_period_s: 1.0

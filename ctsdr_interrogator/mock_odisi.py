@@ -46,6 +46,7 @@ from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Instrument
 from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,
                                               scripted_insertion_m, tube_radius_m)
 from ctsdr_shape.calibration import load_calibration, paper_calibration
+from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.trajectory import JTrajectory
 
 
@@ -157,6 +158,7 @@ class MockStats(NamedTuple):
     clients: int
     measurements_sent: int
     faults_done: tuple[str, ...]
+    connected: bool = False      # a client is being served now
 
 
 class MockOdisi:
@@ -177,6 +179,7 @@ class MockOdisi:
         self._scheduled = sorted(self.config.faults, key=lambda f: f.at_measurement)
         self._sequence_offset = 0
         self._clients = 0
+        self._connected = False
         self._sent = 0
         self._faults_done: list[str] = []
         self._server: socket.socket | None = None
@@ -214,7 +217,8 @@ class MockOdisi:
     @property
     def stats(self) -> MockStats:
         with self._lock:
-            return MockStats(self._clients, self._sent, tuple(self._faults_done))
+            return MockStats(self._clients, self._sent, tuple(self._faults_done),
+                             self._connected)
 
     # -- clock -----------------------------------------------------------------------
     def _tick_now(self) -> int:
@@ -237,12 +241,16 @@ class MockOdisi:
                 return
             with self._lock:
                 self._clients += 1
+                self._connected = True
             with conn:
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 try:
                     self._session(conn)
                 except OSError:
                     pass   # the client left; listen again like the instrument
+                finally:
+                    with self._lock:
+                        self._connected = False
 
     def _send_doc(self, conn: socket.socket, doc: dict, *, checksum: int | None = None) -> None:
         frame = self.format.encode(dumps(doc), checksum=checksum)
@@ -450,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         mock = build_from_args(args).start()
-    except (InterrogatorError, OSError) as exc:
+    except (InterrogatorError, ShapeError, OSError) as exc:   # e.g. a bad calibration file
         print(f'mock_odisi: {exc}', file=sys.stderr)
         return 2
     print(f'mock_odisi: listening on {args.host}:{mock.port}', flush=True)

@@ -8,6 +8,11 @@ insertion comes from the `insertion_m` parameter, or from a scripted triangle
 profile when `profile_period_s` > 0. Faults: the `faults` parameter schedules
 `kind@N`; setting `inject_fault` to a kind applies it at the next measurement.
 Without ROS: `python -m ctsdr_interrogator.mock_odisi`.
+
+/diagnostics: WARN while no client is connected; the measurements sent (rate, count)
+and the joint states heard, under the one FrameHealth rule: every joint state of the
+last 5 s refused (wrong joint name, no or non-finite position) is an ERROR, because the
+mock then silently ignores the drive.
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ import sys
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
@@ -25,8 +31,10 @@ from sensor_msgs.msg import JointState
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.mock_odisi import (DataSource, Fault, MockConfig, MockOdisi, ModelConfig,
                                           ModelSource, ScheduledFault, build_model)
-from ctsdr_shape.ros_node import declare, run
 from ctsdr_interrogator.sensing_model import scripted_insertion_m
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
+from ctsdr_shape.ros_node import declare, diagnostic_status, run
 
 
 class MockOdisiNode(Node):
@@ -34,55 +42,57 @@ class MockOdisiNode(Node):
         super().__init__('mock_odisi', **kwargs)
         d = ModelConfig()
         p = functools.partial(declare, self)
-        host = p('host', '127.0.0.1', 'address to bind (loopback by default)', True)
-        port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', True,
+        host = p('host', '127.0.0.1', 'address to bind (loopback by default)', read_only=True)
+        port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', read_only=True,
                  int_range=(0, 65535))
         model_cfg = ModelConfig(
-            channel=p('channel', d.channel, 'ODiSI channel 1..8', True, int_range=(1, 8)),
-            rate_hz=p('rate_hz', d.rate_hz, 'measurement rate [Hz]', True),
+            channel=p('channel', d.channel, 'ODiSI channel 1..8', read_only=True, int_range=(1, 8)),
+            rate_hz=p('rate_hz', d.rate_hz, 'measurement rate [Hz]', read_only=True),
             gauge_count=p('gauge_count', d.gauge_count, 'gauges, 1..38500 (25800 = 16.8 m '
-                          'ODiSI 6104 sensor)', True, int_range=(1, 38_500)),
-            pitch_m=p('gauge_pitch_m', d.pitch_m, 'gauge pitch [m]', True),
+                          'ODiSI 6104 sensor)', read_only=True, int_range=(1, 38_500)),
+            pitch_m=p('gauge_pitch_m', d.pitch_m, 'gauge pitch [m]', read_only=True),
             first_gauge_s_m=p('first_gauge_s_m', d.first_gauge_s_m, 'position of gauge 0 '
-                              '[m]', True),
+                              '[m]', read_only=True),
             lead_in_m=p('lead_in_m', d.lead_in_m, 'fiber from connector to CT-SDR entry [m]',
-                        True),
+                        read_only=True),
             base_s_m=p('base_s_m', d.base_s_m, 'fiber position of the steel-tube exit at full '
-                       'insertion = trajectory arc 0 [m]', True),
-            length_m=p('length_m', d.length_m, 'deployable instrument length [m]', True),
+                       'insertion = trajectory arc 0 [m]', read_only=True),
+            length_m=p('length_m', d.length_m, 'deployable instrument length [m]', read_only=True),
             straight_m=p('straight_m', d.straight_m, 'straight run of the J-trajectory [m]',
-                         True),
+                         read_only=True),
             tube_radius_m=p('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
-                            '0.039, R50 0.050, R117 0.117; 0 = straight)', True),
-            bend_sign=p('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y', True),
-            calibration_file=p('calibration_file', '', 'calibration YAML; empty = paper', True),
-            ideal=p('ideal', False, 'switch all paper effects and noise off', True),
+                            '0.039, R50 0.050, R117 0.117; 0 = straight)', read_only=True),
+            bend_sign=p('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y', read_only=True),
+            calibration_file=p('calibration_file', '', 'calibration YAML; empty = paper', read_only=True),
+            ideal=p('ideal', False, 'switch all paper effects and noise off', read_only=True),
             sensitivity=p('sensitivity', d.sensitivity, 'measured/true curvature (loose fit)',
-                          True),
+                          read_only=True),
             transition_m=p('transition_m', d.transition_m, 'length of the linear strain ramp '
-                           'at a curvature step [m]', True),
-            noise_ue=p('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]', True),
+                           'at a curvature step [m]', read_only=True),
+            noise_ue=p('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]', read_only=True),
             null_probability=p('null_probability', d.null_probability, 'chance a gauge reads '
-                               'null per measurement', True),
+                               'null per measurement', read_only=True),
             insertion_zero_m=p('insertion_zero_m', d.insertion_zero_m, 'joint position at '
-                               'which the tube starts to leave the steel tube [m]', True),
-            seed=p('seed', d.seed, 'noise seed', True))
+                               'which the tube starts to leave the steel tube [m]', read_only=True),
+            seed=p('seed', d.seed, 'noise seed', read_only=True))
         self._joint_name = p('joint_name', 'ctsdr_insertion', 'insertion joint in '
-                             'joint_states', True)
+                             'joint_states', read_only=True)
         self._joint_timeout_s = p('joint_states_timeout_s', 1.0, 'joint state older than '
-                                  'this is ignored [s]', True)
+                                  'this is ignored [s]', read_only=True)
         self._insertion_m = p('insertion_m', model_cfg.length_m + model_cfg.insertion_zero_m,
                               'insertion without joint_states [m]; default full')
         self._profile_period_s = p('profile_period_s', 0.0, '> 0: scripted triangle insertion '
                                    'with this period [s] when no joint_states')
         faults = p('faults', [''], 'scheduled faults kind@N; kinds: '
-                   + ', '.join(f.value for f in Fault), True)
+                   + ', '.join(f.value for f in Fault), read_only=True)
         p('inject_fault', '', 'set to a fault kind to apply it at the next measurement')
-        sequence_start = p('sequence_start', -1, '-1: sequence = periods since the epoch', True)
-        decimals = p('decimals', 2, 'strain decimals on the wire; -1 = full precision', True)
+        sequence_start = p('sequence_start', -1, '-1: sequence = periods since the epoch', read_only=True)
+        decimals = p('decimals', 2, 'strain decimals on the wire; -1 = full precision', read_only=True)
         export_file = p('export_file', '', 'stream this ODiSI export (.tsv) instead of the '
-                        'model', True)
-        replay_speed = p('replay_speed', 1.0, 'export replay rate / file rate', True)
+                        'model', read_only=True)
+        replay_speed = p('replay_speed', 1.0, 'export replay rate / file rate', read_only=True)
+        diagnostics_period_s = p('diagnostics_period_s', 1.0, '/diagnostics period [s]',
+                                 read_only=True, float_range=(0.05, 60.0))
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
@@ -96,20 +106,39 @@ class MockOdisiNode(Node):
         config = MockConfig(host=host, port=port, sequence_start=sequence_start,
                             decimals=None if decimals < 0 else decimals,
                             faults=tuple(ScheduledFault.parse(f) for f in faults if f))
-        self.mock = MockOdisi(source, config).start()
+        self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=None)
+        self._joint_health = FrameHealth(what='joint states', stale_timeout_s=None)
+        self._pending: dict[str, object] = {}
+        self.mock = MockOdisi(source, config, on_sent=self._on_sent).start()
         # best effort matches reliable and best-effort publishers alike; a stale joint
         # state times out anyway (joint_states_timeout_s)
         self.create_subscription(JointState, 'joint_states', self._on_joint_states,
                                  qos_profile_sensor_data)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.get_logger().info(f'mock ODiSI listening on {host}:{self.mock.port}')
+        # ros2/demos set_parameters_callback: validate the whole set, then apply it
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(diagnostics_period_s, self._publish_diagnostics)
+        self._endpoint = f'{host}:{self.mock.port}'
+        self.get_logger().info(f'mock ODiSI listening on {self._endpoint}')
+
+    def _on_sent(self, doc: dict) -> None:
+        if doc.get('message type') == 'measurement':
+            self._sent_health.accepted()
 
     def _on_joint_states(self, msg: JointState) -> None:
-        if self._joint_name in msg.name:
-            i = msg.name.index(self._joint_name)
-            if i < len(msg.position) and math.isfinite(msg.position[i]):
-                with self._lock:
-                    self._joint = (float(msg.position[i]), time.monotonic())
+        if self._joint_name not in msg.name:
+            self._joint_health.refused('no_joint', f'{self._joint_name!r} not in '
+                                       f'{list(msg.name)[:4]}')
+            return
+        i = msg.name.index(self._joint_name)
+        if i >= len(msg.position) or not math.isfinite(msg.position[i]):
+            self._joint_health.refused('bad_position', f'{self._joint_name} has no finite '
+                                       'position')
+            return
+        with self._lock:
+            self._joint = (float(msg.position[i]), time.monotonic())
+        self._joint_health.accepted()
 
     def _insertion(self, t_s: float) -> float:
         with self._lock:
@@ -121,22 +150,70 @@ class MockOdisiNode(Node):
             return scripted_insertion_m(t_s, full_m=self._full_m, period_s=period)
         return fixed
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
+    def _validate_parameters(self, params) -> SetParametersResult:
+        """Phase 1: check the whole set and change nothing."""
+        pending: dict[str, object] = {}
         for param in params:
             if param.name == 'inject_fault' and param.value:
                 try:
-                    self.mock.inject(Fault(param.value))
+                    pending['inject_fault'] = Fault(param.value)
                 except ValueError:
+                    self._pending = {}
                     return SetParametersResult(successful=False, reason=(
                         f'inject_fault {param.value!r}: expected one of '
                         f'{[f.value for f in Fault]}'))
-            elif param.name == 'insertion_m':
-                with self._lock:
-                    self._insertion_m = float(param.value)
-            elif param.name == 'profile_period_s':
-                with self._lock:
-                    self._profile_period_s = float(param.value)
+            elif param.name in ('insertion_m', 'profile_period_s'):
+                value = float(param.value)
+                if not math.isfinite(value) or (param.name == 'profile_period_s'
+                                                and value < 0.0):
+                    self._pending = {}
+                    return SetParametersResult(successful=False, reason=(
+                        f'{param.name} = {value}: expected a finite number'
+                        + (' >= 0' if param.name == 'profile_period_s' else '')))
+                pending[param.name] = value
+        self._pending = pending
         return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        """Phase 2: the set was accepted; apply what phase 1 checked."""
+        pending, self._pending = self._pending, {}
+        with self._lock:
+            self._insertion_m = pending.get('insertion_m', self._insertion_m)
+            self._profile_period_s = pending.get('profile_period_s', self._profile_period_s)
+        fault = pending.get('inject_fault')
+        if fault is not None:
+            self.mock.inject(fault)
+
+    def _publish_diagnostics(self) -> None:
+        stats = self.mock.stats
+        sent = self._sent_health.report()
+        joints = self._joint_health.report()
+        with self._lock:
+            joint = self._joint
+        fresh = joint is not None and time.monotonic() - joint[1] <= self._joint_timeout_s
+        source = ('joint_states' if fresh
+                  else 'profile' if self._profile_period_s > 0.0 else 'parameter')
+        if stats.connected:
+            level, message = Level.OK, f'streaming at {float(sent.values["rate [Hz]"]):.1f} Hz'
+        else:
+            level, message = Level.WARN, 'no client connected'
+        if joints.level > Level.OK:
+            message = f'{message}; {joints.message}'
+        values: dict[str, object] = {
+            'endpoint': self._endpoint, 'client connected': stats.connected,
+            'clients': stats.clients, 'measurements sent': stats.measurements_sent,
+            'faults done': ', '.join(stats.faults_done) or 'none',
+            'insertion source': source,
+            'insertion [m]': f'{self._insertion(0.0):.6f}' if source != 'profile' else 'profile',
+        }
+        values.update({f'joint states {k}': v for k, v in joints.values.items()})
+        report = HealthReport(worst(level, joints.level), message, sent.values)
+        array = DiagnosticArray(status=[diagnostic_status(
+            report, name=f'{self.get_name()}: mock ODiSI',
+            hardware_id=f'mock {self.mock.config.instrument.product} s/n '
+                        f'{self.mock.config.instrument.serial_number}', values=values)])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
 
     def destroy_node(self) -> None:
         self.mock.stop()
@@ -144,7 +221,8 @@ class MockOdisiNode(Node):
 
 
 def main(args=None) -> int:
-    return run(MockOdisiNode, 'mock_odisi', (InterrogatorError, OSError), args)
+    # ShapeError: a bad calibration_file, told in one line like any configuration error
+    return run(MockOdisiNode, 'mock_odisi', (InterrogatorError, ShapeError, OSError), args)
 
 
 if __name__ == '__main__':

@@ -31,8 +31,7 @@ import sys
 import threading
 import time
 
-import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -41,13 +40,17 @@ from std_msgs.msg import String, UInt8MultiArray
 
 from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_shape.ros_node import declare, run
+from ctsdr_shape.health import FrameHealth, HealthReport, Level, summarize_ms, worst
+from ctsdr_shape.ros_node import declare, diagnostic_status, run
 from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
                                         NotMeasuringPolicy, OdisiSession, RawFrameEvent,
                                         SessionConfig, StateEvent, StrainEvent, TareEvent)
 from ctsdr_interrogator.topics import channel_frame_id, channel_topic
 from ctsdr_interrogator.transport import TcpClient, TcpClientConfig
 from ctsdr_shape.strain_msg import frame_to_msg
+
+# A policy, not a fault: View-mode data is reported through the link state instead.
+_NOT_REFUSALS = {'not_measuring'}
 
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
@@ -72,38 +75,38 @@ class OdisiNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__('odisi_node', **kwargs)
         p = functools.partial(declare, self)
-        host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', True)
-        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', True,
+        host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', read_only=True)
+        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', read_only=True,
                  int_range=(1, 65535))
-        channels = p('channels', [1], 'active channels 1..8; one strain topic each', True)
+        channels = p('channels', [1], 'active channels 1..8; one strain topic each', read_only=True)
         frame_id = p('frame_id', 'ctsdr_fiber', 'header.frame_id of strain; _ch<N> appended '
-                     'when several channels are configured', True)
+                     'when several channels are configured', read_only=True)
         checksum_mode = p('checksum_mode', 'count', 'off | count (mismatches counted, kept) | '
                           'drop (mismatching messages dropped); runtime-settable')
         variant = p('checksum_variant', 'arc', f'CRC-16 variant over poly 0x8005: '
-                    f'{sorted(VARIANTS)} (unconfirmed; arc = CRC-16-ANSI reflected)', True)
+                    f'{sorted(VARIANTS)} (unconfirmed; arc = CRC-16-ANSI reflected)', read_only=True)
         coverage = p('checksum_coverage', 'json_crlf', 'bytes the checksum covers: json | '
-                     'json_crlf', True)
+                     'json_crlf', read_only=True)
         policy = p('not_measuring_policy', 'hold', 'measurements while the instrument is not '
                    'measuring (View mode): publish | drop | hold (released by a later '
                    'measuring metadata within hold_s); runtime-settable')
-        hold_s = p('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]', True)
-        hold_max = p('hold_max_frames', 400, 'hold policy: most frames kept', True)
+        hold_s = p('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]', read_only=True)
+        hold_max = p('hold_max_frames', 400, 'hold policy: most frames kept', read_only=True)
         hold_bytes = p('hold_max_bytes', 96 * 1024 * 1024, 'hold policy: most bytes of '
-                       'strain and quality kept (16 per gauge) [bytes]', True,
+                       'strain and quality kept (16 per gauge) [bytes]', read_only=True,
                        int_range=(1, 2**40))
         max_buffer = p('max_buffer_bytes', 4 * 1024 * 1024, 'framer bound [bytes]; a longer '
-                       'unterminated run is discarded and counted', True)
+                       'unterminated run is discarded and counted', read_only=True)
         honor_tz = p('honor_time_zone', False, "apply the measurement's 'time zone' offset "
-                     '(the guide says stamps are UTC; default ignores the field)', True)
-        self._publish_raw = p('publish_raw', False, 'publish every frame on ~/raw', True)
-        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', True,
+                     '(the guide says stamps are UTC; default ignores the field)', read_only=True)
+        self._publish_raw = p('publish_raw', False, 'publish every frame on ~/raw', read_only=True)
+        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', read_only=True,
                   int_range=(1, 10000))
-        connect_timeout = p('connect_timeout_s', 1.0, 'TCP connect timeout [s]', True)
-        backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', True)
+        connect_timeout = p('connect_timeout_s', 1.0, 'TCP connect timeout [s]', read_only=True)
+        backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', read_only=True)
         stale = p('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
-                  'disables (a stopped instrument may send nothing)', True)
-        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s], > 0', True)
+                  'disables (a stopped instrument may send nothing)', read_only=True)
+        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s], > 0', read_only=True)
         if not period > 0.0:   # a 0 s timer would keep the executor busy forever
             raise InterrogatorError(f'diagnostics_period_s = {period}: expected > 0')
 
@@ -133,7 +136,11 @@ class OdisiNode(Node):
                          if self._publish_raw else None)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._publish_state(LinkState.DISCONNECTED)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._pending_changes: dict[str, object] = {}
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        # Instrument silence is normal when stopped: the link state reports it, not staleness.
+        self.health = FrameHealth(what='messages', stale_timeout_s=None)
 
         self._publish_times_s: collections.deque[float] = collections.deque(maxlen=512)
         self._internal_errors = 0
@@ -149,8 +156,9 @@ class OdisiNode(Node):
         self.get_logger().info(f'streaming from ODiSI at {self._endpoint}, channels '
                                f'{list(self._channels)}')
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        changes = {}
+    def _validate_parameters(self, params) -> SetParametersResult:
+        """Phase 1 (ros2/demos): check the whole set, change nothing."""
+        changes: dict[str, object] = {}
         for param in params:
             try:
                 if param.name == 'checksum_mode':
@@ -159,11 +167,17 @@ class OdisiNode(Node):
                     changes['not_measuring_policy'] = _choice(param.value, NotMeasuringPolicy,
                                                               param.name)
             except InterrogatorError as exc:
+                self._pending_changes = {}
                 return SetParametersResult(successful=False, reason=str(exc))
+        self._pending_changes = changes
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        """Phase 2: the set was accepted; apply what phase 1 parsed."""
+        changes, self._pending_changes = self._pending_changes, {}
         if changes:
             with self._lock:
                 self._session.config = dataclasses.replace(self._session.config, **changes)
-        return SetParametersResult(successful=True)
 
     # -- reader thread ---------------------------------------------------------------
     def _on_connect(self) -> None:
@@ -181,10 +195,27 @@ class OdisiNode(Node):
         self._publish(events)
 
     def _on_bytes(self, data: bytes, received_ns: int) -> None:
+        started = time.perf_counter()
         try:
             with self._lock:
+                stats = self._session.stats
+                drops_before = dict(stats.drops)
                 events = self._session.feed(data, received_ns)
+                refused = {reason: count - drops_before.get(reason, 0)
+                           for reason, count in stats.drops.items()
+                           if count != drops_before.get(reason, 0)
+                           and reason not in _NOT_REFUSALS}
+                last_drop = stats.last_drop
             self._publish(events)
+            # latency: from these bytes' arrival to their strain being published
+            latency_s = time.perf_counter() - started
+            for reason, count in refused.items():
+                detail = last_drop.partition(': ')[2] if last_drop.startswith(reason) else ''
+                for _ in range(count):
+                    self.health.refused(reason, detail)
+            for event in events:
+                if isinstance(event, StrainEvent):
+                    self.health.accepted(latency_s)
         except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
             if not self.context.ok():
                 return  # shutting down: the context went away under a publish
@@ -227,9 +258,9 @@ class OdisiNode(Node):
             stats = s.stats
             measurements = stats.messages['measurement']
             published = sum(stats.published.values())
-            parse = np.array(stats.parse_times_s) * 1e3
-            publish = np.array(self._publish_times_s) * 1e3
-            values = {
+            parse = summarize_ms(stats.parse_times_s)
+            publish = summarize_ms(self._publish_times_s)
+            values: dict[str, object] = {
                 'endpoint': self._endpoint, 'state': s.state.value,
                 'connected': str(self._client.connected), 'connects': stats.connects,
                 'disconnects': stats.disconnects, 'connect attempts': self._client.attempts,
@@ -239,7 +270,7 @@ class OdisiNode(Node):
                 'sequence gaps': s.gaps, 'sequence missing': s.missing,
                 'sequence restarts': sum(t.restarts for t in s.sequences.values()),
                 'frames': stats.frames, 'bytes received': stats.bytes_received,
-                'dropped': stats.dropped, 'held (not measuring)': s.held,
+                'dropped': stats.dropped, 'held frames': s.held,
                 'held bytes': s.held_bytes,
                 'released from hold': stats.released_from_hold,
                 'layout changes': stats.layout_changes,
@@ -251,6 +282,7 @@ class OdisiNode(Node):
                     f'{k} x{v}' for k, v in stats.checksum_candidates.most_common()) or 'none',
                 'garbage bytes': stats.leading_garbage_bytes + s.framer.stats.overflow_bytes,
                 'buffered bytes': s.framer.buffered_bytes,
+                'last drop': stats.last_drop or 'none',
             }
             for reason, count in sorted(stats.drops.items()):
                 values[f'drop {reason}'] = count
@@ -262,12 +294,13 @@ class OdisiNode(Node):
         last_t, last_measurements, last_published = self._last_diag
         dt = max(now - last_t, 1e-6)
         rate = (measurements - last_measurements) / dt
-        values['message rate (Hz)'] = f'{rate:.2f}'
-        values['publish rate (Hz)'] = f'{(published - last_published) / dt:.2f}'
+        values['message rate [Hz]'] = f'{rate:.2f}'
+        values['publish rate [Hz]'] = f'{(published - last_published) / dt:.2f}'
         for name, times in (('parse', parse), ('publish', publish)):
-            if times.size:
-                values[f'{name} time mean/p95/max (ms)'] = (
-                    f'{times.mean():.2f}/{np.percentile(times, 95):.2f}/{times.max():.2f}')
+            if times.count:
+                values[f'{name} time mean [ms]'] = f'{times.mean_ms:.3f}'
+                values[f'{name} time p95 [ms]'] = f'{times.p95_ms:.3f}'
+                values[f'{name} time max [ms]'] = f'{times.max_ms:.3f}'
         self._last_diag = (now, measurements, published)
         if dropped > self._drops_logged:
             self._drops_logged = dropped
@@ -275,17 +308,20 @@ class OdisiNode(Node):
                                       throttle_duration_sec=10.0)
 
         if state is LinkState.DISCONNECTED:
-            level, message = DiagnosticStatus.ERROR, 'not connected'
+            level, message = Level.ERROR, 'not connected'
         elif state is not LinkState.MEASURING:
-            level, message = DiagnosticStatus.WARN, f'connected, instrument {state.value}'
+            level, message = Level.WARN, f'connected, instrument {state.value}'
         elif rate == 0.0:
-            level, message = DiagnosticStatus.WARN, 'measuring but no measurements'
+            level, message = Level.WARN, 'measuring but no measurements'
         else:
-            level, message = DiagnosticStatus.OK, f'measuring at {rate:.1f} Hz'
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: ODiSI stream',
-                                  message=message, hardware_id=hardware_id,
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        msg = DiagnosticArray(status=[status])
+            level, message = Level.OK, f'measuring at {rate:.1f} Hz'
+        frames = self.health.report()
+        if frames.level > Level.OK:
+            message = f'{message}; {frames.message}'
+        report = HealthReport(worst(level, frames.level), message, frames.values)
+        msg = DiagnosticArray(status=[diagnostic_status(
+            report, name=f'{self.get_name()}: ODiSI stream', hardware_id=hardware_id,
+            values=values)])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(msg)
 

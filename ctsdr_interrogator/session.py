@@ -177,9 +177,12 @@ class SessionStats:
     disconnects: int = 0
     parse_times_s: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=512))
+    last_drop: str = ''      # '<reason>: <detail>' of the latest drop that had a detail
 
-    def drop(self, reason: DropReason) -> None:
+    def drop(self, reason: DropReason, detail: str = '') -> None:
         self.drops[reason.value] += 1
+        if detail:
+            self.last_drop = f'{reason.value}: {detail}'
 
     @property
     def dropped(self) -> int:
@@ -308,10 +311,10 @@ class OdisiSession:
                 return self._tare(message)
             return self._acknowledgement(message)
         except DecodeError as exc:
-            self.stats.drop(exc.reason)
+            self.stats.drop(exc.reason, exc.detail)
             return []
-        except Exception:  # noqa: BLE001 - one frame's bug must not lose the rest of the read
-            self.stats.drop(DropReason.INTERNAL_ERROR)
+        except Exception as exc:  # noqa: BLE001 - one frame's bug must not lose the rest of the read
+            self.stats.drop(DropReason.INTERNAL_ERROR, repr(exc))
             return []
 
     def _probe_candidates(self, json_text: bytes, received: int) -> None:
@@ -428,7 +431,7 @@ class OdisiSession:
             try:
                 released.extend(self._strain(m))
             except DecodeError as exc:   # the releasing metadata does not describe it
-                self.stats.drop(exc.reason)
+                self.stats.drop(exc.reason, exc.detail)
                 continue
             self.stats.released_from_hold += 1
         return released

@@ -99,10 +99,12 @@ class TcpClient:
             sock.settimeout(self.config.recv_timeout_s)
             _enable_keepalive(sock, self.config)
             self.connected = True
-            self._on_connect()
-            last_data = time.monotonic()
             reason = 'stopped'
             try:
+                # inside the try: if on_connect raises, on_disconnect still runs, so the
+                # session never stays CONNECTED while this thread reconnects
+                self._on_connect()
+                last_data = time.monotonic()
                 while not self._stop.is_set():
                     try:
                         data = sock.recv(self.config.recv_bytes)
@@ -121,6 +123,9 @@ class TcpClient:
                     last_data = time.monotonic()
                     self._got_data = True
                     self._on_bytes(data, time.time_ns())
+            except Exception as exc:
+                reason = f'internal error: {exc!r}'
+                raise
             finally:
                 self.connected = False
                 self._on_disconnect(reason)

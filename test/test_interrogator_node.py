@@ -137,7 +137,7 @@ def test_node_publishes_what_the_mock_sent(ros):
         assert diag['_hardware_id'] == 'ODiSI 6104 s/n MOCK-0001'
         assert diag['_level'] == 0 and diag['dropped'] == '0'
         assert diag['checksum mismatches'] == '0' and int(diag['checksum checked']) > 10
-        assert 'parse time mean/p95/max (ms)' in diag
+        assert 'parse time p95 [ms]' in diag and 'latency p95 [ms]' in diag
     finally:
         mock.stop()
 
@@ -355,3 +355,136 @@ def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env):
          'channels:=[1, 1]'], env=ros_env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 1, (result.returncode, result.stdout, result.stderr)
     assert 'channel numbers 1..8' in result.stdout + result.stderr
+
+
+class StreamingServer:
+    """A peer that sends `head` on connect, then `frame_of(i)` every 32 ms."""
+
+    def __init__(self, head: bytes, frame_of) -> None:
+        import threading
+
+        self._sock = socket.create_server(('127.0.0.1', 0))
+        self._sock.settimeout(0.2)
+        self.port = self._sock.getsockname()[1]
+        self._head, self._frame_of = head, frame_of
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except socket.timeout:
+                continue
+            with conn:
+                try:
+                    conn.sendall(self._head)
+                    i = 0
+                    while not self._stop.wait(0.032):
+                        conn.sendall(self._frame_of(i))
+                        i += 1
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._sock.close()
+
+
+def test_diagnostics_say_error_while_every_measurement_is_dropped(ros):
+    """Measuring, connected, receiving at 31 Hz, publishing nothing: that is an ERROR."""
+    from interrogator_helpers import measurement_frame, session_stream
+
+    context, executor, add = ros
+    # the metadata describes 20 gauges; every measurement carries 19
+    server = StreamingServer(session_stream(0), lambda i: measurement_frame(i, count=19))
+    try:
+        probe = Probe(context)
+        add(probe.node)
+        add(start_odisi_node(context, server.port, diagnostics_period_s=0.2))
+        assert spin_until(executor, lambda: int(probe.diag().get('drop metadata_mismatch', 0))
+                          > 20 and probe.diag().get('_level') == 2, TIMEOUT_S), probe.diag()
+        status = probe.diagnostics[-1].status[0]
+        assert 'measuring' in status.message and 'metadata_mismatch' in status.message
+        assert 'describes 20' in probe.diag()['last refusal']
+        assert probe.strain == []
+    finally:
+        server.close()
+
+
+def _mock_node(context, **params):
+    from rclpy.parameter import Parameter
+
+    from ctsdr_interrogator.mock_odisi_node import MockOdisiNode
+
+    overrides = {'port': 0, 'gauge_count': 300, 'diagnostics_period_s': 0.2, **params}
+    return MockOdisiNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+
+
+def test_mock_node_a_rejected_batch_changes_nothing(rclpy_context):
+    """Validate in on_set, apply in post_set: a batch with one bad value leaves the state
+    and the parameters as they were (issue 8, review finding 10)."""
+    from rclpy.parameter import Parameter
+
+    node = _mock_node(rclpy_context, insertion_m=0.045)
+    try:
+        result = node.set_parameters_atomically([Parameter('insertion_m', value=0.010),
+                                                 Parameter('inject_fault', value='bogus')])
+        assert not result.successful and 'bogus' in result.reason
+        assert node.get_parameter('insertion_m').value == 0.045
+        assert node._insertion(0.0) == 0.045
+        result = node.set_parameters_atomically([Parameter('insertion_m', value=0.010),
+                                                 Parameter('inject_fault', value='garbage')])
+        assert result.successful and node._insertion(0.0) == 0.010
+    finally:
+        node.destroy_node()
+
+
+def test_mock_node_diagnostics_say_error_when_it_ignores_every_joint_state(ros):
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    context, executor, add = ros
+    mock_node = add(_mock_node(context))
+    probe = Probe(context)
+    add(probe.node)
+    driver = add(Node('fake_drive', context=context))
+    joints = driver.create_publisher(JointState, 'joint_states', 10)
+
+    def mock_status():
+        for array in reversed(probe.diagnostics):
+            for status in array.status:
+                if status.name.startswith('mock_odisi'):
+                    return status
+        return None
+
+    def refused_all() -> bool:
+        joints.publish(JointState(name=['insertion'], position=[0.01]))   # wrong name
+        status = mock_status()
+        return status is not None and status.level[0] == 2
+    assert spin_until(executor, refused_all, TIMEOUT_S), mock_status()
+    status = mock_status()
+    assert 'no_joint' in status.message and 'no client connected' in status.message
+    values = {kv.key: kv.value for kv in status.values}
+    assert values['insertion source'] == 'parameter'
+    assert int(values['joint states refused in window']) > 0
+    assert mock_node.mock.stats.connected is False
+
+
+@pytest.mark.parametrize('argv', [
+    ['-m', 'ctsdr_interrogator.mock_odisi', '--port', '0', '--calibration', '{bad}'],
+    ['-m', 'ctsdr_interrogator.mock_odisi_node', '--ros-args', '-p', 'port:=0',
+     '-p', 'calibration_file:={bad}'],
+])
+def test_mock_with_a_bad_calibration_says_so_in_one_line(argv, ros_env, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('ctsdr_calibration: 1\nunits: {}\n')
+    result = subprocess.run([sys.executable] + [a.format(bad=bad) for a in argv], env=ros_env,
+                            capture_output=True, text=True, timeout=60)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0 and 'Traceback' not in output, output
+    (line,) = [ln for ln in output.splitlines() if ln.startswith('mock_odisi: ')]
+    assert 'calibration' in line, output

@@ -133,3 +133,27 @@ def test_a_dead_peer_is_noticed_in_seconds_by_tcp_keepalive(monkeypatch):
         server.close()
     keepalive, idle_s, interval_s, count = opts[0]
     assert keepalive and idle_s + interval_s * count <= 10
+
+
+def test_an_on_connect_that_raises_still_reports_the_disconnect():
+    """Otherwise the session stays CONNECTED while the thread reconnects."""
+    server = Server(b'x')
+    calls: list[str] = []
+
+    def on_connect() -> None:
+        calls.append('connect')
+        if calls.count('connect') == 1:
+            raise RuntimeError('simulated bug')
+
+    tcp = TcpClient(TcpClientConfig(port=server.port, backoff_initial_s=0.05),
+                    on_connect=on_connect, on_bytes=lambda data, _: None,
+                    on_disconnect=lambda reason: calls.append(f'disconnect {reason}'))
+    tcp.start()
+    try:
+        assert wait_for(lambda: calls.count('connect') >= 2)
+    finally:
+        tcp.stop()
+        server.close()
+    assert calls[0] == 'connect'
+    assert calls[1].startswith('disconnect internal error') and 'simulated bug' in calls[1]
+    assert tcp.connected is False
