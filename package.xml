@@ -10,7 +10,11 @@
   <maintainer email="ctsdr@example.org">ctsdr developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every runtime import, by its rosdep key (test/test_package_deps.py checks it).
+       fastcrc has no rosdep key: it is optional (pip), checksum.py falls back to a table. -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
@@ -24,9 +28,11 @@
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>rosbags</exec_depend>
+  <exec_depend>python3-orjson</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
