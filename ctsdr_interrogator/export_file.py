@@ -30,7 +30,7 @@ import numpy as np
 
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.protocol import FLOAT32_MAX, utc_offset_s
-from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain import StrainFrame, position_order
 
 _DASHES = re.compile(r'^\s*-{3,}\s*$')
 _NAN_CELLS = ('', 'nan', 'NaN', 'NAN')
@@ -152,11 +152,11 @@ def _frames(x_m: np.ndarray, rows: Iterable[tuple[int, np.ndarray]],
             frame_id: str) -> Iterator[StrainFrame]:
     # A gages file lists its gages before its segments, wherever they lie; the strain
     # contract wants s increasing.
-    order = np.argsort(x_m, kind='stable')
-    s_m = x_m[order]
+    order = position_order(x_m)
+    s_m = x_m if order is None else x_m[order]
     for stamp, row in rows:
         yield StrainFrame.create(stamp_ns=int(stamp), frame_id=frame_id, s_m=s_m,
-                                 strain_ue=row[order])
+                                 strain_ue=row if order is None else row[order])
 
 
 def open_export(path: str | Path) -> ExportStream:

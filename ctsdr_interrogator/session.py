@@ -36,7 +36,7 @@ from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReaso
                                          JsonLoads, Measurement, Metadata, SensorConfig,
                                          SystemStatus, Tare, UINT32_MODULUS, decode_message,
                                          parse_checksum)
-from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain import StrainFrame, position_order
 
 
 class LinkState(enum.Enum):
@@ -204,10 +204,8 @@ class _Layout(NamedTuple):
     @classmethod
     def of(cls, sensor: SensorConfig) -> '_Layout':
         positions = sensor.positions_m()
-        if positions.size < 2 or bool(np.all(np.diff(positions) > 0.0)):
-            return cls(sensor, positions, None)
-        order = np.argsort(positions, kind='stable')
-        return cls(sensor, positions[order], order)
+        order = position_order(positions)
+        return cls(sensor, positions if order is None else positions[order], order)
 
     def arrange(self, values: np.ndarray) -> np.ndarray:
         return values if self.order is None else values[self.order]

@@ -32,6 +32,18 @@ def split_stamp_ns(stamp_ns: int) -> tuple[int, int]:
     return divmod(value, NS_PER_S)
 
 
+def position_order(positions_m: np.ndarray) -> np.ndarray | None:
+    """The stable order that sorts gauge positions, or None when they already increase.
+
+    The strain contract wants s increasing, while ODiSI lists gages before segments
+    wherever they lie: the decoder and the export reader both sort with this.
+    """
+    positions = np.asarray(positions_m)
+    if positions.size < 2 or bool(np.all(np.diff(positions) > 0.0)):
+        return None
+    return np.argsort(positions, kind='stable')
+
+
 @dataclass(frozen=True)
 class StrainFrame:
     """One measurement. Arrays are float64, 1-D and of equal length.

@@ -13,9 +13,12 @@ import shutil
 import sys
 from pathlib import Path
 
+from rosbags.rosbag2 import WriterError
+
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.export_file import open_export
 from ctsdr_interrogator.topics import channel_frame_id, channel_topic
+from ctsdr_shape.errors import ShapeError
 from ctsdr_tools.strain_bag import STORAGES, write_strain_bag
 
 
@@ -64,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
                for e in exports}
     try:
         count = write_strain_bag(args.output, streams, storage=args.storage)
-    except InterrogatorError as exc:   # a bad row deep in a file: no half bag left behind
+    except (InterrogatorError, ShapeError, OSError, WriterError) as exc:
+        # a bad row deep in a file (InterrogatorError), a row the strain message cannot
+        # carry (ShapeError: a stamp past 2038), an unwritable output or a full disk:
+        # one line, and no half bag left behind
         shutil.rmtree(args.output, ignore_errors=True)
         print(f'import-odisi: {exc}; no bag written', file=sys.stderr)
         return 1

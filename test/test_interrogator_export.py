@@ -226,3 +226,27 @@ def test_a_bad_row_deep_in_the_file_leaves_no_half_bag(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f'{path.name}:{len(lines) - 1}' in err and 'no bag written' in err
     assert not bag.exists()
+
+
+def test_a_row_dated_past_2038_leaves_no_half_bag(tmp_path, capsys):
+    """ShapeError from deep in the stream (a stamp a ROS time cannot hold): one line, no bag."""
+    stamps, strain = sample(6)
+    stamps[4] = 4_102_444_800 * 10**9            # 2100-01-01
+    path = write_export(tmp_path / 'late_ch1_full.tsv', header=default_header(),
+                        x_m=np.arange(12) * 0.65e-3, stamps_ns=stamps, strain_ue=strain)
+    bag = tmp_path / 'bag'
+    assert cli.main(['import-odisi', str(path), '-o', str(bag)]) == 1
+    err = capsys.readouterr().err
+    assert 'import-odisi: ' in err and '2038' in err and 'no bag written' in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not bag.exists()
+
+
+def test_an_unwritable_output_is_one_line_not_a_traceback(tmp_path, capsys):
+    path, *_ = gages_file(tmp_path)
+    blocker = tmp_path / 'not_a_dir'
+    blocker.write_text('x')
+    assert cli.main(['import-odisi', str(path), '-o', str(blocker / 'bag')]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('import-odisi: ') and 'no bag written' in err, err
+    assert blocker.read_text() == 'x'
