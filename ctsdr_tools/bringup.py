@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -50,13 +49,6 @@ def ros_parameter_args(parameters: Mapping[str, object]) -> list[str]:
             text = repr(value)
         args += ['-p', f'{name}:={text}']
     return args
-
-
-def free_tcp_port(host: str = '127.0.0.1') -> int:
-    """A port that was free on `host` a moment ago (for a server we start next)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
 
 
 class ProcessGroup:

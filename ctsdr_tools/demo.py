@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ctsdr_shape.trajectory import JTrajectory
-from ctsdr_tools.bringup import BringupError, ProcessGroup, free_tcp_port
+from ctsdr_tools.bringup import BringupError, ProcessGroup
 
 LENGTH_M = 0.045
 STRAIGHT_M = 0.015
@@ -36,19 +36,25 @@ DRILL_RAD_S = 320.0 * 2.0 * math.pi / 60.0
 
 
 class PaperRow(NamedTuple):
+    """One row of the paper's Table I, as printed (its percentages are its own rounding)."""
+
     label: str
     radius_m: float
     tip_error_mm: float
+    tip_error_pct: float
     shape_error_mm: float
+    shape_error_pct: float
+    condition: str
 
 
-# Table I of the paper: free-space bending (R117, R50, R39) and the straight baseline
-# (R-infinity, drilled in Sawbones).
+# Table I of the paper, figures as printed: free-space bending (R117, R50, R39); the
+# paper has no free-bending straight run, so R-inf compares with its straight drilling
+# result in Sawbones (R_inf, "w/ Sawbones").
 PAPER_TABLE = (
-    PaperRow('R117', 0.117, 0.97, 0.59),
-    PaperRow('R50', 0.050, 0.78, 0.67),
-    PaperRow('R39', 0.039, 1.32, 0.41),
-    PaperRow('R-inf', math.inf, 0.20, 0.07),
+    PaperRow('R117', 0.117, 0.97, 2.14, 0.59, 1.31, 'free bending'),
+    PaperRow('R50', 0.050, 0.78, 1.73, 0.67, 1.49, 'free bending'),
+    PaperRow('R39', 0.039, 1.32, 2.92, 0.41, 0.92, 'free bending'),
+    PaperRow('R-inf', math.inf, 0.20, 0.44, 0.07, 0.16, 'drilled in Sawbones'),
 )
 
 
@@ -137,18 +143,22 @@ def _wait_for_path(path: FsPath, group: ProcessGroup, timeout_s: float = 15.0) -
 def _run_tube(group: ProcessGroup, rig, row: PaperRow, steps_m: list[float],
               args: argparse.Namespace) -> TubeResult:
     radius = 0.0 if math.isinf(row.radius_m) else row.radius_m
-    port = free_tcp_port()
-    print(f'[demo] {row.label}: mounting the tube (mock_odisi on 127.0.0.1:{port})', flush=True)
-    started = [
-        group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
-                         {'port': port, 'tube_radius_m': radius}),
-        group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
-                         {'host': '127.0.0.1', 'port': port}),
-        group.start_node('shape_node', 'ctsdr_shape.shape_node',
-                         {'planned_enabled': True, 'planned_radius_m': radius,
-                          'planned_straight_m': STRAIGHT_M, 'length_m': LENGTH_M}),
-    ]
+    # The mock binds port 0 and reports the port it got: no free-port-then-bind race.
+    started_ns = time.time_ns()
+    started = [group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
+                                {'port': 0, 'tube_radius_m': radius,
+                                 'diagnostics_period_s': 0.2})]
     try:
+        port = rig.wait_for_mock_port(started_ns, group.check_alive)
+        print(f'[demo] {row.label}: mounting the tube (mock_odisi on 127.0.0.1:{port})',
+              flush=True)
+        started += [
+            group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
+                             {'host': '127.0.0.1', 'port': port}),
+            group.start_node('shape_node', 'ctsdr_shape.shape_node',
+                             {'planned_enabled': True, 'planned_radius_m': radius,
+                              'planned_straight_m': STRAIGHT_M, 'length_m': LENGTH_M}),
+        ]
         rig.wait_for_shapes(group.check_alive)
         recording = None
         for target in steps_m:
@@ -175,15 +185,15 @@ def print_table(results: list[TubeResult]) -> None:
     print()
     print('Tip and shape errors at full insertion (L = 45 mm), vs the paper\'s Table I')
     print(f'{"trajectory":<10} {"frames":>6}  {"tip error mm [%]":>18}  {"shape error mm [%]":>19}'
-          f'  {"paper tip":>16}  {"paper shape":>16}')
+          f'  {"paper tip":>16}  {"paper shape":>16}  paper condition')
     paper = {row.label: row for row in PAPER_TABLE}
     for result in results:
         row = paper[result.label]
         tip, shape = result.tip_error_mm, result.shape_error_mm
         print(f'{row.label:<10} {result.frames:>6}  {tip:>8.2f} [{tip * pct:5.2f} %]  '
               f'{shape:>9.2f} [{shape * pct:5.2f} %]  {row.tip_error_mm:>6.2f} '
-              f'[{row.tip_error_mm * pct:5.2f} %]  {row.shape_error_mm:>6.2f} '
-              f'[{row.shape_error_mm * pct:5.2f} %]')
+              f'[{row.tip_error_pct:5.2f} %]  {row.shape_error_mm:>6.2f} '
+              f'[{row.shape_error_pct:5.2f} %]  {row.condition}')
     print()
 
 

@@ -49,6 +49,8 @@ class RigClient:
         self.node.create_subscription(JointState, 'joint_states', self._on_joint, reliable)
         # drive_node reports the device state (IDLE, HOMING, ...) on /diagnostics
         self._device: tuple[float, dict[str, str]] = (-math.inf, {})
+        # mock_odisi reports the endpoint it bound (it starts on port 0): (stamp ns, values)
+        self._mock: tuple[int, dict[str, str]] = (-1, {})
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                       reliable)
         self.node.create_subscription(Path, 'shape', self.shapes.append, reliable)
@@ -73,6 +75,19 @@ class RigClient:
         for status in msg.status:
             if status.name.startswith('ctsdr_drive'):
                 self._device = (time.monotonic(), {kv.key: kv.value for kv in status.values})
+            elif status.name.startswith('mock_odisi'):
+                stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                self._mock = (stamp_ns, {kv.key: kv.value for kv in status.values})
+
+    def wait_for_mock_port(self, started_ns: int, check: Callable[[], None]) -> int:
+        """The port a mock_odisi started at wall time `started_ns` reports having bound.
+
+        The stamp, not the arrival, tells a new mock from the one stopped before it, whose
+        last diagnostics may still be queued.
+        """
+        self.spin_until(lambda: self._mock[0] >= started_ns and 'endpoint' in self._mock[1],
+                        30.0, 'mock_odisi to report its port', check)
+        return int(self._mock[1]['endpoint'].rsplit(':', 1)[1])
 
     def device_state_since(self, since_monotonic: float) -> str:
         received, values = self._device
