@@ -1,6 +1,6 @@
 """Reader and writer of ODiSI export files (.tsv), ROS-free.
 
-Layout (../shared/reference/odisi-streaming.md, "Export files"): a header block
+Layout (docs/odisi-streaming.md, "Export files"): a header block
 of `Key:<TAB>value` lines ended by a line of dashes; then label rows - `Gage/
 Segment Name` (gages files), `Tare`, `x-axis` (positions) - and one row per
 measurement: timestamp, `measurement`, sensor type, values. Columns 0-2 are

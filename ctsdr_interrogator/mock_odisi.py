@@ -3,7 +3,7 @@
 Run without ROS:  python -m ctsdr_interrogator.mock_odisi --help
 As a ROS node (insertion from joint_states): mock_odisi (mock_odisi_node.py).
 
-Behaviour, as the real instrument (../shared/reference/odisi-streaming.md):
+Behaviour, as the real instrument (docs/odisi-streaming.md):
 binds 127.0.0.1:50000 by default, serves one client at a time; on connect it
 sends the acknowledgement. The first client then sees the user press Arm
 (metadata `stopped`, a tare per channel) and Start (metadata `measuring`);

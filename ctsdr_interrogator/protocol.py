@@ -1,6 +1,6 @@
 """ODiSI Measurement Streaming Protocol: message records, decoding and encoding, no ROS.
 
-Decoding follows ../shared/reference/odisi-streaming.md. Plain functions with an
+Decoding follows docs/odisi-streaming.md. Plain functions with an
 explicit receive time (nmea_navsat_driver style): `decode_message(json_text,
 received_ns=...)` returns one of `Acknowledgement`, `Metadata`, `Measurement`,
 `Tare` or raises `DecodeError` carrying a `DropReason`, so the caller can count
