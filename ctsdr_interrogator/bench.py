@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
 from typing import Callable
 
@@ -25,6 +24,7 @@ from ctsdr_interrogator.protocol import (FrameFormat, Instrument, SystemStatus, 
                                          measurement_document, metadata_document,
                                          values_for_json)
 from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
+from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.strain_msg import frame_to_msg
 
 FRAME_BUDGET_MS = 1000.0 / 31.25
@@ -63,9 +63,9 @@ def _time_ms(fn: Callable[[bytes], object], items: list[bytes], repeat: int) -> 
     return out
 
 
-def _summary(times: list[float]) -> tuple[float, float]:
-    ordered = sorted(times)
-    return statistics.median(ordered), ordered[int(0.95 * (len(ordered) - 1))]
+def _summary(times_ms: list[float]) -> tuple[float, float]:
+    summary = summarize_ms(t * 1e-3 for t in times_ms)
+    return summary.median_ms, summary.p95_ms
 
 
 def bench(gauges: int, repeat: int) -> None:

@@ -12,13 +12,13 @@ Prints median and p95 in milliseconds and the baseline / ours ratio.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from typing import Callable
 
 import numpy as np
 
 from ctsdr_shape.calibration import paper_calibration
+from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.path_cdr import serialize_planar_path
 from ctsdr_shape.reconstruction import RegionOfInterest, integrate_forward_euler, reconstruct
 
@@ -33,8 +33,8 @@ def timed(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
         start = time.perf_counter()
         fn()
         samples.append(time.perf_counter() - start)
-    samples.sort()
-    return statistics.median(samples) * 1e3, samples[int(0.95 * (len(samples) - 1))] * 1e3
+    summary = summarize_ms(samples)
+    return summary.median_ms, summary.p95_ms
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,6 +20,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
+from ctsdr_shape.strain_msg import stamp_to_ns
+
 INSERTION_JOINT = 'ctsdr_insertion'
 DRILL_JOINT = 'ctsdr_drill'
 
@@ -76,8 +78,8 @@ class RigClient:
             if status.name.startswith('ctsdr_drive'):
                 self._device = (time.monotonic(), {kv.key: kv.value for kv in status.values})
             elif status.name.startswith('mock_odisi'):
-                stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-                self._mock = (stamp_ns, {kv.key: kv.value for kv in status.values})
+                self._mock = (stamp_to_ns(msg.header.stamp),
+                              {kv.key: kv.value for kv in status.values})
 
     def wait_for_mock_port(self, started_ns: int, check: Callable[[], None]) -> int:
         """The port a mock_odisi started at wall time `started_ns` reports having bound.
