@@ -20,9 +20,10 @@ from typing import Callable
 import orjson
 
 from ctsdr_interrogator.mock_odisi import ModelConfig, build_model
-from ctsdr_interrogator.protocol import (FrameFormat, Instrument, SystemStatus, dumps,
-                                         measurement_document, metadata_document,
-                                         values_for_json)
+from ctsdr_interrogator.checksum import FrameFormat
+from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
+                                         metadata_document, values_for_json)
+from ctsdr_interrogator.protocol import SystemStatus
 from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
 from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.strain_msg import frame_to_msg

@@ -15,9 +15,11 @@ reference the tests hold it to, and serves any variant fastcrc lacks.
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
 from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
 
 try:  # a missing wheel must not stop the node; the table version is just slower
     from fastcrc import crc16 as _fast
@@ -117,3 +119,30 @@ def format_checksum(value: int) -> bytes:
 
 def covered_bytes(json_text: bytes, coverage: Coverage) -> bytes:
     return json_text + b'\r\n' if coverage is Coverage.JSON_CRLF else json_text
+
+
+@dataclass(frozen=True)
+class FrameFormat:
+    """How frames are checksummed (both ends must agree until the variant is known)."""
+
+    variant: str = 'arc'
+    coverage: Coverage = Coverage.JSON_CRLF
+    _crc: Callable[[bytes], int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, '_crc', crc16_function(self.variant))
+
+    def checksum(self, json_text: bytes) -> int:
+        return self._crc(covered_bytes(json_text, self.coverage))
+
+    def encode(self, json_text: bytes, *, checksum: int | None = None) -> bytes:
+        """JSON + CRLF + 4 hex + NUL; `checksum` overrides the computed one (fault injection)."""
+        value = self.checksum(json_text) if checksum is None else checksum
+        return json_text + CHECKSUM_SEPARATOR + format_checksum(value) + TERMINATOR
+
+
+def parse_checksum(digits: bytes) -> int:
+    try:
+        return int(digits, 16)
+    except ValueError:
+        raise InterrogatorError(f'checksum {digits!r} is not hexadecimal') from None

@@ -38,11 +38,11 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from ctsdr_interrogator.checksum import Coverage
-from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Instrument, Segment,
-                                         SensorConfig, SystemStatus, dumps, measurement_document,
+from ctsdr_interrogator.checksum import Coverage, FrameFormat
+from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
                                          metadata_document, tare_document, values_for_json)
+from ctsdr_interrogator.errors import InterrogatorError
+from ctsdr_interrogator.protocol import UINT32_MODULUS, Segment, SensorConfig, SystemStatus
 from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,
                                               scripted_insertion_m, tube_radius_m)
 from ctsdr_shape.calibration import load_calibration, paper_calibration

@@ -1,11 +1,11 @@
-"""ODiSI Measurement Streaming Protocol: message records, decoding and encoding, no ROS.
+"""ODiSI Measurement Streaming Protocol: message records and decoding, no ROS.
 
 Decoding follows docs/odisi-streaming.md. Plain functions with an
 explicit receive time (nmea_navsat_driver style): `decode_message(json_text,
 received_ns=...)` returns one of `Acknowledgement`, `Metadata`, `Measurement`,
 `Tare` or raises `DecodeError` carrying a `DropReason`, so the caller can count
-what it drops by reason. Encoding (`*_document`, `encode_frame`) serves the mock
-instrument, the tests and the benchmark, so all of them speak the same bytes.
+what it drops by reason. The encoding side (the instrument's `*_document`s, for
+the mock, the tests and the benchmark) is `encoding.py`.
 
 Units: the wire carries mm (locations, pitch), m (length) and microstrain; the
 records here carry metres and microstrain.
@@ -17,15 +17,13 @@ import datetime as _dt
 import enum
 import math
 import re
-from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence, Union
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Union
 
 import numpy as np
 import orjson
 
-from ctsdr_interrogator.checksum import Coverage, covered_bytes, crc16_function, format_checksum
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.strain import NS_PER_S, split_stamp_ns
 
@@ -487,116 +485,3 @@ def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
         product=text('product'), file_type=text('file type'),
         software_version=text('software version'), hardware_version=text('hardware version'),
         json_text=bytes(json_text), received_ns=received_ns)
-
-
-# ---------------------------------------------------------------------------- encoding
-
-@dataclass(frozen=True)
-class Instrument:
-    """Identity fields the instrument puts in its messages."""
-
-    product: str = 'ODiSI 6104'
-    serial_number: str = 'MOCK-0001'
-    software_version: str = '2.4.2'
-    hardware_version: str = '1'
-    time_zone: str = 'UTC'
-
-
-def sensor_document(sensor: SensorConfig) -> dict[str, Any]:
-    doc: dict[str, Any] = {
-        'channel': sensor.channel, 'sensor name': sensor.sensor_name,
-        'sensor type': sensor.sensor_type, 'length (m)': sensor.length_m,
-        'gage pitch (mm)': round(sensor.gage_pitch_m * 1e3, 6), 'units': sensor.units}
-    if sensor.gages:
-        doc['gages'] = [{'gage name': g.name, 'location (mm)': round(g.location_m * 1e3, 6),
-                         'index': g.index} for g in sensor.gages]
-    if sensor.segments:
-        doc['segments'] = [{'segment name': s.name, 'location (mm)': round(s.location_m * 1e3, 6),
-                            'size': s.size, 'index': s.index} for s in sensor.segments]
-    return doc
-
-
-def metadata_document(*, status: SystemStatus, sensors: Sequence[SensorConfig],
-                      rate_hz: float, instrument: Instrument, test_name: str = '',
-                      notes: str = '') -> dict[str, Any]:
-    if status is SystemStatus.ACKNOWLEDGED:  # what the instrument sends on connect
-        return {'message type': 'metadata', 'system status': '', 'measurement rate': 0,
-                'sensors': [], 'test name': '', 'notes': '', 'product': '', 'file type': '',
-                'software version': '', 'hardware version': ''}
-    return {'message type': 'metadata', 'system status': status.value,
-            'measurement rate': rate_hz, 'sensors': [sensor_document(s) for s in sensors],
-            'test name': test_name, 'notes': notes, 'product': instrument.product,
-            'file type': 'ODiSI 6xxx streaming', 'software version': instrument.software_version,
-            'hardware version': instrument.hardware_version}
-
-
-def time_fields(stamp_ns: int) -> dict[str, int]:
-    # Any date the wire can write (tests send 2100 on purpose), not only ROS-time ones.
-    seconds, sub_ns = divmod(int(stamp_ns), NS_PER_S)
-    t = _dt.datetime.fromtimestamp(seconds, tz=_dt.timezone.utc)
-    micros = sub_ns // 1000
-    return {'year': t.year, 'month': t.month, 'day': t.day, 'hours': t.hour,
-            'minutes': t.minute, 'seconds': t.second, 'milliseconds': micros // 1000,
-            'microseconds': micros}
-
-
-def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Sequence[Any],
-                         quality: Sequence[Any], instrument: Instrument,
-                         gauge_count: int | None = None) -> dict[str, Any]:
-    doc: dict[str, Any] = {'message type': 'measurement', 'message version': MEASUREMENT_VERSION,
-                           'product': instrument.product,
-                           'system serial number': instrument.serial_number,
-                           'sequence number': int(sequence) % UINT32_MODULUS}
-    doc.update(time_fields(stamp_ns))
-    doc.update({'time zone': instrument.time_zone, 'channel': channel,
-                'number of gages': len(data) if gauge_count is None else gauge_count,
-                'data': data, 'quality factor': quality})
-    return doc
-
-
-def tare_document(*, channel: int, data: Sequence[Any], instrument: Instrument) -> dict[str, Any]:
-    return {'message type': 'tare', 'message version': MEASUREMENT_VERSION,
-            'product': instrument.product, 'system serial number': instrument.serial_number,
-            'channel': channel, 'number of gages': len(data), 'data': data}
-
-
-def values_for_json(values: np.ndarray, decimals: int | None) -> np.ndarray:
-    """Round for the wire; NaN stays NaN (orjson writes it as null)."""
-    arr = np.asarray(values, dtype=np.float64)
-    return arr if decimals is None else np.round(arr, decimals)
-
-
-def dumps(doc: Mapping[str, Any]) -> bytes:
-    """JSON text as the instrument writes it: numpy arrays as lists, NaN as null."""
-    return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
-
-
-@dataclass(frozen=True)
-class FrameFormat:
-    """How frames are checksummed (both ends must agree until the variant is known)."""
-
-    variant: str = 'arc'
-    coverage: Coverage = Coverage.JSON_CRLF
-    _crc: Callable[[bytes], int] = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, '_crc', crc16_function(self.variant))
-
-    def checksum(self, json_text: bytes) -> int:
-        return self._crc(covered_bytes(json_text, self.coverage))
-
-    def encode(self, json_text: bytes, *, checksum: int | None = None) -> bytes:
-        """JSON + CRLF + 4 hex + NUL; `checksum` overrides the computed one (fault injection)."""
-        value = self.checksum(json_text) if checksum is None else checksum
-        return json_text + CHECKSUM_SEPARATOR + format_checksum(value) + TERMINATOR
-
-
-def encode_document(doc: Mapping[str, Any], fmt: FrameFormat) -> bytes:
-    return fmt.encode(dumps(doc))
-
-
-def parse_checksum(digits: bytes) -> int:
-    try:
-        return int(digits, 16)
-    except ValueError:
-        raise InterrogatorError(f'checksum {digits!r} is not hexadecimal') from None

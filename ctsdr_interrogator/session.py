@@ -29,13 +29,13 @@ from typing import Callable, Iterable, NamedTuple, Union
 import numpy as np
 import orjson
 
-from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT
+from ctsdr_interrogator.checksum import (VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT,
+                                         FrameFormat, parse_checksum)
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import DEFAULT_MAX_BUFFER_BYTES, Framer, split_frame
-from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
-                                         JsonLoads, Measurement, Metadata, SensorConfig,
-                                         SystemStatus, Tare, UINT32_MODULUS, decode_message,
-                                         parse_checksum)
+from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, JsonLoads,
+                                         Measurement, Metadata, SensorConfig, SystemStatus, Tare,
+                                         UINT32_MODULUS, decode_message)
 from ctsdr_shape.strain import StrainFrame, position_order
 
 

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ctsdr_interrogator.protocol import (FrameFormat, Gage, Instrument, Segment, SensorConfig,
-                                         SystemStatus, encode_document, measurement_document,
+from ctsdr_interrogator.checksum import FrameFormat
+from ctsdr_interrogator.encoding import (Instrument, encode_document, measurement_document,
                                          metadata_document, tare_document)
+from ctsdr_interrogator.protocol import Gage, Segment, SensorConfig, SystemStatus
 
 FMT = FrameFormat()
 INSTRUMENT = Instrument()

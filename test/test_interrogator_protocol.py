@@ -14,10 +14,12 @@ from ctsdr_interrogator.checksum import (VARIANTS, Coverage, covered_bytes, crc1
                                          crc16_reference, format_checksum)
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import split_frame
-from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
-                                         Measurement, Metadata, SensorConfig, SystemStatus, Tare,
+from ctsdr_interrogator.checksum import FrameFormat
+from ctsdr_interrogator.encoding import time_fields
+from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, Measurement,
+                                         Metadata, SensorConfig, SystemStatus, Tare,
                                          decode_message, float_array, measurement_stamp_ns,
-                                         time_fields, utc_offset_s)
+                                         utc_offset_s)
 from interrogator_helpers import (STAMP_NS, ack_frame, full_sensor, gages_sensor,
                                   measurement_frame, metadata_frame, strain_values, tare_frame)
 

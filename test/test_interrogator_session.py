@@ -88,7 +88,7 @@ def test_checksum_policies():
 
 def test_a_mismatch_names_the_crc_reading_that_would_have_matched():
     from ctsdr_interrogator.checksum import Coverage
-    from ctsdr_interrogator.protocol import FrameFormat
+    from ctsdr_interrogator.checksum import FrameFormat
 
     other = FrameFormat('umts', Coverage.JSON)
     text = split_json(measurement_frame(5))
