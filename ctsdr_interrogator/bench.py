@@ -19,7 +19,7 @@ from typing import Callable
 
 import orjson
 
-from ctsdr_interrogator.mock_odisi import ModelConfig, build_model
+from ctsdr_interrogator.mock_sources import ModelConfig, ModelSource, build_model
 from ctsdr_interrogator.checksum import FrameFormat
 from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
                                          metadata_document, values_for_json)
@@ -34,8 +34,6 @@ PARSERS: dict[str, Callable] = {'json (stdlib)': json.loads, 'orjson': orjson.lo
 
 def make_stream(gauges: int, count: int) -> tuple[bytes, list[bytes]]:
     """(metadata frame, measurement frames) for a sensor of `gauges` gauges."""
-    from ctsdr_interrogator.mock_odisi import ModelSource
-
     model = build_model(ModelConfig(gauge_count=gauges))
     source = ModelSource(model, channel=1, rate_hz=31.25, insertion_m=lambda t: 0.045)
     fmt = FrameFormat()

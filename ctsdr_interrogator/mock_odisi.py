@@ -17,15 +17,13 @@ measurement periods since the Unix epoch, mod 2^32), so a client that
 reconnects - or a mock that was restarted - shows the missed measurements as
 a sequence gap, as on the real unit.
 
-What it measures comes from `SensingModel` (or from an ODiSI export file
-replayed through the protocol). Faults on demand (`Fault`), by schedule
+What it measures comes from a data source (`mock_sources`: the physical model,
+or an ODiSI export file replayed through the protocol). Faults on demand (`Fault`), by schedule
 (`kind@N`: before the N-th measurement of the run) or at run time (`inject`).
 """
 from __future__ import annotations
 
 import argparse
-import copy
-import dataclasses
 import enum
 import math
 import socket
@@ -42,12 +40,11 @@ from ctsdr_interrogator.checksum import Coverage, FrameFormat
 from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
                                          metadata_document, tare_document, values_for_json)
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.protocol import UINT32_MODULUS, Segment, SensorConfig, SystemStatus
-from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,
-                                              scripted_insertion_m, tube_radius_m)
-from ctsdr_shape.calibration import load_calibration, paper_calibration
+from ctsdr_interrogator.mock_sources import (DataSource, ExportSource, ModelConfig, ModelSource,
+                                             build_model)
+from ctsdr_interrogator.protocol import UINT32_MODULUS, SystemStatus
+from ctsdr_interrogator.sensing_model import scripted_insertion_m, tube_radius_m
 from ctsdr_shape.errors import ShapeError
-from ctsdr_shape.trajectory import JTrajectory
 
 
 class Fault(enum.Enum):
@@ -73,62 +70,6 @@ class ScheduledFault(NamedTuple):
         except ValueError:
             raise InterrogatorError(f'fault {text!r}: expected <kind>[@<measurement index>] '
                                     f'with kind in {[f.value for f in Fault]}') from None
-
-
-class Frame(NamedTuple):
-    """What the data source gives for one measurement tick."""
-
-    strain_ue: np.ndarray
-    quality: np.ndarray
-    stamp_ns: int | None = None   # None: the mock's clock
-
-
-class DataSource:
-    """Sensor layout and per-tick data of the mocked channel."""
-
-    sensor: SensorConfig
-    rate_hz: float
-
-    def frame(self, t_s: float) -> Frame | None:   # None: source exhausted
-        raise NotImplementedError
-
-    def tare(self) -> np.ndarray:
-        return np.zeros(self.sensor.gauge_count)
-
-    def shortened(self, drop: int) -> 'DataSource':
-        """The source after a layout change (fault); sources that cannot change stay as are."""
-        return self
-
-
-class ModelSource(DataSource):
-    """The physical model, with insertion from a callback (joint_states, parameter, profile)."""
-
-    def __init__(self, model: SensingModel, *, channel: int, rate_hz: float,
-                 insertion_m: Callable[[float], float], sensor_name: str = 'ctsdr_ssa') -> None:
-        self.model = model
-        self.rate_hz = rate_hz
-        self.insertion_m = insertion_m
-        layout = model.layout
-        self._count = layout.gauge_count
-        self.sensor = SensorConfig(
-            channel=channel, sensor_name=sensor_name, sensor_type='HD65',
-            length_m=round(layout.gauge_count * layout.pitch_m, 9),
-            gage_pitch_m=layout.pitch_m, units='microstrain',
-            segments=(Segment('default', layout.first_gauge_s_m, layout.gauge_count, 0),))
-
-    def frame(self, t_s: float) -> Frame:
-        strain, quality = self.model.measure(self.insertion_m(t_s))
-        return Frame(strain[:self._count], quality[:self._count])
-
-    def shortened(self, drop: int) -> 'ModelSource':
-        """The same fiber with its last `drop` gauges no longer configured."""
-        out = copy.copy(self)
-        out._count = max(1, self._count - drop)
-        segment = dataclasses.replace(self.sensor.segments[0], size=out._count)
-        out.sensor = dataclasses.replace(
-            self.sensor, sensor_name=self.sensor.sensor_name + '_changed',
-            length_m=round(out._count * self.sensor.gage_pitch_m, 9), segments=(segment,))
-        return out
 
 
 @dataclass
@@ -362,47 +303,6 @@ class MockOdisi:
         return _Outcome.SENT
 
 
-# ---------------------------------------------------------------------------- set-up
-
-@dataclass
-class ModelConfig:
-    """Everything the mock's model is built from; layout and effect defaults are theirs."""
-
-    channel: int = 1
-    rate_hz: float = 31.25
-    gauge_count: int = FiberLayout.gauge_count
-    pitch_m: float = FiberLayout.pitch_m
-    first_gauge_s_m: float = FiberLayout.first_gauge_s_m
-    lead_in_m: float = FiberLayout.lead_in_m
-    base_s_m: float = FiberLayout.base_s_m
-    length_m: float = FiberLayout.length_m
-    straight_m: float = 0.015
-    tube_radius_m: float = 0.050
-    bend_sign: int = 1
-    calibration_file: str = ''
-    ideal: bool = False
-    sensitivity: float = Effects.sensitivity
-    transition_m: float = Effects.transition_m
-    noise_ue: float = Effects.noise_ue
-    null_probability: float = Effects.null_probability
-    insertion_zero_m: float = 0.0
-    seed: int = 0
-
-
-def build_model(cfg: ModelConfig) -> SensingModel:
-    calibration = load_calibration(cfg.calibration_file) if cfg.calibration_file \
-        else paper_calibration()
-    effects = Effects.ideal() if cfg.ideal else Effects(
-        sensitivity=cfg.sensitivity, transition_m=cfg.transition_m, noise_ue=cfg.noise_ue,
-        null_probability=cfg.null_probability)
-    layout = FiberLayout(gauge_count=cfg.gauge_count, pitch_m=cfg.pitch_m,
-                         first_gauge_s_m=cfg.first_gauge_s_m, lead_in_m=cfg.lead_in_m,
-                         base_s_m=cfg.base_s_m, length_m=cfg.length_m)
-    trajectory = JTrajectory(cfg.straight_m, tube_radius_m(cfg.tube_radius_m), cfg.bend_sign)
-    return SensingModel(layout=layout, trajectory=trajectory, calibration=calibration,
-                        effects=effects, insertion_zero_m=cfg.insertion_zero_m, seed=cfg.seed)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = ModelConfig()
     parser.add_argument('--host', default='127.0.0.1')
@@ -434,7 +334,6 @@ def build_from_args(args: argparse.Namespace) -> MockOdisi:
                         checksum_variant=args.checksum_variant,
                         faults=tuple(ScheduledFault.parse(f) for f in args.fault))
     if args.export is not None:
-        from ctsdr_interrogator.export_replay import ExportSource
         source: DataSource = ExportSource.from_file(args.export, speed=args.speed)
     else:
         cfg = ModelConfig(rate_hz=args.rate_hz, gauge_count=args.gauges, ideal=args.ideal,

@@ -29,8 +29,9 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.mock_odisi import (DataSource, Fault, MockConfig, MockOdisi, ModelConfig,
-                                          ModelSource, ScheduledFault, build_model)
+from ctsdr_interrogator.mock_odisi import Fault, MockConfig, MockOdisi, ScheduledFault
+from ctsdr_interrogator.mock_sources import (DataSource, ExportSource, ModelConfig, ModelSource,
+                                             build_model)
 from ctsdr_interrogator.sensing_model import scripted_insertion_m
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
@@ -98,7 +99,6 @@ class MockOdisiNode(Node):
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
         self._full_m = model_cfg.length_m + model_cfg.insertion_zero_m
         if export_file:
-            from ctsdr_interrogator.export_replay import ExportSource
             source: DataSource = ExportSource.from_file(export_file, speed=replay_speed)
         else:
             source = ModelSource(build_model(model_cfg), channel=model_cfg.channel,

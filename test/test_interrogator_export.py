@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.export_file import (default_header, parse_timestamp_ns, read_export,
                                             write_export)
-from ctsdr_interrogator.export_replay import ExportSource, sensor_from_export
+from ctsdr_interrogator.mock_sources import ExportSource, sensor_from_export
 from ctsdr_interrogator.mock_odisi import MockConfig, MockOdisi
 from ctsdr_interrogator.session import OdisiSession, StrainEvent
 from ctsdr_tools import cli

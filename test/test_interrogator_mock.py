@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.mock_odisi import Fault, ModelConfig, ModelSource, ScheduledFault, build_model
+from ctsdr_interrogator.mock_odisi import Fault, ScheduledFault
+from ctsdr_interrogator.mock_sources import ModelConfig, ModelSource, build_model
 from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, scripted_insertion_m,
                                               tube_radius_m)
 from ctsdr_shape.calibration import paper_calibration

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from ctsdr_interrogator.mock_odisi import (MockConfig, MockOdisi, ModelConfig, ModelSource,
-                                          ScheduledFault, build_model)
+from ctsdr_interrogator.mock_odisi import MockConfig, MockOdisi, ScheduledFault
+from ctsdr_interrogator.mock_sources import ModelConfig, ModelSource, build_model
 from ctsdr_interrogator.protocol import measurement_stamp_ns
 from ctsdr_shape.calibration import paper_calibration
 from ctsdr_shape.strain_msg import msg_to_frame, stamp_to_ns
