@@ -3,7 +3,7 @@
 Prints the report (a, b with confidence intervals, R^2, residuals per radius and
 direction, warnings), writes the calibration YAML and a PNG of the fit. User errors
 (bad CSV, unwritable output, a fit that cannot be made) end with a one-line message
-and exit status 1, never a traceback. The CSV layout is in `ctsdr_shape.calibration_fit`.
+and exit status 1, never a traceback. The CSV layout is in `ctsdr_shape.calibration_jig`.
 """
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ from pathlib import Path
 
 from ctsdr_shape.calibration import save_calibration
 from ctsdr_shape.calibration_fit import (DEFAULT_OUTLIER_SIGMA, DEFAULT_OUTLIER_THRESHOLD_MM,
-                                         fit_calibration, format_report, plot_calibration_fit,
-                                         read_jig_csv)
+                                         fit_calibration)
+from ctsdr_shape.calibration_jig import read_jig_csv
+from ctsdr_shape.calibration_report import format_report, plot_calibration_fit
 from ctsdr_shape.errors import ShapeError
 
 EXIT_OK = 0

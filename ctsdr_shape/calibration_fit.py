@@ -4,18 +4,8 @@ The jig holds the sensing assembly in a straight slot and in slots of known radi
 (the paper's: 35-100 mm in 5 mm steps), bent both ways, several trials each. Per
 direction we fit the power law rho[mm] = a * |eps[ue]|^b of `calibration.PowerLawModel`.
 
-Jig CSV layout (one row per measurement, a header row first, columns in any order,
-extra columns ignored, blank lines and lines starting with '#' skipped):
-
-    radius_mm,direction,trial,strain_ue
-    inf,positive,1,2.4
-    35,positive,1,4183.9
-    35,negative,1,-4281.0
-
-- radius_mm: the slot's radius of curvature in mm, > 0; empty or `inf` for the straight slot;
-- direction: `positive` or `negative` (the bending direction the slot was loaded in);
-- trial: integer trial number;
-- strain_ue: measured strain in microstrain, signed (positive direction -> positive strain).
+The jig file format and the synthesis of jig data are in `calibration_jig`; the
+printed report and the figure in `calibration_report`.
 
 How the fit works, and why:
 - The radius is the controlled quantity and strain is what is measured, so the noise is
@@ -39,26 +29,17 @@ How the fit works, and why:
 """
 from __future__ import annotations
 
-import csv
-import enum
-import hashlib
-import io
 import math
 import warnings
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from ctsdr_shape.calibration import Calibration, FitStatistics, PowerLawModel, Provenance
+from ctsdr_shape.calibration_jig import Direction, JigData, JigSample
 from ctsdr_shape.errors import ShapeError
-
-# The paper's jig: radii 35-100 mm in 5 mm steps (plus the straight slot).
-PAPER_JIG_RADII_MM: tuple[float, ...] = tuple(float(r) for r in range(35, 101, 5))
-
-JIG_COLUMNS: tuple[str, ...] = ('radius_mm', 'direction', 'trial', 'strain_ue')
 
 DEFAULT_OUTLIER_THRESHOLD_MM = 2.0
 DEFAULT_OUTLIER_SIGMA = 4.0
@@ -67,185 +48,6 @@ DEFAULT_CONFIDENCE = 0.95
 # A straight slot the fit reads as tighter than this multiple of the largest jig radius
 # carries an offset large enough to matter for shape.
 _STRAIGHT_OFFSET_RADIUS_FACTOR = 10.0
-
-_STRAIGHT_WORDS = ('', 'inf', '+inf', 'infinity', 'straight')
-
-
-class Direction(str, enum.Enum):
-    """Bending direction of a jig slot; selects the model by the sign of strain."""
-
-    POSITIVE = 'positive'
-    NEGATIVE = 'negative'
-
-    @property
-    def sign(self) -> float:
-        return 1.0 if self is Direction.POSITIVE else -1.0
-
-
-class JigSample(NamedTuple):
-    """One jig measurement. radius_mm is math.inf for the straight slot."""
-
-    radius_mm: float
-    direction: Direction
-    trial: int
-    strain_ue: float
-    line: int = 0  # line in the source CSV (0 = not from a file)
-
-    @property
-    def is_straight(self) -> bool:
-        return math.isinf(self.radius_mm)
-
-
-class JigData(NamedTuple):
-    """The measurements of one jig CSV and where they came from."""
-
-    samples: tuple[JigSample, ...]
-    source: str
-    source_sha256: str
-
-
-# ----------------------------------------------------------------------------- CSV
-
-
-def parse_jig_csv(text: str, *, source: str = '<string>') -> tuple[JigSample, ...]:
-    """Parse jig CSV text (layout in the module docstring).
-
-    Raises ShapeError naming the source, the line and the offending value.
-    """
-    rows = list(_numbered_rows(text, source))
-    if not rows:
-        raise ShapeError(f'{source}: no header row; expected columns {", ".join(JIG_COLUMNS)}')
-    header_line, header = rows[0]
-    names = [cell.strip().lower() for cell in header]
-    for name in set(names):
-        if name and names.count(name) > 1:
-            raise ShapeError(f'{source}: line {header_line}: column {name!r} appears twice')
-    missing = [col for col in JIG_COLUMNS if col not in names]
-    if missing:
-        raise ShapeError(f'{source}: line {header_line}: header {",".join(header)!r} lacks '
-                         f'column(s) {", ".join(missing)}; expected {", ".join(JIG_COLUMNS)}')
-    index = {col: names.index(col) for col in JIG_COLUMNS}
-    samples = []
-    for line, cells in rows[1:]:
-        if len(cells) != len(names):
-            raise ShapeError(f'{source}: line {line}: {len(cells)} cells, expected '
-                             f'{len(names)} as in the header')
-        samples.append(_parse_row(cells, index, line, source))
-    if not samples:
-        raise ShapeError(f'{source}: no measurements after the header')
-    return tuple(samples)
-
-
-def _numbered_rows(text: str, source: str) -> Iterable[tuple[int, list[str]]]:
-    """(first physical line, cells) of each row that is not blank or a '#' comment."""
-    reader = csv.reader(io.StringIO(text, newline=''), strict=True)
-    start = 1
-    while True:
-        try:
-            cells = next(reader)
-        except StopIteration:
-            return
-        except csv.Error as exc:
-            raise ShapeError(f'{source}: line {reader.line_num}: not readable as CSV: '
-                             f'{exc}') from None
-        # line_num counts physical lines read so far (a quoted cell may span several).
-        line, start = start, reader.line_num + 1
-        if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith('#'):
-            continue
-        yield line, cells
-
-
-def _parse_row(cells: list[str], index: dict[str, int], line: int, source: str) -> JigSample:
-    def bad(column: str, expected: str) -> ShapeError:
-        return ShapeError(f'{source}: line {line}: {column} = {cells[index[column]]!r}: '
-                          f'expected {expected}')
-
-    raw_radius = cells[index['radius_mm']].strip()
-    if raw_radius.lower() in _STRAIGHT_WORDS:
-        radius = math.inf
-    else:
-        radius = _float_or_nan(raw_radius)
-        if not (math.isfinite(radius) and radius > 0.0):
-            raise bad('radius_mm', 'a finite radius > 0 in mm, or empty/inf for the straight slot')
-    raw_direction = cells[index['direction']].strip().lower()
-    try:
-        direction = Direction(raw_direction)
-    except ValueError:
-        raise bad('direction', "'positive' or 'negative'") from None
-    raw_trial = cells[index['trial']].strip()
-    try:
-        trial = int(raw_trial)
-    except ValueError:
-        raise bad('trial', 'an integer trial number') from None
-    strain = _float_or_nan(cells[index['strain_ue']].strip())
-    if not math.isfinite(strain):
-        raise bad('strain_ue', 'a finite strain in microstrain')
-    return JigSample(radius, direction, trial, strain, line)
-
-
-def _float_or_nan(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        return math.nan
-
-
-def read_jig_csv(path: str | Path) -> JigData:
-    """Read a jig CSV file; its SHA-256 goes into the calibration's provenance."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ShapeError(f'cannot read jig data {str(path)!r}: {exc.strerror or exc}') from None
-    try:
-        text = raw.decode('utf-8-sig')  # spreadsheets like to prepend a BOM
-    except UnicodeDecodeError as exc:
-        raise ShapeError(f'{path}: not UTF-8 text ({exc.reason} at byte {exc.start})') from None
-    return JigData(parse_jig_csv(text, source=str(path)), path.name,
-                   hashlib.sha256(raw).hexdigest())
-
-
-def jig_csv_text(samples: Iterable[JigSample]) -> str:
-    """The CSV form of `samples`; `parse_jig_csv` reads it back exactly."""
-    out = io.StringIO(newline='')
-    writer = csv.writer(out, lineterminator='\n')
-    writer.writerow(JIG_COLUMNS)
-    for s in samples:
-        writer.writerow(('inf' if s.is_straight else repr(float(s.radius_mm)),
-                         s.direction.value, int(s.trial), repr(float(s.strain_ue))))
-    return out.getvalue()
-
-
-def write_jig_csv(samples: Iterable[JigSample], path: str | Path) -> None:
-    Path(path).write_text(jig_csv_text(samples), encoding='utf-8')
-
-
-def synthesize_jig_data(calibration: Calibration,
-                        radii_mm: Sequence[float] = PAPER_JIG_RADII_MM, *,
-                        trials: int = 3, noise_ue: float = 20.0, seed: int = 0,
-                        straight_slot: bool = True,
-                        directions: Sequence[Direction] = (Direction.POSITIVE,
-                                                           Direction.NEGATIVE),
-                        ) -> tuple[JigSample, ...]:
-    """Jig measurements a sensor obeying `calibration` would give, with Gaussian strain noise.
-
-    noise_ue is the standard deviation of one measurement (trial-to-trial seating plus
-    interrogator noise). The straight slot reads pure noise around zero.
-    """
-    rng = np.random.default_rng(seed)
-    samples = []
-    slots = ([math.inf] if straight_slot else []) + [float(r) for r in radii_mm]
-    for direction in directions:
-        for radius in slots:
-            kappa = 0.0 if math.isinf(radius) else direction.sign * 1000.0 / radius
-            clean = float(calibration.strain_ue(np.array(kappa)))
-            for trial in range(1, trials + 1):
-                samples.append(JigSample(radius, direction, trial,
-                                         clean + float(rng.normal(0.0, noise_ue))))
-    return tuple(samples)
-
-
-# ----------------------------------------------------------------------------- fit
 
 
 class ParameterEstimate(NamedTuple):
@@ -552,79 +354,3 @@ def _provenance_notes(*fits: DirectionFit) -> str:
             text += f', straight slot mean {f.straight.mean_strain_ue:+.1f} ue'
         parts.append(text)
     return '; '.join(parts)
-
-
-# ----------------------------------------------------------------------------- report and plot
-
-
-def format_report(result: CalibrationFit) -> str:
-    """The human-readable report `ctsdr calibrate` prints."""
-    lines = [f'jig data: {result.source} (sha256 {result.source_sha256[:12]}...), '
-             f'{result.n_samples} measurements',
-             'model: rho[mm] = a * |strain[ue]|^b, nonlinear least squares of strain on the '
-             'jig radius']
-    for f in result.directions:
-        pct = f'{f.confidence * 100:g}% CI'
-        st = f.statistics
-        lines += [
-            '',
-            f'{f.direction.value} ({st.n_samples} samples fitted, {f.dof} dof):',
-            f'  a = {f.a_mm.value:<10.6g} mm  {pct} [{f.a_mm.ci_low:.6g}, {f.a_mm.ci_high:.6g}]',
-            f'  b = {f.b.value:<10.5f}     {pct} [{f.b.ci_low:.5f}, {f.b.ci_high:.5f}]',
-            f'  R^2 = {st.r_squared:.5f}   RMSE = {st.rmse_mm:.3f} mm (radius read from each '
-            f'strain)   strain RMSE = {f.strain_rmse_ue:.1f} ue']
-        if f.straight is not None:
-            s = f.straight
-            lines.append(f'  straight slot: mean {s.mean_strain_ue:+.1f} ue (sd '
-                         f'{s.strain_sd_ue:.1f}, n={s.n_samples}), read as '
-                         f'R{s.implied_radius_mm:.0f} mm')
-        lines.append('  radius_mm  n  mean_ue     sd_ue   fit_ue     err_ue   radius_err_mm  '
-                     'status')
-        for r in f.residuals:
-            status = 'EXCLUDED (bad fit)' if r.excluded else 'ok'
-            lines.append(f'  {r.radius_mm:>9g} {r.n_samples:>2d} {r.mean_strain_ue:>+9.1f} '
-                         f'{r.strain_sd_ue:>7.1f} {r.predicted_strain_ue:>+9.1f} '
-                         f'{r.strain_error_ue:>+8.1f}   {r.radius_error_mm:>+10.2f}     '
-                         f'{status}')
-    warnings_ = result.warnings
-    lines += ['', f'warnings ({len(warnings_)}):' if warnings_ else 'warnings: none']
-    lines += [f'  - {w}' for w in warnings_]
-    return '\n'.join(lines)
-
-
-def plot_calibration_fit(result: CalibrationFit, path: str | Path) -> None:
-    """PNG like the paper's calibration figure: radius vs strain, data and fit per direction."""
-    # matplotlib is heavy and only needed here; the object API with the Agg canvas
-    # leaves pyplot's global backend alone.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7.5, 5.5), dpi=120)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    colours = {Direction.POSITIVE: 'tab:blue', Direction.NEGATIVE: 'tab:orange'}
-    for f in result.directions:
-        colour = colours[f.direction]
-        rows = [r for r in f.residuals if not r.excluded]
-        ax.errorbar([r.mean_strain_ue for r in rows], [r.radius_mm for r in rows],
-                    xerr=[[r.mean_strain_ue - r.min_strain_ue for r in rows],
-                          [r.max_strain_ue - r.mean_strain_ue for r in rows]],
-                    fmt='o', ms=4, color=colour, capsize=3,
-                    label=f'{f.direction.value} data (mean, trial range)')
-        bad = [r for r in f.residuals if r.excluded]
-        if bad:
-            ax.plot([r.mean_strain_ue for r in bad], [r.radius_mm for r in bad], 'x',
-                    color='tab:red', ms=8, mew=2, label=f'{f.direction.value} excluded (bad fit)')
-        magnitudes = np.abs([r.mean_strain_ue for r in f.residuals])
-        eps = np.linspace(magnitudes.min() * 0.9, magnitudes.max() * 1.1, 200)
-        ax.plot(f.direction.sign * eps, f.model.a_mm * eps ** f.model.b, '-', color=colour,
-                label=(f'{f.direction.value} fit: '
-                       f'$\\rho = {f.model.a_mm:.0f}\\,|\\varepsilon|^{{{f.model.b:.3f}}}$, '
-                       f'$R^2 = {f.statistics.r_squared:.4f}$'))
-    ax.set_xlabel('strain [$\\mu\\varepsilon$]')
-    ax.set_ylabel('radius of curvature [mm]')
-    ax.set_title(f'Strain-curvature calibration ({result.source})')
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.14), ncol=2)
-    fig.tight_layout()
-    fig.savefig(str(path), format='png')

@@ -12,9 +12,10 @@ from hypothesis import given, settings, strategies as st
 
 from ctsdr_shape.calibration import (Calibration, PowerLawModel, Provenance, load_calibration,
                                      paper_calibration)
-from ctsdr_shape.calibration_fit import (PAPER_JIG_RADII_MM, Direction, JigData, JigSample,
-                                         fit_calibration, jig_csv_text, parse_jig_csv,
-                                         read_jig_csv, synthesize_jig_data, write_jig_csv)
+from ctsdr_shape.calibration_fit import fit_calibration
+from ctsdr_shape.calibration_jig import (PAPER_JIG_RADII_MM, Direction, JigData, JigSample,
+                                         jig_csv_text, parse_jig_csv, read_jig_csv,
+                                         synthesize_jig_data, write_jig_csv)
 from ctsdr_shape.errors import ShapeError
 from ctsdr_tools.cli import main
 
