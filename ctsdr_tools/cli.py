@@ -1,8 +1,14 @@
 """The `ctsdr` command: one entry point, one subcommand per tool.
 
-Each subcommand lives in its own module and is imported only when used, so
-`ctsdr --help` stays fast and a tool's heavy imports never slow another.
-A subcommand module exposes `add_arguments(parser)` and `run(args) -> int`.
+Where a subcommand module lives (one rule, checked by test/test_tools_cli.py): with the
+code it serves. A tool that uses one wing only sits in that wing (`ctsdr calibrate` is
+`ctsdr_shape/calibration_cli.py`); a tool that spans wings, or writes bags, sits in a
+package above them (`ctsdr demo` and `ctsdr import-odisi` in `ctsdr_tools`; bag tools in
+their own package). This module only registers them: name, module, one-line summary.
+
+Each subcommand module exposes `add_arguments(parser)` and `run(args) -> int` (as
+ros2bag's verbs do), and is imported only when used, so `ctsdr --help` stays fast and a
+tool's heavy imports never slow another.
 """
 from __future__ import annotations
 
