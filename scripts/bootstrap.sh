@@ -1,15 +1,29 @@
 #!/usr/bin/env bash
 # Creates (or refreshes) the project's virtual environment so that a fresh
 # Debian/Ubuntu machine with only Python 3.11+ can run the rig and the tests.
-# Usage: scripts/bootstrap.sh [--test]
+# Usage: scripts/bootstrap.sh [--test | --print-digests]
 #   --test  also installs the test tools and the Debian packages the
 #           firmware-in-the-loop tests need (listed in scripts/apt-packages.txt).
-# The venv lives in $CTSDR_VENV (default: .venv in the repository).
+#   --print-digests  prints the digests the venv's stamps must hold, changes nothing.
+# The venv lives in $CTSDR_VENV (default: .venv in the repository). An install is
+# skipped while its stamp file holds the digest of the files it was made from; a test
+# install (requirements-test.txt pulls in requirements.txt) also serves the runtime.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${CTSDR_VENV:-$root/.venv}"
 want_test=0
 [ "${1:-}" = "--test" ] && want_test=1
+
+digest_of() {
+  cat "$root/requirements.txt" "$1" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1
+}
+runtime_digest="$(digest_of "$root/requirements.txt")"
+test_digest="$(digest_of "$root/requirements-test.txt")"
+if [ "${1:-}" = "--print-digests" ]; then
+  echo "runtime $runtime_digest"
+  echo "test $test_digest"
+  exit 0
+fi
 
 say() { echo "[bootstrap] $*" >&2; }
 can_apt() { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; }
@@ -42,14 +56,22 @@ if [ ! -x "$venv/bin/python" ]; then
   "$py" -m venv "$venv"
 fi
 
+runtime_stamp="$venv/.ctsdr-stamp"
+test_stamp="$venv/.ctsdr-stamp-test"
+stamp_holds() { [ -f "$1" ] && [ "$(cat "$1")" = "$2" ]; }
 reqs="$root/requirements.txt"
-stamp="$venv/.ctsdr-stamp"
+stamp="$runtime_stamp"
+digest="$runtime_digest"
 if [ $want_test = 1 ]; then
   reqs="$root/requirements-test.txt"
-  stamp="$venv/.ctsdr-stamp-test"
+  stamp="$test_stamp"
+  digest="$test_digest"
 fi
-digest="$(cat "$root/requirements.txt" "$reqs" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1)"
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
+up_to_date=0
+stamp_holds "$stamp" "$digest" && up_to_date=1
+# what scripts/test.sh installed covers the demo too: no second pip run for it
+[ $want_test = 0 ] && stamp_holds "$test_stamp" "$test_digest" && up_to_date=1
+if [ $up_to_date = 0 ]; then
   say "installing pinned Python dependencies (first run takes a few minutes)"
   # This machine's pip config may list local package folders that are absent; pip warns
   # once per package about them. The lines are noise, so they are filtered.

@@ -37,10 +37,48 @@ def test_demo_runs_the_rig_and_reports_table_one(ros_env: dict[str, str],
         'sim_stage.log', 'drive_node.log', 'mock_odisi.log', 'odisi_node.log', 'shape_node.log'}
 
 
-def test_readme_main_command_sets_itself_up(ros_env: dict[str, str]) -> None:
-    # The README's main command, as a newcomer types it (help only: the rig run is above).
+def _fake_venv(tmp_path: Path, stamps: dict[str, str]) -> Path:
+    """A venv dir whose python and ctsdr are this test run's, with the given stamp files."""
+    import os
+
+    venv = tmp_path / 'venv'
+    (venv / 'bin').mkdir(parents=True)
+    (venv / 'bin' / 'python').symlink_to(sys.executable)
+    ctsdr = venv / 'bin' / 'ctsdr'
+    ctsdr.write_text(f'#!/bin/sh\nexec {sys.executable} -m ctsdr_tools.cli "$@"\n')
+    os.chmod(ctsdr, 0o755)
+    for name, digest in stamps.items():
+        (venv / name).write_text(digest + '\n')
+    return venv
+
+
+def test_readme_main_command_sets_itself_up(ros_env: dict[str, str], tmp_path: Path) -> None:
+    """The README's main command, as a newcomer types it (help only: the rig run is above).
+
+    Against a venv that scripts/test.sh set up (only the test stamp): the demo must not
+    re-run pip for it (it took 28 s), and the run writes nothing into the checkout.
+    """
+    import time
+
     from conftest import REPO_ROOT
-    result = subprocess.run([str(REPO_ROOT / 'scripts' / 'demo.sh'), '--help'], env=ros_env,
-                            capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+
+    script = REPO_ROOT / 'scripts'
+    digests = dict(line.split() for line in subprocess.run(
+        [str(script / 'bootstrap.sh'), '--print-digests'], capture_output=True, text=True,
+        check=True).stdout.splitlines())
+    venv = _fake_venv(tmp_path, {'.ctsdr-stamp-test': digests['test']})
+    before = subprocess.run(['git', 'status', '--porcelain', '--ignored'], cwd=REPO_ROOT,
+                            capture_output=True, text=True).stdout
+    started = time.monotonic()
+    result = subprocess.run([str(script / 'demo.sh'), '--help'],
+                            env=dict(ros_env, CTSDR_VENV=str(venv)), capture_output=True,
+                            text=True, timeout=120, cwd=REPO_ROOT)
+    elapsed_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert 'usage: ctsdr demo' in result.stdout and '--tubes' in result.stdout
+    assert 'installing' not in result.stderr, result.stderr
+    assert elapsed_s < 30.0, elapsed_s        # a pip run takes about 28 s on this machine
+    assert sorted(p.name for p in venv.iterdir()) == ['.ctsdr-stamp-test', 'bin']
+    after = subprocess.run(['git', 'status', '--porcelain', '--ignored'], cwd=REPO_ROOT,
+                           capture_output=True, text=True).stdout
+    assert after == before
