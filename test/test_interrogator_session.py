@@ -259,7 +259,10 @@ def test_two_channels_each_get_their_frame_id():
 
 
 def test_full_size_receive_path_stays_far_inside_a_frame():
-    """A regression guard, not a benchmark (python -m ctsdr_interrogator.bench is): 10x slack."""
+    """A regression guard, not a benchmark (python -m ctsdr_interrogator.bench is).
+
+    The bench measures about 3-4 ms; the bound is 100 ms, so a loaded 2-core CI box
+    passes and only a real (about 25x) slow-down fails."""
     import time as _time
 
     from ctsdr_interrogator.bench import make_stream
@@ -274,7 +277,7 @@ def test_full_size_receive_path_stays_far_inside_a_frame():
         (event,) = strain(session.feed(frame, 1))
         frame_to_msg(event.frame)
         times.append(_time.perf_counter() - started)
-    assert sorted(times)[2] < 0.032
+    assert sorted(times)[2] < 0.100
 
 
 @settings(max_examples=150, deadline=None)

@@ -78,10 +78,11 @@ def test_a_link_that_carried_data_reconnects_at_once():
     tcp = client(server.port, received)
     try:
         tcp.start()
-        assert wait_for(lambda: len(server.accepted) >= 5)
-        # data came every time: each reconnect waits only the initial backoff
-        gaps = [b - a for a, b in zip(server.accepted, server.accepted[1:5])]
-        assert max(gaps) < 0.9, gaps
+        assert wait_for(lambda: len(server.accepted) >= 8)
+        # data came every time: each reconnect waits only the initial 0.1 s, 0.7 s for 7;
+        # a backoff that kept growing would take 0.1+0.2+0.4+0.8+1+1+1 = 4.5 s
+        gaps = [b - a for a, b in zip(server.accepted, server.accepted[1:8])]
+        assert sum(gaps) < 3.0, gaps
         assert received
     finally:
         tcp.stop()
@@ -92,12 +93,15 @@ def test_stop_is_prompt_while_backing_off():
     with socket.socket() as sock:
         sock.bind(('127.0.0.1', 0))
         port = sock.getsockname()[1]        # nothing listens here
-    tcp = client(port)
+    # a 10 s backoff: a stop that waited it out could not pass the generous 3 s bound
+    tcp = TcpClient(TcpClientConfig(port=port, backoff_initial_s=10.0, backoff_max_s=10.0),
+                    on_connect=lambda: None, on_bytes=lambda data, _: None,
+                    on_disconnect=lambda reason: None)
     tcp.start()
-    assert wait_for(lambda: tcp.attempts >= 3)
+    assert wait_for(lambda: tcp.attempts >= 1 and 'connect to' in tcp.last_error)
     started = time.monotonic()
     tcp.stop()
-    assert time.monotonic() - started < 1.5
+    assert time.monotonic() - started < 3.0
     assert 'connect to 127.0.0.1' in tcp.last_error
 
 
