@@ -138,6 +138,8 @@ def test_node_publishes_what_the_mock_sent(ros):
         assert diag['_level'] == 0 and diag['dropped'] == '0'
         assert diag['checksum mismatches'] == '0' and int(diag['checksum checked']) > 10
         assert 'parse time p95 [ms]' in diag and 'latency p95 [ms]' in diag
+        from ctsdr_shape.health import KEY_PATTERN
+        assert [k for k in diag if not k.startswith('_') and not KEY_PATTERN.match(k)] == []
     finally:
         mock.stop()
 
@@ -473,6 +475,8 @@ def test_mock_node_diagnostics_say_error_when_it_ignores_every_joint_state(ros):
     status = mock_status()
     assert 'no_joint' in status.message and 'no client connected' in status.message
     values = {kv.key: kv.value for kv in status.values}
+    from ctsdr_shape.health import KEY_PATTERN
+    assert [k for k in values if not KEY_PATTERN.match(k)] == []
     assert values['insertion source'] == 'parameter'
     assert int(values['joint states refused in window']) > 0
     assert mock_node.mock.stats.connected is False
