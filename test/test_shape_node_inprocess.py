@@ -59,3 +59,22 @@ def test_a_rejected_atomic_set_changes_nothing(node, tmp_path):
     assert result.successful
     assert isinstance(node.pipeline.calibration.positive, LinearBeamModel)
     assert node.health.stale_timeout_s == 3.0
+
+
+def test_the_config_file_matches_the_declared_parameters(rclpy_context):
+    import yaml
+
+    from conftest import REPO_ROOT
+    from ctsdr_shape.shape_node import ShapeNode
+
+    doc = yaml.safe_load((REPO_ROOT / 'config' / 'shape_node.yaml').read_text())
+    params = doc['shape_node']['ros__parameters']
+    shape = ShapeNode(context=rclpy_context,
+                      parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    try:
+        declared = set(shape._parameters) - {'use_sim_time', 'start_type_description_service'}
+        assert declared == set(params)
+        for key, value in params.items():
+            assert shape.get_parameter(key).value == value, key
+    finally:
+        shape.destroy_node()
