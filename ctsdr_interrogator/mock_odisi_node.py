@@ -43,57 +43,55 @@ class MockOdisiNode(Node):
         super().__init__('mock_odisi', **kwargs)
         d = ModelConfig()
         p = functools.partial(declare, self)
-        host = p('host', '127.0.0.1', 'address to bind (loopback by default)', read_only=True)
-        port = p('port', 50000, 'TCP port to serve the stream on (0 = any free port)', read_only=True,
-                 int_range=(0, 65535))
+        ro = functools.partial(declare, self, read_only=True)   # fixed once the node runs
+        host = ro('host', '127.0.0.1', 'address to bind (loopback by default)')
+        port = ro('port', 50000, 'TCP port to serve the stream on (0 = any free port)',
+                  int_range=(0, 65535))
         model_cfg = ModelConfig(
-            channel=p('channel', d.channel, 'ODiSI channel 1..8', read_only=True, int_range=(1, 8)),
-            rate_hz=p('rate_hz', d.rate_hz, 'measurement rate [Hz]', read_only=True),
-            gauge_count=p('gauge_count', d.gauge_count, 'gauges, 1..38500 (25800 = 16.8 m '
-                          'ODiSI 6104 sensor)', read_only=True, int_range=(1, 38_500)),
-            pitch_m=p('gauge_pitch_m', d.pitch_m, 'gauge pitch [m]', read_only=True),
-            first_gauge_s_m=p('first_gauge_s_m', d.first_gauge_s_m, 'position of gauge 0 '
-                              '[m]', read_only=True),
-            lead_in_m=p('lead_in_m', d.lead_in_m, 'fiber from connector to CT-SDR entry [m]',
-                        read_only=True),
-            base_s_m=p('base_s_m', d.base_s_m, 'fiber position of the steel-tube exit at full '
-                       'insertion = trajectory arc 0 [m]', read_only=True),
-            length_m=p('length_m', d.length_m, 'deployable instrument length [m]', read_only=True),
-            straight_m=p('straight_m', d.straight_m, 'straight run of the J-trajectory [m]',
-                         read_only=True),
-            tube_radius_m=p('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
-                            '0.039, R50 0.050, R117 0.117; 0 = straight)', read_only=True),
-            bend_sign=p('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y', read_only=True),
-            calibration_file=p('calibration_file', '', 'calibration YAML; empty = paper', read_only=True),
-            ideal=p('ideal', False, 'switch all paper effects and noise off', read_only=True),
-            sensitivity=p('sensitivity', d.sensitivity, 'measured/true curvature (loose fit)',
-                          read_only=True),
-            transition_m=p('transition_m', d.transition_m, 'length of the linear strain ramp '
-                           'at a curvature step [m]', read_only=True),
-            noise_ue=p('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]', read_only=True),
-            null_probability=p('null_probability', d.null_probability, 'chance a gauge reads '
-                               'null per measurement', read_only=True),
-            insertion_zero_m=p('insertion_zero_m', d.insertion_zero_m, 'joint position at '
-                               'which the tube starts to leave the steel tube [m]', read_only=True),
-            seed=p('seed', d.seed, 'noise seed', read_only=True))
-        self._joint_name = p('joint_name', 'ctsdr_insertion', 'insertion joint in '
-                             'joint_states', read_only=True)
-        self._joint_timeout_s = p('joint_states_timeout_s', 1.0, 'joint state older than '
-                                  'this is ignored [s]', read_only=True)
+            channel=ro('channel', d.channel, 'ODiSI channel 1..8', int_range=(1, 8)),
+            rate_hz=ro('rate_hz', d.rate_hz, 'measurement rate [Hz]'),
+            gauge_count=ro('gauge_count', d.gauge_count, 'gauges, 1..38500 (25800 = 16.8 m '
+                           'ODiSI 6104 sensor)', int_range=(1, 38_500)),
+            pitch_m=ro('gauge_pitch_m', d.pitch_m, 'gauge pitch [m]'),
+            first_gauge_s_m=ro('first_gauge_s_m', d.first_gauge_s_m, 'position of gauge 0 '
+                               '[m]'),
+            lead_in_m=ro('lead_in_m', d.lead_in_m, 'fiber from connector to CT-SDR entry [m]'),
+            base_s_m=ro('base_s_m', d.base_s_m, 'fiber position of the steel-tube exit at full '
+                        'insertion = trajectory arc 0 [m]'),
+            length_m=ro('length_m', d.length_m, 'deployable instrument length [m]'),
+            straight_m=ro('straight_m', d.straight_m, 'straight run of the J-trajectory [m]'),
+            tube_radius_m=ro('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
+                             '0.039, R50 0.050, R117 0.117; 0 = straight)'),
+            bend_sign=ro('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y'),
+            calibration_file=ro('calibration_file', '', 'calibration YAML; empty = paper'),
+            ideal=ro('ideal', False, 'switch all paper effects and noise off'),
+            sensitivity=ro('sensitivity', d.sensitivity, 'measured/true curvature (loose fit)'),
+            transition_m=ro('transition_m', d.transition_m, 'length of the linear strain ramp '
+                            'at a curvature step [m]'),
+            noise_ue=ro('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]'),
+            null_probability=ro('null_probability', d.null_probability, 'chance a gauge reads '
+                                'null per measurement'),
+            insertion_zero_m=ro('insertion_zero_m', d.insertion_zero_m, 'joint position at '
+                                'which the tube starts to leave the steel tube [m]'),
+            seed=ro('seed', d.seed, 'noise seed'))
+        self._joint_name = ro('joint_name', 'ctsdr_insertion', 'insertion joint in '
+                              'joint_states')
+        self._joint_timeout_s = ro('joint_states_timeout_s', 1.0, 'joint state older than '
+                                   'this is ignored [s]')
         self._insertion_m = p('insertion_m', model_cfg.length_m + model_cfg.insertion_zero_m,
                               'insertion without joint_states [m]; default full')
         self._profile_period_s = p('profile_period_s', 0.0, '> 0: scripted triangle insertion '
                                    'with this period [s] when no joint_states')
-        faults = p('faults', [''], 'scheduled faults kind@N; kinds: '
-                   + ', '.join(f.value for f in Fault), read_only=True)
+        faults = ro('faults', [''], 'scheduled faults kind@N; kinds: '
+                    + ', '.join(f.value for f in Fault))
         p('inject_fault', '', 'set to a fault kind to apply it at the next measurement')
-        sequence_start = p('sequence_start', -1, '-1: sequence = periods since the epoch', read_only=True)
-        decimals = p('decimals', 2, 'strain decimals on the wire; -1 = full precision', read_only=True)
-        export_file = p('export_file', '', 'stream this ODiSI export (.tsv) instead of the '
-                        'model', read_only=True)
-        replay_speed = p('replay_speed', 1.0, 'export replay rate / file rate', read_only=True)
-        diagnostics_period_s = p('diagnostics_period_s', 1.0, '/diagnostics period [s]',
-                                 read_only=True, float_range=(0.05, 60.0))
+        sequence_start = ro('sequence_start', -1, '-1: sequence = periods since the epoch')
+        decimals = ro('decimals', 2, 'strain decimals on the wire; -1 = full precision')
+        export_file = ro('export_file', '', 'stream this ODiSI export (.tsv) instead of the '
+                         'model')
+        replay_speed = ro('replay_speed', 1.0, 'export replay rate / file rate')
+        diagnostics_period_s = ro('diagnostics_period_s', 1.0, '/diagnostics period [s]',
+                                  float_range=(0.05, 60.0))
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)

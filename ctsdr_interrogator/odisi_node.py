@@ -75,38 +75,39 @@ class OdisiNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__('odisi_node', **kwargs)
         p = functools.partial(declare, self)
-        host = p('host', '127.0.0.1', 'ODiSI control PC address (streaming server)', read_only=True)
-        port = p('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)', read_only=True,
-                 int_range=(1, 65535))
-        channels = p('channels', [1], 'active channels 1..8; one strain topic each', read_only=True)
-        frame_id = p('frame_id', 'ctsdr_fiber', 'header.frame_id of strain; _ch<N> appended '
-                     'when several channels are configured', read_only=True)
+        ro = functools.partial(declare, self, read_only=True)   # fixed once the node runs
+        host = ro('host', '127.0.0.1', 'ODiSI control PC address (streaming server)')
+        port = ro('port', 50000, 'ODiSI streaming port (Settings -> Streaming Properties)',
+                  int_range=(1, 65535))
+        channels = ro('channels', [1], 'active channels 1..8; one strain topic each')
+        frame_id = ro('frame_id', 'ctsdr_fiber', 'header.frame_id of strain; _ch<N> appended '
+                      'when several channels are configured')
         checksum_mode = p('checksum_mode', 'count', 'off | count (mismatches counted, kept) | '
                           'drop (mismatching messages dropped); runtime-settable')
-        variant = p('checksum_variant', 'arc', f'CRC-16 variant over poly 0x8005: '
-                    f'{sorted(VARIANTS)} (unconfirmed; arc = CRC-16-ANSI reflected)', read_only=True)
-        coverage = p('checksum_coverage', 'json_crlf', 'bytes the checksum covers: json | '
-                     'json_crlf', read_only=True)
+        variant = ro('checksum_variant', 'arc', f'CRC-16 variant over poly 0x8005: '
+                     f'{sorted(VARIANTS)} (unconfirmed; arc = CRC-16-ANSI reflected)')
+        coverage = ro('checksum_coverage', 'json_crlf', 'bytes the checksum covers: json | '
+                      'json_crlf')
         policy = p('not_measuring_policy', 'hold', 'measurements while the instrument is not '
                    'measuring (View mode): publish | drop | hold (released by a later '
                    'measuring metadata within hold_s); runtime-settable')
-        hold_s = p('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]', read_only=True)
-        hold_max = p('hold_max_frames', 400, 'hold policy: most frames kept', read_only=True)
-        hold_bytes = p('hold_max_bytes', 96 * 1024 * 1024, 'hold policy: most bytes of '
-                       'strain and quality kept (16 per gauge) [bytes]', read_only=True,
-                       int_range=(1, 2**40))
-        max_buffer = p('max_buffer_bytes', 4 * 1024 * 1024, 'framer bound [bytes]; a longer '
-                       'unterminated run is discarded and counted', read_only=True)
-        honor_tz = p('honor_time_zone', False, "apply the measurement's 'time zone' offset "
-                     '(the guide says stamps are UTC; default ignores the field)', read_only=True)
-        self._publish_raw = p('publish_raw', False, 'publish every frame on ~/raw', read_only=True)
-        depth = p('strain_qos_depth', 100, 'strain topic keep-last depth [messages]', read_only=True,
-                  int_range=(1, 10000))
-        connect_timeout = p('connect_timeout_s', 1.0, 'TCP connect timeout [s]', read_only=True)
-        backoff_max = p('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]', read_only=True)
-        stale = p('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
-                  'disables (a stopped instrument may send nothing)', read_only=True)
-        period = p('diagnostics_period_s', 1.0, '/diagnostics period [s], > 0', read_only=True)
+        hold_s = ro('hold_s', 6.0, 'hold policy: longest wait for measuring metadata [s]')
+        hold_max = ro('hold_max_frames', 400, 'hold policy: most frames kept')
+        hold_bytes = ro('hold_max_bytes', 96 * 1024 * 1024, 'hold policy: most bytes of '
+                        'strain and quality kept (16 per gauge) [bytes]',
+                        int_range=(1, 2**40))
+        max_buffer = ro('max_buffer_bytes', 4 * 1024 * 1024, 'framer bound [bytes]; a longer '
+                        'unterminated run is discarded and counted')
+        honor_tz = ro('honor_time_zone', False, "apply the measurement's 'time zone' offset "
+                      '(the guide says stamps are UTC; default ignores the field)')
+        self._publish_raw = ro('publish_raw', False, 'publish every frame on ~/raw')
+        depth = ro('strain_qos_depth', 100, 'strain topic keep-last depth [messages]',
+                   int_range=(1, 10000))
+        connect_timeout = ro('connect_timeout_s', 1.0, 'TCP connect timeout [s]')
+        backoff_max = ro('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]')
+        stale = ro('stale_timeout_s', 0.0, 'reconnect after this long without bytes [s]; 0 '
+                   'disables (a stopped instrument may send nothing)')
+        period = ro('diagnostics_period_s', 1.0, '/diagnostics period [s], > 0')
         if not period > 0.0:   # a 0 s timer would keep the executor busy forever
             raise InterrogatorError(f'diagnostics_period_s = {period}: expected > 0')
 
@@ -275,7 +276,8 @@ class OdisiNode(Node):
                 'released from hold': stats.released_from_hold,
                 'layout changes': stats.layout_changes,
                 'checksum mode': s.config.checksum_mode.value,
-                'checksum variant': f'{s.config.checksum_variant}/{s.config.checksum_coverage.value}',
+                'checksum variant':
+                    f'{s.config.checksum_variant}/{s.config.checksum_coverage.value}',
                 'checksum checked': stats.checksum_checked,
                 'checksum mismatches': stats.checksum_mismatches,
                 'checksum candidates matching': ', '.join(

@@ -26,7 +26,7 @@ The keys this task writes:
 | `window [s]` | the window length |
 | `accepted total`, `refused total` | since start |
 | `last refusal` | reason and detail of the latest refusal, or `none` |
-| `latency mean [ms]`, `latency p95 [ms]`, `latency max [ms]` | of the accepted frames in the window that reported one |
+| `latency mean [ms]`, `latency p95 [ms]`, `latency max [ms]` | accepted frames of the window |
 """
 from __future__ import annotations
 
