@@ -14,17 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
 from typing import Callable
 
 import orjson
 
-from ctsdr_interrogator.mock_odisi import ModelConfig, build_model
-from ctsdr_interrogator.protocol import (FrameFormat, Instrument, SystemStatus, dumps,
-                                         measurement_document, metadata_document,
-                                         values_for_json)
+from ctsdr_interrogator.mock_sources import ModelConfig, ModelSource, build_model
+from ctsdr_interrogator.checksum import FrameFormat
+from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
+                                         metadata_document, values_for_json)
+from ctsdr_interrogator.protocol import SystemStatus
 from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
+from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.strain_msg import frame_to_msg
 
 FRAME_BUDGET_MS = 1000.0 / 31.25
@@ -33,8 +34,6 @@ PARSERS: dict[str, Callable] = {'json (stdlib)': json.loads, 'orjson': orjson.lo
 
 def make_stream(gauges: int, count: int) -> tuple[bytes, list[bytes]]:
     """(metadata frame, measurement frames) for a sensor of `gauges` gauges."""
-    from ctsdr_interrogator.mock_odisi import ModelSource
-
     model = build_model(ModelConfig(gauge_count=gauges))
     source = ModelSource(model, channel=1, rate_hz=31.25, insertion_m=lambda t: 0.045)
     fmt = FrameFormat()
@@ -63,9 +62,9 @@ def _time_ms(fn: Callable[[bytes], object], items: list[bytes], repeat: int) -> 
     return out
 
 
-def _summary(times: list[float]) -> tuple[float, float]:
-    ordered = sorted(times)
-    return statistics.median(ordered), ordered[int(0.95 * (len(ordered) - 1))]
+def _summary(times_ms: list[float]) -> tuple[float, float]:
+    summary = summarize_ms(t * 1e-3 for t in times_ms)
+    return summary.median_ms, summary.p95_ms
 
 
 def bench(gauges: int, repeat: int) -> None:

@@ -1,11 +1,11 @@
-"""ODiSI Measurement Streaming Protocol: message records, decoding and encoding, no ROS.
+"""ODiSI Measurement Streaming Protocol: message records and decoding, no ROS.
 
-Decoding follows ../shared/reference/odisi-streaming.md. Plain functions with an
+Decoding follows docs/odisi-streaming.md. Plain functions with an
 explicit receive time (nmea_navsat_driver style): `decode_message(json_text,
 received_ns=...)` returns one of `Acknowledgement`, `Metadata`, `Measurement`,
 `Tare` or raises `DecodeError` carrying a `DropReason`, so the caller can count
-what it drops by reason. Encoding (`*_document`, `encode_frame`) serves the mock
-instrument, the tests and the benchmark, so all of them speak the same bytes.
+what it drops by reason. The encoding side (the instrument's `*_document`s, for
+the mock, the tests and the benchmark) is `encoding.py`.
 
 Units: the wire carries mm (locations, pitch), m (length) and microstrain; the
 records here carry metres and microstrain.
@@ -17,15 +17,15 @@ import datetime as _dt
 import enum
 import math
 import re
-from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence, Union
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Union
 
 import numpy as np
 import orjson
 
-from ctsdr_interrogator.checksum import Coverage, covered_bytes, crc16_function, format_checksum
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.strain import NS_PER_S, split_stamp_ns
 
 UINT32_MODULUS = 1 << 32
 MAX_CHANNEL = 8
@@ -57,6 +57,8 @@ class DropReason(enum.Enum):
     EMPTY_DATA = 'empty_data'
     NOT_MEASURING = 'not_measuring'
     OTHER_CHANNEL = 'other_channel'
+    BAD_STAMP = 'bad_stamp'               # a time the ROS stamp (int32 s) cannot hold
+    INTERNAL_ERROR = 'internal_error'     # a bug met by one frame; the rest goes on
 
 
 class DecodeError(InterrogatorError):
@@ -124,11 +126,18 @@ class SensorConfig:
         return np.concatenate(parts)
 
     def fallback_gauge_count(self) -> int:
-        """Gauges of the full-fiber reading; 0 when length or pitch is missing or unusable."""
+        """Gauges of the full-fiber reading; 0 when length or pitch is missing or unusable.
+
+        Saturates at MAX_GAUGES_PER_SENSOR + 1 (length / pitch may be infinite or beyond
+        any integer worth allocating), so the decoder's bound check refuses it.
+        """
         pitch, length = self.gage_pitch_m, self.length_m
         if not (math.isfinite(pitch) and pitch > 0.0 and math.isfinite(length) and length > 0.0):
             return 0
-        return int(math.floor(length / pitch + 1e-9))
+        ratio = length / pitch
+        if not ratio <= MAX_GAUGES_PER_SENSOR:   # also inf
+            return MAX_GAUGES_PER_SENSOR + 1
+        return int(math.floor(ratio + 1e-9))
 
     def _fallback_positions(self) -> np.ndarray:
         return np.arange(self.fallback_gauge_count(), dtype=np.float64) * self.gage_pitch_m
@@ -319,7 +328,13 @@ def measurement_stamp_ns(doc: Mapping[str, Any], *, honor_time_zone: bool = Fals
     epoch_s = calendar.timegm((year, month, day, hours, minutes, seconds, 0, 0, 0))
     if honor_time_zone:
         epoch_s -= utc_offset_s(doc.get('time zone'))
-    return epoch_s * 1_000_000_000 + sub_us * 1000
+    stamp_ns = epoch_s * NS_PER_S + sub_us * 1000
+    try:
+        split_stamp_ns(stamp_ns)
+    except ShapeError as exc:
+        raise DecodeError(DropReason.BAD_STAMP, f'{year}-{month:02d}-{day:02d} '
+                          f'{hours:02d}:{minutes:02d}:{seconds:02d}: {exc}') from None
+    return stamp_ns
 
 
 _OFFSET = re.compile(r'^\s*(?:UTC|GMT)?\s*([+-])\s*(\d{1,2})(?::?(\d{2}))?\s*$', re.IGNORECASE)
@@ -425,7 +440,30 @@ def _sensor(doc: Any) -> SensorConfig:
         raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} '
                           f'describes {sensor.gauge_count} gauges; expected at most '
                           f'{MAX_GAUGES_PER_SENSOR}')
+    check_positions(sensor)
     return sensor
+
+
+def check_positions(sensor: SensorConfig) -> None:
+    """Refuse a layout whose positions, as published (float32), have no order along the fiber.
+
+    Strain is checked against float32 for the same reason: a location of 1e300 mm is a
+    finite float64 but an infinite `s` on the wire, and positions 10 nm apart 1 km out
+    are distinct in float64 but equal in float32.
+    """
+    with np.errstate(over='ignore', invalid='ignore'):
+        positions = np.sort(sensor.positions_m()).astype(np.float32)
+    if positions.size == 0:
+        return
+    if not np.isfinite(positions).all():
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel}: a gauge '
+                          'position is beyond the float32 range of the strain message')
+    steps = np.diff(positions)
+    if steps.size and not (steps > 0.0).all():
+        at = float(positions[int(np.argmin(steps > 0.0))])
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel}: two '
+                          f'gauges share the float32 position {at:.9g} m; expected strictly '
+                          'increasing positions')
 
 
 def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
@@ -447,115 +485,3 @@ def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
         product=text('product'), file_type=text('file type'),
         software_version=text('software version'), hardware_version=text('hardware version'),
         json_text=bytes(json_text), received_ns=received_ns)
-
-
-# ---------------------------------------------------------------------------- encoding
-
-@dataclass(frozen=True)
-class Instrument:
-    """Identity fields the instrument puts in its messages."""
-
-    product: str = 'ODiSI 6104'
-    serial_number: str = 'MOCK-0001'
-    software_version: str = '2.4.2'
-    hardware_version: str = '1'
-    time_zone: str = 'UTC'
-
-
-def sensor_document(sensor: SensorConfig) -> dict[str, Any]:
-    doc: dict[str, Any] = {
-        'channel': sensor.channel, 'sensor name': sensor.sensor_name,
-        'sensor type': sensor.sensor_type, 'length (m)': sensor.length_m,
-        'gage pitch (mm)': round(sensor.gage_pitch_m * 1e3, 6), 'units': sensor.units}
-    if sensor.gages:
-        doc['gages'] = [{'gage name': g.name, 'location (mm)': round(g.location_m * 1e3, 6),
-                         'index': g.index} for g in sensor.gages]
-    if sensor.segments:
-        doc['segments'] = [{'segment name': s.name, 'location (mm)': round(s.location_m * 1e3, 6),
-                            'size': s.size, 'index': s.index} for s in sensor.segments]
-    return doc
-
-
-def metadata_document(*, status: SystemStatus, sensors: Sequence[SensorConfig],
-                      rate_hz: float, instrument: Instrument, test_name: str = '',
-                      notes: str = '') -> dict[str, Any]:
-    if status is SystemStatus.ACKNOWLEDGED:  # what the instrument sends on connect
-        return {'message type': 'metadata', 'system status': '', 'measurement rate': 0,
-                'sensors': [], 'test name': '', 'notes': '', 'product': '', 'file type': '',
-                'software version': '', 'hardware version': ''}
-    return {'message type': 'metadata', 'system status': status.value,
-            'measurement rate': rate_hz, 'sensors': [sensor_document(s) for s in sensors],
-            'test name': test_name, 'notes': notes, 'product': instrument.product,
-            'file type': 'ODiSI 6xxx streaming', 'software version': instrument.software_version,
-            'hardware version': instrument.hardware_version}
-
-
-def time_fields(stamp_ns: int) -> dict[str, int]:
-    seconds, sub_ns = divmod(int(stamp_ns), 1_000_000_000)
-    t = _dt.datetime.fromtimestamp(seconds, tz=_dt.timezone.utc)
-    micros = sub_ns // 1000
-    return {'year': t.year, 'month': t.month, 'day': t.day, 'hours': t.hour,
-            'minutes': t.minute, 'seconds': t.second, 'milliseconds': micros // 1000,
-            'microseconds': micros}
-
-
-def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Sequence[Any],
-                         quality: Sequence[Any], instrument: Instrument,
-                         gauge_count: int | None = None) -> dict[str, Any]:
-    doc: dict[str, Any] = {'message type': 'measurement', 'message version': MEASUREMENT_VERSION,
-                           'product': instrument.product,
-                           'system serial number': instrument.serial_number,
-                           'sequence number': int(sequence) % UINT32_MODULUS}
-    doc.update(time_fields(stamp_ns))
-    doc.update({'time zone': instrument.time_zone, 'channel': channel,
-                'number of gages': len(data) if gauge_count is None else gauge_count,
-                'data': data, 'quality factor': quality})
-    return doc
-
-
-def tare_document(*, channel: int, data: Sequence[Any], instrument: Instrument) -> dict[str, Any]:
-    return {'message type': 'tare', 'message version': MEASUREMENT_VERSION,
-            'product': instrument.product, 'system serial number': instrument.serial_number,
-            'channel': channel, 'number of gages': len(data), 'data': data}
-
-
-def values_for_json(values: np.ndarray, decimals: int | None) -> np.ndarray:
-    """Round for the wire; NaN stays NaN (orjson writes it as null)."""
-    arr = np.asarray(values, dtype=np.float64)
-    return arr if decimals is None else np.round(arr, decimals)
-
-
-def dumps(doc: Mapping[str, Any]) -> bytes:
-    """JSON text as the instrument writes it: numpy arrays as lists, NaN as null."""
-    return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
-
-
-@dataclass(frozen=True)
-class FrameFormat:
-    """How frames are checksummed (both ends must agree until the variant is known)."""
-
-    variant: str = 'arc'
-    coverage: Coverage = Coverage.JSON_CRLF
-    _crc: Callable[[bytes], int] = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, '_crc', crc16_function(self.variant))
-
-    def checksum(self, json_text: bytes) -> int:
-        return self._crc(covered_bytes(json_text, self.coverage))
-
-    def encode(self, json_text: bytes, *, checksum: int | None = None) -> bytes:
-        """JSON + CRLF + 4 hex + NUL; `checksum` overrides the computed one (fault injection)."""
-        value = self.checksum(json_text) if checksum is None else checksum
-        return json_text + CHECKSUM_SEPARATOR + format_checksum(value) + TERMINATOR
-
-
-def encode_document(doc: Mapping[str, Any], fmt: FrameFormat) -> bytes:
-    return fmt.encode(dumps(doc))
-
-
-def parse_checksum(digits: bytes) -> int:
-    try:
-        return int(digits, 16)
-    except ValueError:
-        raise InterrogatorError(f'checksum {digits!r} is not hexadecimal') from None

@@ -29,14 +29,14 @@ from typing import Callable, Iterable, NamedTuple, Union
 import numpy as np
 import orjson
 
-from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT
+from ctsdr_interrogator.checksum import (VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT,
+                                         FrameFormat, parse_checksum)
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import DEFAULT_MAX_BUFFER_BYTES, Framer, split_frame
-from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
-                                         JsonLoads, Measurement, Metadata, SensorConfig,
-                                         SystemStatus, Tare, UINT32_MODULUS, decode_message,
-                                         parse_checksum)
-from ctsdr_shape.strain import StrainFrame
+from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, JsonLoads,
+                                         Measurement, Metadata, SensorConfig, SystemStatus, Tare,
+                                         UINT32_MODULUS, decode_message)
+from ctsdr_shape.strain import StrainFrame, position_order
 
 
 class LinkState(enum.Enum):
@@ -72,6 +72,9 @@ class SessionConfig:
     not_measuring_policy: NotMeasuringPolicy = NotMeasuringPolicy.HOLD
     hold_s: float = 6.0
     hold_max_frames: int = 400
+    # strain + quality as float64 = 16 B per gauge: 6 s of the 25,800-gauge sensor at
+    # 31.25 Hz is 78 MB, so 96 MiB holds a whole `hold_s` of the largest real sensor.
+    hold_max_bytes: int = 96 * 1024 * 1024
     max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES
     honor_time_zone: bool = False
     emit_raw: bool = False
@@ -88,6 +91,8 @@ class SessionConfig:
         if not self.hold_s > 0.0 or self.hold_max_frames < 1:
             raise InterrogatorError(f'hold_s = {self.hold_s}, hold_max_frames = '
                                     f'{self.hold_max_frames}: expected > 0 and >= 1')
+        if self.hold_max_bytes < 1:
+            raise InterrogatorError(f'hold_max_bytes = {self.hold_max_bytes}: expected >= 1')
 
 
 # ---------------------------------------------------------------------------- events
@@ -172,9 +177,12 @@ class SessionStats:
     disconnects: int = 0
     parse_times_s: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=512))
+    last_drop: str = ''      # '<reason>: <detail>' of the latest drop that had a detail
 
-    def drop(self, reason: DropReason) -> None:
+    def drop(self, reason: DropReason, detail: str = '') -> None:
         self.drops[reason.value] += 1
+        if detail:
+            self.last_drop = f'{reason.value}: {detail}'
 
     @property
     def dropped(self) -> int:
@@ -196,13 +204,15 @@ class _Layout(NamedTuple):
     @classmethod
     def of(cls, sensor: SensorConfig) -> '_Layout':
         positions = sensor.positions_m()
-        if positions.size < 2 or bool(np.all(np.diff(positions) > 0.0)):
-            return cls(sensor, positions, None)
-        order = np.argsort(positions, kind='stable')
-        return cls(sensor, positions[order], order)
+        order = position_order(positions)
+        return cls(sensor, positions if order is None else positions[order], order)
 
     def arrange(self, values: np.ndarray) -> np.ndarray:
         return values if self.order is None else values[self.order]
+
+
+def _held_size(m: Measurement) -> int:
+    return int(m.strain_ue.nbytes + m.quality.nbytes)
 
 
 # ---------------------------------------------------------------------------- session
@@ -225,6 +235,10 @@ class OdisiSession:
         self._frame_ids = dict(zip(self.config.channels, self.config.frame_ids))
         self._layouts: dict[int, _Layout] = {}
         self._held: collections.deque[Measurement] = collections.deque()
+        self._held_bytes = 0
+        # channels whose layout came from a metadata received on this link: only those
+        # bound what may be held (a layout from before a reconnect may be out of date)
+        self._layouts_this_link: set[int] = set()
         self._overflows_seen = 0
         self._candidate_formats = [FrameFormat(v, c) for v in sorted(VARIANTS) for c in Coverage
                                    if (v, c) != (self.config.checksum_variant,
@@ -235,6 +249,7 @@ class OdisiSession:
     def on_connect(self) -> list[Event]:
         self.stats.connects += 1
         self.framer.reset()
+        self._layouts_this_link.clear()
         return self._set_state(LinkState.CONNECTED)
 
     def on_disconnect(self) -> list[Event]:
@@ -294,7 +309,10 @@ class OdisiSession:
                 return self._tare(message)
             return self._acknowledgement(message)
         except DecodeError as exc:
-            self.stats.drop(exc.reason)
+            self.stats.drop(exc.reason, exc.detail)
+            return []
+        except Exception as exc:  # noqa: BLE001 - one frame's bug must not lose the rest of the read
+            self.stats.drop(DropReason.INTERNAL_ERROR, repr(exc))
             return []
 
     def _probe_candidates(self, json_text: bytes, received: int) -> None:
@@ -323,6 +341,7 @@ class OdisiSession:
             if old is None or old.sensor != sensor:
                 layout_changed = True
                 self._layouts[channel] = _Layout.of(sensor)
+            self._layouts_this_link.add(channel)
         if layout_changed:
             self.stats.layout_changes += 1
         self.metadata = metadata
@@ -364,9 +383,15 @@ class OdisiSession:
             return []
         # Held as received: the metadata that releases it may be the first to describe
         # its layout (connected to a running instrument) or a new one (reconnected).
+        # A layout this link's metadata describes is the instrument's present one: a
+        # measurement that disagrees with it could never be released, so it is not held.
+        if m.channel in self._layouts_this_link:
+            self._layout_for(m.channel, m.gauge_count)
         self._held.append(m)
-        while len(self._held) > self.config.hold_max_frames:
-            self._held.popleft()
+        self._held_bytes += _held_size(m)
+        while (len(self._held) > self.config.hold_max_frames
+               or self._held_bytes > self.config.hold_max_bytes):
+            self._pop_held()
             self.stats.drop(DropReason.NOT_MEASURING)
         return []
 
@@ -397,14 +422,14 @@ class OdisiSession:
         released: list[Event] = []
         horizon = now - int(self.config.hold_s * 1e9)
         while self._held:
-            m = self._held.popleft()
+            m = self._pop_held()
             if m.received_ns < horizon:
                 self.stats.drop(DropReason.NOT_MEASURING)
                 continue
             try:
                 released.extend(self._strain(m))
             except DecodeError as exc:   # the releasing metadata does not describe it
-                self.stats.drop(exc.reason)
+                self.stats.drop(exc.reason, exc.detail)
                 continue
             self.stats.released_from_hold += 1
         return released
@@ -412,17 +437,28 @@ class OdisiSession:
     def _expire_held(self, now: int) -> None:
         horizon = now - int(self.config.hold_s * 1e9)
         while self._held and self._held[0].received_ns < horizon:
-            self._held.popleft()
+            self._pop_held()
             self.stats.drop(DropReason.NOT_MEASURING)
 
     def _discard_held(self) -> None:
         for _ in range(len(self._held)):
             self.stats.drop(DropReason.NOT_MEASURING)
         self._held.clear()
+        self._held_bytes = 0
+
+    def _pop_held(self) -> Measurement:
+        m = self._held.popleft()
+        self._held_bytes -= _held_size(m)
+        return m
 
     @property
     def held(self) -> int:
         return len(self._held)
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of strain and quality the held measurements keep."""
+        return self._held_bytes
 
     def _set_state(self, state: LinkState) -> list[Event]:
         if state is self.state:

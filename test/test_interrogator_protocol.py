@@ -14,10 +14,12 @@ from ctsdr_interrogator.checksum import (VARIANTS, Coverage, covered_bytes, crc1
                                          crc16_reference, format_checksum)
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import split_frame
-from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, FrameFormat,
-                                         Measurement, Metadata, SensorConfig, SystemStatus, Tare,
+from ctsdr_interrogator.checksum import FrameFormat
+from ctsdr_interrogator.encoding import time_fields
+from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, Measurement,
+                                         Metadata, SensorConfig, SystemStatus, Tare,
                                          decode_message, float_array, measurement_stamp_ns,
-                                         time_fields, utc_offset_s)
+                                         utc_offset_s)
 from interrogator_helpers import (STAMP_NS, ack_frame, full_sensor, gages_sensor,
                                   measurement_frame, metadata_frame, strain_values, tare_frame)
 
@@ -143,8 +145,10 @@ def test_time_zone_offset_applied_only_when_asked():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(min_value=0, max_value=(2**33) * 10**9))
+@given(st.integers(min_value=0, max_value=(2**31) * 10**9 - 1))
 def test_time_fields_round_trip(stamp_ns):
+    """Every time a ROS stamp holds (int32 s) survives the wire; later ones are refused
+    (test_interrogator_hostile.py)."""
     stamp_us = stamp_ns // 1000 * 1000
     assert measurement_stamp_ns(time_fields(stamp_us)) == stamp_us
 
