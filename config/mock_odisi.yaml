@@ -1,5 +1,5 @@
 # mock_odisi: simulated ODiSI streaming server measuring the CT-SDR sensing assembly.
-# Defaults match shape_node: 0.65 mm pitch, trajectory base at s = 0.400 m, 45 mm region.
+# Defaults match shape_node: 0.65 mm pitch, tip at s = 0.445 m, guide exit at 0.445 - q.
 mock_odisi:
   ros__parameters:
     host: 127.0.0.1
@@ -10,9 +10,10 @@ mock_odisi:
     gauge_pitch_m: 0.00065
     first_gauge_s_m: 0.0
     lead_in_m: 0.25
-    base_s_m: 0.400              # steel-tube exit at full insertion = trajectory arc 0
-    length_m: 0.045              # deployable instrument length; tip at 0.445 m
-    straight_m: 0.015
+    tip_s_m: 0.445               # fiber position of the instrument tip
+    exit_s_at_zero_m: 0.445      # guide tube exit on the fiber at zero stage insertion
+    travel_m: 0.050              # stage travel: NiTi tube pushed out of the guide (paper)
+    straight_m: 0.015            # the J's straight run = the guide, behind its exit
     tube_radius_m: 0.050         # R39 0.039, R50 0.050, R117 0.117, 0 = straight
     bend_sign: 1
     calibration_file: ''         # empty: the paper's calibration
@@ -21,11 +22,10 @@ mock_odisi:
     transition_m: 0.010          # linear strain ramp instead of a step
     noise_ue: 3.0
     null_probability: 0.001
-    insertion_zero_m: 0.0
     seed: 0
     joint_name: ctsdr_insertion
     joint_states_timeout_s: 1.0
-    insertion_m: 0.045           # used without joint_states; full insertion
+    insertion_m: 0.050           # used without joint_states; full travel
     profile_period_s: 0.0        # > 0: scripted triangle insertion instead
     faults: ['']                 # e.g. ['garbage@100', 'disconnect@300']
     inject_fault: ''

@@ -46,6 +46,8 @@ from ctsdr_interrogator.protocol import (UINT32_MODULUS, FrameFormat, Instrument
 from ctsdr_interrogator.sensing_model import (Effects, FiberLayout, SensingModel,
                                               scripted_insertion_m, tube_radius_m)
 from ctsdr_shape.calibration import load_calibration, paper_calibration
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.geometry import InsertionGeometry
 from ctsdr_shape.trajectory import JTrajectory
 
 
@@ -366,8 +368,9 @@ class ModelConfig:
     pitch_m: float = FiberLayout.pitch_m
     first_gauge_s_m: float = FiberLayout.first_gauge_s_m
     lead_in_m: float = FiberLayout.lead_in_m
-    base_s_m: float = FiberLayout.base_s_m
-    length_m: float = FiberLayout.length_m
+    tip_s_m: float = InsertionGeometry.tip_s_m
+    exit_s_at_zero_m: float = InsertionGeometry.exit_s_at_zero_m
+    travel_m: float = InsertionGeometry.travel_m
     straight_m: float = 0.015
     tube_radius_m: float = 0.050
     bend_sign: int = 1
@@ -377,8 +380,15 @@ class ModelConfig:
     transition_m: float = Effects.transition_m
     noise_ue: float = Effects.noise_ue
     null_probability: float = Effects.null_probability
-    insertion_zero_m: float = 0.0
     seed: int = 0
+
+    @property
+    def geometry(self) -> InsertionGeometry:
+        try:
+            return InsertionGeometry(tip_s_m=self.tip_s_m, exit_s_at_zero_m=self.exit_s_at_zero_m,
+                                     travel_m=self.travel_m)
+        except ShapeError as exc:
+            raise InterrogatorError(str(exc)) from None
 
 
 def build_model(cfg: ModelConfig) -> SensingModel:
@@ -388,11 +398,10 @@ def build_model(cfg: ModelConfig) -> SensingModel:
         sensitivity=cfg.sensitivity, transition_m=cfg.transition_m, noise_ue=cfg.noise_ue,
         null_probability=cfg.null_probability)
     layout = FiberLayout(gauge_count=cfg.gauge_count, pitch_m=cfg.pitch_m,
-                         first_gauge_s_m=cfg.first_gauge_s_m, lead_in_m=cfg.lead_in_m,
-                         base_s_m=cfg.base_s_m, length_m=cfg.length_m)
+                         first_gauge_s_m=cfg.first_gauge_s_m, lead_in_m=cfg.lead_in_m)
     trajectory = JTrajectory(cfg.straight_m, tube_radius_m(cfg.tube_radius_m), cfg.bend_sign)
     return SensingModel(layout=layout, trajectory=trajectory, calibration=calibration,
-                        effects=effects, insertion_zero_m=cfg.insertion_zero_m, seed=cfg.seed)
+                        effects=effects, geometry=cfg.geometry, seed=cfg.seed)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -405,7 +414,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--tube', default='R50',
                         help='R39 | R50 | R117 | straight, or a radius in metres')
     parser.add_argument('--insertion-m', type=float, default=None,
-                        help='fixed insertion [m] (default: full, length of the region)')
+                        help='fixed stage insertion [m] (default: full travel, 0.050)')
     parser.add_argument('--profile-period-s', type=float, default=0.0,
                         help='> 0: scripted triangle insertion 0 -> full -> 0 with this period')
     parser.add_argument('--ideal', action='store_true',
@@ -433,7 +442,7 @@ def build_from_args(args: argparse.Namespace) -> MockOdisi:
                           tube_radius_m=tube_radius_m(args.tube),
                           calibration_file=args.calibration)
         model = build_model(cfg)
-        full = cfg.length_m + cfg.insertion_zero_m
+        full = cfg.travel_m
         fixed = full if args.insertion_m is None else args.insertion_m
         period = args.profile_period_s
         source = ModelSource(model, channel=cfg.channel, rate_hz=cfg.rate_hz,

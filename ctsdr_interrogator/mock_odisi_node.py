@@ -47,11 +47,13 @@ class MockOdisiNode(Node):
                               '[m]', True),
             lead_in_m=p('lead_in_m', d.lead_in_m, 'fiber from connector to CT-SDR entry [m]',
                         True),
-            base_s_m=p('base_s_m', d.base_s_m, 'fiber position of the steel-tube exit at full '
-                       'insertion = trajectory arc 0 [m]', True),
-            length_m=p('length_m', d.length_m, 'deployable instrument length [m]', True),
-            straight_m=p('straight_m', d.straight_m, 'straight run of the J-trajectory [m]',
-                         True),
+            tip_s_m=p('tip_s_m', d.tip_s_m, 'fiber position of the instrument tip [m]', True),
+            exit_s_at_zero_m=p('exit_s_at_zero_m', d.exit_s_at_zero_m, 'fiber position of the '
+                               'steel guide tube exit at zero stage insertion [m]', True),
+            travel_m=p('travel_m', d.travel_m, 'stage travel: how far the NiTi tube leaves '
+                       'the guide [m]', True),
+            straight_m=p('straight_m', d.straight_m, 'straight run of the J-trajectory [m]: '
+                         'the guide, behind its exit', True),
             tube_radius_m=p('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
                             '0.039, R50 0.050, R117 0.117; 0 = straight)', True),
             bend_sign=p('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y', True),
@@ -64,15 +66,13 @@ class MockOdisiNode(Node):
             noise_ue=p('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]', True),
             null_probability=p('null_probability', d.null_probability, 'chance a gauge reads '
                                'null per measurement', True),
-            insertion_zero_m=p('insertion_zero_m', d.insertion_zero_m, 'joint position at '
-                               'which the tube starts to leave the steel tube [m]', True),
             seed=p('seed', d.seed, 'noise seed', True))
         self._joint_name = p('joint_name', 'ctsdr_insertion', 'insertion joint in '
                              'joint_states', True)
         self._joint_timeout_s = p('joint_states_timeout_s', 1.0, 'joint state older than '
                                   'this is ignored [s]', True)
-        self._insertion_m = p('insertion_m', model_cfg.length_m + model_cfg.insertion_zero_m,
-                              'insertion without joint_states [m]; default full')
+        self._insertion_m = p('insertion_m', model_cfg.travel_m,
+                              'insertion without joint_states [m]; default full travel')
         self._profile_period_s = p('profile_period_s', 0.0, '> 0: scripted triangle insertion '
                                    'with this period [s] when no joint_states')
         faults = p('faults', [''], 'scheduled faults kind@N; kinds: '
@@ -86,7 +86,7 @@ class MockOdisiNode(Node):
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
-        self._full_m = model_cfg.length_m + model_cfg.insertion_zero_m
+        self._full_m = model_cfg.travel_m
         if export_file:
             from ctsdr_interrogator.export_replay import ExportSource
             source: DataSource = ExportSource.from_file(export_file, speed=replay_speed)

@@ -1,22 +1,21 @@
 """Physical model of the CT-SDR sensing assembly: what the mock ODiSI measures.
 
 Fiber layout, along the fiber coordinate s (metres from the first gauge's
-origin at the interrogator end; tip toward larger s), defaults matching the
-shape node:
+origin at the interrogator end; tip toward larger s), with the rig geometry of
+`ctsdr_shape.geometry.InsertionGeometry` (the same object shape_node uses):
 
-    0 ........ lead-in: connector to the CT-SDR entry (fixed to the body), free, straight
-    .......... inside the body and the straight steel tube: straight
-    tip - d .. exit of the steel tube: arc length 0 of the deployed instrument
-    tip ...... instrument tip = base_s_m + length_m (0.400 + 0.045 = 0.445 m)
-    > tip .... fiber beyond the tip: free, straight
+    0 ............ lead-in: connector to the CT-SDR entry, free, straight
+    .............. inside the body and the rigid steel guide tube: straight
+    exit(q) ...... the guide's exit: exit_s_at_zero_m - q (0.445 - q by default)
+    exit..tip .... deployed NiTi section: the J-trajectory's arc, d = tip - exit(q)
+    > tip ........ fiber beyond the instrument tip (tip_s_m = 0.445): free, straight
 
-The fiber rides inside the flexible drill, so the gauges move with the
-instrument. At insertion q the deployed length is d = clip(q - insertion_zero_m,
-0, length_m); the gauge at s, when tip - d <= s <= tip, sits at arc length
-a = s - (tip - d) of the planned J-trajectory and bends with its curvature.
-At full insertion (d = length_m) the exit is at base_s_m, so the strain over
-[base_s_m, base_s_m + length_m] is the planned trajectory seen from its base,
-which is what the shape node reconstructs.
+The paper's rig: the arm inserts the straight guide (the J's 15 mm straight run, so
+it is behind the exit and never bends the fiber); the stage pushes the pre-curved
+NiTi tube out of the guide by q = 0 .. travel_m (50 mm). The fiber rides inside
+the drill, so the gauges move with the instrument: a gauge at s with
+0 <= s - exit(q) <= d bends with the tube's arc, everything behind the exit is
+straight. The insertion is clipped to the travel (the stage cannot leave it).
 
 Strain from curvature is the inverse of the configured calibration, with the
 paper's effects (Discussion), each switchable off (`Effects.ideal()`):
@@ -35,6 +34,7 @@ import numpy as np
 
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_shape.calibration import Calibration
+from ctsdr_shape.geometry import InsertionGeometry
 from ctsdr_shape.trajectory import JTrajectory
 
 MAX_GAUGES = 38_500
@@ -47,22 +47,14 @@ class FiberLayout:
     pitch_m: float = 0.65e-3
     first_gauge_s_m: float = 0.0
     lead_in_m: float = 0.250
-    base_s_m: float = 0.400
-    length_m: float = 0.045
 
     def __post_init__(self) -> None:
         if not 1 <= self.gauge_count <= MAX_GAUGES:
             raise InterrogatorError(f'gauge_count = {self.gauge_count}: expected 1..{MAX_GAUGES}')
         if not self.pitch_m > 0.0:
             raise InterrogatorError(f'pitch_m = {self.pitch_m}: expected > 0')
-        if not 0.0 <= self.lead_in_m <= self.base_s_m or not self.length_m > 0.0:
-            raise InterrogatorError(f'lead_in_m {self.lead_in_m}, base_s_m {self.base_s_m}, '
-                                    f'length_m {self.length_m}: expected 0 <= lead_in <= base '
-                                    'and length > 0')
-
-    @property
-    def tip_s_m(self) -> float:
-        return self.base_s_m + self.length_m
+        if not self.lead_in_m >= 0.0:
+            raise InterrogatorError(f'lead_in_m = {self.lead_in_m}: expected >= 0')
 
     def positions_m(self) -> np.ndarray:
         return self.first_gauge_s_m + np.arange(self.gauge_count) * self.pitch_m
@@ -105,29 +97,41 @@ class SensingModel:
     """Strain along the fiber for a given insertion."""
 
     def __init__(self, *, layout: FiberLayout, trajectory: JTrajectory,
-                 calibration: Calibration, effects: Effects, insertion_zero_m: float = 0.0,
-                 seed: int = 0) -> None:
+                 calibration: Calibration, effects: Effects,
+                 geometry: InsertionGeometry = InsertionGeometry(), seed: int = 0) -> None:
+        exit_full = geometry.exit_s_m(geometry.travel_m)
+        if geometry.tip_direction.value != 'increasing_s' or layout.lead_in_m > exit_full:
+            raise InterrogatorError(
+                f'the mock models the tip toward larger s with the lead-in ({layout.lead_in_m} '
+                f'm) before the exit at full travel ({exit_full} m); got '
+                f'{geometry.tip_direction.value}')
         self.layout = layout
         self.trajectory = trajectory
         self.calibration = calibration
         self.effects = effects
-        self.insertion_zero_m = insertion_zero_m
+        self.geometry = geometry
         self.positions_m = layout.positions_m()
         self._rng = np.random.default_rng(seed)
         window = int(round(effects.transition_m / layout.pitch_m))
         self._window = window | 1 if window > 1 else 0   # odd, so the ramp stays centred
 
+    def stage_m(self, insertion_m: float) -> float:
+        """The insertion the stage can physically have: clipped to 0 .. travel."""
+        return float(np.clip(insertion_m, 0.0, self.geometry.travel_m))
+
     def deployed_m(self, insertion_m: float) -> float:
-        return float(np.clip(insertion_m - self.insertion_zero_m, 0.0, self.layout.length_m))
+        return self.geometry.deployed_m(self.stage_m(insertion_m))
 
     def curvature_per_m(self, insertion_m: float) -> np.ndarray:
         """True curvature of the fiber at each gauge."""
-        tip = self.layout.tip_s_m
-        exit_s = tip - self.deployed_m(insertion_m)
-        s = self.positions_m
-        # half a pitch of slack so float round-off never moves a gauge off the tip
-        inside = (s >= exit_s - 1e-9) & (s <= tip + 1e-9)
-        return np.where(inside, self.trajectory.curvature_per_m(s - exit_s), 0.0)
+        q = self.stage_m(insertion_m)
+        x = self.geometry.position_from_exit_m(self.positions_m, q)
+        deployed = self.geometry.deployed_m(q)
+        # a nanometre of slack so float round-off never moves a gauge off the tip
+        inside = (x >= -1e-9) & (x <= deployed + 1e-9)
+        # the plan's straight run is the guide, behind the exit: deployed = the arc
+        return np.where(inside, self.trajectory.curvature_per_m(
+            self.trajectory.straight_m + np.maximum(x, 1e-12)), 0.0)
 
     def clean_strain_ue(self, insertion_m: float) -> np.ndarray:
         """Strain with the systematic effects (sensitivity, transition), without noise."""

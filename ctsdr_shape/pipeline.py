@@ -1,7 +1,14 @@
 """The per-frame shape pipeline without ROS: strain frame -> shape (+ errors vs plan).
 
-`shape_node` is a thin wrapper around this; offline reprocessing of bags and the
-benchmarks use it directly, so live and offline results are the same computation.
+Two views of one frame:
+- `process`: the fiber-fixed view, the region [base_s_m, +length_m] of the fiber
+  reconstructed from its own start (rides with the drill; for strain-only uses).
+- `process_deployed`: the insertion-aware view (`ctsdr_shape.geometry`): the part past
+  the guide's exit at insertion q, in the body-fixed `ctsdr_base` frame at the exit, with
+  errors against the plan's first d past the exit.
+
+`shape_node` is a thin wrapper around this; offline reprocessing and evaluation of bags
+and the benchmarks use it directly, so live and offline results are the same computation.
 """
 from __future__ import annotations
 
@@ -10,7 +17,11 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import numpy as np
+
 from ctsdr_shape.calibration import Calibration
+from ctsdr_shape.geometry import (InsertionGeometry, InsertionProblem, InsertionUnavailable,
+                                  plan_points_in_base)
 from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
                                         Shape, reconstruct)
 from ctsdr_shape.strain import StrainFrame
@@ -24,11 +35,26 @@ class ShapeConfig:
     region: RegionOfInterest
     options: ReconstructionOptions = ReconstructionOptions()
     plan: JTrajectory | None = None
+    geometry: InsertionGeometry = InsertionGeometry()
 
 
 class FrameResult(NamedTuple):
     shape: Shape
     errors: ShapeErrors | None
+    processing_s: float
+
+
+class DeployedResult(NamedTuple):
+    """The deployed shape at one insertion, in `ctsdr_base` (origin at the guide's exit).
+
+    With nothing deployed (d = 0) the shape is the single point at the exit and
+    `errors` is None.
+    """
+
+    shape: Shape
+    errors: ShapeErrors | None
+    insertion_m: float
+    deployed_m: float
     processing_s: float
 
 
@@ -38,12 +64,29 @@ def errors_against_plan(shape: Shape, plan: JTrajectory, length_m: float) -> Sha
     return shape_errors(shape.xy_m[1:], truth, length_m=length_m)
 
 
+def errors_against_plan_deployed(shape: Shape, plan: JTrajectory) -> ShapeErrors:
+    """Paper's metrics at one insertion step: the deployed gauge points against the plan's
+    first d past the guide's exit, at equal arc length; normalised by d."""
+    truth = plan_points_in_base(plan, shape.arc_length_m[1:])
+    return shape_errors(shape.xy_m[1:], truth, length_m=float(shape.arc_length_m[-1]))
+
+
+def exit_point_shape() -> Shape:
+    """The deployed shape when nothing is deployed: the tip sits at the exit."""
+    zero = np.zeros(1)
+    return Shape(arc_length_m=zero, x_m=zero.copy(), y_m=zero.copy(), heading_rad=zero.copy(),
+                 curvature_per_m=zero.copy(), gauge_s_m=np.zeros(0), bridged_gauges=0)
+
+
 @dataclass
 class PipelineCounters:
     frames_in: int = 0
     frames_out: int = 0
     refused: Counter = field(default_factory=Counter)
     bridged_gauges: int = 0
+    deployed_in: int = 0
+    deployed_out: int = 0
+    refused_deployed: Counter = field(default_factory=Counter)
 
 
 class ShapePipeline:
@@ -70,6 +113,41 @@ class ShapePipeline:
         self.counters.frames_out += 1
         self.counters.bridged_gauges += shape.bridged_gauges
         return FrameResult(shape, errors, time.perf_counter() - started)
+
+    def process_deployed(self, frame: StrainFrame, insertion_m: float) -> DeployedResult:
+        """The deployed shape at insertion q; raises FrameRefused or InsertionUnavailable
+        (both counted under their reason)."""
+        started = time.perf_counter()
+        config = self.config
+        self.counters.deployed_in += 1
+        if not config.geometry.in_travel(insertion_m):
+            self.counters.refused_deployed[InsertionProblem.OUT_OF_TRAVEL.value] += 1
+            raise InsertionUnavailable(
+                InsertionProblem.OUT_OF_TRAVEL,
+                f'insertion {insertion_m * 1e3:.2f} mm is outside the stage travel 0 .. '
+                f'{config.geometry.travel_m * 1e3:.1f} mm')
+        region = config.geometry.deployed_region(insertion_m)
+        deployed = config.geometry.deployed_m(insertion_m)
+        if region is None:
+            self.counters.deployed_out += 1
+            return DeployedResult(exit_point_shape(), None, insertion_m, 0.0,
+                                  time.perf_counter() - started)
+        try:
+            shape = reconstruct(frame.s_m, frame.strain_ue, self.calibration, region,
+                                options=config.options)
+        except FrameRefused as exc:
+            self.counters.refused_deployed[exc.reason.value] += 1
+            raise
+        errors = (errors_against_plan_deployed(shape, config.plan)
+                  if config.plan is not None else None)
+        self.counters.deployed_out += 1
+        return DeployedResult(shape, errors, insertion_m, deployed,
+                              time.perf_counter() - started)
+
+    def count_deployed_refusal(self, reason: str) -> None:
+        """Count a deployed shape not made for want of an insertion (unknown, stale)."""
+        self.counters.deployed_in += 1
+        self.counters.refused_deployed[reason] += 1
 
     def count_refusal(self, reason: str) -> None:
         """Count a frame refused before reconstruction (e.g. a malformed message)."""

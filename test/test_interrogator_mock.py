@@ -16,33 +16,37 @@ from ctsdr_shape.trajectory import JTrajectory
 CAL = paper_calibration()
 
 
-def region(positions: np.ndarray) -> np.ndarray:
-    return (positions >= 0.400) & (positions <= 0.445)
+def deployed(positions: np.ndarray, insertion_m: float) -> np.ndarray:
+    """Gauges past the guide's exit (0.445 - q by default) up to the tip at 0.445."""
+    return (positions >= 0.445 - insertion_m) & (positions <= 0.445)
 
 
 @pytest.mark.parametrize('tube', ['R39', 'R50', 'R117', 'straight'])
-def test_ideal_model_at_full_insertion_recovers_the_planned_curvature(tube):
+def test_ideal_model_at_full_travel_recovers_the_tube_arc(tube):
     model = build_model(ModelConfig(ideal=True, tube_radius_m=tube_radius_m(tube)))
-    strain, quality = model.measure(0.045)
+    strain, quality = model.measure(0.050)
     s = model.positions_m
-    planned = JTrajectory(0.015, tube_radius_m(tube)).curvature_per_m(s[region(s)] - 0.400)
-    np.testing.assert_allclose(CAL.curvature_per_m(strain[region(s)]), planned, rtol=1e-9,
-                               atol=1e-12)
-    assert np.all(strain[~region(s)] == 0.0) and np.all(quality == 1.0)
+    inside = deployed(s, 0.050) & (s > 0.395 + 1e-9)
+    arc = JTrajectory(0.015, tube_radius_m(tube)).curvature_of_arc_per_m
+    np.testing.assert_allclose(CAL.curvature_per_m(strain[inside]), arc, rtol=1e-9, atol=1e-12)
+    assert np.all(strain[~deployed(s, 0.050)] == 0.0) and np.all(quality == 1.0)
 
 
-def test_insertion_moves_the_exit_along_the_fiber():
+def test_insertion_moves_the_exit_along_the_fiber_and_the_straight_run_is_the_guide():
+    # The J's 15 mm straight run is the guide behind the exit: whatever the stage has
+    # pushed out is the tube's arc, from the first millimetre on.
     model = build_model(ModelConfig(ideal=True))
     s = model.positions_m
-    for insertion, bent_from in ((0.045, 0.400 + 0.015), (0.030, 0.415 + 0.015),
-                                 (0.010, None), (-0.01, None), (0.08, 0.415)):
+    for insertion, bent_from in ((0.050, 0.395), (0.030, 0.415), (0.010, 0.435),
+                                 (0.0, None), (-0.01, None), (0.08, 0.395)):
         kappa = model.curvature_per_m(insertion)
         bent = s[kappa != 0.0]
         if bent_from is None:
-            assert bent.size == 0            # still on the straight run (or retracted)
+            assert bent.size == 0            # nothing out of the guide (or retracted)
         else:
             assert bent.min() == pytest.approx(bent_from, abs=0.65e-3)
             assert bent.max() <= 0.445 + 1e-9
+            np.testing.assert_allclose(kappa[kappa != 0.0], 1.0 / 0.050, rtol=1e-12)
 
 
 def test_sensitivity_loss_makes_the_reconstructed_radius_larger():
@@ -50,9 +54,9 @@ def test_sensitivity_loss_makes_the_reconstructed_radius_larger():
     model = type(model)(layout=model.layout, trajectory=model.trajectory, calibration=CAL,
                         effects=Effects(sensitivity=0.8, transition_m=0, noise_ue=0,
                                         null_probability=0))
-    strain = model.clean_strain_ue(0.045)
+    strain = model.clean_strain_ue(0.050)
     s = model.positions_m
-    arc = (s > 0.420) & (s < 0.444)
+    arc = (s > 0.400) & (s < 0.444)
     radius = 1.0 / CAL.curvature_per_m(strain[arc])
     np.testing.assert_allclose(radius, 0.050 / 0.8, rtol=1e-9)
 
