@@ -164,6 +164,15 @@ class InsertionTracker:
         self._last: InsertionSample | None = None
         self._bad_detail = 'no joint state received yet'
 
+    def reconfigured(self, *, joint_name: str, stale_after_s: float,
+                     fixed_insertion_m: float | None) -> 'InsertionTracker':
+        """A tracker with new settings that keeps what this one has seen."""
+        new = InsertionTracker(joint_name=joint_name, stale_after_s=stale_after_s,
+                               fixed_insertion_m=fixed_insertion_m)
+        if joint_name == self.joint_name:
+            new._last, new._bad_detail = self._last, self._bad_detail
+        return new
+
     def update(self, names: Sequence[str], positions: Sequence[float],
                received_ns: int) -> bool:
         """Take one joint state; returns whether it carried a usable insertion.

@@ -1,13 +1,17 @@
 """shape_node: strain (PointCloud2) -> live shape (nav_msgs/Path), tip, markers, errors.
 
-Thin ROS wrapper around `ctsdr_shape.pipeline`. Topics (relative, so namespaces and
-remapping work):
+Thin ROS wrapper around `ctsdr_shape.pipeline` and `ctsdr_shape.geometry`. Topics
+(relative, so namespaces and remapping work):
   in   strain        sensor_msgs/PointCloud2  strain message contract (README)
-  out  shape         nav_msgs/Path            base + one pose per gauge, in `frame_id`
+  in   joint_states  sensor_msgs/JointState   stage insertion (joint `insertion_joint`, m)
+  out  shape         nav_msgs/Path            deployed shape in `frame_id` (ctsdr_base, at
+                                              the guide's exit): exit + one pose per gauge
   out  tip           geometry_msgs/PoseStamped
   out  shape_markers visualization_msgs/MarkerArray (RViz)
+  out  shape_fiber   nav_msgs/Path            fiber-fixed view [base_s_m, +length_m], in
+                                              `fiber_frame_id` (strain-only uses)
   out  planned_shape nav_msgs/Path (transient local), when a plan is configured
-  out  tip_error, shape_error  std_msgs/Float64 [m], when a plan is configured
+  out  tip_error, shape_error  std_msgs/Float64 [m], deployed shape vs the plan's first d
   out  /diagnostics  diagnostic_msgs/DiagnosticArray
 Services: ~/reload_calibration (std_srvs/Trigger) re-reads `calibration_file`.
 Setting `calibration_file` (or any shape parameter) at run time swaps it in between
@@ -26,20 +30,23 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.geometry import (InsertionGeometry, InsertionTracker, InsertionUnavailable,
+                                  plan_heading_in_base, plan_points_in_base)
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.ros_node import run
 from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
                                         TipDirection)
+from ctsdr_shape.strain import StrainFrame
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
 from ctsdr_shape.trajectory import JTrajectory
 
@@ -71,8 +78,24 @@ PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
         "which way the tip lies along the fiber from the base: 'increasing_s' or "
         "'decreasing_s'")),
     ('frame_id', 'ctsdr_base', _describe(
-        'frame of the shape: origin at the base, +x initial insertion direction, x-y bending '
-        'plane')),
+        'frame of the deployed shape, fixed to the CT-SDR body: origin at the guide tube exit, '
+        '+x along the guide, x-y bending plane')),
+    ('fiber_frame_id', 'ctsdr_fiber_base', _describe(
+        'frame of shape_fiber: origin at base_s_m on the fiber, riding with the drill')),
+    ('tip_s_m', 0.445, _describe('fiber position of the instrument tip [m]')),
+    ('exit_s_at_zero_m', 0.445, _describe(
+        'fiber position of the guide tube exit at zero stage insertion [m]')),
+    ('travel_m', 0.050, _describe(
+        'stage travel: how far the NiTi tube leaves the guide [m]; insertions beyond it '
+        '(1 mm tolerance) are refused', float_range=(1e-4, 10.0))),
+    ('insertion_source', 'joint_states', _describe(
+        "where the insertion comes from: 'joint_states' or 'fixed' (fixed_insertion_m)")),
+    ('fixed_insertion_m', 0.0, _describe(
+        "stage insertion used when insertion_source is 'fixed' [m]")),
+    ('insertion_joint', 'ctsdr_insertion', _describe('insertion joint in joint_states')),
+    ('joint_states_timeout_s', 0.5, _describe(
+        'a joint state older than this is stale: no deployed shape [s]',
+        float_range=(0.001, 3600.0))),
     ('max_bridge_gauges', 3, _describe(
         'longest run of invalid (NaN) gauges bridged by interpolation', int_range=(0, 1000))),
     ('max_invalid_fraction', 0.2, _describe(
@@ -108,6 +131,9 @@ def config_from_values(values: dict[str, object]) -> ShapeConfig:
     options = ReconstructionOptions(max_bridge_gauges=int(values['max_bridge_gauges']),
                                     max_invalid_fraction=float(values['max_invalid_fraction']),
                                     smoothing_window=int(values['smoothing_window']))
+    geometry = InsertionGeometry(tip_s_m=float(values['tip_s_m']),
+                                 exit_s_at_zero_m=float(values['exit_s_at_zero_m']),
+                                 travel_m=float(values['travel_m']), tip_direction=tip)
     plan = None
     if values['planned_enabled']:
         radius = float(values['planned_radius_m'])
@@ -116,7 +142,20 @@ def config_from_values(values: dict[str, object]) -> ShapeConfig:
         plan = JTrajectory(straight_m=float(values['planned_straight_m']),
                            radius_m=math.inf if radius == 0.0 else radius,
                            bend_sign=int(values['planned_bend_sign']))
-    return ShapeConfig(region=region, options=options, plan=plan)
+    return ShapeConfig(region=region, options=options, plan=plan, geometry=geometry)
+
+
+def tracker_settings(values: dict[str, object]) -> dict[str, object]:
+    """Parameter values -> InsertionTracker keyword arguments; raises ShapeError."""
+    source = values['insertion_source']
+    if source not in ('joint_states', 'fixed'):
+        raise ShapeError(f"insertion_source = {source!r}: expected 'joint_states' or 'fixed'")
+    fixed = float(values['fixed_insertion_m']) if source == 'fixed' else None
+    if fixed is not None and not math.isfinite(fixed):
+        raise ShapeError(f'fixed_insertion_m = {fixed!r}: expected a finite insertion [m]')
+    return {'joint_name': str(values['insertion_joint']),
+            'stale_after_s': float(values['joint_states_timeout_s']),
+            'fixed_insertion_m': fixed}
 
 
 def calibration_from_value(path: str) -> Calibration:
@@ -135,6 +174,8 @@ class ShapeNode(Node):
         self.pipeline = ShapePipeline(calibration_from_value(self._calibration_file),
                                       config_from_values(values))
         self._frame_id = str(values['frame_id'])
+        self._fiber_frame_id = str(values['fiber_frame_id'])
+        self.insertion = InsertionTracker(**tracker_settings(values))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -142,7 +183,12 @@ class ShapeNode(Node):
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
         self.create_subscription(PointCloud2, 'strain', self._on_strain, reliable, raw=True)
+        # best effort matches reliable and best-effort joint_states publishers alike; a lost
+        # sample only ages the last one, and staleness is checked per frame
+        self.create_subscription(JointState, 'joint_states', self._on_joint_states,
+                                 qos_profile_sensor_data)
         self._shape_pub = self.create_publisher(Path, 'shape', reliable)
+        self._fiber_pub = self.create_publisher(Path, 'shape_fiber', reliable)
         self._tip_pub = self.create_publisher(PoseStamped, 'tip', reliable)
         self._marker_pub = self.create_publisher(MarkerArray, 'shape_markers', reliable)
         self._planned_pub = self.create_publisher(Path, 'planned_shape', latched)
@@ -157,6 +203,8 @@ class ShapeNode(Node):
         self._processing_s: list[float] = []
         self._last_refusal = ''
         self._last_errors: tuple[float, float] | None = None
+        self._last_deployed: tuple[float, float] | None = None   # (insertion m, deployed m)
+        self._insertion_problem = ''
         self._publish_plan()
         self.create_timer(float(values['diagnostics_period_s']), self._publish_diagnostics)
         self.get_logger().info(
@@ -174,6 +222,7 @@ class ShapeNode(Node):
         values = self._values(params)
         try:
             config = config_from_values(values)
+            settings = tracker_settings(values)
             new_file = str(values['calibration_file'])
             calibration = (calibration_from_value(new_file)
                            if new_file != self._calibration_file else None)
@@ -185,7 +234,9 @@ class ShapeNode(Node):
             self._calibration_file = new_file
             self.get_logger().info(f"calibration swapped to {new_file or 'paper (shipped)'}")
         self.pipeline.config = config
+        self.insertion = self.insertion.reconfigured(**settings)
         self._frame_id = str(values['frame_id'])
+        self._fiber_frame_id = str(values['fiber_frame_id'])
         self._publish_plan()
         return SetParametersResult(successful=True)
 
@@ -212,6 +263,15 @@ class ShapeNode(Node):
             self._last_refusal = f'{MALFORMED}: {exc}'
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
+        self._publish_fiber_view(frame)
+        self._publish_deployed(frame)
+        # Whole callback, publishing included: this is what must fit in a frame period.
+        self._processing_s.append(time.perf_counter() - started)
+
+    def _on_joint_states(self, msg: JointState) -> None:
+        self.insertion.update(msg.name, msg.position, self.get_clock().now().nanoseconds)
+
+    def _publish_fiber_view(self, frame: StrainFrame) -> None:
         try:
             result = self.pipeline.process(frame)
         except FrameRefused as exc:
@@ -223,6 +283,36 @@ class ShapeNode(Node):
             self._last_refusal = f'{INTERNAL_ERROR}: {exc!r}'
             self.get_logger().error(f'strain frame failed: {exc!r}', throttle_duration_sec=5.0)
             return
+        shape = result.shape
+        self._fiber_pub.publish(serialize_planar_path(
+            stamp_ns=frame.stamp_ns, frame_id=self._fiber_frame_id, x_m=shape.x_m, y_m=shape.y_m,
+            heading_rad=shape.heading_rad))
+
+    def _publish_deployed(self, frame: StrainFrame) -> None:
+        """The shape where the drill is, at the insertion the stage reports now."""
+        try:
+            insertion_m = self.insertion.insertion_m(self.get_clock().now().nanoseconds)
+        except InsertionUnavailable as exc:
+            self.pipeline.count_deployed_refusal(exc.problem.value)
+            self._no_deployed_shape(exc)
+            return
+        try:
+            result = self.pipeline.process_deployed(frame, insertion_m)
+        except InsertionUnavailable as exc:   # out of travel, counted by the pipeline
+            self._no_deployed_shape(exc)
+            return
+        except FrameRefused as exc:
+            self._last_refusal = f'deployed: {exc}'
+            self.get_logger().warning(f'deployed shape refused: {exc}',
+                                      throttle_duration_sec=5.0)
+            return
+        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
+            self.pipeline.count_deployed_refusal(INTERNAL_ERROR)
+            self._last_refusal = f'{INTERNAL_ERROR}: {exc!r}'
+            self.get_logger().error(f'deployed shape failed: {exc!r}', throttle_duration_sec=5.0)
+            return
+        self._insertion_problem = ''
+        self._last_deployed = (result.insertion_m, result.deployed_m)
         shape = result.shape
         self._shape_pub.publish(serialize_planar_path(
             stamp_ns=frame.stamp_ns, frame_id=self._frame_id, x_m=shape.x_m, y_m=shape.y_m,
@@ -239,8 +329,10 @@ class ShapeNode(Node):
             self._tip_error_pub.publish(Float64(data=result.errors.tip_error_m))
             self._shape_error_pub.publish(Float64(data=result.errors.shape_error_m))
             self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
-        # Whole callback, publishing included: this is what must fit in a frame period.
-        self._processing_s.append(time.perf_counter() - started)
+
+    def _no_deployed_shape(self, exc: InsertionUnavailable) -> None:
+        self._insertion_problem = str(exc)
+        self.get_logger().warning(f'no deployed shape: {exc}', throttle_duration_sec=5.0)
 
     def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
         step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))
@@ -261,11 +353,14 @@ class ShapeNode(Node):
         plan = self.pipeline.config.plan
         if plan is None:
             return
-        arc = np.linspace(0.0, self.pipeline.config.region.length_m, 200)
-        xy = plan.points_m(arc)
+        # the whole plan in ctsdr_base: its straight run along the guide behind the exit,
+        # then the arc out to full travel
+        geometry = self.pipeline.config.geometry
+        arc = np.linspace(-plan.straight_m, geometry.max_deployed_m, 200)
+        xy = plan_points_in_base(plan, arc)
         self._planned_pub.publish(deserialize_message(serialize_planar_path(
             stamp_ns=self.get_clock().now().nanoseconds, frame_id=self._frame_id,
-            x_m=xy[:, 0], y_m=xy[:, 1], heading_rad=plan.heading_rad(arc)), Path))
+            x_m=xy[:, 0], y_m=xy[:, 1], heading_rad=plan_heading_in_base(plan, arc)), Path))
 
     # -- diagnostics ------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
@@ -282,6 +377,9 @@ class ShapeNode(Node):
                  or now - self._last_frame_monotonic > self.get_parameter('stale_timeout_s').value)
         if stale:
             status.level, status.message = DiagnosticStatus.WARN, 'no strain input'
+        elif self._insertion_problem:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'no deployed shape: {self._insertion_problem}'
         elif counters.refused and self._last_refusal:
             status.level, status.message = DiagnosticStatus.OK, 'reconstructing (some refused)'
         else:
@@ -299,6 +397,12 @@ class ShapeNode(Node):
         }
         for reason, count in sorted(counters.refused.items()):
             values[f'refused: {reason}'] = str(count)
+        values['deployed shapes published'] = str(counters.deployed_out)
+        for reason, count in sorted(counters.refused_deployed.items()):
+            values[f'deployed refused: {reason}'] = str(count)
+        if self._last_deployed is not None:
+            values['insertion (mm)'] = f'{self._last_deployed[0] * 1e3:.3f}'
+            values['deployed length (mm)'] = f'{self._last_deployed[1] * 1e3:.3f}'
         if self._last_errors is not None:
             values['tip error (mm)'] = f'{self._last_errors[0] * 1e3:.3f}'
             values['shape error (mm)'] = f'{self._last_errors[1] * 1e3:.3f}'

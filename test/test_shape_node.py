@@ -69,7 +69,7 @@ class Peer:
         self.shapes: list[Path] = []
         self.tip_errors: list[float] = []
         self.diagnostics: list[DiagnosticArray] = []
-        self.node.create_subscription(Path, 'shape', self.shapes.append, qos)
+        self.node.create_subscription(Path, 'shape_fiber', self.shapes.append, qos)
         self.node.create_subscription(Float64, 'tip_error',
                                       lambda m: self.tip_errors.append(m.data), qos)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
@@ -118,20 +118,19 @@ def expected_tip(frame: StrainFrame, calibration: Calibration) -> np.ndarray:
 def test_shape_node_in_another_process(shape_process, rclpy_context, tmp_path: FsPath) -> None:
     peer = Peer(rclpy_context)
     assert peer.wait(lambda: peer.node.count_subscribers('/strain') > 0
-                     and peer.node.count_publishers('/shape') > 0
+                     and peer.node.count_publishers('/shape_fiber') > 0
                      and peer.set_params.service_is_ready(), timeout_s=30.0), \
         'shape_node did not come up'
 
     # 1. a good frame becomes the Path the core computes, stamped with acquisition time
+    # (the fiber-fixed view; the insertion-aware `shape` is test_shape_node_insertion.py's)
     frame = strain_frame(1_765_000_000_000_000_001, paper_calibration())
     path = peer.shape_for(frame)
-    assert path.header.frame_id == 'ctsdr_base'
+    assert path.header.frame_id == 'ctsdr_fiber_base'
     assert (path.header.stamp.sec, path.header.stamp.nanosec) == (1_765_000_000, 1)
     assert len(path.poses) == 70  # base + 69 gauges in 45 mm
     np.testing.assert_allclose(tip_of(path), expected_tip(frame, paper_calibration()), atol=1e-12)
     assert np.hypot(*(tip_of(path) - PLAN.points_m(np.array([0.045]))[0])) < 1e-4
-    assert peer.wait(lambda: len(peer.tip_errors) > 0)
-    assert 0.0 <= peer.tip_errors[-1] < 1e-4
 
     # 2. a malformed frame and a frame of NaNs are dropped, counted, and the node goes on
     bad = frame_to_msg(frame)
