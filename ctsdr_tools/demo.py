@@ -8,12 +8,15 @@ Brings up, each as its own process over real DDS and real transports:
               mounted NiTi tube's J-trajectory (with the paper's sensitivity loss,
               transition ramp, noise and null gauges)
   odisi_node  the ODiSI client, publishing strain
-  shape_node  strain -> shape, with the tip / shape error against the plan
+  shape_node  strain + joint_states -> the deployed shape (in ctsdr_base, at the guide's
+              exit), with the tip / shape error against the plan's first d
 and runs the paper's free-bending protocol for each tube (R117, R50, R39, straight):
-home the stage; then in steps to 45 mm: drill up to 320 rpm, insert at 1.5 mm/s, drill
-down to 0, record the shape at rest. It prints the tip progression and a Table-I style
-comparison with the paper's published errors and writes a PNG of reconstructed vs
-planned shapes. Every node's log goes to OUT/logs.
+home the stage; then in 10 mm steps to the full 50 mm of NiTi out of the guide (the
+J's 15 mm straight run is the guide the arm inserts, behind the exit): drill up to
+320 rpm, insert at 1.5 mm/s, drill down to 0, record the shape at rest. It prints the
+tip and the errors at every step, a Table-I style comparison with the paper's published
+errors, and writes a PNG of reconstructed vs planned shapes at every step. Every node's
+log goes to OUT/logs.
 """
 from __future__ import annotations
 
@@ -30,8 +33,9 @@ import numpy as np
 from ctsdr_shape.trajectory import JTrajectory
 from ctsdr_tools.bringup import BringupError, ProcessGroup, free_tcp_port
 
-LENGTH_M = 0.045
-STRAIGHT_M = 0.015
+TRAVEL_M = 0.050          # NiTi tube out of the guide at full insertion (paper)
+PAPER_LENGTH_M = 0.045    # the paper normalises its errors by a 45 mm instrument length
+STRAIGHT_M = 0.015        # the J's straight run: the guide, behind its exit
 DRILL_RAD_S = 320.0 * 2.0 * math.pi / 60.0
 
 
@@ -52,12 +56,20 @@ PAPER_TABLE = (
 )
 
 
-class TubeResult(NamedTuple):
-    label: str
+class StepResult(NamedTuple):
+    """The deployed shape at rest after one insertion step."""
+
+    insertion_mm: float
+    frames: int
     tip_error_mm: float
     shape_error_mm: float
-    frames: int
+    tip_xy_m: np.ndarray
     shape_xy_m: np.ndarray
+
+
+class TubeResult(NamedTuple):
+    label: str
+    steps: list[StepResult]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,8 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='comma-separated tubes to run (default: all four)')
     parser.add_argument('--speed-mps', type=float, default=0.0015,
                         help='insertion speed, m/s (paper: 0.0015)')
-    parser.add_argument('--steps-mm', default='10,20,30,40,45',
-                        help='insertion targets in mm; the last is the full 45 mm')
+    parser.add_argument('--steps-mm', default='10,20,30,40,50',
+                        help='stage insertion targets in mm (NiTi out of the guide); the '
+                        'paper steps 10 mm to the full 50 mm')
     parser.add_argument('--record-s', type=float, default=1.0,
                         help='strain recorded at rest after each step, s')
     parser.add_argument('--watchdog-ms', type=int, default=1000,
@@ -146,11 +159,11 @@ def _run_tube(group: ProcessGroup, rig, row: PaperRow, steps_m: list[float],
                          {'host': '127.0.0.1', 'port': port}),
         group.start_node('shape_node', 'ctsdr_shape.shape_node',
                          {'planned_enabled': True, 'planned_radius_m': radius,
-                          'planned_straight_m': STRAIGHT_M, 'length_m': LENGTH_M}),
+                          'planned_straight_m': STRAIGHT_M, 'travel_m': TRAVEL_M}),
     ]
     try:
         rig.wait_for_shapes(group.check_alive)
-        recording = None
+        steps: list[StepResult] = []
         for target in steps_m:
             rig.set_drill(True, group.check_alive)
             rig.wait_drill(DRILL_RAD_S, group.check_alive)
@@ -158,32 +171,43 @@ def _run_tube(group: ProcessGroup, rig, row: PaperRow, steps_m: list[float],
             rig.set_drill(False, group.check_alive)
             rig.wait_drill(0.0, group.check_alive)
             recording = rig.record(args.record_s)
-            print(f'[demo] {row.label}: insertion {rig.insertion_m * 1e3:5.2f} mm, tip at '
-                  f'({recording.tip_xy_m[0] * 1e3:6.2f}, {recording.tip_xy_m[1] * 1e3:6.2f}) mm, '
-                  f'{recording.frames} shapes', flush=True)
+            step = StepResult(rig.insertion_m * 1e3, recording.frames,
+                              recording.tip_error_m * 1e3, recording.shape_error_m * 1e3,
+                              recording.tip_xy_m, recording.shape_xy_m)
+            steps.append(step)
+            print(f'[demo] {row.label}: insertion {step.insertion_mm:5.2f} mm, tip at '
+                  f'({step.tip_xy_m[0] * 1e3:6.2f}, {step.tip_xy_m[1] * 1e3:6.2f}) mm, '
+                  f'tip error {step.tip_error_mm:5.2f} mm, shape error '
+                  f'{step.shape_error_mm:5.2f} mm, {step.frames} shapes', flush=True)
         print(f'[demo] {row.label}: retracting', flush=True)
         rig.move_to(0.0, max(args.speed_mps, 0.005), group.check_alive)
-        return TubeResult(row.label, recording.tip_error_m * 1e3, recording.shape_error_m * 1e3,
-                          recording.frames, recording.shape_xy_m)
+        return TubeResult(row.label, steps)
     finally:
         for process in reversed(started):
             group.stop(process)
 
 
 def print_table(results: list[TubeResult]) -> None:
-    pct = 100.0 / (LENGTH_M * 1e3)
+    """Per-step errors (normalised by the deployed length d) and the paper's Table I,
+    printed next to the full-insertion step (the paper normalises by 45 mm)."""
+    paper_pct = 100.0 / (PAPER_LENGTH_M * 1e3)
     print()
-    print('Tip and shape errors at full insertion (L = 45 mm), vs the paper\'s Table I')
-    print(f'{"trajectory":<10} {"frames":>6}  {"tip error mm [%]":>18}  {"shape error mm [%]":>19}'
-          f'  {"paper tip":>16}  {"paper shape":>16}')
+    print("Tip and shape errors at every insertion step (deployed shape vs the plan's first d; "
+          "[%] of d), vs the paper's Table I")
+    print(f'{"trajectory":<10} {"step mm":>7} {"frames":>6}  {"tip error mm [%]":>18}  '
+          f'{"shape error mm [%]":>19}  {"paper tip":>16}  {"paper shape":>16}')
     paper = {row.label: row for row in PAPER_TABLE}
     for result in results:
         row = paper[result.label]
-        tip, shape = result.tip_error_mm, result.shape_error_mm
-        print(f'{row.label:<10} {result.frames:>6}  {tip:>8.2f} [{tip * pct:5.2f} %]  '
-              f'{shape:>9.2f} [{shape * pct:5.2f} %]  {row.tip_error_mm:>6.2f} '
-              f'[{row.tip_error_mm * pct:5.2f} %]  {row.shape_error_mm:>6.2f} '
-              f'[{row.shape_error_mm * pct:5.2f} %]')
+        for index, step in enumerate(result.steps):
+            pct = 100.0 / step.insertion_mm if step.insertion_mm > 0 else math.nan
+            tip, shape = step.tip_error_mm, step.shape_error_mm
+            line = (f'{row.label:<10} {step.insertion_mm:>7.2f} {step.frames:>6}  '
+                    f'{tip:>8.2f} [{tip * pct:5.2f} %]  {shape:>9.2f} [{shape * pct:5.2f} %]')
+            if index == len(result.steps) - 1:
+                line += (f'  {row.tip_error_mm:>6.2f} [{row.tip_error_mm * paper_pct:5.2f} %]  '
+                         f'{row.shape_error_mm:>6.2f} [{row.shape_error_mm * paper_pct:5.2f} %]')
+            print(line)
     print()
 
 
@@ -192,23 +216,30 @@ def plot_shapes(results: list[TubeResult], png: FsPath) -> None:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
+    from ctsdr_shape.geometry import plan_points_in_base
+
     paper = {row.label: row for row in PAPER_TABLE}
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    arc = np.linspace(0.0, LENGTH_M, 200)
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    ax.axvspan(-STRAIGHT_M * 1e3, 0.0, color='0.85', label='guide (rigid, straight)')
+    arc = np.linspace(-STRAIGHT_M, TRAVEL_M, 300)
     for index, result in enumerate(results):
         color = f'C{index}'
-        planned = JTrajectory(STRAIGHT_M, paper[result.label].radius_m).points_m(arc) * 1e3
-        ax.plot(planned[:, 0], planned[:, 1], '--', color=color, lw=1.2,
+        plan = JTrajectory(STRAIGHT_M, paper[result.label].radius_m)
+        planned = plan_points_in_base(plan, arc) * 1e3
+        ax.plot(planned[:, 0], planned[:, 1], '--', color=color, lw=1.0,
                 label=f'{result.label} planned')
-        xy = result.shape_xy_m * 1e3
-        ax.plot(xy[:, 0], xy[:, 1], '-', color=color, lw=1.8, alpha=0.8,
-                label=f'{result.label} reconstructed')
-    ax.set_xlabel('x [mm]')
+        for n, step in enumerate(result.steps):
+            xy = step.shape_xy_m * 1e3
+            ax.plot(xy[:, 0], xy[:, 1], '-', color=color, lw=1.6, alpha=0.8,
+                    label=f'{result.label} reconstructed (each step)' if n == 0 else None)
+            ax.plot(xy[-1, 0], xy[-1, 1], 'o', color=color, ms=3)
+    ax.set_xlabel('x [mm] (ctsdr_base: origin at the guide exit)')
     ax.set_ylabel('y [mm]')
     ax.set_aspect('equal')
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
-    ax.set_title('CT-SDR shape at full insertion: reconstructed (live rig) vs planned')
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title('CT-SDR deployed shape at every insertion step: reconstructed (live rig) vs '
+                 'planned')
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)

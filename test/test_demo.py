@@ -15,23 +15,28 @@ def test_demo_runs_the_rig_and_reports_table_one(ros_env: dict[str, str],
                                                   tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, '-m', 'ctsdr_tools.cli', 'demo', '--tubes', 'R39',
-         '--speed-mps', '0.005', '--steps-mm', '20,45', '--record-s', '0.5',
+         '--speed-mps', '0.005', '--steps-mm', '20,50', '--record-s', '0.5',
          '--out', str(tmp_path)], env=ros_env, capture_output=True, text=True, timeout=110)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     # the stage really moved: the tip progression shows both insertion steps
     steps = re.findall(r'\[demo\] R39: insertion\s+([\d.]+) mm, tip at \(\s*([-\d.]+),\s*([-\d.]+)\)',
                        result.stdout)
-    assert [float(s[0]) for s in steps] == [20.0, 45.0]
-    assert float(steps[1][2]) > float(steps[0][2]) + 5.0  # deeper in the tube: bent further
-    rows = {m.group(1): (int(m.group(2)), float(m.group(3)), float(m.group(4)))
-            for m in re.finditer(r'^(R\S+)\s+(\d+)\s+([\d.]+) \[.*?\]\s+([\d.]+) \[',
-                                 result.stdout, re.MULTILINE)}
-    assert set(rows) == {'R39'}
-    frames, tip_mm, shape_mm = rows['R39']
-    assert frames >= 5
-    # the mock's sensitivity loss makes the reconstructed arc wider: errors of the
-    # paper's order (1.32 / 0.41 mm), neither zero nor wild
-    assert 0.3 < tip_mm < 5.0 and 0.05 < shape_mm < tip_mm
+    assert [float(s[0]) for s in steps] == [20.0, 50.0]
+    # the tip advances with the insertion and bends further along the arc
+    assert float(steps[1][1]) > float(steps[0][1]) + 5.0
+    assert float(steps[1][2]) > float(steps[0][2]) + 5.0
+    rows = [(m.group(1), float(m.group(2)), int(m.group(3)), float(m.group(4)),
+             float(m.group(5)))
+            for m in re.finditer(r'^(R\S+)\s+([\d.]+)\s+(\d+)\s+([\d.]+) \[.*?\]\s+([\d.]+) \[',
+                                 result.stdout, re.MULTILINE)]
+    assert [(r[0], r[1]) for r in rows] == [('R39', 20.0), ('R39', 50.0)]
+    for _, _, frames, tip_mm, shape_mm in rows:
+        assert frames >= 5
+        # every step is meaningful: the mock's sensitivity loss makes the arc wider, so
+        # errors are of the paper's order (1.32 / 0.41 mm), neither zero nor wild
+        assert 0.05 < tip_mm < 5.0 and 0.01 < shape_mm < tip_mm
+    # deeper into the arc, the same sensitivity loss accumulates more error
+    assert rows[1][3] > rows[0][3]
     assert (tmp_path / 'shapes.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert {p.name for p in (tmp_path / 'logs').iterdir()} >= {
         'sim_stage.log', 'drive_node.log', 'mock_odisi.log', 'odisi_node.log', 'shape_node.log'}
