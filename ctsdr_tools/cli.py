@@ -25,6 +25,12 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
                'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG'),
     Subcommand('import-odisi', 'ctsdr_tools.import_odisi',
                'convert an ODiSI export (.tsv) into a rosbag2 bag of strain messages'),
+    Subcommand('evaluate', 'ctsdr_bag.evaluate',
+               "tip and shape error per insertion step and trial (the paper's Table I)"),
+    Subcommand('plot', 'ctsdr_bag.plot',
+               'strain per step, reconstructed vs true shapes, error per step (PNG + SVG)'),
+    Subcommand('export', 'ctsdr_bag.export',
+               'strain, shapes, errors and stage state of a bag as CSV or MATLAB .mat'),
 )
 
 
@@ -47,6 +53,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cmd = by_name.get(argv[0])
     if cmd is None:
         parser.error(f"unknown command '{argv[0]}'; expected one of: {', '.join(by_name)}")
+    if cmd.name == 'calibrate' and '--in-situ' in argv:
+        cmd = cmd._replace(module='ctsdr_bag.insitu')   # in-situ: from trial bags, not a jig
     module = importlib.import_module(cmd.module)
     sub = argparse.ArgumentParser(prog=f'ctsdr {cmd.name}', description=cmd.summary)
     module.add_arguments(sub)

@@ -1,0 +1,648 @@
+"""`ctsdr evaluate BAG...`: the paper's tip and shape error per insertion step and per trial.
+
+Each bag is one trial. Its strain frames are reconstructed with the same code live
+shape_node runs (`ShapePipeline.process_deployed`, fed by an `InsertionTracker` replaying
+the recorded joint_states in receive order), so the per-frame errors equal the live
+`tip_error` / `shape_error` when the calibration and parameters are the same.
+
+Insertion steps are where the stage rests: runs of joint states whose insertion stays
+within `rest_tolerance_m` for at least `min_rest_s`; frames that arrived in the step's
+window (after `settle_s`) are averaged. Ground truth (`--truth`):
+- `plan`: the planned J-trajectory of the trial's tube (custom_data `ctsdr.tube` or
+  `--tube`), straight run `--straight-mm` behind the guide exit;
+- `radius R`: the same J with a measured radius (the paper halved its phantoms and
+  measured R121, R53, R46 for the R117, R50, R39 tubes);
+- `centerline CSV`: digitized centerlines per step, columns `insertion_mm,x_mm,y_mm` in
+  ctsdr_base (points from the exit toward the tip); each step takes the centerline of the
+  nearest insertion, resampled by arc length.
+Errors are normalised by the deployed length d (the paper's 45 mm at its last step).
+Across trials: the mean and the sample SD (n - 1) of the per-trial step means.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple, Sequence
+
+import numpy as np
+import yaml
+
+from ctsdr_bag.errors import BagError
+from ctsdr_bag.trial_data import TrialData, load_trial
+from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.geometry import InsertionTracker, InsertionUnavailable
+from ctsdr_shape.pipeline import ShapePipeline
+from ctsdr_shape.reconstruction import FrameRefused, Shape
+from ctsdr_shape.trajectory import JTrajectory, shape_errors
+
+TUBE_RADII_M = {'R39': 0.039, 'R50': 0.050, 'R117': 0.117, 'R-inf': math.inf,
+                'straight': math.inf, 'R0': math.inf}
+
+
+class PaperRow(NamedTuple):
+    section: str
+    label: str
+    tip_error_mm: float
+    shape_error_mm: float
+
+
+#: The paper's Table I (errors normalised there by the 45 mm instrument length).
+PAPER_TABLE_I = (
+    PaperRow('free bending', 'R117', 0.97, 0.59),
+    PaperRow('free bending', 'R50', 0.78, 0.67),
+    PaperRow('free bending', 'R39', 1.32, 0.41),
+    PaperRow('Sawbones', 'R-inf', 0.20, 0.07),
+    PaperRow('Sawbones', 'R121', 0.46, 0.22),
+    PaperRow('Sawbones', 'R53', 1.12, 0.38),
+    PaperRow('Sawbones', 'R46', 1.73, 0.44),
+)
+PAPER_LENGTH_MM = 45.0
+
+
+def radius_from_label(value: str) -> float:
+    """'R39' / 'R-inf' / 'straight' / '0.039' (m) -> radius in metres (inf = straight)."""
+    text = value.strip()
+    if text in TUBE_RADII_M:
+        return TUBE_RADII_M[text]
+    try:
+        if text[:1] in 'Rr':
+            radius = float(text[1:]) * 1e-3
+        else:
+            radius = float(text)
+    except ValueError:
+        raise BagError(f'radius {value!r}: expected R39 / R50 / R117 / R-inf, R<mm> or a '
+                       'radius in metres') from None
+    if math.isnan(radius) or radius < 0.0:
+        raise BagError(f'radius {value!r}: expected a radius >= 0 (0 = straight)')
+    return math.inf if radius == 0.0 else radius
+
+
+def radius_label(radius_m: float) -> str:
+    return 'R-inf' if math.isinf(radius_m) else f'R{radius_m * 1e3:.0f}'
+
+
+# ------------------------------------------------------------------------------ truth
+
+@dataclass(frozen=True)
+class Truth:
+    """What a step's deployed shape is compared with."""
+
+    kind: str                                       # plan | radius | centerline
+    radius_m: float = math.nan                      # radius: the measured one
+    centerlines: dict[float, np.ndarray] = field(default_factory=dict)  # insertion m -> xy m
+    source: str = ''
+
+    def describe(self, plan_radius_m: float) -> str:
+        if self.kind == 'radius':
+            return f'measured {radius_label(self.radius_m)}'
+        if self.kind == 'centerline':
+            return f'centerline {Path(self.source).name}'
+        return f'plan {radius_label(plan_radius_m)}'
+
+    def trajectory(self, plan_radius_m: float, straight_m: float) -> JTrajectory | None:
+        if self.kind == 'centerline':
+            return None
+        radius = self.radius_m if self.kind == 'radius' else plan_radius_m
+        return JTrajectory(straight_m, radius)
+
+
+def load_centerlines(path: str | Path) -> dict[float, np.ndarray]:
+    """CSV `insertion_mm,x_mm,y_mm` -> {insertion m: (N, 2) points m}, in file order."""
+    path = Path(path)
+    try:
+        with open(path, newline='') as handle:
+            rows = list(csv.DictReader(handle))
+    except OSError as exc:
+        raise BagError(f'{path}: cannot read the centerline CSV: {exc.strerror or exc}') from None
+    needed = {'insertion_mm', 'x_mm', 'y_mm'}
+    if not rows or not needed <= set(rows[0]):
+        raise BagError(f'{path}: a centerline CSV needs the columns insertion_mm,x_mm,y_mm '
+                       f'and at least one row; got {sorted(rows[0]) if rows else "no rows"}')
+    out: dict[float, list[list[float]]] = defaultdict(list)
+    for number, row in enumerate(rows, start=2):
+        try:
+            q, x, y = (float(row[k]) for k in ('insertion_mm', 'x_mm', 'y_mm'))
+        except (TypeError, ValueError):
+            raise BagError(f'{path}:{number}: not a number in {row}') from None
+        if not all(math.isfinite(v) for v in (q, x, y)):
+            raise BagError(f'{path}:{number}: non-finite value in {row}')
+        out[round(q * 1e-3, 6)].append([x * 1e-3, y * 1e-3])
+    curves = {q: np.asarray(points) for q, points in out.items()}
+    for q, points in curves.items():
+        if len(points) < 2:
+            raise BagError(f'{path}: the centerline at {q * 1e3:g} mm has {len(points)} point; '
+                           'need at least 2')
+    return curves
+
+
+def resample_by_arc(polyline_m: np.ndarray, arc_m: np.ndarray) -> np.ndarray:
+    """Points of a polyline at arc lengths from its first point (clipped to its length)."""
+    seg = np.hypot(*np.diff(polyline_m, axis=0).T)
+    cumulative = np.concatenate(([0.0], np.cumsum(seg)))
+    a = np.clip(arc_m, 0.0, cumulative[-1])
+    return np.stack([np.interp(a, cumulative, polyline_m[:, 0]),
+                     np.interp(a, cumulative, polyline_m[:, 1])], axis=-1)
+
+
+def parse_truth(values: Sequence[str] | None) -> Truth:
+    if not values or values[0] == 'plan':
+        if values and len(values) > 1:
+            raise BagError(f"--truth plan takes no value; got {' '.join(values)}")
+        return Truth('plan')
+    kind = values[0]
+    if kind in ('radius', 'centerline') and len(values) != 2:
+        raise BagError(f'--truth {kind} needs one value (a radius / a CSV file)')
+    if kind == 'radius':
+        return Truth('radius', radius_m=radius_from_label(values[1]))
+    if kind == 'centerline':
+        return Truth('centerline', centerlines=load_centerlines(values[1]), source=values[1])
+    raise BagError(f"--truth {kind!r}: expected 'plan', 'radius R' or 'centerline CSV'")
+
+
+# ------------------------------------------------------------------------------ steps
+
+class Step(NamedTuple):
+    """One rest of the stage: the insertion and when it held."""
+
+    insertion_m: float
+    start_ns: int
+    end_ns: int
+
+
+def find_rest_steps(log_ns: np.ndarray, insertion_m: np.ndarray, *,
+                    rest_tolerance_m: float = 2e-5, min_rest_s: float = 0.3) -> list[Step]:
+    """Runs where the insertion stays within the tolerance for at least min_rest_s.
+
+    NaN samples (unknown insertion) end a run. Consecutive runs at the same insertion
+    (within the tolerance) are one step.
+    """
+    t = np.asarray(log_ns, dtype=np.int64)
+    q = np.asarray(insertion_m, dtype=np.float64)
+    steps: list[Step] = []
+    i, n = 0, q.size
+    while i < n:
+        if not math.isfinite(q[i]):
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and math.isfinite(q[j + 1]) and abs(q[j + 1] - q[i]) <= rest_tolerance_m:
+            j += 1
+        if (t[j] - t[i]) * 1e-9 >= min_rest_s:
+            value = float(np.median(q[i:j + 1]))
+            if steps and abs(steps[-1].insertion_m - value) <= rest_tolerance_m:
+                steps[-1] = steps[-1]._replace(end_ns=int(t[j]))
+            else:
+                steps.append(Step(value, int(t[i]), int(t[j])))
+        i = j + 1
+    return steps
+
+
+# ------------------------------------------------------------------------------ frames
+
+@dataclass
+class FrameEvaluation:
+    """Per strain frame, what live shape_node would have published (NaN where it would not)."""
+
+    log_ns: np.ndarray
+    stamp_ns: np.ndarray
+    insertion_m: np.ndarray
+    deployed_m: np.ndarray
+    tip_error_m: np.ndarray
+    shape_error_m: np.ndarray
+    tip_xy_m: np.ndarray
+    shapes: list[Shape | None]
+    problems: Counter
+
+
+def shape_values(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """shape_node's parameter defaults with overrides, as the live node would hold them."""
+    from ctsdr_shape.shape_node import PARAMETERS   # the node's own table: one source of truth
+    values: dict[str, Any] = {name: default for name, default, _ in PARAMETERS}
+    for key, value in (overrides or {}).items():
+        if key not in values:
+            raise BagError(f'shape parameter {key!r} does not exist; shape_node has '
+                           f'{", ".join(sorted(values))}')
+        values[key] = value
+    return values
+
+
+def build_pipeline(values: dict[str, Any], calibration: Calibration
+                   ) -> tuple[ShapePipeline, InsertionTracker]:
+    from ctsdr_shape.shape_node import config_from_values, tracker_settings
+    try:
+        return (ShapePipeline(calibration, config_from_values(values)),
+                InsertionTracker(**tracker_settings(values)))
+    except (ShapeError, TypeError, ValueError) as exc:
+        raise BagError(f'shape parameters: {exc}') from None
+
+
+def evaluate_frames(trial: TrialData, pipeline: ShapePipeline,
+                    tracker: InsertionTracker) -> FrameEvaluation:
+    """Replay joint states and strain in receive order through the live code path."""
+    n = len(trial.frames)
+    nan = np.full(n, np.nan)
+    out = FrameEvaluation(trial.strain_log_ns.copy(),
+                          np.array([f.stamp_ns for f in trial.frames], dtype=np.int64),
+                          nan.copy(), nan.copy(), nan.copy(), nan.copy(), np.full((n, 2), np.nan),
+                          [None] * n, Counter())
+    joints = trial.joints
+    j = 0
+    for i, frame in enumerate(trial.frames):
+        now = int(trial.strain_log_ns[i])
+        while j < joints.log_time_ns.size and joints.log_time_ns[j] <= now:
+            tracker.update(joints.names[j], joints.positions[j], int(joints.log_time_ns[j]))
+            j += 1
+        try:
+            insertion = tracker.insertion_m(now)
+            result = pipeline.process_deployed(frame, insertion)
+        except InsertionUnavailable as exc:
+            out.problems[exc.problem.value] += 1
+            continue
+        except FrameRefused as exc:
+            out.problems[exc.reason.value] += 1
+            continue
+        out.insertion_m[i], out.deployed_m[i] = result.insertion_m, result.deployed_m
+        out.tip_xy_m[i] = result.shape.xy_m[-1]
+        out.shapes[i] = result.shape
+        if result.errors is not None:
+            out.tip_error_m[i] = result.errors.tip_error_m
+            out.shape_error_m[i] = result.errors.shape_error_m
+    return out
+
+
+# ------------------------------------------------------------------------------ trial
+
+class StepEvaluation(NamedTuple):
+    step: Step
+    deployed_m: float
+    frames: int
+    tip_error_m: float
+    tip_error_sd_m: float            # across the step's frames
+    shape_error_m: float
+    shape_error_sd_m: float
+    tip_xy_m: np.ndarray
+    shape_xy_m: np.ndarray           # the step's last deployed shape
+    strain_mean_ue: np.ndarray       # mean strain profile over the step's frames
+    s_m: np.ndarray
+
+
+@dataclass
+class TrialEvaluation:
+    trial_id: str
+    bag: Path
+    tube: str
+    truth: str
+    plan_radius_m: float
+    steps: list[StepEvaluation]
+    frames: FrameEvaluation
+    values: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    truth: Truth = Truth('plan')
+    tube: str = ''                  # overrides custom_data ctsdr.tube
+    straight_m: float = 0.015
+    calibration: Calibration | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
+    rest_tolerance_m: float = 2e-5
+    min_rest_s: float = 0.3
+    settle_s: float = 0.1
+    min_deployed_m: float = 5e-4
+    strain_topic: str | None = None
+
+
+def _centerline_errors(shape: Shape, curve: np.ndarray) -> tuple[float, float]:
+    truth = resample_by_arc(curve, shape.arc_length_m[1:])
+    errors = shape_errors(shape.xy_m[1:], truth, length_m=float(shape.arc_length_m[-1]))
+    return errors.tip_error_m, errors.shape_error_m
+
+
+def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluation:
+    tube = options.tube or trial.tube
+    if options.truth.kind != 'centerline' and not tube:
+        raise BagError(f'{trial.path}: which tube? the bag has no custom_data ctsdr.tube; '
+                       'pass --tube R39 (or R50, R117, R-inf, a radius in m)')
+    plan_radius = radius_from_label(tube) if tube else math.inf
+    values = shape_values(options.overrides)
+    trajectory = options.truth.trajectory(plan_radius, options.straight_m)
+    values['planned_enabled'] = trajectory is not None
+    if trajectory is not None:
+        values['planned_straight_m'] = trajectory.straight_m
+        values['planned_radius_m'] = 0.0 if math.isinf(trajectory.radius_m) \
+            else trajectory.radius_m
+    pipeline, tracker = build_pipeline(values, options.calibration or paper_calibration())
+    frames = evaluate_frames(trial, pipeline, tracker)
+    insertion = trial.joints.joint(str(values['insertion_joint']))
+    if str(values['insertion_source']) == 'fixed':
+        first, last = int(trial.strain_log_ns[0]), int(trial.strain_log_ns[-1])
+        steps = [Step(float(values['fixed_insertion_m']), first, last)]
+    else:
+        steps = find_rest_steps(trial.joints.log_time_ns, insertion,
+                                rest_tolerance_m=options.rest_tolerance_m,
+                                min_rest_s=options.min_rest_s)
+    s_ref = trial.frames[0].s_m
+    evaluations = []
+    for step in steps:
+        lo = step.start_ns + int(options.settle_s * 1e9)
+        picked = [i for i in np.flatnonzero((frames.log_ns >= lo) & (frames.log_ns <= step.end_ns))
+                  if frames.shapes[i] is not None]
+        if not picked:
+            continue
+        deployed = float(np.median(frames.deployed_m[picked]))
+        if deployed < options.min_deployed_m:
+            continue
+        if options.truth.kind == 'centerline':
+            curves = options.truth.centerlines
+            nearest = min(curves, key=lambda q: abs(q - step.insertion_m))
+            if abs(nearest - step.insertion_m) > 5e-4:
+                continue                  # no centerline digitized at this step
+            pairs = np.array([_centerline_errors(frames.shapes[i], curves[nearest])
+                              for i in picked])
+            tip, shape = pairs[:, 0], pairs[:, 1]
+        else:
+            tip, shape = frames.tip_error_m[picked], frames.shape_error_m[picked]
+        same_layout = [i for i in picked if trial.frames[i].s_m.shape == s_ref.shape]
+        strain = (np.nanmean(np.vstack([trial.frames[i].strain_ue for i in same_layout]), axis=0)
+                  if same_layout else np.full(s_ref.shape, np.nan))
+        evaluations.append(StepEvaluation(
+            step=step, deployed_m=deployed, frames=len(picked),
+            tip_error_m=float(np.mean(tip)), tip_error_sd_m=float(np.std(tip)),
+            shape_error_m=float(np.mean(shape)), shape_error_sd_m=float(np.std(shape)),
+            tip_xy_m=np.mean(frames.tip_xy_m[picked], axis=0),
+            shape_xy_m=frames.shapes[picked[-1]].xy_m, strain_mean_ue=strain, s_m=s_ref))
+    return TrialEvaluation(trial_id=trial.trial_id, bag=trial.path, tube=tube or 'unknown',
+                           truth=options.truth.describe(plan_radius), plan_radius_m=plan_radius,
+                           steps=evaluations, frames=frames, values=values)
+
+
+# ------------------------------------------------------------------------------ tables
+
+class SummaryRow(NamedTuple):
+    """One (tube, truth, step) across trials."""
+
+    tube: str
+    truth: str
+    insertion_mm: float
+    deployed_mm: float
+    trials: int
+    frames: int
+    tip_error_mm: float
+    tip_error_sd_mm: float
+    shape_error_mm: float
+    shape_error_sd_mm: float
+    paper: PaperRow | None
+
+    @property
+    def tip_error_pct(self) -> float:
+        return 100.0 * self.tip_error_mm / self.deployed_mm
+
+    @property
+    def shape_error_pct(self) -> float:
+        return 100.0 * self.shape_error_mm / self.deployed_mm
+
+
+def _sd(values: list[float]) -> float:
+    return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+
+
+def paper_row(tube: str, truth: str) -> PaperRow | None:
+    labels = {row.label: row for row in PAPER_TABLE_I}
+    if truth.startswith('measured '):
+        label = truth.split(' ', 1)[1]
+        return labels.get(label) if label in ('R121', 'R53', 'R46', 'R-inf') else None
+    return labels.get(tube) if tube in ('R117', 'R50', 'R39') else None
+
+
+def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> list[SummaryRow]:
+    groups: dict[tuple[str, str, float], list[StepEvaluation]] = defaultdict(list)
+    for trial in trials:
+        seen: dict[tuple[str, str, float], list[StepEvaluation]] = defaultdict(list)
+        for step in trial.steps:
+            key = (trial.tube, trial.truth,
+                   round(round(step.step.insertion_m * 1e3 / step_round_mm) * step_round_mm, 6))
+            seen[key].append(step)
+        for key, steps in seen.items():
+            # forward and reverse passes at one insertion are one measurement of the trial
+            groups[key].append(StepEvaluation(
+                steps[0].step, float(np.mean([s.deployed_m for s in steps])),
+                sum(s.frames for s in steps),
+                float(np.average([s.tip_error_m for s in steps], weights=[s.frames for s in steps])),
+                0.0,
+                float(np.average([s.shape_error_m for s in steps],
+                                 weights=[s.frames for s in steps])),
+                0.0, steps[0].tip_xy_m, steps[-1].shape_xy_m, steps[-1].strain_mean_ue,
+                steps[-1].s_m))
+    rows = []
+    last_step = {}
+    for (tube, truth, q), steps in groups.items():
+        last_step[(tube, truth)] = max(q, last_step.get((tube, truth), -math.inf))
+    for (tube, truth, q), steps in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1],
+                                                                          kv[0][2])):
+        tips = [s.tip_error_m * 1e3 for s in steps]
+        shapes = [s.shape_error_m * 1e3 for s in steps]
+        rows.append(SummaryRow(
+            tube=tube, truth=truth, insertion_mm=q,
+            deployed_mm=float(np.mean([s.deployed_m for s in steps])) * 1e3,
+            trials=len(steps), frames=sum(s.frames for s in steps),
+            tip_error_mm=float(np.mean(tips)), tip_error_sd_mm=_sd(tips),
+            shape_error_mm=float(np.mean(shapes)), shape_error_sd_mm=_sd(shapes),
+            paper=paper_row(tube, truth) if q == last_step[(tube, truth)] else None))
+    return rows
+
+
+def _pm(mean: float, sd: float, pct: float) -> str:
+    spread = f' ± {sd:.2f}' if math.isfinite(sd) else ''
+    return f'{mean:.2f}{spread} [{pct:.2f} %]'
+
+
+def markdown_table(rows: list[SummaryRow], *, with_paper: bool) -> str:
+    head = ['tube', 'truth', 'step (mm)', 'deployed (mm)', 'trials', 'frames',
+            'tip error (mm) [% of d]', 'shape error (mm) [% of d]']
+    if with_paper:
+        head += ["paper tip (mm) [% of 45 mm]", "paper shape (mm) [% of 45 mm]"]
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for r in rows:
+        cells = [r.tube, r.truth, f'{r.insertion_mm:.1f}', f'{r.deployed_mm:.1f}', str(r.trials),
+                 str(r.frames), _pm(r.tip_error_mm, r.tip_error_sd_mm, r.tip_error_pct),
+                 _pm(r.shape_error_mm, r.shape_error_sd_mm, r.shape_error_pct)]
+        if with_paper:
+            p = r.paper
+            cells += ([f'{p.tip_error_mm:.2f} [{100 * p.tip_error_mm / PAPER_LENGTH_MM:.2f} %]',
+                       f'{p.shape_error_mm:.2f} [{100 * p.shape_error_mm / PAPER_LENGTH_MM:.2f} %]']
+                      if p else ['', ''])
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+SUMMARY_COLUMNS = ('tube', 'truth', 'insertion_mm', 'deployed_mm', 'trials', 'frames',
+                   'tip_error_mean_mm', 'tip_error_sd_mm', 'tip_error_pct_of_deployed',
+                   'shape_error_mean_mm', 'shape_error_sd_mm', 'shape_error_pct_of_deployed',
+                   'paper_tip_error_mm', 'paper_shape_error_mm')
+TRIAL_COLUMNS = ('trial_id', 'bag', 'tube', 'truth', 'step', 'insertion_mm', 'deployed_mm',
+                 'step_start_s', 'step_end_s', 'frames', 'tip_error_mm', 'tip_error_sd_mm',
+                 'shape_error_mm', 'shape_error_sd_mm', 'tip_x_mm', 'tip_y_mm')
+
+
+def write_summary_csv(rows: list[SummaryRow], path: Path) -> None:
+    with open(path, 'w', newline='') as handle:
+        writer = csv.writer(handle)
+        writer.writerow(SUMMARY_COLUMNS)
+        for r in rows:
+            writer.writerow([r.tube, r.truth, f'{r.insertion_mm:.3f}', f'{r.deployed_mm:.4f}',
+                             r.trials, r.frames, f'{r.tip_error_mm:.6f}', f'{r.tip_error_sd_mm:.6f}',
+                             f'{r.tip_error_pct:.4f}', f'{r.shape_error_mm:.6f}',
+                             f'{r.shape_error_sd_mm:.6f}', f'{r.shape_error_pct:.4f}',
+                             r.paper.tip_error_mm if r.paper else '',
+                             r.paper.shape_error_mm if r.paper else ''])
+
+
+def trial_rows(trials: list[TrialEvaluation]) -> list[list[object]]:
+    rows = []
+    for trial in trials:
+        for index, s in enumerate(trial.steps):
+            rows.append([trial.trial_id, str(trial.bag), trial.tube, trial.truth, index,
+                         round(s.step.insertion_m * 1e3, 4), round(s.deployed_m * 1e3, 4),
+                         s.step.start_ns * 1e-9, s.step.end_ns * 1e-9, s.frames,
+                         s.tip_error_m * 1e3, s.tip_error_sd_m * 1e3, s.shape_error_m * 1e3,
+                         s.shape_error_sd_m * 1e3, s.tip_xy_m[0] * 1e3, s.tip_xy_m[1] * 1e3])
+    return rows
+
+
+def write_trials_csv(trials: list[TrialEvaluation], path: Path) -> None:
+    with open(path, 'w', newline='') as handle:
+        writer = csv.writer(handle)
+        writer.writerow(TRIAL_COLUMNS)
+        writer.writerows(trial_rows(trials))
+
+
+# ------------------------------------------------------------------------------ CLI
+
+def parse_params(pairs: Sequence[str], params_file: Path | None) -> dict[str, Any]:
+    """--params-file (shape_node's ros__parameters YAML) then --param k=v (YAML values)."""
+    values: dict[str, Any] = {}
+    if params_file is not None:
+        try:
+            doc = yaml.safe_load(Path(params_file).read_text())
+            values.update(doc['shape_node']['ros__parameters'])
+        except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
+            raise BagError(f'{params_file}: not a shape_node parameter file '
+                           f'(shape_node: ros__parameters: ...): {exc}') from None
+    for pair in pairs:
+        key, sep, text = pair.partition('=')
+        if not sep or not key:
+            raise BagError(f'--param {pair!r}: expected name=value')
+        try:
+            values[key] = yaml.safe_load(text)
+        except yaml.YAMLError:
+            values[key] = text
+    return values
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options every bag-evaluating verb shares (evaluate, plot, export, in-situ)."""
+    parser.add_argument('bags', nargs='+', type=Path, metavar='BAG', help='one bag per trial')
+    parser.add_argument('--tube', default='',
+                        help='tube of every bag (R39, R50, R117, R-inf or a radius in m); '
+                        'default: custom_data ctsdr.tube')
+    parser.add_argument('--straight-mm', type=float, default=15.0,
+                        help="the plan's straight run (the guide, behind its exit), mm")
+    parser.add_argument('--calibration', type=Path, default=None,
+                        help="calibration YAML (default: the paper's, shipped)")
+    parser.add_argument('--params-file', type=Path, default=None,
+                        help="shape_node parameters YAML (config/shape_node.yaml layout)")
+    parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
+                        help='a shape_node parameter, e.g. tip_s_m=0.445 (repeatable)')
+    parser.add_argument('--strain-topic', default=None, help='default: strain')
+    parser.add_argument('--min-rest-s', type=float, default=0.3,
+                        help='a step is a rest of the stage at least this long, s')
+    parser.add_argument('--settle-s', type=float, default=0.1,
+                        help="frames this soon after a step's start are skipped, s")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+    parser.add_argument('--truth', nargs='+', default=['plan'], metavar='KIND',
+                        help="'plan' (default), 'radius R' (e.g. radius R121) or "
+                        "'centerline CSV' (insertion_mm,x_mm,y_mm)")
+    parser.add_argument('--paper', action='store_true',
+                        help="print the paper's Table I next to the last step")
+    parser.add_argument('--csv', type=Path, default=None, help='write the summary table')
+    parser.add_argument('--trials-csv', type=Path, default=None,
+                        help='write one row per trial and step')
+    parser.add_argument('--markdown', type=Path, default=None, help='write the Markdown table')
+
+
+def options_from_args(args: argparse.Namespace, truth: Truth) -> EvaluationOptions:
+    calibration = None
+    if args.calibration is not None:
+        try:
+            calibration = load_calibration(args.calibration)
+        except ShapeError as exc:
+            raise BagError(f'{args.calibration}: {exc}') from None
+    if args.tube:
+        radius_from_label(args.tube)
+    return EvaluationOptions(truth=truth, tube=args.tube, straight_m=args.straight_mm * 1e-3,
+                             calibration=calibration,
+                             overrides=parse_params(args.param, args.params_file),
+                             min_rest_s=args.min_rest_s, settle_s=args.settle_s,
+                             strain_topic=args.strain_topic)
+
+
+def evaluate_bags(bags: Sequence[Path], options: EvaluationOptions, *,
+                  progress: bool = True) -> list[TrialEvaluation]:
+    out = []
+    for index, bag in enumerate(bags, start=1):
+        trial = load_trial(bag, strain_topic=options.strain_topic)
+        out.append(evaluate_trial(trial, options))
+        if progress:
+            print(f'[{index}/{len(bags)}] {bag}: {len(trial.frames)} frames, '
+                  f'{len(out[-1].steps)} steps', file=sys.stderr, flush=True)
+    return out
+
+
+def split_truth(args: argparse.Namespace) -> list[str]:
+    """`--truth radius R121 BAG2`: argparse gives --truth everything; the rest are bags."""
+    values = list(args.truth)
+    take = 1 if values[:1] == ['plan'] else 2
+    args.bags = list(args.bags) + [Path(v) for v in values[take:]]
+    return values[:take]
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        truth = parse_truth(split_truth(args))
+        trials = evaluate_bags(args.bags, options_from_args(args, truth))
+        rows = summarize(trials)
+        if not rows:
+            raise BagError('no insertion step with a deployed shape in '
+                           f'{", ".join(map(str, args.bags))} (the stage never rested '
+                           f'>= {args.min_rest_s} s past the exit, or the insertion was unknown)')
+        table = markdown_table(rows, with_paper=args.paper)
+        print(table)
+        if args.markdown:
+            args.markdown.write_text(table + '\n')
+        if args.csv:
+            write_summary_csv(rows, args.csv)
+        if args.trials_csv:
+            write_trials_csv(trials, args.trials_csv)
+    except (BagError, OSError) as exc:
+        print(f'ctsdr evaluate: {exc}', file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='ctsdr evaluate', description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

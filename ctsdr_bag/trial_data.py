@@ -1,0 +1,222 @@
+"""One trial's bag as numpy: strain frames, the stage's joint states, recorded shapes.
+
+Reads any rosbag2 bag rosbags reads (MCAP or sqlite3; `ros2 bag record`, our recorder,
+`ctsdr import-odisi`) and deserializes only the topics evaluation needs, with rosbags'
+Jazzy typestore (no ROS installation, no DDS). Times are the bag's receive (log) times in
+nanoseconds, which is what live shape_node compares too: when a frame arrived, which
+joint state was the latest. Every way a bag can be unusable is one BagError line.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import yaml
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from ctsdr_bag.errors import BagError
+from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.strain import StrainFrame
+from ctsdr_shape.strain_msg import msg_to_frame, stamp_to_ns
+
+POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+PATH = 'nav_msgs/msg/Path'
+FLOAT64 = 'std_msgs/msg/Float64'
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+METADATA_FILE = 'metadata.yaml'
+
+
+@dataclass
+class JointSeries:
+    """Every joint state on the joint_states topic, in bag order (names per message)."""
+
+    log_time_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    names: list[list[str]] = field(default_factory=list)
+    positions: list[list[float]] = field(default_factory=list)
+    velocities: list[list[float]] = field(default_factory=list)
+
+    def joint(self, name: str, what: str = 'position') -> np.ndarray:
+        """One joint's position (or velocity) per message; NaN where it is missing."""
+        values = self.positions if what == 'position' else self.velocities
+        out = np.full(len(self.names), np.nan)
+        for i, (names, vals) in enumerate(zip(self.names, values)):
+            if name in names:
+                j = names.index(name)
+                if j < len(vals):
+                    out[i] = vals[j]
+        return out
+
+
+@dataclass
+class PathSeries:
+    """A recorded nav_msgs/Path topic: stamp, frame and (N, 2) points per message."""
+
+    log_time_ns: np.ndarray
+    stamp_ns: np.ndarray
+    frame_id: list[str]
+    xy_m: list[np.ndarray]
+
+
+@dataclass
+class TrialData:
+    """What evaluation, plots and exports read from one bag."""
+
+    path: Path
+    custom_data: dict[str, str]
+    strain_topic: str
+    strain_log_ns: np.ndarray
+    frames: list[StrainFrame]
+    joints: JointSeries
+    paths: dict[str, PathSeries]
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]]   # topic -> (log ns, value)
+    malformed_strain: int = 0
+
+    @property
+    def trial_id(self) -> str:
+        return self.custom_data.get('ctsdr.trial_id') or self.path.name
+
+    @property
+    def tube(self) -> str:
+        return self.custom_data.get('ctsdr.tube', '')
+
+    def strain_matrix(self) -> tuple[np.ndarray, np.ndarray]:
+        """(s_m of the first frame, (N, G) strain [ue]) for frames with that layout."""
+        s_m = self.frames[0].s_m
+        rows = [f.strain_ue for f in self.frames if f.s_m.shape == s_m.shape]
+        return s_m, np.vstack(rows)
+
+
+def _custom_data(path: Path) -> dict[str, str]:
+    try:
+        doc = yaml.safe_load((path / METADATA_FILE).read_text())
+        info = doc.get('rosbag2_bagfile_information', {}) if isinstance(doc, dict) else {}
+        custom = info.get('custom_data') or {}
+        return {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
+    except (OSError, yaml.YAMLError, AttributeError):
+        return {}
+
+
+def _pick_topic(connections, wanted: str | None, msgtype: str, default_name: str,
+                path: Path, *, required: bool) -> str | None:
+    by_topic = {c.topic: c.msgtype for c in connections}
+    if wanted is not None:
+        name = wanted if wanted in by_topic else '/' + wanted.lstrip('/')
+        if name not in by_topic:
+            raise BagError(f'{path}: no topic {wanted!r}; the bag has '
+                           f'{sorted(by_topic) or "no topics"}')
+        if by_topic[name] != msgtype:
+            raise BagError(f'{path}: topic {name} has type {by_topic[name]}; expected {msgtype}')
+        return name
+    for name in (default_name, '/' + default_name):
+        if name in by_topic:
+            if by_topic[name] != msgtype:
+                if not required:
+                    return None
+                raise BagError(f'{path}: topic {name} has type {by_topic[name]}; expected '
+                               f'{msgtype}')
+            return name
+    candidates = [t for t, m in by_topic.items() if m == msgtype]
+    if len(candidates) == 1:
+        return candidates[0]
+    if required:
+        what = (f'{len(candidates)} {msgtype} topics {sorted(candidates)}: choose one'
+                if candidates else f'no {msgtype} topic; topics are '
+                f'{sorted(by_topic) or "none"}')
+        raise BagError(f'{path}: no strain topic found ({what})')
+    return None
+
+
+def load_trial(path: str | Path, *, strain_topic: str | None = None,
+               joint_topic: str = 'joint_states',
+               path_topics: Iterable[str] = ('shape', 'shape_fiber', 'planned_shape'),
+               scalar_topics: Iterable[str] = ('tip_error', 'shape_error')) -> TrialData:
+    """Read one bag; BagError (one line) when it is missing, damaged, empty or mistyped."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'{path}: no such bag')
+    if not path.is_dir() or not (path / METADATA_FILE).exists():
+        raise BagError(f'{path}: not a rosbag2 bag (a directory with {METADATA_FILE}); if '
+                       'its recorder died, run `ctsdr bag recover` on it')
+    try:
+        with Reader(path) as reader:
+            return _read(reader, path, strain_topic, joint_topic, tuple(path_topics),
+                         tuple(scalar_topics))
+    except BagError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a damaged bag
+        text = str(exc) or type(exc).__name__
+        hint = ('; run `ctsdr bag recover` on it' if 'magic' in text or 'summary' in text
+                else '')
+        raise BagError(f'{path}: cannot read the bag: {text}{hint}') from None
+
+
+def _read(reader: Reader, path: Path, strain_topic: str | None, joint_topic: str,
+          path_topics: tuple[str, ...], scalar_topics: tuple[str, ...]) -> TrialData:
+    connections = list(reader.connections)
+    strain_name = _pick_topic(connections, strain_topic, POINTCLOUD2, 'strain', path,
+                              required=True)
+    joint_name = _pick_topic(connections, None, JOINT_STATE, joint_topic.lstrip('/'), path,
+                             required=False)
+    by_topic = {c.topic: c.msgtype for c in connections}
+    wanted_paths = {t for name in path_topics for t in (name, '/' + name)
+                    if by_topic.get(t) == PATH}
+    wanted_scalars = {t for name in scalar_topics for t in (name, '/' + name)
+                      if by_topic.get(t) == FLOAT64}
+    keep = {strain_name, joint_name} | wanted_paths | wanted_scalars
+    selected = [c for c in connections if c.topic in keep]
+
+    strain_log: list[int] = []
+    frames: list[StrainFrame] = []
+    malformed = 0
+    joints = JointSeries()
+    joint_log: list[int] = []
+    paths: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in wanted_paths}
+    scalars: dict[str, tuple[list, list]] = {t: ([], []) for t in wanted_scalars}
+    for connection, log_ns, raw in reader.messages(connections=selected):
+        topic = connection.topic
+        try:
+            msg = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+        except Exception:  # noqa: BLE001 - a damaged record is counted, not fatal
+            if topic == strain_name:
+                malformed += 1
+            continue
+        if topic == strain_name:
+            try:
+                frames.append(msg_to_frame(msg))
+            except (ShapeError, ValueError, TypeError):
+                malformed += 1
+                continue
+            strain_log.append(int(log_ns))
+        elif topic == joint_name:
+            joint_log.append(int(log_ns))
+            joints.names.append(list(msg.name))
+            joints.positions.append([float(v) for v in msg.position])
+            joints.velocities.append([float(v) for v in msg.velocity])
+        elif topic in paths:
+            log, stamp, frame_ids, xys = paths[topic]
+            log.append(int(log_ns))
+            stamp.append(stamp_to_ns(msg.header.stamp))
+            frame_ids.append(msg.header.frame_id)
+            xys.append(np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses],
+                                dtype=np.float64).reshape(-1, 2))
+        elif topic in scalars:
+            scalars[topic][0].append(int(log_ns))
+            scalars[topic][1].append(float(msg.data))
+    if not frames:
+        detail = f' ({malformed} malformed)' if malformed else ''
+        raise BagError(f'{path}: no readable strain messages on {strain_name}{detail}')
+    order = np.argsort(np.asarray(strain_log, dtype=np.int64), kind='stable')
+    joints.log_time_ns = np.asarray(joint_log, dtype=np.int64)
+    return TrialData(
+        path=path, custom_data=_custom_data(path), strain_topic=strain_name,
+        strain_log_ns=np.asarray(strain_log, dtype=np.int64)[order],
+        frames=[frames[i] for i in order], joints=joints,
+        paths={t.lstrip('/'): PathSeries(np.asarray(v[0], np.int64), np.asarray(v[1], np.int64),
+                                         v[2], v[3]) for t, v in paths.items()},
+        scalars={t.lstrip('/'): (np.asarray(v[0], np.int64), np.asarray(v[1], np.float64))
+                 for t, v in scalars.items()},
+        malformed_strain=malformed)
