@@ -168,7 +168,8 @@ def parse_truth(values: Sequence[str] | None) -> Truth:
 # ------------------------------------------------------------------------------ steps
 
 class Step(NamedTuple):
-    """One rest of the stage: the insertion and when it held."""
+    """One rest of the stage: the insertion, from its first joint state at rest to the
+    first one that is not (exclusive)."""
 
     insertion_m: float
     start_ns: int
@@ -195,10 +196,12 @@ def find_rest_steps(log_ns: np.ndarray, insertion_m: np.ndarray, *,
             j += 1
         if (t[j] - t[i]) * 1e-9 >= min_rest_s:
             value = float(np.median(q[i:j + 1]))
+            # the rest holds until the next joint state says otherwise (or one period on)
+            end = int(t[j + 1]) if j + 1 < n else int(t[j] + (t[j] - t[j - 1] if j else 0))
             if steps and abs(steps[-1].insertion_m - value) <= rest_tolerance_m:
-                steps[-1] = steps[-1]._replace(end_ns=int(t[j]))
+                steps[-1] = steps[-1]._replace(end_ns=end)
             else:
-                steps.append(Step(value, int(t[i]), int(t[j])))
+                steps.append(Step(value, int(t[i]), end))
         i = j + 1
     return steps
 
@@ -351,7 +354,7 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
     evaluations = []
     for step in steps:
         lo = step.start_ns + int(options.settle_s * 1e9)
-        picked = [i for i in np.flatnonzero((frames.log_ns >= lo) & (frames.log_ns <= step.end_ns))
+        picked = [i for i in np.flatnonzero((frames.log_ns >= lo) & (frames.log_ns < step.end_ns))
                   if frames.shapes[i] is not None]
         if not picked:
             continue

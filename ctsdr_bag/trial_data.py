@@ -90,6 +90,24 @@ class TrialData:
         return s_m, np.vstack(rows)
 
 
+def deserialize(raw: bytes | memoryview, msgtype: str):
+    """CDR bytes -> rosbags message, accepting the rmw's trailing alignment padding.
+
+    rmw_fastrtps (Jazzy) pads a serialized message to 8 bytes, so `ros2 bag record` stores
+    up to 7 bytes past the last field; rosbags' `deserialize_cdr` refuses more than 3
+    (measured: a JointState of one joint serialized by rclpy is 4 bytes longer than
+    rosbags' own encoding). Same decoder, tolerance 7.
+    """
+    if len(raw) < 4 or bytes(raw[:2]) not in (b'\x00\x00', b'\x00\x01'):
+        raise ValueError('invalid or unsupported CDR encapsulation')
+    msgdef = TYPESTORE.get_msgdef(msgtype)
+    decode = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
+    message, pos = decode(memoryview(raw)[4:], 0, msgdef.cls, TYPESTORE)
+    if pos + 4 + 7 < len(raw):
+        raise ValueError(f'{len(raw) - pos - 4} bytes after the end of a {msgtype}')
+    return message
+
+
 def _custom_data(path: Path) -> dict[str, str]:
     try:
         doc = yaml.safe_load((path / METADATA_FILE).read_text())
@@ -179,7 +197,7 @@ def _read(reader: Reader, path: Path, strain_topic: str | None, joint_topic: str
     for connection, log_ns, raw in reader.messages(connections=selected):
         topic = connection.topic
         try:
-            msg = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+            msg = deserialize(raw, connection.msgtype)
         except Exception:  # noqa: BLE001 - a damaged record is counted, not fatal
             if topic == strain_name:
                 malformed += 1

@@ -96,7 +96,8 @@ def test_steps_from_rests_and_unknown_insertion(tmp_path: Path) -> None:
     q[250] = math.nan          # unknown for a moment: the rest around it is still one step
     steps = find_rest_steps(t, q, min_rest_s=0.3)
     assert [round(s.insertion_m, 4) for s in steps] == [0.0, 0.01]
-    assert steps[1].start_ns == t[149] and steps[1].end_ns == t[-1]
+    assert steps[0].end_ns == t[101]                  # the first sample that moved
+    assert steps[1].start_ns == t[149] and steps[1].end_ns == t[-1] + 20_000_000
     assert find_rest_steps(t, q, min_rest_s=4.0) == []
     # in a bag: the frames right after a NaN joint state get no deployed shape
     bag = write_trial_bag(tmp_path / 'bag', radius_m=0.039, steps_m=(0.02,),
@@ -157,3 +158,20 @@ def test_bad_bags_give_one_line_and_exit_nonzero(tmp_path: Path) -> None:
         lines = [line for line in result.stderr.splitlines() if not line.startswith('[')]
         assert len(lines) == 1 and 'Traceback' not in result.stderr, (name, result.stderr)
         assert lines[0].startswith('ctsdr evaluate: ') and message in lines[0], (name, lines)
+
+
+def test_rmw_padding_after_the_last_field_is_accepted() -> None:
+    # what `ros2 bag record` stores: rclpy/rmw_fastrtps bytes, padded past the last field
+    from rclpy.serialization import serialize_message
+    from rosbags.serde import SerdeError
+    from sensor_msgs.msg import JointState
+
+    from ctsdr_bag.trial_data import JOINT_STATE, TYPESTORE, deserialize
+    raw = serialize_message(JointState(name=['ctsdr_insertion'], position=[0.02],
+                                       velocity=[0.0]))
+    with pytest.raises(SerdeError, match='size mismatch'):
+        TYPESTORE.deserialize_cdr(raw, JOINT_STATE)       # rosbags alone refuses it
+    msg = deserialize(raw, JOINT_STATE)
+    assert list(msg.name) == ['ctsdr_insertion'] and float(msg.position[0]) == 0.02
+    with pytest.raises(ValueError, match='bytes after the end'):
+        deserialize(bytes(raw) + b'\0' * 8, JOINT_STATE)
