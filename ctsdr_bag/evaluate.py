@@ -319,6 +319,7 @@ class EvaluationOptions:
     settle_s: float = 0.1
     min_deployed_m: float = 5e-4
     strain_topic: str | None = None
+    require_truth: bool = True      # False: without a known tube, shapes but no errors
 
 
 def _centerline_errors(shape: Shape, curve: np.ndarray) -> tuple[float, float]:
@@ -329,12 +330,14 @@ def _centerline_errors(shape: Shape, curve: np.ndarray) -> tuple[float, float]:
 
 def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluation:
     tube = options.tube or trial.tube
-    if options.truth.kind != 'centerline' and not tube:
+    unknown_tube = options.truth.kind == 'plan' and not tube
+    if unknown_tube and options.require_truth:
         raise BagError(f'{trial.path}: which tube? the bag has no custom_data ctsdr.tube; '
                        'pass --tube R39 (or R50, R117, R-inf, a radius in m)')
     plan_radius = radius_from_label(tube) if tube else math.inf
     values = shape_values(options.overrides)
-    trajectory = options.truth.trajectory(plan_radius, options.straight_m)
+    trajectory = (None if unknown_tube
+                  else options.truth.trajectory(plan_radius, options.straight_m))
     values['planned_enabled'] = trajectory is not None
     if trajectory is not None:
         values['planned_straight_m'] = trajectory.straight_m
@@ -381,7 +384,7 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             tip_xy_m=np.mean(frames.tip_xy_m[picked], axis=0),
             shape_xy_m=frames.shapes[picked[-1]].xy_m, strain_mean_ue=strain, s_m=s_ref))
     return TrialEvaluation(trial_id=trial.trial_id, bag=trial.path, tube=tube or 'unknown',
-                           truth=options.truth.describe(plan_radius), plan_radius_m=plan_radius,
+                           truth='none' if unknown_tube else options.truth.describe(plan_radius), plan_radius_m=plan_radius,
                            steps=evaluations, frames=frames, values=values)
 
 
@@ -582,7 +585,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--markdown', type=Path, default=None, help='write the Markdown table')
 
 
-def options_from_args(args: argparse.Namespace, truth: Truth) -> EvaluationOptions:
+def options_from_args(args: argparse.Namespace, truth: Truth, *,
+                      require_truth: bool = True) -> EvaluationOptions:
     calibration = None
     if args.calibration is not None:
         try:
@@ -595,7 +599,7 @@ def options_from_args(args: argparse.Namespace, truth: Truth) -> EvaluationOptio
                              calibration=calibration,
                              overrides=parse_params(args.param, args.params_file),
                              min_rest_s=args.min_rest_s, settle_s=args.settle_s,
-                             strain_topic=args.strain_topic)
+                             strain_topic=args.strain_topic, require_truth=require_truth)
 
 
 def evaluate_bags(bags: Sequence[Path], options: EvaluationOptions, *,
