@@ -37,9 +37,9 @@ def qos(reliability: QosReliability, depth: int = 10) -> Qos:
 
 
 def model(radius_m: float, sensitivity: float = 1.0, noise_ue: float = 0.0,
-          seed: int = 0) -> SensingModel:
+          seed: int = 0, transition_m: float = 0.0) -> SensingModel:
     base = build_model(ModelConfig(ideal=True, tube_radius_m=radius_m, seed=seed))
-    effects = Effects(sensitivity=sensitivity, transition_m=0.0, noise_ue=noise_ue,
+    effects = Effects(sensitivity=sensitivity, transition_m=transition_m, noise_ue=noise_ue,
                       null_probability=0.0)
     return SensingModel(layout=base.layout, trajectory=base.trajectory,
                         calibration=base.calibration, effects=effects, geometry=base.geometry,
@@ -72,9 +72,10 @@ def stage_profile(steps_m: Sequence[float], *, rest_s: float = 1.0,
 def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (0.01, 0.03, 0.05),
                     sensitivity: float = 1.0, noise_ue: float = 0.0, seed: int = 0,
                     storage: str = 'mcap', tube: str | None = 'R39', rest_s: float = 1.0,
-                    trial_id: str = 'trial-1', extra_joint_nan_at_s: float | None = None) -> Path:
+                    trial_id: str = 'trial-1', extra_joint_nan_at_s: float | None = None,
+                    transition_m: float = 0.0) -> Path:
     """Write one trial. The strain frame at t senses the insertion of the latest joint state."""
-    sensing = model(radius_m, sensitivity, noise_ue, seed)
+    sensing = model(radius_m, sensitivity, noise_ue, seed, transition_m)
     joint_t, joint_q = stage_profile(steps_m, rest_s=rest_s)
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     types = TYPESTORE.types
