@@ -123,11 +123,12 @@ def test_node_publishes_what_the_mock_sent(ros):
             expected = np.array(doc['data'], dtype=np.float64)
             np.testing.assert_array_equal(frame.strain_ue, expected.astype(np.float32))
             np.testing.assert_allclose(frame.s_m, np.arange(1000) * 0.65e-3, atol=1e-7)
-        # the shape region carries the inverse calibration of the planned trajectory
+        # the deployed section (exit at 0.445 - 0.045) carries the inverse calibration of
+        # the tube's arc; the J's straight run is the guide, behind the exit
         frame = msg_to_frame(probe.strain[-1][1])
-        region = (frame.s_m >= 0.400) & (frame.s_m <= 0.445)
-        expected = paper_calibration().strain_ue(
-            JTrajectory(0.015, 0.050).curvature_per_m(frame.s_m[region] - 0.400))
+        region = (frame.s_m >= 0.390) & (frame.s_m <= 0.450)
+        expected = paper_calibration().strain_ue(_deployed_curvature(frame.s_m[region], 0.045,
+                                                                     radius_m=0.050))
         np.testing.assert_allclose(frame.strain_ue[region], expected, rtol=1e-6)
         assert spin_until(executor, lambda: probe.states and probe.metadata and probe.tare
                           and probe.diag().get('strain published', '0') != '0', TIMEOUT_S)
@@ -255,7 +256,7 @@ def test_mock_node_follows_joint_states(ros, reliability):
             if not probe.strain:
                 return False
             frame = msg_to_frame(probe.strain[-1][1])
-            region = (frame.s_m >= 0.400) & (frame.s_m <= 0.445)
+            region = (frame.s_m >= 0.390) & (frame.s_m <= 0.450)
             expected = paper_calibration().strain_ue(_deployed_curvature(frame.s_m[region],
                                                                          insertion_m))
             return bool(np.allclose(frame.strain_ue[region], expected, rtol=1e-6))
@@ -265,14 +266,16 @@ def test_mock_node_follows_joint_states(ros, reliability):
     retracted = region_strain(0.0)
     assert np.all(retracted == 0.0)
     half = region_strain(0.030)
-    full = region_strain(0.045)
+    full = region_strain(0.050)
     assert np.count_nonzero(full) > np.count_nonzero(half) > 0   # more of the fiber is bent
 
 
-def _deployed_curvature(s_m: np.ndarray, insertion_m: float) -> np.ndarray:
-    exit_s = 0.445 - min(max(insertion_m, 0.0), 0.045)
-    kappa = JTrajectory(0.015, 0.039).curvature_per_m(s_m - exit_s)
-    return np.where(s_m >= exit_s - 1e-9, kappa, 0.0)
+def _deployed_curvature(s_m: np.ndarray, insertion_m: float, *,
+                        radius_m: float = 0.039) -> np.ndarray:
+    """The mock's geometry: the exit at 0.445 - q, the tube's arc from there to the tip."""
+    exit_s = 0.445 - min(max(insertion_m, 0.0), 0.050)
+    arc = JTrajectory(0.015, radius_m).curvature_of_arc_per_m
+    return np.where((s_m >= exit_s - 1e-9) & (s_m <= 0.445 + 1e-9) & (exit_s < 0.445), arc, 0.0)
 
 
 @pytest.mark.parametrize('yaml_name, module, cls', [
