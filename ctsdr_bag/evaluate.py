@@ -237,10 +237,9 @@ def shape_values(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def build_pipeline(values: dict[str, Any], calibration: Calibration
                    ) -> tuple[ShapePipeline, InsertionTracker]:
-    from ctsdr_shape.shape_node import config_from_values, tracker_settings
+    from ctsdr_shape.shape_node import config_from_values, tracker_from_values
     try:
-        return (ShapePipeline(calibration, config_from_values(values)),
-                InsertionTracker(**tracker_settings(values)))
+        return ShapePipeline(calibration, config_from_values(values)), tracker_from_values(values)
     except (ShapeError, TypeError, ValueError) as exc:
         raise BagError(f'shape parameters: {exc}') from None
 

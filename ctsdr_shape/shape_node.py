@@ -145,17 +145,20 @@ def config_from_values(values: dict[str, object]) -> ShapeConfig:
     return ShapeConfig(region=region, options=options, plan=plan, geometry=geometry)
 
 
-def tracker_settings(values: dict[str, object]) -> dict[str, object]:
-    """Parameter values -> InsertionTracker keyword arguments; raises ShapeError."""
+def tracker_from_values(values: dict[str, object],
+                        previous: InsertionTracker | None = None) -> InsertionTracker:
+    """Parameter values -> InsertionTracker (keeping what `previous` has seen)."""
     source = values['insertion_source']
     if source not in ('joint_states', 'fixed'):
         raise ShapeError(f"insertion_source = {source!r}: expected 'joint_states' or 'fixed'")
     fixed = float(values['fixed_insertion_m']) if source == 'fixed' else None
     if fixed is not None and not math.isfinite(fixed):
         raise ShapeError(f'fixed_insertion_m = {fixed!r}: expected a finite insertion [m]')
-    return {'joint_name': str(values['insertion_joint']),
-            'stale_after_s': float(values['joint_states_timeout_s']),
-            'fixed_insertion_m': fixed}
+    settings = {'joint_name': str(values['insertion_joint']),
+                'stale_after_s': float(values['joint_states_timeout_s']),
+                'fixed_insertion_m': fixed}
+    return (previous.reconfigured(**settings) if previous is not None
+            else InsertionTracker(**settings))
 
 
 def calibration_from_value(path: str) -> Calibration:
@@ -175,7 +178,7 @@ class ShapeNode(Node):
                                       config_from_values(values))
         self._frame_id = str(values['frame_id'])
         self._fiber_frame_id = str(values['fiber_frame_id'])
-        self.insertion = InsertionTracker(**tracker_settings(values))
+        self.insertion = tracker_from_values(values)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -222,7 +225,7 @@ class ShapeNode(Node):
         values = self._values(params)
         try:
             config = config_from_values(values)
-            settings = tracker_settings(values)
+            tracker = tracker_from_values(values, self.insertion)
             new_file = str(values['calibration_file'])
             calibration = (calibration_from_value(new_file)
                            if new_file != self._calibration_file else None)
@@ -234,7 +237,7 @@ class ShapeNode(Node):
             self._calibration_file = new_file
             self.get_logger().info(f"calibration swapped to {new_file or 'paper (shipped)'}")
         self.pipeline.config = config
-        self.insertion = self.insertion.reconfigured(**settings)
+        self.insertion = tracker
         self._frame_id = str(values['frame_id'])
         self._fiber_frame_id = str(values['fiber_frame_id'])
         self._publish_plan()
