@@ -34,6 +34,7 @@ import yaml
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.trial_data import TrialData, load_trial
+from ctsdr_interrogator.sensing_model import TUBE_RADII_M as MOCK_TUBE_RADII_M
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.geometry import InsertionTracker, InsertionUnavailable
@@ -41,8 +42,8 @@ from ctsdr_shape.pipeline import ShapePipeline
 from ctsdr_shape.reconstruction import FrameRefused, Shape
 from ctsdr_shape.trajectory import JTrajectory, shape_errors
 
-TUBE_RADII_M = {'R39': 0.039, 'R50': 0.050, 'R117': 0.117, 'R-inf': math.inf,
-                'straight': math.inf, 'R0': math.inf}
+# the tubes the mock and the rig know, plus the paper's names for the straight one
+TUBE_RADII_M = {**MOCK_TUBE_RADII_M, 'R-inf': math.inf, 'R0': math.inf}
 
 
 class PaperRow(NamedTuple):
@@ -347,15 +348,17 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
     insertion = trial.joints.joint(str(values['insertion_joint']))
     if str(values['insertion_source']) == 'fixed':
         first, last = int(trial.strain_log_ns[0]), int(trial.strain_log_ns[-1])
-        steps = [Step(float(values['fixed_insertion_m']), first, last)]
+        steps = [Step(float(values['fixed_insertion_m']), first, last + 1)]   # all frames
+        settle_ns = 0                    # nothing moves: no settling to wait for
     else:
         steps = find_rest_steps(trial.joints.log_time_ns, insertion,
                                 rest_tolerance_m=options.rest_tolerance_m,
                                 min_rest_s=options.min_rest_s)
+        settle_ns = int(options.settle_s * 1e9)
     s_ref = trial.frames[0].s_m
     evaluations = []
     for step in steps:
-        lo = step.start_ns + int(options.settle_s * 1e9)
+        lo = step.start_ns + settle_ns
         picked = [i for i in np.flatnonzero((frames.log_ns >= lo) & (frames.log_ns < step.end_ns))
                   if frames.shapes[i] is not None]
         if not picked:

@@ -46,14 +46,17 @@ class PaperRow(NamedTuple):
     shape_error_mm: float
 
 
-# Table I of the paper: free-space bending (R117, R50, R39) and the straight baseline
-# (R-infinity, drilled in Sawbones).
-PAPER_TABLE = (
-    PaperRow('R117', 0.117, 0.97, 0.59),
-    PaperRow('R50', 0.050, 0.78, 0.67),
-    PaperRow('R39', 0.039, 1.32, 0.41),
-    PaperRow('R-inf', math.inf, 0.20, 0.07),
-)
+def _paper_rows() -> tuple[PaperRow, ...]:
+    """The tubes the demo mounts, with the paper's Table I row for each (one table:
+    ctsdr_bag.evaluate's): free bending for R117, R50, R39; the straight baseline (R-inf)
+    was drilled in Sawbones."""
+    from ctsdr_bag.evaluate import PAPER_TABLE_I, radius_from_label
+    rows = {row.label: row for row in PAPER_TABLE_I}
+    return tuple(PaperRow(label, radius_from_label(label), rows[label].tip_error_mm,
+                          rows[label].shape_error_mm) for label in ('R117', 'R50', 'R39', 'R-inf'))
+
+
+PAPER_TABLE = _paper_rows()
 
 
 class StepResult(NamedTuple):

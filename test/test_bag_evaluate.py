@@ -175,3 +175,22 @@ def test_rmw_padding_after_the_last_field_is_accepted() -> None:
     assert list(msg.name) == ['ctsdr_insertion'] and float(msg.position[0]) == 0.02
     with pytest.raises(ValueError, match='bytes after the end'):
         deserialize(bytes(raw) + b'\0' * 8, JOINT_STATE)
+
+
+def test_bag_without_joint_states_evaluates_at_a_fixed_insertion(tmp_path: Path, capsys) -> None:
+    # e.g. from `ctsdr import-odisi`: strain only; the insertion is given, not guessed
+    from ctsdr_shape.strain import StrainFrame
+    from ctsdr_tools.strain_bag import write_strain_bag
+    sensing = model(0.050, sensitivity=0.9)
+    strain, _ = sensing.measure(0.040)
+    frames = [StrainFrame.create(stamp_ns=10**18 + i * 32_000_000, frame_id='f',
+                                 s_m=sensing.positions_m, strain_ue=strain) for i in range(20)]
+    bag = tmp_path / 'strain_only'
+    write_strain_bag(bag, {'/strain': frames})
+    assert main([str(bag), '--tube', 'R50']) == 1
+    assert 'no insertion step' in capsys.readouterr().err
+    assert main([str(bag), '--tube', 'R50', '--param', 'insertion_source=fixed',
+                 '--param', 'fixed_insertion_m=0.04']) == 0
+    out = capsys.readouterr().out
+    tip, _ = expected_errors(0.050, 0.9, 0.040, sensing.positions_m, 0.405)
+    assert f'| R50 | plan R50 | 40.0 | 40.0 | 1 | 20 | {tip * 1e3:.2f} [' in out
