@@ -313,7 +313,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--tube', default='R50',
                         help='R39 | R50 | R117 | straight, or a radius in metres')
     parser.add_argument('--insertion-m', type=float, default=None,
-                        help='fixed insertion [m] (default: full, length of the region)')
+                        help='fixed stage insertion [m] (default: full travel, 0.050)')
     parser.add_argument('--profile-period-s', type=float, default=0.0,
                         help='> 0: scripted triangle insertion 0 -> full -> 0 with this period')
     parser.add_argument('--ideal', action='store_true',
@@ -340,7 +340,7 @@ def build_from_args(args: argparse.Namespace) -> MockOdisi:
                           tube_radius_m=tube_radius_m(args.tube),
                           calibration_file=args.calibration)
         model = build_model(cfg)
-        full = cfg.length_m + cfg.insertion_zero_m
+        full = cfg.travel_m
         fixed = full if args.insertion_m is None else args.insertion_m
         period = args.profile_period_s
         source = ModelSource(model, channel=cfg.channel, rate_hz=cfg.rate_hz,

@@ -56,10 +56,13 @@ class MockOdisiNode(Node):
             first_gauge_s_m=ro('first_gauge_s_m', d.first_gauge_s_m, 'position of gauge 0 '
                                '[m]'),
             lead_in_m=ro('lead_in_m', d.lead_in_m, 'fiber from connector to CT-SDR entry [m]'),
-            base_s_m=ro('base_s_m', d.base_s_m, 'fiber position of the steel-tube exit at full '
-                        'insertion = trajectory arc 0 [m]'),
-            length_m=ro('length_m', d.length_m, 'deployable instrument length [m]'),
-            straight_m=ro('straight_m', d.straight_m, 'straight run of the J-trajectory [m]'),
+            tip_s_m=ro('tip_s_m', d.tip_s_m, 'fiber position of the instrument tip [m]'),
+            exit_s_at_zero_m=ro('exit_s_at_zero_m', d.exit_s_at_zero_m, 'fiber position of '
+                                'the steel guide tube exit at zero stage insertion [m]'),
+            travel_m=ro('travel_m', d.travel_m, 'stage travel: how far the NiTi tube leaves '
+                        'the guide [m]'),
+            straight_m=ro('straight_m', d.straight_m, 'straight run of the J-trajectory [m]: '
+                          'the guide, behind its exit'),
             tube_radius_m=ro('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
                              '0.039, R50 0.050, R117 0.117; 0 = straight)'),
             bend_sign=ro('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y'),
@@ -71,15 +74,13 @@ class MockOdisiNode(Node):
             noise_ue=ro('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]'),
             null_probability=ro('null_probability', d.null_probability, 'chance a gauge reads '
                                 'null per measurement'),
-            insertion_zero_m=ro('insertion_zero_m', d.insertion_zero_m, 'joint position at '
-                                'which the tube starts to leave the steel tube [m]'),
             seed=ro('seed', d.seed, 'noise seed'))
         self._joint_name = ro('joint_name', 'ctsdr_insertion', 'insertion joint in '
                               'joint_states')
         self._joint_timeout_s = ro('joint_states_timeout_s', 1.0, 'joint state older than '
                                    'this is ignored [s]')
-        self._insertion_m = p('insertion_m', model_cfg.length_m + model_cfg.insertion_zero_m,
-                              'insertion without joint_states [m]; default full')
+        self._insertion_m = p('insertion_m', model_cfg.travel_m,
+                              'insertion without joint_states [m]; default full travel')
         self._profile_period_s = p('profile_period_s', 0.0, '> 0: scripted triangle insertion '
                                    'with this period [s] when no joint_states')
         faults = ro('faults', [''], 'scheduled faults kind@N; kinds: '
@@ -95,7 +96,7 @@ class MockOdisiNode(Node):
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
-        self._full_m = model_cfg.length_m + model_cfg.insertion_zero_m
+        self._full_m = model_cfg.travel_m
         if export_file:
             source: DataSource = ExportSource.from_file(export_file, speed=replay_speed)
         else:
