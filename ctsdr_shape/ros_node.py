@@ -14,6 +14,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
 from ctsdr_shape.health import HealthReport
@@ -62,6 +63,12 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
 
     A configuration error in `errors` is printed, not raised, and exits with 1 so a
     launch file or the demo sees the node fail.
+
+    A SIGINT/SIGTERM shuts the context down from rclpy's signal handler; when that lands
+    between spin's `context.ok()` and the executor building its wait set, spin raises
+    RCLError ("failed to initialize wait set: the given context is not valid",
+    ros2/rclpy#398). That is still a normal shutdown (exit 0); an RCLError while the
+    context is still valid is a real failure and is raised.
     """
     rclpy.init(args=args)
     node = None
@@ -71,6 +78,9 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        if rclpy.ok():
+            raise
     except errors as exc:
         print(f'{prog}: {exc}', file=sys.stderr)
         code = 1
