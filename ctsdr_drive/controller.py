@@ -7,7 +7,9 @@ reconnect nothing is resent: the device boots locked and the controller waits to
 Every way of stopping goes through `stop_drill_and_stage` (drill first). Samples
 (`JointSample`) are produced only from fresh device status while the link is up, and carry
 no insertion position until the device is homed or zeroed. `drive_health` says what a user
-should know about it in one level and one line.
+should know about it in one level (the shared `ctsdr_shape.health.Level`) and one line;
+`DriveController.diagnostic_values` gives the link and device figures in the shared
+/diagnostics key style (`ctsdr_shape.health.KEY_PATTERN`).
 
 Commands are converted and checked by `commands` (SI <-> steps) before anything is sent.
 Nothing here imports rclpy: `drive_node` wires this to topics, services and /diagnostics,
@@ -27,6 +29,7 @@ from ctsdr_drive.commands import (RPM_PER_RAD_S, MotionSettings, drill_args, hom
                                   limits_to_steps, speed_args, steps_per_m, target_steps)
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import DriveError
+from ctsdr_shape.health import Level, summarize_ms
 
 REJECTION_WARN_S = 10.0
 """A refused command keeps /diagnostics at WARN this long (then it ages out)."""
@@ -37,14 +40,6 @@ class DriveState(enum.Enum):
     CONNECTED = 'CONNECTED'
     FAULT = 'FAULT'
     SHUTDOWN = 'SHUTDOWN'
-
-
-class HealthLevel(enum.IntEnum):
-    """Same values as diagnostic_msgs/DiagnosticStatus levels."""
-
-    OK = 0
-    WARN = 1
-    ERROR = 2
 
 
 # --- settings --------------------------------------------------------------------------------------
@@ -120,7 +115,7 @@ class JointSample(NamedTuple):
 
 
 class Health(NamedTuple):
-    level: HealthLevel
+    level: Level
     message: str
 
 
@@ -135,27 +130,27 @@ def drive_health(state: DriveState, status: P.Status | None, *, status_age_s: fl
     expected, joint_states below half the expected rate, a command refused recently.
     """
     if state is not DriveState.CONNECTED:
-        return Health(HealthLevel.ERROR, f'{state.value}: {last_error}')
+        return Health(Level.ERROR, f'{state.value}: {last_error}')
     if status is None:
         if connected_s <= stale_after_s:
-            return Health(HealthLevel.WARN, 'connected, no device status yet')
-        return Health(HealthLevel.ERROR, f'connected {connected_s:.1f} s, no device status')
+            return Health(Level.WARN, 'connected, no device status yet')
+        return Health(Level.ERROR, f'connected {connected_s:.1f} s, no device status')
     if status_age_s > stale_after_s:
-        return Health(HealthLevel.ERROR, f'no fresh device status for {status_age_s:.1f} s')
+        return Health(Level.ERROR, f'no fresh device status for {status_age_s:.1f} s')
     if status.state is P.State.ESTOP:
-        return Health(HealthLevel.ERROR, 'e-stop latched (~/reset)')
+        return Health(Level.ERROR, 'e-stop latched (~/reset)')
     if status.state is P.State.ALARM and status.alarm is not P.Alarm.NOT_HOMED:
-        return Health(HealthLevel.ERROR, f'device ALARM {status.alarm.name}')
+        return Health(Level.ERROR, f'device ALARM {status.alarm.name}')
     if not is_homed(status):
-        return Health(HealthLevel.WARN, f'not homed: position unknown ({status.state.name}; '
+        return Health(Level.WARN, f'not homed: position unknown ({status.state.name}; '
                                         '~/home or ~/zero)')
     if rate_hz is not None and expected_rate_hz and rate_hz < 0.5 * expected_rate_hz:
-        return Health(HealthLevel.WARN, f'joint_states at {rate_hz:.1f} Hz, expected '
+        return Health(Level.WARN, f'joint_states at {rate_hz:.1f} Hz, expected '
                                         f'{expected_rate_hz:.1f} Hz')
     if rejection_age_s <= REJECTION_WARN_S:
-        return Health(HealthLevel.WARN, f'{status.state.name}; command refused '
+        return Health(Level.WARN, f'{status.state.name}; command refused '
                                         f'{rejection_age_s:.0f} s ago: {last_rejection}')
-    return Health(HealthLevel.OK, status.state.name)
+    return Health(Level.OK, status.state.name)
 
 
 # --- the controller ------------------------------------------------------------------------------------
@@ -276,6 +271,43 @@ class DriveController:
             stale_after_s=stale_after_s, last_error=self.last_error, rate_hz=rate_hz,
             expected_rate_hz=expected_rate_hz, last_rejection=self.last_rejection,
             rejection_age_s=now - self.last_rejection_t)
+
+    def diagnostic_values(self) -> dict[str, str]:
+        """Link and device figures for /diagnostics, in the shared key style.
+
+        The position is `unknown` until the device is homed or zeroed, as in joint_states.
+        """
+        with self._lock:
+            state, status = self._state, self.device_status
+        values = {
+            'node state': state.value,
+            'connects': str(self.connects),
+            'commands refused': str(self.rejected),
+            'last command refusal': self.last_rejection or 'none',
+            'last error': self.last_error or 'none',
+        }
+        if status is not None:
+            homed = is_homed(status)
+            values.update({
+                'device state': status.state.name,
+                'alarm': status.alarm.name,
+                'homed': str(homed).lower(),
+                'position [m]': (f'{status.position_steps / self.steps_per_m:.6f}' if homed
+                                 else 'unknown'),
+                'drill speed [rpm]': str(status.rpm),
+            })
+        link = self.link
+        if link is not None:
+            s = link.stats
+            values.update({'frames sent': str(s.frames_sent), 'retries': str(s.retries),
+                           'bad lines': str(s.bad_lines),
+                           'resends requested': str(s.resends_requested)})
+            round_trip = summarize_ms(list(s.round_trip_s))     # the reader thread appends
+            if round_trip.count:
+                values['round trip median [ms]'] = f'{round_trip.median_ms:.3f}'
+                values['round trip p95 [ms]'] = f'{round_trip.p95_ms:.3f}'
+                values['round trip max [ms]'] = f'{round_trip.max_ms:.3f}'
+        return values
 
     # --- supervisor thread: connect, heartbeat, reconnect ---------------------------------------------
     def _connect(self) -> None:

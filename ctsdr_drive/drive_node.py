@@ -3,7 +3,9 @@
 A thin node over `controller.DriveController`, which owns the link and its state machine
 (DISCONNECTED -> CONNECTED -> FAULT -> reconnect; SHUTDOWN), and `commands` (the SI <->
 steps conversion and the command checks). This module only declares parameters and wires
-topics, services and /diagnostics to it. Joint states are published only from fresh
+topics, services and /diagnostics to it (the shared key style and health pieces of
+`ctsdr_shape.health`: FrameHealth measures the joint_states stream, the controller's
+`drive_health` sets the level). Joint states are published only from fresh
 device status while the link is up, and without the insertion joint until the device is
 homed or zeroed (its position is unknown until then). On shutdown, SIGINT/SIGTERM or an
 unhandled error the drill and the stage are stopped first.
@@ -11,14 +13,14 @@ unhandled error the drill and the stage are stopped first.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-import statistics
 import threading
 import time
 from typing import Any, Callable
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -31,9 +33,12 @@ from ctsdr_drive import protocol as P
 from ctsdr_drive.commands import RPM_PER_RAD_S, VMIN_MPS, MotionSettings
 from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings
 from ctsdr_drive.protocol import DriveError
-from ctsdr_shape.ros_node import run
+from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
+from ctsdr_shape.ros_node import declare, diagnostic_status, run
 
 MOTION_FIELDS = tuple(MotionSettings.__dataclass_fields__)
+RATE_WINDOW_S = 1.0
+"""joint_states rate and latency are measured over this sliding window."""
 
 
 class DriveNode(Node):
@@ -46,11 +51,12 @@ class DriveNode(Node):
         self._status_rate_hz = float(gp('status_rate_hz').value)
         # A status older than five polls (at least 0.5 s) no longer counts as fresh.
         self._stale_after_s = max(0.5, 5.0 / self._status_rate_hz)
-        self._published = 0
+        # One device status in, one joint_states out. No staleness rule here: a missing
+        # status is the controller's ERROR (`drive_health`), stronger than FrameHealth's WARN.
+        self._joint_health = FrameHealth(what='joint states', window_s=RATE_WINDOW_S,
+                                         stale_timeout_s=None)
         # /diagnostics goes out from the timer, the supervisor and the link reader threads.
         self._diag_lock = threading.Lock()
-        self._rate_mark = (time.monotonic(), 0)
-        self._rate_hz: float | None = None
         self.controller = DriveController(
             LinkSettings(port=self.port, baud=gp('baud').value, reply_timeout_s=self._p('reply_timeout_s'),
                          retries=gp('retries').value, heartbeat_period_s=self._p('heartbeat_period_s'),
@@ -83,47 +89,46 @@ class DriveNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_timer(1.0 / self._status_rate_hz, c.request_status)
-        self.create_timer(1.0, lambda: self._publish_diagnostics(periodic=True))
+        self.create_timer(1.0, self._publish_diagnostics)
         c.start()
 
     # --- parameters --------------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
-        def d(name: str, default: str | int | float | bool, description: str, *, read_only: bool = False,
-              lo: float | None = None, hi: float | None = None) -> None:
-            desc = ParameterDescriptor(description=description, read_only=read_only)
-            if lo is not None:
-                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-            self.declare_parameter(name, default, desc)
-
+        d = functools.partial(declare, self)
+        ro = functools.partial(declare, self, read_only=True)      # fixed once the link is up
         m = MotionSettings()
-        d('port', '/dev/ttyUSB0', 'serial device of the drive Arduino', read_only=True)
-        d('baud', P.BAUD_RATE, 'serial baud rate', read_only=True)
-        d('reply_timeout_s', 0.1, 'time to wait for one reply before a retry, s (heartbeat '
-          'period + this must stay below watchdog_ms)', read_only=True,
-          lo=0.01, hi=5.0)
-        d('retries', 3, 'retries of one frame before the link counts as lost', read_only=True)
-        d('heartbeat_period_s', 0.1, 'heartbeat period, s (well below watchdog_ms)', read_only=True,
-          lo=0.01, hi=2.0)
-        d('watchdog_ms', P.WATCHDOG_DEFAULT_MS, 'device comm watchdog, ms', read_only=True)
-        d('status_rate_hz', 50.0, 'status poll and joint_states rate, Hz', read_only=True, lo=1.0, hi=100.0)
-        d('reconnect_period_s', 1.0, 'time between reconnect attempts, s', read_only=True, lo=0.1, hi=60.0)
-        d('insertion_joint', 'ctsdr_insertion', 'joint name of the insertion stage (m)', read_only=True)
-        d('drill_joint', 'ctsdr_drill', 'joint name of the drill (rad, rad/s)', read_only=True)
-        d('lock_joystick', True, 'lock the joystick out while the node drives', read_only=True)
-        d('soft_limit_min_m', m.soft_limit_min_m, 'lowest insertion the node accepts, m', lo=0.0, hi=0.08)
-        d('soft_limit_max_m', m.soft_limit_max_m, 'highest insertion the node accepts, m', lo=0.0, hi=0.08)
-        d('max_speed_mps', m.max_speed_mps, 'fastest insertion speed accepted, m/s', lo=VMIN_MPS, hi=0.01)
-        d('insertion_speed_mps', m.insertion_speed_mps, 'default insertion speed, m/s (paper: 1.5 mm/s)',
-          lo=VMIN_MPS, hi=0.01)
-        d('accel_mps2', m.accel_mps2, 'insertion acceleration, m/s^2', lo=0.0005, hi=0.1)
-        d('homing_speed_mps', m.homing_speed_mps, 'homing speed, m/s', lo=0.0005, hi=0.01)
-        d('step_m', m.step_m, 'travel of step_forward / step_backward, m (paper: 10 mm)', lo=0.0, hi=0.08)
+        max_rad_s = P.MAX_RPM / RPM_PER_RAD_S
+        ro('port', '/dev/ttyUSB0', 'serial device of the drive Arduino')
+        ro('baud', P.BAUD_RATE, 'serial baud rate')
+        ro('reply_timeout_s', 0.1, 'time to wait for one reply before a retry, s (heartbeat '
+           'period + this must stay below watchdog_ms)', float_range=(0.01, 5.0))
+        ro('retries', 3, 'retries of one frame before the link counts as lost')
+        ro('heartbeat_period_s', 0.1, 'heartbeat period, s (well below watchdog_ms)',
+           float_range=(0.01, 2.0))
+        ro('watchdog_ms', P.WATCHDOG_DEFAULT_MS, 'device comm watchdog, ms')
+        ro('status_rate_hz', 50.0, 'status poll and joint_states rate, Hz', float_range=(1.0, 100.0))
+        ro('reconnect_period_s', 1.0, 'time between reconnect attempts, s', float_range=(0.1, 60.0))
+        ro('insertion_joint', 'ctsdr_insertion', 'joint name of the insertion stage (m)')
+        ro('drill_joint', 'ctsdr_drill', 'joint name of the drill (rad, rad/s)')
+        ro('lock_joystick', True, 'lock the joystick out while the node drives')
+        d('soft_limit_min_m', m.soft_limit_min_m, 'lowest insertion the node accepts, m',
+          float_range=(0.0, 0.08))
+        d('soft_limit_max_m', m.soft_limit_max_m, 'highest insertion the node accepts, m',
+          float_range=(0.0, 0.08))
+        d('max_speed_mps', m.max_speed_mps, 'fastest insertion speed accepted, m/s',
+          float_range=(VMIN_MPS, 0.01))
+        d('insertion_speed_mps', m.insertion_speed_mps,
+          'default insertion speed, m/s (paper: 1.5 mm/s)', float_range=(VMIN_MPS, 0.01))
+        d('accel_mps2', m.accel_mps2, 'insertion acceleration, m/s^2', float_range=(0.0005, 0.1))
+        d('homing_speed_mps', m.homing_speed_mps, 'homing speed, m/s', float_range=(0.0005, 0.01))
+        d('step_m', m.step_m, 'travel of step_forward / step_backward, m (paper: 10 mm)',
+          float_range=(0.0, 0.08))
         d('drill_speed_rad_s', m.drill_speed_rad_s, 'drill speed of ~/drill true, rad/s (320 rpm)',
-          lo=0.0, hi=P.MAX_RPM / RPM_PER_RAD_S)
+          float_range=(0.0, max_rad_s))
         d('max_drill_speed_rad_s', m.max_drill_speed_rad_s, 'fastest drill speed accepted, rad/s',
-          lo=0.0, hi=P.MAX_RPM / RPM_PER_RAD_S)
+          float_range=(0.0, max_rad_s))
         d('drill_accel_rad_s2', m.drill_accel_rad_s2, 'drill ramp, rad/s^2 (320 rpm in 0.5 s)',
-          lo=0.1, hi=P.MAX_RPM_RAMP / RPM_PER_RAD_S)
+          float_range=(0.1, P.MAX_RPM_RAMP / RPM_PER_RAD_S))
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole batch (the device checks new soft limits too); applied in post-set."""
@@ -185,46 +190,33 @@ class DriveNode(Node):
             msg.position = [sample.insertion_m, sample.drill_angle_rad]
             msg.velocity = [sample.insertion_mps, sample.drill_rad_s]
         self._safe_publish(self._joint_pub, msg)
-        self._published += 1
+        # latency: from the status line's arrival to its joint_states being published
+        self._joint_health.accepted(time.monotonic() - sample.t_mono)
         if sample.device_changed and sample.status.alarm is not P.Alarm.NONE:
             self._publish_diagnostics()
 
     def _on_raw(self, line: bytes, _t_mono: float) -> None:
         self._safe_publish(self._raw_pub, String(data=line.decode('ascii', 'backslashreplace')))
 
-    def _publish_diagnostics(self, *, periodic: bool = False) -> None:
+    def _publish_diagnostics(self) -> None:
         with self._diag_lock:
             c = self.controller
-            link, status = c.link, c.device_status
             now = time.monotonic()
-            t0, n0 = self._rate_mark
-            # Only the 1 Hz timer (or a window of 1 s) moves the rate window: an on-change
-            # report a few ms after the last one would otherwise report 0 or 1000 Hz.
-            if periodic or now - t0 >= 1.0:
-                self._rate_hz = (self._published - n0) / max(now - t0, 1e-3)
-                self._rate_mark = (now, self._published)
-            health = c.health(stale_after_s=self._stale_after_s, rate_hz=self._rate_hz,
+            # a sliding window: an on-change report a few ms after the last one reads the same
+            stream = self._joint_health.report(now=now)
+            health = c.health(stale_after_s=self._stale_after_s,
+                              rate_hz=float(stream.values['rate [Hz]']),
                               expected_rate_hz=self._status_rate_hz, now=now)
+            message = health.message
+            if stream.level > Level.OK:
+                message = f'{message}; {stream.message}'
             banner = c.banner
-            d = DiagnosticStatus(name='ctsdr_drive: stage and drill link', level=bytes([health.level]),
-                                 message=health.message,
-                                 hardware_id=f'{self.port}' + (f' fw {banner.firmware}' if banner else ''))
-            values = {'node_state': c.state.value, 'rejected_commands': c.rejected,
-                      'joint_states_rate_hz': round(self._rate_hz or 0.0, 1),
-                      'connects': c.connects, 'joint_states_published': self._published,
-                      'last_error': c.last_error}
-            if status is not None:
-                values.update(device_state=status.state.name, alarm=status.alarm.name,
-                              homed=str(bool(status.flags & P.Flag.HOMED)).lower(),
-                              position_m=status.position_steps / c.steps_per_m, rpm=status.rpm)
-            if link is not None:
-                s = link.stats
-                values.update(frames_sent=s.frames_sent, retries=s.retries, bad_lines=s.bad_lines,
-                              resends_requested=s.resends_requested)
-                if s.round_trip_s:
-                    values['round_trip_median_ms'] = round(1000 * statistics.median(s.round_trip_s), 3)
-            d.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-            arr = DiagnosticArray(status=[d])
+            status = diagnostic_status(
+                HealthReport(worst(health.level, stream.level), message, stream.values),
+                name='ctsdr_drive: stage and drill link',
+                hardware_id=self.port + (f' fw {banner.firmware}' if banner else ''),
+                values=c.diagnostic_values())
+            arr = DiagnosticArray(status=[status])
             arr.header.stamp = self.get_clock().now().to_msg()
             self._safe_publish(self._diag_pub, arr)
 

@@ -17,9 +17,10 @@ import pytest
 from ctsdr_drive import protocol as P
 from ctsdr_drive.commands import (MotionSettings, drill_args, limits_to_steps, speed_args, steps_per_m,
                                   target_steps)
-from ctsdr_drive.controller import DriveController, DriveState, HealthLevel, JointSample, LinkSettings, drive_health
+from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings, drive_health
 from ctsdr_drive.link import DriveLink
 from ctsdr_drive.protocol import DriveError
+from ctsdr_shape.health import KEY_PATTERN, Level
 from drive_backends import SimBackend, wait_for
 
 SPM = P.STEPS_PER_MM * 1000.0
@@ -84,25 +85,25 @@ def _status(state: P.State = P.State.IDLE, alarm: P.Alarm = P.Alarm.NONE,
 
 
 @pytest.mark.parametrize(('state', 'status', 'kwargs', 'level', 'text'), [
-    (DriveState.DISCONNECTED, None, {}, HealthLevel.ERROR, 'DISCONNECTED: cannot open'),
-    (DriveState.FAULT, None, {}, HealthLevel.ERROR, 'FAULT'),
-    (DriveState.CONNECTED, None, {'connected_s': 0.1}, HealthLevel.WARN, 'no device status yet'),
-    (DriveState.CONNECTED, None, {'connected_s': 3.0}, HealthLevel.ERROR, 'no device status'),
-    (DriveState.CONNECTED, _status(), {'status_age_s': 2.0}, HealthLevel.ERROR, 'no fresh device status'),
-    (DriveState.CONNECTED, _status(P.State.ESTOP), {}, HealthLevel.ERROR, 'e-stop latched'),
-    (DriveState.CONNECTED, _status(P.State.ALARM, P.Alarm.COMM_WATCHDOG), {}, HealthLevel.ERROR,
+    (DriveState.DISCONNECTED, None, {}, Level.ERROR, 'DISCONNECTED: cannot open'),
+    (DriveState.FAULT, None, {}, Level.ERROR, 'FAULT'),
+    (DriveState.CONNECTED, None, {'connected_s': 0.1}, Level.WARN, 'no device status yet'),
+    (DriveState.CONNECTED, None, {'connected_s': 3.0}, Level.ERROR, 'no device status'),
+    (DriveState.CONNECTED, _status(), {'status_age_s': 2.0}, Level.ERROR, 'no fresh device status'),
+    (DriveState.CONNECTED, _status(P.State.ESTOP), {}, Level.ERROR, 'e-stop latched'),
+    (DriveState.CONNECTED, _status(P.State.ALARM, P.Alarm.COMM_WATCHDOG), {}, Level.ERROR,
      'COMM_WATCHDOG'),
-    (DriveState.CONNECTED, _status(P.State.ALARM, P.Alarm.NOT_HOMED, P.Flag(0)), {}, HealthLevel.WARN,
+    (DriveState.CONNECTED, _status(P.State.ALARM, P.Alarm.NOT_HOMED, P.Flag(0)), {}, Level.WARN,
      'not homed: position unknown'),
-    (DriveState.CONNECTED, _status(P.State.HOMING, flags=P.Flag(0)), {}, HealthLevel.WARN, 'not homed'),
-    (DriveState.CONNECTED, _status(), {'rate_hz': 10.0, 'expected_rate_hz': 50.0}, HealthLevel.WARN,
+    (DriveState.CONNECTED, _status(P.State.HOMING, flags=P.Flag(0)), {}, Level.WARN, 'not homed'),
+    (DriveState.CONNECTED, _status(), {'rate_hz': 10.0, 'expected_rate_hz': 50.0}, Level.WARN,
      'joint_states at 10.0 Hz'),
     (DriveState.CONNECTED, _status(), {'last_rejection': 'joint_command: x', 'rejection_age_s': 2.0},
-     HealthLevel.WARN, 'command refused 2 s ago: joint_command: x'),
+     Level.WARN, 'command refused 2 s ago: joint_command: x'),
     (DriveState.CONNECTED, _status(), {'last_rejection': 'joint_command: x', 'rejection_age_s': 60.0},
-     HealthLevel.OK, 'IDLE'),
+     Level.OK, 'IDLE'),
     (DriveState.CONNECTED, _status(P.State.MOVING), {'rate_hz': 49.0, 'expected_rate_hz': 50.0},
-     HealthLevel.OK, 'MOVING'),
+     Level.OK, 'MOVING'),
 ])
 def test_health_is_never_ok_when_nothing_useful_comes_out(state, status, kwargs, level, text) -> None:
     args = {'status_age_s': 0.02, 'connected_s': 5.0, 'stale_after_s': 0.5,
@@ -173,17 +174,32 @@ def test_connect_stops_drill_then_stage_before_anything_else(rig) -> None:
     assert ctl.connects == 1 and ctl.banner is not None
 
 
+def test_diagnostic_values_use_the_shared_key_style() -> None:
+    """Before any link: what is known, keyed like every node's /diagnostics."""
+    ctl = DriveController(LinkSettings(port='/nonexistent/ttyCTSDR'))
+    values = ctl.diagnostic_values()
+    assert values['node state'] == 'DISCONNECTED' and values['commands refused'] == '0'
+    assert 'device state' not in values and 'frames sent' not in values
+    assert [k for k in values if not KEY_PATTERN.match(k)] == []
+
+
 def test_no_insertion_position_until_zeroed(rig) -> None:
     ctl, rec, backend = rig
     assert all(s.insertion_m is None for s in _more_samples(rec))
     assert ctl.health(stale_after_s=0.5).message.startswith('not homed: position unknown')
+    values = ctl.diagnostic_values()
+    assert values['homed'] == 'false' and values['position [m]'] == 'unknown'
     ctl.zero()
     assert wait_for(lambda: rec.samples[-1].insertion_m == 0.0, 3.0)
     ctl.move_to(0.001, 0.005)
     assert wait_for(lambda: rec.samples[-1].insertion_m == pytest.approx(0.001)
                     and rec.samples[-1].insertion_mps == 0.0, 5.0)
     assert backend.probe().steps == 400
-    assert ctl.health(stale_after_s=0.5).level is HealthLevel.OK
+    assert ctl.health(stale_after_s=0.5).level is Level.OK
+    values = ctl.diagnostic_values()
+    assert values['homed'] == 'true' and float(values['position [m]']) == pytest.approx(0.001)
+    assert int(values['frames sent']) > 5 and float(values['round trip median [ms]']) > 0.0
+    assert [k for k in values if not KEY_PATTERN.match(k)] == []
 
 
 def test_every_stop_turns_the_drill_off_first(rig) -> None:
@@ -221,7 +237,7 @@ def test_lost_link_publishes_nothing_and_reconnects_without_resending(rig) -> No
     assert wait_for(lambda: backend.probe().steps > 100, 5.0)
     backend.sim.unplug()
     assert wait_for(lambda: ctl.state is DriveState.FAULT, 3.0)
-    assert ctl.device_status is None and ctl.health(stale_after_s=0.5).level is HealthLevel.ERROR
+    assert ctl.device_status is None and ctl.health(stale_after_s=0.5).level is Level.ERROR
     n, stopped = len(rec.samples), backend.probe().steps
     # a reconnect attempt fails (the port is gone), and no sample came meanwhile
     assert wait_for(lambda: 'cannot open' in ctl.last_error, 5.0), ctl.last_error

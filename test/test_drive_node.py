@@ -25,6 +25,7 @@ from std_srvs.srv import SetBool, Trigger
 from ctsdr_drive import protocol as P
 from ctsdr_drive.controller import DriveState
 from ctsdr_drive.protocol import DriveError
+from ctsdr_shape.health import KEY_PATTERN
 from drive_backends import make_backend, wait_for
 from ros_helpers import spin_until
 
@@ -147,9 +148,14 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
     ok = [s for d in c.diags for s in d.status if s.level == DiagnosticStatus.OK][-1]
     values = {kv.key: kv.value for kv in ok.values}
-    assert values['device_state'] in P.State.__members__ and ok.hardware_id.startswith(backend.port)
+    assert values['device state'] in P.State.__members__ and ok.hardware_id.startswith(backend.port)
+    assert [k for k in values if not KEY_PATTERN.match(k)] == []       # one key style, every node
+    # joint_states latency: from the status line's arrival to the publish (generous bound:
+    # typically well below 1 ms; a stale or wrong timestamp would read seconds)
+    assert 0.0 <= float(values['latency p95 [ms]']) < 100.0
+    assert int(values['accepted total']) >= 20 and values['refused total'] == '0'
     assert c.spin(lambda: float({kv.key: kv.value for kv in c.diags[-1].status[0].values}
-                                ['joint_states_rate_hz']) > 25, 3.0)
+                                ['rate [Hz]']) > 25, 3.0)
     assert c.raw and all(isinstance(P.parse_device_line(m.data.encode()), (P.Status, P.Ack, P.Done,
                                                                            P.Banner, P.Rejected))
                          for m in c.raw[-50:])
@@ -250,7 +256,7 @@ def test_diagnostics_from_several_threads_are_serialised(in_process, monkeypatch
     node, c, backend = in_process
     assert c.spin(lambda: c.latest() is not None, 10.0)
     assert c.call('zero').success
-    assert c.spin(lambda: bool(c.diags) and float(c.diag_values()['joint_states_rate_hz']) > 25, 5.0)
+    assert c.spin(lambda: bool(c.diags) and float(c.diag_values()['rate [Hz]']) > 25, 5.0)
     inside, overlaps = [0], [0]
     publish = node._diag_pub.publish
 
@@ -270,7 +276,7 @@ def test_diagnostics_from_several_threads_are_serialised(in_process, monkeypatch
     assert overlaps[0] == 1
     # on-change reports a few ms apart do not shrink the rate window to nothing
     assert c.spin(lambda: len(c.diags) >= d + 3, 3.0)
-    rates = [float(c.diag_values(i)['joint_states_rate_hz']) for i in range(d, d + 3)]
+    rates = [float(c.diag_values(i)['rate [Hz]']) for i in range(d, d + 3)]
     assert all(5 < r < 200 for r in rates), rates        # the bug read 0 Hz (or 1000s)
 
 
@@ -301,7 +307,7 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
     stopped = backend.probe().steps
     n, d = len(c.joints), len(c.diags)
     # the node lives on: its 1 Hz /diagnostics keep coming (at ERROR), its joint_states do not
-    assert c.spin(lambda: sum(c.diag_values(i)['node_state'] == 'FAULT'
+    assert c.spin(lambda: sum(c.diag_values(i)['node state'] == 'FAULT'
                               for i in range(d, len(c.diags))) >= 2, 5.0)
     assert len(c.joints) - n <= 2       # at most what was already in flight
     assert all(x.status[0].level == DiagnosticStatus.ERROR for x in c.diags[d:])
