@@ -149,7 +149,8 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     ok = [s for d in c.diags for s in d.status if s.level == DiagnosticStatus.OK][-1]
     values = {kv.key: kv.value for kv in ok.values}
     assert values['device state'] in P.State.__members__ and ok.hardware_id.startswith(backend.port)
-    assert [k for k in values if not KEY_PATTERN.match(k)] == []       # one key style, every node
+    # one key style for every node, in every state the node went through
+    assert [kv.key for d in c.diags for kv in d.status[0].values if not KEY_PATTERN.match(kv.key)] == []
     # joint_states latency: from the status line's arrival to the publish (generous bound:
     # typically well below 1 ms; a stale or wrong timestamp would read seconds)
     assert 0.0 <= float(values['latency p95 [ms]']) < 100.0
@@ -311,6 +312,9 @@ def test_node_stops_publishing_on_lost_link_and_never_resends(in_process) -> Non
                               for i in range(d, len(c.diags))) >= 2, 5.0)
     assert len(c.joints) - n <= 2       # at most what was already in flight
     assert all(x.status[0].level == DiagnosticStatus.ERROR for x in c.diags[d:])
+    faulted = c.diag_values()
+    assert 'device state' not in faulted and faulted['last error'] != 'none'
+    assert [k for k in faulted if not KEY_PATTERN.match(k)] == []
     backend.sim.replug()
     assert c.spin(lambda: node.state.value == 'CONNECTED', 5.0)
     assert c.spin(lambda: len(c.joints) > n + 10, 3.0)
