@@ -134,6 +134,7 @@ class InsertionUnavailable(ShapeError):
     def __init__(self, problem: InsertionProblem, detail: str) -> None:
         super().__init__(f'{problem.value}: {detail}')
         self.problem = problem
+        self.detail = detail
 
 
 class InsertionSample(NamedTuple):

@@ -287,8 +287,9 @@ class ShapeNode(Node):
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         # Both views from every frame; the frame counts once, refused if either view was.
-        refusal = self._publish_fiber_view(frame)
-        refusal = self._publish_deployed(frame) or refusal
+        fiber_refusal = self._publish_fiber_view(frame)
+        deployed_refusal = self._publish_deployed(frame)
+        refusal = fiber_refusal or deployed_refusal   # the strain's own problem first
         if refusal is None:
             # Whole callback, publishing included: this is what must fit in a frame period.
             self.health.accepted(time.perf_counter() - started)
@@ -356,7 +357,7 @@ class ShapeNode(Node):
 
     def _no_deployed_shape(self, exc: InsertionUnavailable) -> tuple[str, str]:
         self.get_logger().warning(f'no deployed shape: {exc}', throttle_duration_sec=5.0)
-        return exc.problem.value, str(exc)
+        return exc.problem.value, exc.detail
 
     def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
         step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))

@@ -93,20 +93,23 @@ class RigClient:
 
     def device_state_since(self, since_monotonic: float) -> str:
         received, values = self._device
-        return values.get('device_state', '') if received > since_monotonic else ''
+        return values.get('device state', '') if received > since_monotonic else ''
 
     # -- waiting ----------------------------------------------------------------------------
     def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str,
                    check: Callable[[], None] | None = None) -> None:
-        deadline = time.monotonic() + timeout_s
+        started = time.monotonic()
+        deadline = started + timeout_s
         while not condition():
             if time.monotonic() > deadline:
                 raise RigError(f'timed out after {timeout_s:.0f} s waiting for {what}')
             if check is not None:
                 check()
-            state = self._device[1]
-            if state.get('device_state') in ('ALARM', 'ESTOP'):
-                raise RigError(f"drive in {state['device_state']} ({state.get('alarm')}) while "
+            # only a report made during this wait counts: the one before it may still show
+            # the boot alarm that the command being waited on clears
+            state = self.device_state_since(started)
+            if state in ('ALARM', 'ESTOP'):
+                raise RigError(f"drive in {state} ({self._device[1].get('alarm')}) while "
                                f'waiting for {what}')
             self._executor.spin_once(timeout_sec=0.02)
 

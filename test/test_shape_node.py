@@ -47,6 +47,8 @@ def shape_process(ros_env: dict[str, str]):
     proc = subprocess.Popen(
         [sys.executable, '-m', 'ctsdr_shape.shape_node', '--ros-args',
          '-p', 'planned_enabled:=true', '-p', 'planned_radius_m:=0.05',
+         # no stage here: a fixed full insertion, so every good frame makes both views
+         '-p', 'insertion_source:=fixed', '-p', 'fixed_insertion_m:=0.05',
          '-p', 'diagnostics_period_s:=0.2'],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield proc

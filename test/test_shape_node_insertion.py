@@ -139,7 +139,7 @@ def test_deployed_shape_follows_the_stage(shape_process, rclpy_context) -> None:
     # 1. no joint state yet: no deployed shape, but the fiber view still comes out
     peer.send(frame_at(0.030, 1))
     assert peer.wait(lambda: peer.fiber), 'no shape_fiber'
-    assert peer.wait(lambda: peer.diagnostic_value('deployed refused: insertion_unknown') == '1')
+    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_unknown') == '1')
     assert not peer.shapes
 
     # 2. each insertion step: the tip where the plan's first d puts it, error ~0
@@ -157,21 +157,21 @@ def test_deployed_shape_follows_the_stage(shape_process, rclpy_context) -> None:
         np.testing.assert_allclose(tip(path), plan_points_in_base(PLAN, np.array([q]))[0],
                                    atol=2e-5)
         assert peer.tip_errors[-1] < 2e-5                     # float32 strain on the wire
-    assert peer.wait(lambda: peer.diagnostic_value('insertion (mm)') == '50.000')
+    assert peer.wait(lambda: peer.diagnostic_value('insertion [mm]') == '50.000')
 
     # 3. NaN insertion = unknown: refused, not the last good value
     peer.joint(math.nan)
     peer.wait(lambda: False, timeout_s=0.3)
     count = len(peer.shapes)
     peer.send(frame_at(0.050, 100))
-    assert peer.wait(lambda: peer.diagnostic_value('deployed refused: insertion_unknown') == '2')
+    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_unknown') == '2')
     assert len(peer.shapes) == count
 
     # 4. stale insertion (older than joint_states_timeout_s = 1 s) is refused
     peer.set_insertion_at_rest(0.020)
     peer.wait(lambda: False, timeout_s=1.5)
     peer.send(frame_at(0.020, 101))
-    assert peer.wait(lambda: peer.diagnostic_value('deployed refused: insertion_stale') == '1')
+    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_stale') == '1')
     assert len(peer.shapes) == count
 
     # 5. a fixed insertion replaces joint_states; a bad source is rejected
