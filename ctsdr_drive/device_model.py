@@ -18,6 +18,15 @@ JOY_MOVE_STEPS = 10 * P.STEPS_PER_MM    # one joystick push = 10 mm (paper, sect
 JOY_SPEED_SPS = 600                     # 1.5 mm/s
 JOY_ACCEL_SPS2 = 4000
 
+# The firmware's transmit ring (ctsdr_drive.ino, "output"): a status line for '?' is sent only with
+# TX_EVENT_RESERVE bytes to spare, else it is owed (one line answers every request made meanwhile)
+# and sent once there is room; the UART drains the ring at 10 bits a byte. The firmware delays a
+# frame until its reply fits; the model answers at once (same lines, same order, earlier).
+TX_RING_BYTES = 255
+TX_EVENT_RESERVE = 48
+STATUS_MAX = 72
+UART_BYTES_PER_S = P.BAUD_RATE / 10
+
 
 @dataclass
 class Physical:
@@ -33,6 +42,9 @@ class Physical:
     drill_off_t: float = math.nan           # when the drill output last went to 0
     last_rx_t: float = math.nan             # when the last byte from the host arrived
     last_line_t: float = math.nan           # when the last newline (end of a frame) arrived
+    last_estop_byte_t: float = math.nan     # when the last 0x18 byte arrived
+    last_hold_byte_t: float = math.nan      # when the last '!' byte arrived
+    estop_press_t: float = math.nan         # when the e-stop button was last pressed
     estop_button: bool = False
     joystick: float = 0.0                   # -1..1, 0 = centre
 
@@ -90,7 +102,12 @@ class DeviceModel:
         self._done_code: ErrorCode | None = None
         self._assembler = P.LineAssembler(take_oob=True, max_len=P.MAX_FRAME_LEN)
         self._set_drill_output(now)
-        self._out = bytearray(self.banner())
+        self._now = now
+        self._tx_level, self._tx_t = 0.0, now
+        self._status_owed = False
+        # the newline ends whatever line a reset cut, so the banner starts a line of its own
+        self._out = bytearray(b'\n' + self.banner())
+        self._tx_level = float(len(self._out))
 
     def reset(self, now: float, cause: ResetCause = ResetCause.EXTERNAL) -> bytes:
         """The MCU resets: outputs off, state lost, banner sent."""
@@ -102,6 +119,25 @@ class DeviceModel:
         return P.format_banner(P.Banner(P.PROTOCOL_VERSION, P.FIRMWARE_VERSION, P.STEPS_PER_MM,
                                         P.MAX_SPEED_SPS, P.MAX_ACCEL_SPS2, P.MAX_RPM,
                                         P.TRAVEL_STEPS, self.reset_cause))
+
+    # --- output: the firmware's transmit ring ----------------------------------------------------
+    def _tx_free(self) -> float:
+        drained = (self._now - self._tx_t) * UART_BYTES_PER_S
+        self._tx_level, self._tx_t = max(0.0, self._tx_level - drained), self._now
+        return TX_RING_BYTES - self._tx_level
+
+    def _emit(self, line: bytes) -> None:
+        self._tx_free()
+        self._out += line
+        self._tx_level += len(line)
+
+    def _send_status(self, *, owed_ok: bool = True) -> None:
+        """A status line; for '?' (owed_ok) it may be owed, for Q it is part of the reply."""
+        if owed_ok and self._tx_free() < STATUS_MAX + TX_EVENT_RESERVE:
+            self._status_owed = True
+            return
+        self._status_owed = False
+        self._emit(P.format_status(self.status()))
 
     def _take(self) -> bytes:
         out = bytes(self._out)
@@ -136,19 +172,24 @@ class DeviceModel:
 
     def receive(self, data: bytes, now: float) -> bytes:
         """Bytes from the host; returns what the device answers."""
+        self._now = now
         if data:
             self.physical.last_rx_t = now
             if b'\n' in data:
                 self.physical.last_line_t = now
+            if P.OOB_ESTOP in data:
+                self.physical.last_estop_byte_t = now
+            if P.OOB_HOLD in data:
+                self.physical.last_hold_byte_t = now
         for item in self._assembler.feed(data):
             if item == P.OOB_STATUS:
-                self._out += P.format_status(self.status())
+                self._send_status()
             elif item == P.OOB_HOLD:
                 self._hold(now)
             elif item == P.OOB_ESTOP:
                 self._estop(now)
             elif item is None:
-                self._out += P.seal(f'rs {P.next_seq(self.last_seq)}')
+                self._emit(P.seal(f'rs {P.next_seq(self.last_seq)}'))
             elif isinstance(item, bytes) and item:
                 self._line(item, now)
         return self._take()
@@ -157,26 +198,28 @@ class DeviceModel:
         try:
             payload = P.unseal(line, P.MAX_FRAME_LEN)
         except P.DriveError:
-            self._out += P.seal(f'rs {P.next_seq(self.last_seq)}')
+            self._emit(P.seal(f'rs {P.next_seq(self.last_seq)}'))
             return
         tokens = payload.split(' ', 2)
         head = tokens[0]
         if len(head) < 2 or len(head) > 5 or head[0] != 'N' or not head[1:].isdigit():
-            self._out += P.seal(f'rs {P.next_seq(self.last_seq)}')
+            self._emit(P.seal(f'rs {P.next_seq(self.last_seq)}'))
             return
         seq = int(head[1:])
         command = tokens[1] if len(tokens) > 1 else ''
         if command == 'HELLO' and seq == 0:     # does not feed the watchdog (see the firmware)
             self.last_seq = 0
             self.cached_reply = None
-            self._out += self.banner() + P.seal('ok 0')
+            self._emit(self.banner() + P.seal('ok 0'))
             return
+        if command == 'ESTOP':      # a stop is never refused nor taken for a retry
+            self._estop(now)
         self.last_frame_t = now
         if seq == self.last_seq and self.cached_reply is not None:
-            self._out += self.cached_reply     # a retry: answer again, never execute twice
+            self._emit(self.cached_reply)      # a retry: answer again, never execute twice
             return
         if seq != P.next_seq(self.last_seq):
-            self._out += P.seal(f'err {seq} {int(ErrorCode.SEQUENCE)}')
+            self._emit(P.seal(f'err {seq} {int(ErrorCode.SEQUENCE)}'))
             return
         try:
             frame = P.parse_frame_payload(payload)
@@ -186,7 +229,7 @@ class DeviceModel:
         reply = P.seal(f'ok {seq}') if code is ErrorCode.OK else P.seal(f'err {seq} {int(code)}')
         self.last_seq = seq
         self.cached_reply = reply
-        self._out += reply
+        self._emit(reply)
 
     # --- commands ------------------------------------------------------------------------------
     def _moving(self) -> bool:
@@ -197,7 +240,7 @@ class DeviceModel:
         if c in ('HB', 'HELLO'):
             return ErrorCode.OK
         if c == 'Q':
-            self._out += P.format_status(self.status())
+            self._send_status(owed_ok=False)
             return ErrorCode.OK
         if c == 'ESTOP':
             self._estop(now)
@@ -264,12 +307,12 @@ class DeviceModel:
                                                              Alarm.MCU_WATCHDOG):
                 self.state, self.alarm = State.IDLE, Alarm.NONE
             return ErrorCode.OK
-        if c == 'HOME':
-            if not P.MIN_SPEED_SPS <= a[0] <= P.MAX_SPEED_SPS:
-                return ErrorCode.SPEED_LIMIT
+        if c == 'HOME':             # state before arguments, as for every command
             if self.state is State.ALARM and self.alarm not in (Alarm.NOT_HOMED, Alarm.HOMING_FAILED,
                                                                  Alarm.MCU_WATCHDOG):
                 return ErrorCode.LOCKED
+            if not P.MIN_SPEED_SPS <= a[0] <= P.MAX_SPEED_SPS:
+                return ErrorCode.SPEED_LIMIT
             self._start(self.position - (P.TRAVEL_STEPS * 5) // 4, a[0], P.MAX_ACCEL_SPS2, f.seq,
                         host=True, state=State.HOMING, homing=True)
             return ErrorCode.OK
@@ -329,7 +372,7 @@ class DeviceModel:
         self.state = State.ESTOP
 
     def _done(self, seq: int, code: ErrorCode) -> None:
-        self._out += P.seal(f'done {seq} {int(code)}')
+        self._emit(P.seal(f'done {seq} {int(code)}'))
 
     def _raise_alarm(self, alarm: Alarm, now: float) -> None:
         # Every alarm also turns the drill off: nothing spins while the device is locked.
@@ -337,7 +380,7 @@ class DeviceModel:
         self._set_drill_output(now)
         self.alarm = alarm
         self.state = State.ALARM
-        self._out += P.seal(f'alarm {int(alarm)}')
+        self._emit(P.seal(f'alarm {int(alarm)}'))
 
     # --- time ----------------------------------------------------------------------------------
     def _watchdog_armed(self) -> bool:
@@ -353,6 +396,7 @@ class DeviceModel:
 
     def advance(self, now: float, dt: float) -> bytes:
         """Let ``dt`` seconds pass, ending at ``now``; returns unsolicited device output."""
+        self._now = now
         if self.physical.estop_button and self.state is not State.ESTOP:
             self._estop(now)
         if self._watchdog_armed() and (now - self.last_frame_t) * 1000.0 > self.watchdog_ms \
@@ -367,6 +411,8 @@ class DeviceModel:
         self._joystick(now)
         self._drill(dt, now)
         self._step(now, dt)
+        if self._status_owed and self._tx_free() >= STATUS_MAX + TX_EVENT_RESERVE:
+            self._send_status()
         return self._take()
 
     def _drill(self, dt: float, now: float) -> None:

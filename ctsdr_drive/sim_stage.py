@@ -116,6 +116,8 @@ class SimStage:
 
     def set_estop_button(self, pressed: bool) -> None:
         with self._lock:
+            if pressed and not self.model.physical.estop_button:
+                self.model.physical.estop_press_t = self.now()
             self.model.physical.estop_button = pressed
 
     def set_joystick(self, x: float) -> None:
@@ -127,11 +129,13 @@ class SimStage:
         if not data or self._master < 0:
             return
         if not raw and self._drop_replies > 0:
-            lines = data.split(b'\n')[:-1]
-            while lines and self._drop_replies > 0:
-                lines.pop(0)
-                self._drop_replies -= 1
-            data = b''.join(line + b'\n' for line in lines)
+            kept = []
+            for line in data.split(b'\n')[:-1]:
+                if line and self._drop_replies > 0:      # empty lines (before a banner) are no reply
+                    self._drop_replies -= 1
+                else:
+                    kept.append(line)
+            data = b''.join(line + b'\n' for line in kept)
             if not data:
                 return
         if not raw and self._delay_s > 0:

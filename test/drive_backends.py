@@ -43,6 +43,9 @@ class Probe:
     drill_off_t: float      # last time the drill output went off
     last_rx_t: float        # last byte the device received from the host
     last_line_t: float      # last newline it received: the end of the host's last frame
+    last_estop_byte_t: float = math.nan     # last 0x18 byte it received
+    last_hold_byte_t: float = math.nan      # last '!' byte it received
+    estop_press_t: float = math.nan         # last press of the e-stop button
 
 
 def firmware_missing() -> str | None:
@@ -137,7 +140,8 @@ class FirmwareBackend:
         duty_on = f['duty'] > 0
         drill_off = max(f['en_fall'], f['duty_off'])
         return Probe(f['t'], int(f['steps']), int(f['pos']), _nan(f['first']), _nan(f['last']),
-                     bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']), _nan(f['nl']))
+                     bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']), _nan(f['nl']),
+                     _nan(f['x18']), _nan(f['hold']), _nan(f['press']))
 
     def now(self) -> float:
         return self.probe().t
@@ -196,7 +200,7 @@ class SimBackend:
             p = self.sim.physical
             return Probe(self.sim.now(), p.steps_emitted, p.position_steps, p.first_step_t, p.last_step_t,
                          p.drill_output_rpm > 0 or self.sim.model.rpm_target > 0, p.drill_off_t, p.last_rx_t,
-                         p.last_line_t)
+                         p.last_line_t, p.last_estop_byte_t, p.last_hold_byte_t, p.estop_press_t)
 
     def now(self) -> float:
         return self.sim.now()

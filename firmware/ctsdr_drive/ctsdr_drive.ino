@@ -9,6 +9,17 @@
 // valid frame arrived for wd_ms; e-stop (byte 0x18, ESTOP frame or the button) latches;
 // the AVR hardware watchdog resets the board (outputs off) if this loop ever hangs.
 //
+// Stops cannot wait for the main loop. The sketch has its own interrupt-driven UART driver
+// instead of the core's Serial (which would block the loop while its 64-byte TX buffer is full
+// and handles 0x18 only when the loop reads it): the receive interrupt stops the stage and the
+// drill on 0x18 and starts the deceleration on '!' the moment the byte arrives; the e-stop
+// button does the same from a pin-change interrupt (and the step timer checks its level every
+// 100 us). The loop then does the bookkeeping (replies, state) in byte order. Output never
+// blocks: a line that does not fit into the TX ring is not sent (a status line is owed and sent
+// once there is room; see docs/serial-protocol.md, "Flow and overload"). Do not use `Serial` in
+// this sketch: the core's USART interrupts would clash with ours (multiple definition of
+// __vector_18 at link time).
+//
 // Pins (Nano):
 //   D4 STEP -> R86 PUL+ (pulse 100 us, rising edge steps)   D5 DIR -> R86 DIR+ (high = +)
 //   D6 DRILL_PWM (OC0A, 976 Hz) -> RC filter -> drill speed input, 0..5 V = 0..MAX_RPM
@@ -44,6 +55,17 @@
 #define JOY_ACCEL_SPS2 4000L
 #define STEP_THRESH ((uint32_t)STEP_TICK_HZ << 16)
 
+#define RX_RING 128           // received bytes waiting for the loop (power of two)
+#define RX_RESERVE 16         // its last slots take only the stop markers and RX_LOST
+#define RX_LOST 0x00          // stands where bytes were dropped: that line fails its checks (rs)
+#define TX_RING 256           // bytes waiting for the UART; uint8_t indexes wrap by themselves
+#define TX_EVENT_RESERVE 48   // a status for '?' leaves this much room for done/alarm lines
+#define STATUS_MAX 72         // longest status line with "*XX\n"
+#define LINE_ROOM 160         // free TX bytes a frame needs before it is taken: its reply (at most
+                              // banner + ok 0 = 109 bytes) and a done/alarm pair always fit
+
+enum LineClass { LC_EVENT = 0, LC_REPLY, LC_STATUS };
+
 enum IsrEvent { EV_NONE = 0, EV_TARGET, EV_STOPPED, EV_LIMIT, EV_HOMED };
 
 // Reset cause, read before anything clears it (avr-libc's documented .init3 idiom).
@@ -63,6 +85,18 @@ volatile uint32_t v_q16 = 0, vmax_q16 = 0, vmin_q16 = 0, dv_q16 = 0, acc_q16 = 0
 volatile int32_t accel_steps = 0;     // steps taken while speeding up = steps needed to slow down
 volatile uint8_t running = 0, stopping = 0, homing = 0;
 volatile uint8_t isr_event = EV_NONE;
+
+// --- shared with the UART and pin-change interrupts ------------------------------------------
+volatile uint8_t estop_latched = 0;   // set by any e-stop, at once; only RESET clears it
+volatile uint8_t estop_was_running = 0;
+volatile uint8_t estops_queued = 0, holds_queued = 0;   // stop markers in rx_ring not yet handled
+volatile uint8_t hold_unqueued = 0;   // a '!' that found the ring full (its stop already began)
+volatile uint8_t status_owed = 0;     // a status request that could not be answered yet
+volatile uint8_t rx_lost = 0;
+volatile uint8_t rx_ring[RX_RING];
+volatile uint8_t rx_head = 0, rx_tail = 0;    // free-running; index with & (RX_RING - 1)
+volatile uint8_t tx_ring[TX_RING];
+volatile uint8_t tx_head = 0, tx_tail = 0;
 
 // --- main-loop state ------------------------------------------------------------------------
 uint8_t state = ST_ALARM;
@@ -88,11 +122,29 @@ char rx[MAX_FRAME_LEN + 1];
 uint8_t rx_len = 0, rx_overflow = 0;
 char tx[128];
 
+// --- e-stop at interrupt level ------------------------------------------------------------------
+// Called with interrupts off (from an ISR or a noInterrupts() block). What analogWrite(6, 0) and
+// digitalWrite(8, LOW) would do, without their function calls.
+static inline void estop_now() {
+  if (running) estop_was_running = 1;
+  running = 0;
+  v_q16 = 0;
+  estop_latched = 1;
+  TCCR0A &= ~_BV(COM0A1);             // D6: PWM off the pin
+  PORTD &= ~_BV(PD6);
+  PORTB &= ~_BV(PB0);                 // D8: drill relay off
+}
+
+ISR(PCINT0_vect) {                    // D12 (PB4) changed
+  if (PINB & ESTOP_BIT) estop_now();
+}
+
 // --- step generation: one tick every 1/STEP_TICK_HZ s -----------------------------------------
 ISR(TIMER1_COMPA_vect) {
   PORTD &= ~STEP_BIT;                 // end of the previous pulse (100 us wide)
-  if (!running) return;
   uint8_t pinb = PINB;
+  if ((pinb & ESTOP_BIT) && !estop_latched) estop_now();   // backs up the pin-change interrupt
+  if (!running) return;
   uint8_t min_hit = (pinb & LIMIT_MIN_BIT) != 0, max_hit = (pinb & LIMIT_MAX_BIT) != 0;
   if (homing && min_hit) { running = 0; v_q16 = 0; isr_event = EV_HOMED; return; }
   if ((dir < 0 && min_hit) || (dir > 0 && max_hit)) {
@@ -122,16 +174,77 @@ ISR(TIMER1_COMPA_vect) {
   }
 }
 
+// --- UART: 115200 8N1, our own rings (no Serial, see the header) -----------------------------------
+// Receive: stop bytes act here, at once; every byte (stop bytes as markers) goes to rx_ring so
+// the loop handles it in arrival order. A byte that finds no room is dropped and RX_LOST put in
+// its place as soon as there is room, so a damaged frame is answered rs, never executed.
+ISR(USART_RX_vect) {
+  uint8_t bad = UCSR0A & (_BV(FE0) | _BV(DOR0));
+  uint8_t c = UDR0;
+  uint8_t used = rx_head - rx_tail;
+  if (c == OOB_ESTOP || c == OOB_HOLD) {
+    if (c == OOB_ESTOP) estop_now();
+    else if (running) stopping = 1;     // the loop records the hold (held target, state)
+    if (used < RX_RING) {
+      rx_ring[rx_head++ & (RX_RING - 1)] = c;
+      if (c == OOB_ESTOP) estops_queued++; else holds_queued++;
+    } else if (c == OOB_HOLD) {
+      hold_unqueued = 1;                // (a lost 0x18 marker: estop_latched says it all)
+    }
+    return;
+  }
+  if (c == OOB_STATUS && !bad) {
+    if (used < RX_RING - RX_RESERVE) rx_ring[rx_head++ & (RX_RING - 1)] = c;
+    else status_owed = 1;               // coalesced, never lost
+    return;
+  }
+  if (bad || used + 1 >= RX_RING - RX_RESERVE) { rx_lost = 1; return; }
+  if (rx_lost) { rx_ring[rx_head++ & (RX_RING - 1)] = RX_LOST; rx_lost = 0; }
+  rx_ring[rx_head++ & (RX_RING - 1)] = c;
+}
+
+ISR(USART_UDRE_vect) {
+  if (tx_head == tx_tail) { UCSR0B &= ~_BV(UDRIE0); return; }
+  UDR0 = tx_ring[tx_tail++];
+}
+
+void uart_begin() {
+  UBRR0 = (F_CPU / 4 / BAUD_RATE - 1) / 2;    // with U2X: 16 at 16 MHz, as the Arduino core
+  UCSR0A = _BV(U2X0);
+  UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);         // 8N1
+  UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+}
+
+uint8_t tx_free() { return (uint8_t)(TX_RING - 1 - (uint8_t)(tx_head - tx_tail)); }
+
 // --- output ---------------------------------------------------------------------------------
-void send_sealed(const char *payload) {
+// Nothing waits for the UART. A line goes out whole or not at all. A frame is only taken from
+// rx_ring once LINE_ROOM bytes are free (poll_serial), so its reply always fits; a status line
+// for '?' is sent only with TX_EVENT_RESERVE bytes to spare, else it is owed (one line answers
+// every request made meanwhile) and sent by loop() once there is room.
+uint16_t tx_dropped = 0;              // lines that did not fit (never seen: LINE_ROOM)
+
+bool send_sealed(const char *payload, uint8_t cls) {
+  uint8_t n = strlen(payload);
+  uint16_t need = n + 4 + (cls == LC_STATUS ? TX_EVENT_RESERVE : 0);
+  if (tx_free() < need) {
+    if (cls == LC_STATUS) status_owed = 1;
+    else tx_dropped++;
+    return false;
+  }
   uint8_t cs = 0;
-  for (const char *p = payload; *p; ++p) cs ^= (uint8_t)*p;
   static const char hex[] = "0123456789ABCDEF";
-  Serial.print(payload);
-  Serial.write('*');
-  Serial.write(hex[cs >> 4]);
-  Serial.write(hex[cs & 15]);
-  Serial.write('\n');
+  uint8_t h = tx_head;
+  for (uint8_t i = 0; i < n; ++i) { cs ^= (uint8_t)payload[i]; tx_ring[h++] = payload[i]; }
+  tx_ring[h++] = '*';
+  tx_ring[h++] = hex[cs >> 4];
+  tx_ring[h++] = hex[cs & 15];
+  tx_ring[h++] = '\n';
+  noInterrupts();
+  tx_head = h;
+  UCSR0B |= _BV(UDRIE0);
+  interrupts();
+  return true;
 }
 
 uint8_t limit_bits() {
@@ -144,7 +257,10 @@ uint8_t limit_bits() {
 
 uint8_t watchdog_armed() { return (running && motion.host) || rpm > 0.0f || rpm_target > 0; }
 
-void send_status() {
+// cls LC_STATUS for '?' (may be owed), LC_REPLY for Q (room was made before the frame was taken)
+void send_status(uint8_t cls) {
+  if (cls == LC_STATUS && tx_free() < STATUS_MAX + TX_EVENT_RESERVE) { status_owed = 1; return; }
+  status_owed = 0;
   uint8_t flags = 0;
   if (homed) flags |= F_HOMED;
   if (joy_locked) flags |= F_JOY_LOCKED;
@@ -157,10 +273,10 @@ void send_status() {
   interrupts();
   snprintf(tx, sizeof tx, "st %s p=%ld v=%ld r=%d t=%d l=%u f=%u a=%u", STATE_NAMES[state], (long)p,
            v, (int)(rpm + 0.5f), rpm_target, limit_bits(), flags, alarm);
-  send_sealed(tx);
+  send_sealed(tx, cls);
 }
 
-void send_banner() {
+void format_banner() {
   uint8_t cause = RC_POWER;
   if (mcusr_at_boot & _BV(WDRF)) cause = RC_WATCHDOG;
   else if (mcusr_at_boot & _BV(BORF)) cause = RC_BROWNOUT;
@@ -168,13 +284,12 @@ void send_banner() {
   snprintf(tx, sizeof tx, "ctsdr proto=%d fw=%s spm=%ld vmax=%ld amax=%ld rpmmax=%ld travel=%ld reset=%s",
            PROTOCOL_VERSION, FIRMWARE_VERSION, STEPS_PER_MM, MAX_SPEED_SPS, MAX_ACCEL_SPS2, MAX_RPM,
            TRAVEL_STEPS, RESET_NAMES[cause]);
-  send_sealed(tx);
 }
 
 void send_code(const char *kind, uint16_t seq, int code) {
   if (code < 0) snprintf(tx, sizeof tx, "%s %u", kind, seq);
   else snprintf(tx, sizeof tx, "%s %u %d", kind, seq, code);
-  send_sealed(tx);
+  send_sealed(tx, strcmp(kind, "done") ? LC_REPLY : LC_EVENT);
 }
 
 uint16_t next_seq(uint16_t s) { return s % (SEQ_MODULO - 1) + 1; }
@@ -184,8 +299,15 @@ void send_resend() { send_code("rs", next_seq(last_seq), -1); }
 void drill_output() {
   long duty = (long)(rpm * 255.0f / MAX_RPM + 0.5f);
   if (duty > 255) duty = 255;
-  analogWrite(PIN_DRILL_PWM, (int)duty);
-  digitalWrite(PIN_DRILL_EN, (rpm > 0.0f || rpm_target > 0) ? HIGH : LOW);
+  uint8_t on = rpm > 0.0f || rpm_target > 0;
+  uint8_t sreg = SREG;
+  noInterrupts();                     // an e-stop between the check and the writes is not undone
+  if (estop_latched) estop_now();
+  else {
+    analogWrite(PIN_DRILL_PWM, (int)duty);
+    digitalWrite(PIN_DRILL_EN, on ? HIGH : LOW);
+  }
+  SREG = sreg;
 }
 
 void drill_off() {
@@ -212,7 +334,7 @@ void raise_alarm(uint8_t a) {
   alarm = a;
   state = ST_ALARM;
   snprintf(tx, sizeof tx, "alarm %u", a);
-  send_sealed(tx);
+  send_sealed(tx, LC_EVENT);
 }
 
 void start_move(int32_t tgt, int32_t speed, int32_t accel, uint16_t seq, uint8_t host, uint8_t st,
@@ -236,13 +358,15 @@ void start_move(int32_t tgt, int32_t speed, int32_t accel, uint16_t seq, uint8_t
   stopping = 0;
   homing = seek_home;
   isr_event = EV_NONE;
-  running = 1;
+  running = !estop_latched;           // an e-stop whose marker waits in rx_ring: nothing moves
+  if (holds_queued || hold_unqueued) stopping = 1;   // a '!' that came after this frame
   interrupts();
   state = st;
 }
 
 void do_hold() {
-  if ((state == ST_MOVING || state == ST_JOG) && running) {
+  // EV_STOPPED pending: the '!' began this stop in the receive interrupt (handle_isr_event waits)
+  if ((state == ST_MOVING || state == ST_JOG) && (running || isr_event == EV_STOPPED)) {
     held = motion;
     have_held = 1;
     stopping = 1;
@@ -252,14 +376,18 @@ void do_hold() {
   }
 }
 
+void handle_isr_event();
+
+// The bookkeeping of an e-stop whose physical part (estop_now) may have happened already.
 void do_estop() {
+  handle_isr_event();                 // a move that reached its target before still says so
   noInterrupts();
-  uint8_t was_running = running;
-  running = 0;
-  v_q16 = 0;
+  estop_now();
+  uint8_t was_running = estop_was_running;
+  estop_was_running = 0;
   isr_event = EV_NONE;
   interrupts();
-  if (was_running || state == ST_HOLD) send_code("done", motion.seq, E_ESTOPPED);
+  if (was_running || moving_state()) send_code("done", motion.seq, E_ESTOPPED);
   have_held = 0;
   drill_off();
   state = ST_ESTOP;
@@ -268,7 +396,9 @@ void do_estop() {
 void handle_isr_event() {
   noInterrupts();
   uint8_t ev = isr_event;
-  isr_event = EV_NONE;
+  // a stop begun by a '!' the loop has not reached yet: it may become a hold (do_hold)
+  if (ev == EV_STOPPED && (holds_queued || hold_unqueued)) ev = EV_NONE;
+  else isr_event = EV_NONE;
   interrupts();
   switch (ev) {
     case EV_TARGET:
@@ -338,7 +468,7 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
   const char *c = cmd;
 
   if (!strcmp(c, "HB") || !strcmp(c, "HELLO")) return E_OK;
-  if (!strcmp(c, "Q")) { send_status(); return E_OK; }
+  if (!strcmp(c, "Q")) { send_status(LC_REPLY); return E_OK; }
   if (!strcmp(c, "ESTOP")) { do_estop(); return E_OK; }
   if (!strcmp(c, "DSTOP")) { drill_off(); return E_OK; }
   if (!strcmp(c, "STOP")) {
@@ -350,6 +480,10 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
   if (!strcmp(c, "RESET")) {
     if (state == ST_ESTOP) {
       if (limit_bits() & LIM_ESTOP_BUTTON) return E_LOCKED;
+      noInterrupts();
+      // a 0x18 that arrived after this frame, or a press just now, keeps the outputs latched
+      if (!estops_queued && !(PINB & ESTOP_BIT)) estop_latched = 0;
+      interrupts();
       if (homed) { state = ST_IDLE; alarm = AL_NONE; } else { state = ST_ALARM; alarm = AL_NOT_HOMED; }
       return E_OK;
     }
@@ -397,10 +531,10 @@ uint8_t execute(const char *cmd, const char *argp, uint16_t seq) {
     }
     return E_OK;
   }
-  if (!strcmp(c, "HOME")) {
-    if (a[0] < MIN_SPEED_SPS || a[0] > MAX_SPEED_SPS) return E_SPEED_LIMIT;
+  if (!strcmp(c, "HOME")) {           // state before arguments, as for every command
     if (state == ST_ALARM && alarm != AL_NOT_HOMED && alarm != AL_HOMING_FAILED && alarm != AL_MCU_WATCHDOG)
       return E_LOCKED;
+    if (a[0] < MIN_SPEED_SPS || a[0] > MAX_SPEED_SPS) return E_SPEED_LIMIT;
     start_move(pos - (TRAVEL_STEPS * 5) / 4, a[0], MAX_ACCEL_SPS2, seq, 1, ST_HOMING, 1);
     return E_OK;
   }
@@ -466,12 +600,16 @@ void handle_line(char *line, uint8_t len) {
   if (!strcmp(cmd, "HELLO") && seq == 0) {
     // HELLO does not feed the watchdog: a host that keeps failing its handshake has lost
     // track of the device, and its HELLOs must not keep a move or the drill alive.
+    format_banner();
     last_seq = 0;
     have_cache = 0;
-    send_banner();
+    send_sealed(tx, LC_REPLY);
     send_code("ok", 0, -1);
     return;
   }
+  // A stop is never refused nor taken for a retry: ESTOP acts whatever its seq and arguments;
+  // the reply then follows the rules below (so a stale seq still answers err 2).
+  if (!strcmp(cmd, "ESTOP")) do_estop();
   last_frame_ms = millis();
   if (seq == last_seq && have_cache) {          // a retry: answer again, never execute twice
     if (cache_code == E_OK) send_code("ok", seq, -1); else send_code("err", seq, cache_code);
@@ -489,10 +627,20 @@ void handle_line(char *line, uint8_t len) {
   if (code == E_OK) send_code("ok", seq, -1); else send_code("err", seq, code);
 }
 
+// At most one ring's worth per call, so that loop() (and wdt_reset) comes round whatever the input.
+// A newline (a frame to answer) waits in rx_ring until LINE_ROOM bytes are free in tx_ring: the
+// loop goes on meanwhile, and what the stop bytes do physically has happened in the interrupt.
 void poll_serial() {
-  while (Serial.available() > 0) {
-    int c = Serial.read();
-    if (c == OOB_STATUS) send_status();
+  for (uint8_t budget = RX_RING; budget; --budget) {
+    noInterrupts();
+    if (rx_tail == rx_head) { interrupts(); break; }
+    uint8_t c = rx_ring[rx_tail & (RX_RING - 1)];
+    if (c == '\n' && tx_free() < LINE_ROOM) { interrupts(); break; }
+    rx_tail++;
+    if (c == OOB_ESTOP) estops_queued--;
+    else if (c == OOB_HOLD) holds_queued--;
+    interrupts();
+    if (c == OOB_STATUS) send_status(LC_STATUS);
     else if (c == OOB_HOLD) do_hold();
     else if (c == OOB_ESTOP) do_estop();
     else if (c == '\n') {
@@ -539,8 +687,10 @@ void setup() {
   pinMode(PIN_LIMIT_MIN, INPUT_PULLUP);
   pinMode(PIN_LIMIT_MAX, INPUT_PULLUP);
   pinMode(PIN_ESTOP, INPUT_PULLUP);
-  Serial.begin(BAUD_RATE);
+  uart_begin();
   noInterrupts();
+  PCMSK0 = _BV(PCINT4);                       // D12: the e-stop button
+  PCICR |= _BV(PCIE0);
   TCCR1A = 0;
   TCCR1B = _BV(WGM12) | _BV(CS11);            // CTC, clk/8
   OCR1A = F_CPU / 8 / STEP_TICK_HZ - 1;
@@ -548,7 +698,11 @@ void setup() {
   TIMSK1 = _BV(OCIE1A);
   interrupts();
   if (mcusr_at_boot & _BV(WDRF)) alarm = AL_MCU_WATCHDOG;
-  send_banner();
+  // A reset can cut a line the host was receiving: the newline ends that fragment, so the
+  // banner that announces the reset starts a line of its own and passes its checksum.
+  format_banner();
+  tx_ring[tx_head++] = '\n';
+  send_sealed(tx, LC_EVENT);
   last_frame_ms = last_tick_ms = millis();
   wdt_enable(WDTO_250MS);
 }
@@ -557,8 +711,13 @@ void loop() {
   wdt_reset();
   poll_serial();
   handle_isr_event();
+  if (hold_unqueued) { hold_unqueued = 0; do_hold(); }
   unsigned long now = millis();
-  if ((limit_bits() & LIM_ESTOP_BUTTON) && state != ST_ESTOP) do_estop();
+  noInterrupts();
+  // the button, or a 0x18 whose marker found rx_ring full: latched, but not yet in the state
+  uint8_t latched_unseen = estop_latched && !estops_queued;
+  interrupts();
+  if (((limit_bits() & LIM_ESTOP_BUTTON) || latched_unseen) && state != ST_ESTOP) do_estop();
   if (watchdog_armed() && state != ST_ESTOP && alarm != AL_COMM_WATCHDOG &&
       now - last_frame_ms > wd_ms) {
     if (running) { stopping = 1; done_code_pending = E_WATCHDOG; }
@@ -566,5 +725,6 @@ void loop() {
     have_held = 0;
     raise_alarm(AL_COMM_WATCHDOG);
   }
+  if (status_owed && tx_free() >= STATUS_MAX + TX_EVENT_RESERVE) send_status(LC_STATUS);
   if (now - last_tick_ms >= 10) every_10ms(now);
 }

@@ -12,7 +12,10 @@
  *
  * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit
  * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never;
- *         rx = last byte received, nl = last newline received, i.e. the end of the last frame).
+ *         rx = last byte received, nl = last newline received, i.e. the end of the last frame,
+ *         x18 / hold = last 0x18 / '!' byte received, press = last e-stop button press; the
+ *         drill-off time duty_off is exact to the cycle, the PWM duty is looked at after every
+ *         instruction).
  *
  * Build: gcc -O2 -o ctsdr_fil ctsdr_fil.c $(pkg-config --cflags --libs simavr simavrparts) -lpthread
  */
@@ -52,6 +55,7 @@ static int dir_level = 0, step_level = 0, en_level = 0;
 static unsigned long steps = 0;
 static long net = 0;
 static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1, last_nl = -1;
+static long long last_x18 = -1, last_hold = -1, last_press = -1;
 static int duty = 0, min_level = -1, max_level = -1, estop_pressed = 0;
 
 static double sim_s(long long cycle) { return cycle < 0 ? -1.0 : (double)cycle / F_CPU; }
@@ -109,6 +113,8 @@ static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq; (void)param;
   last_rx = (long long)avr->cycle;
   if ((value & 0xFF) == '\n') last_nl = (long long)avr->cycle;
+  if ((value & 0xFF) == 0x18) last_x18 = (long long)avr->cycle;
+  if ((value & 0xFF) == '!') last_hold = (long long)avr->cycle;
 }
 
 /* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
@@ -119,9 +125,10 @@ static int read_duty(void) {
 
 static void print_stat(double wall) {
   printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
-         "duty_off=%.6f rx=%.6f nl=%.6f wdtcsr=%u wall=%.6f\n",
+         "duty_off=%.6f rx=%.6f nl=%.6f x18=%.6f hold=%.6f press=%.6f wdtcsr=%u wall=%.6f\n",
          sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
-         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl), avr->data[REG_WDTCSR], wall);
+         en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl),
+         sim_s(last_x18), sim_s(last_hold), sim_s(last_press), avr->data[REG_WDTCSR], wall);
   fflush(stdout);
 }
 
@@ -153,6 +160,7 @@ static int handle_command(char *line, double wall) {
   int v;
   if (!strncmp(line, "stat", 4)) print_stat(wall);
   else if (sscanf(line, "estop %d", &v) == 1) {
+    if (v && !estop_pressed) last_press = (long long)avr->cycle;
     estop_pressed = v != 0;
     declare_external();
     avr_raise_irq(pin_estop, estop_pressed);
@@ -234,11 +242,11 @@ int main(int argc, char **argv) {
       unlink(argv[2]);
       _exit(1);
     }
-    if (avr->cycle < next_check) continue;
-    next_check = avr->cycle + F_CPU / 1000;             /* every simulated millisecond */
     int d = read_duty();
     if (d == 0 && duty != 0) duty_off = (long long)avr->cycle;
     duty = d;
+    if (avr->cycle < next_check) continue;
+    next_check = avr->cycle + F_CPU / 1000;             /* every simulated millisecond */
     double wall = wall_now() - t0;
     if (paced) {
       double ahead = (double)avr->cycle / F_CPU - wall;
