@@ -45,6 +45,7 @@ class Physical:
     last_estop_byte_t: float = math.nan     # when the last 0x18 byte arrived
     last_hold_byte_t: float = math.nan      # when the last '!' byte arrived
     estop_press_t: float = math.nan         # when the e-stop button was last pressed
+    steps_at_hold: int = -1                 # steps_emitted when that '!' arrived
     estop_button: bool = False
     joystick: float = 0.0                   # -1..1, 0 = centre
 
@@ -181,6 +182,7 @@ class DeviceModel:
                 self.physical.last_estop_byte_t = now
             if P.OOB_HOLD in data:
                 self.physical.last_hold_byte_t = now
+                self.physical.steps_at_hold = self.physical.steps_emitted
         for item in self._assembler.feed(data):
             if item == P.OOB_STATUS:
                 self._send_status()

@@ -46,6 +46,7 @@ class Probe:
     last_estop_byte_t: float = math.nan     # last 0x18 byte it received
     last_hold_byte_t: float = math.nan      # last '!' byte it received
     estop_press_t: float = math.nan         # last press of the e-stop button
+    steps_at_hold: int = -1                 # STEP pulses counted when that '!' arrived
 
 
 def firmware_missing() -> str | None:
@@ -102,6 +103,7 @@ class FirmwareBackend:
 
     def __init__(self, build: FirmwareBuild, *, start_steps: int = 2000) -> None:
         self._tmp = tempfile.TemporaryDirectory(prefix='ctsdr-fil-')
+        self._elf = build.elf
         self.port = str(Path(self._tmp.name) / 'ttyFIL')
         self._proc = subprocess.Popen(
             [str(build.harness), str(build.elf), self.port, '--start-steps', str(start_steps)],
@@ -141,7 +143,7 @@ class FirmwareBackend:
         drill_off = max(f['en_fall'], f['duty_off'])
         return Probe(f['t'], int(f['steps']), int(f['pos']), _nan(f['first']), _nan(f['last']),
                      bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']), _nan(f['nl']),
-                     _nan(f['x18']), _nan(f['hold']), _nan(f['press']))
+                     _nan(f['x18']), _nan(f['hold']), _nan(f['press']), int(f['hold_steps']))
 
     def now(self) -> float:
         return self.probe().t
@@ -153,6 +155,18 @@ class FirmwareBackend:
 
     def clear(self) -> None:
         self._ask('clear')
+
+    def poke(self, symbol: str, value: int, size: int) -> None:
+        """Set a firmware variable (little-endian, `size` bytes) at the address avr-nm gives."""
+        out = subprocess.run(['avr-nm', str(self._elf)], capture_output=True, text=True, check=True).stdout
+        addr = next((int(a, 16) & 0xFFFF for a, _, name in (ln.split() for ln in out.splitlines()
+                                                           if len(ln.split()) == 3) if name == symbol), None)
+        if addr is None:
+            raise RuntimeError(f'no symbol {symbol} in {self._elf}')
+        for i in range(size):
+            reply = self._ask(f'poke {addr + i} {(value >> (8 * i)) & 0xFF}')
+            if reply != 'ok':
+                raise RuntimeError(f'poke {symbol}: {reply}')
 
     def reset(self) -> None:
         self._ask('reset')
@@ -200,7 +214,8 @@ class SimBackend:
             p = self.sim.physical
             return Probe(self.sim.now(), p.steps_emitted, p.position_steps, p.first_step_t, p.last_step_t,
                          p.drill_output_rpm > 0 or self.sim.model.rpm_target > 0, p.drill_off_t, p.last_rx_t,
-                         p.last_line_t, p.last_estop_byte_t, p.last_hold_byte_t, p.estop_press_t)
+                         p.last_line_t, p.last_estop_byte_t, p.last_hold_byte_t, p.estop_press_t,
+                         p.steps_at_hold)
 
     def now(self) -> float:
         return self.sim.now()

@@ -10,10 +10,14 @@
  *
  *   ctsdr_fil FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]
  *
- * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit
+ * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit |
+ *                               poke ADDR BYTE (one byte of data memory, e.g. a variable that
+ *                               avr-nm names, to reach a state without replaying hours of input)
  * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never;
  *         rx = last byte received, nl = last newline received, i.e. the end of the last frame,
- *         x18 / hold = last 0x18 / '!' byte received, press = last e-stop button press; the
+ *         x18 / hold = when the MCU took the last 0x18 / '!' byte from its UART (simavr queues
+ *         bytes from the pty in its own FIFO first, so rx is earlier under a burst: the UART
+ *         delivers one byte per 87 us), hold_steps = STEP edges counted at that '!', press = last e-stop button press; the
  *         drill-off time duty_off is exact to the cycle, the PWM duty is looked at after every
  *         instruction).
  *
@@ -56,6 +60,9 @@ static unsigned long steps = 0;
 static long net = 0;
 static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1, last_nl = -1;
 static long long last_x18 = -1, last_hold = -1, last_press = -1;
+static unsigned long hold_steps = 0;     /* STEP edges counted when the last '!' was taken */
+static avr_uart_t *uart0;
+static unsigned rx_read;
 static int duty = 0, min_level = -1, max_level = -1, estop_pressed = 0;
 
 static double sim_s(long long cycle) { return cycle < 0 ? -1.0 : (double)cycle / F_CPU; }
@@ -113,8 +120,6 @@ static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq; (void)param;
   last_rx = (long long)avr->cycle;
   if ((value & 0xFF) == '\n') last_nl = (long long)avr->cycle;
-  if ((value & 0xFF) == 0x18) last_x18 = (long long)avr->cycle;
-  if ((value & 0xFF) == '!') last_hold = (long long)avr->cycle;
 }
 
 /* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
@@ -125,10 +130,10 @@ static int read_duty(void) {
 
 static void print_stat(double wall) {
   printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
-         "duty_off=%.6f rx=%.6f nl=%.6f x18=%.6f hold=%.6f press=%.6f wdtcsr=%u wall=%.6f\n",
+         "duty_off=%.6f rx=%.6f nl=%.6f x18=%.6f hold=%.6f hold_steps=%lu press=%.6f wdtcsr=%u wall=%.6f\n",
          sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
          en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl),
-         sim_s(last_x18), sim_s(last_hold), sim_s(last_press), avr->data[REG_WDTCSR], wall);
+         sim_s(last_x18), sim_s(last_hold), hold_steps, sim_s(last_press), avr->data[REG_WDTCSR], wall);
   fflush(stdout);
 }
 
@@ -156,9 +161,24 @@ static void set_inputs_idle(void) {
   avr_raise_irq(adc0, 2500);          /* joystick centred */
 }
 
+/* A byte the firmware took from UDR0: its UART input FIFO's read cursor moved on. */
+static void watch_uart_fifo(void) {
+  if (!uart0 || uart0->input.read == rx_read) return;
+  uint16_t b = uart0->input.buffer[rx_read & (uart_fifo_fifo_size - 1)];
+  rx_read = uart0->input.read;
+  if ((b & 0xFF) == 0x18) last_x18 = (long long)avr->cycle;
+  if ((b & 0xFF) == '!') { last_hold = (long long)avr->cycle; hold_steps = steps; }
+}
+
 static int handle_command(char *line, double wall) {
   int v;
+  unsigned addr, byte;
   if (!strncmp(line, "stat", 4)) print_stat(wall);
+  else if (sscanf(line, "poke %i %i", &addr, &byte) == 2) {
+    if (addr < 0x100 || addr > avr->ramend) { printf("error address\n"); fflush(stdout); return 0; }
+    avr->data[addr] = (uint8_t)byte;
+    printf("ok\n"); fflush(stdout);
+  }
   else if (sscanf(line, "estop %d", &v) == 1) {
     if (v && !estop_pressed) last_press = (long long)avr->cycle;
     estop_pressed = v != 0;
@@ -170,6 +190,7 @@ static int handle_command(char *line, double wall) {
     printf("ok\n"); fflush(stdout);
   } else if (!strncmp(line, "reset", 5)) {
     avr_reset(avr);
+    if (uart0) rx_read = uart0->input.read;
     step_level = 0; en_level = 0;
     set_inputs_idle();
     printf("ok\n"); fflush(stdout);
@@ -220,6 +241,10 @@ int main(int argc, char **argv) {
   set_inputs_idle();
 
   /* uart_pty_connect prints its own note on stdout; ours comes after it. */
+  for (avr_io_t *io = avr->io_port; io; io = io->next)
+    if (io->kind && !strcmp(io->kind, "uart") && ((avr_uart_t *)io)->name == '0') uart0 = (avr_uart_t *)io;
+  if (!uart0) { fprintf(stderr, "no uart0 in simavr\n"); return 1; }
+  rx_read = uart0->input.read;
   uart_pty_init(avr, &uart);
   uart_pty_connect(&uart, '0');
   unlink(argv[2]);
@@ -242,6 +267,7 @@ int main(int argc, char **argv) {
       unlink(argv[2]);
       _exit(1);
     }
+    watch_uart_fifo();
     int d = read_duty();
     if (d == 0 && duty != 0) duty_off = (long long)avr->cycle;
     duty = d;

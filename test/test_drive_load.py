@@ -1,0 +1,234 @@
+"""Stops act at once whatever the link is doing: the firmware in simavr (and sim_stage alike).
+
+Issue 7: the e-stop byte, the hold byte and the button were handled in the main loop, which
+blocked on a full TX buffer, so a burst of `?` delayed a stop by 70 ms and a longer one tripped
+the AVR watchdog. Each case is asserted on what the stage and the drill physically did, timed
+in the back-end's clock: simulated time for the firmware (deterministic, so its bound is the
+protocol's 1 ms), the wall clock for sim_stage (a loaded machine: generous bounds).
+"""
+from __future__ import annotations
+
+import time
+from typing import Iterator
+
+import pytest
+
+from ctsdr_drive import protocol as P
+from ctsdr_drive.protocol import Alarm, ErrorCode, State
+from drive_backends import RawPort, make_backend, wait_for
+
+BACKENDS = ['sim', pytest.param('firmware', marks=pytest.mark.firmware)]
+# How late a stop may act after its byte or press: the protocol's 1 ms in simulated time;
+# sim_stage runs on the wall clock of a thread that a loaded 2-core machine can delay.
+LATENCY_S = {'firmware': 0.001, 'sim': 0.05}
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> Iterator[object]:
+    b = make_backend(request.param)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@pytest.fixture
+def raw(backend) -> Iterator[RawPort]:
+    r = RawPort(backend.port)
+    r.hello()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def frames(raw: RawPort, *commands: tuple, first_seq: int = 1) -> int:
+    """Send each frame and wait for its ok; returns the last seq used."""
+    seq = first_seq - 1
+    for cmd in commands:
+        seq = P.next_seq(seq)
+        raw.send(P.encode_frame(seq, *cmd))
+        raw.wait(lambda x, s=seq: x == P.Ack(s), 3.0)
+    return seq
+
+
+def moving(backend, raw: RawPort, *, drill: bool = True, steps: int = 20000, speed: int = 2000,
+           accel: int = 20000, first_seq: int = 1) -> int:
+    """Zeroed, watchdog long enough for a silent host, drill on, a move under way; returns its seq."""
+    setup = [('ZERO',), ('WDT', 5000)] + ([('DRILL', 320, 2000)] if drill else [])
+    seq = frames(raw, *setup, ('MOVR', steps, speed, accel), first_seq=first_seq)
+    assert wait_for(lambda: backend.probe().steps > 600, 3.0)     # past the ramp: cruising
+    return seq
+
+
+def fresh_status(raw: RawPort) -> P.Status:
+    """A status line asked for now (older ones, e.g. from a burst, are dropped first)."""
+    time.sleep(0.05)
+    raw.pump()
+    raw.got = [x for x in raw.got if not isinstance(x, P.Status)]
+    raw.send(bytes([P.OOB_STATUS]))
+    return raw.wait(lambda x: isinstance(x, P.Status), 3.0)
+
+
+def no_reset_since_hello(raw: RawPort) -> None:
+    """Still the same boot: homed and not in an MCU_WATCHDOG alarm (the board reset otherwise)."""
+    s = fresh_status(raw)
+    assert P.Flag.HOMED in s.flags and s.alarm is not Alarm.MCU_WATCHDOG, s
+
+
+@pytest.mark.parametrize('burst', [16, 100, 2000])
+def test_estop_byte_behind_a_status_burst_stops_at_once(backend, raw, burst: int) -> None:
+    seq = moving(backend, raw)
+    raw.send(b'?' * burst + bytes([P.OOB_ESTOP]))
+    assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    time.sleep(0.1)
+    p = backend.probe()
+    bound = LATENCY_S[backend.name]
+    assert p.last_step_t - p.last_estop_byte_t <= bound, 'the stage ran on after the e-stop byte'
+    assert p.drill_off_t - p.last_estop_byte_t <= bound and not p.drill_on
+    assert p.steps < 20000
+    no_reset_since_hello(raw)
+    assert fresh_status(raw).state is State.ESTOP
+
+
+def test_estop_button_during_a_status_burst_stops_at_once(backend, raw) -> None:
+    seq = moving(backend, raw)
+    raw.send(b'?' * 15)
+    assert wait_for(lambda: raw.ser.in_waiting > 0, 2.0)          # the board is answering them
+    backend.set_estop_button(True)
+    assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    time.sleep(0.1)
+    p = backend.probe()
+    bound = LATENCY_S[backend.name]
+    assert p.last_step_t - p.estop_press_t <= bound and p.drill_off_t - p.estop_press_t <= bound
+    assert not p.drill_on
+
+
+def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> None:
+    speed, accel, steps = 2000, 20000, 2400
+    seq = moving(backend, raw, drill=False, steps=steps, speed=speed, accel=accel)
+    raw.send(b'?' * 16 + bytes([P.OOB_HOLD]))
+    assert wait_for(lambda: backend.probe().t - backend.probe().last_step_t > 0.15, 3.0)
+    p = backend.probe()
+    # from the byte on: the ramp down from v to the 100 steps/s start speed, no more
+    ramp_s = (speed - P.MIN_SPEED_SPS) / accel
+    ramp_steps = (speed ** 2 - P.MIN_SPEED_SPS ** 2) / (2 * accel)
+    late_s = LATENCY_S[backend.name]
+    assert p.last_step_t - p.last_hold_byte_t <= ramp_s + late_s
+    assert p.steps - p.steps_at_hold <= ramp_steps + speed * late_s + 5
+    assert fresh_status(raw).state is State.HOLD
+    assert not [x for x in raw.got if isinstance(x, P.Done)]       # held, not ended
+    frames(raw, ('RESUME',), first_seq=seq + 1)
+    assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.OK)
+    assert backend.probe().steps == steps
+
+
+@pytest.mark.parametrize('burst', [64, 2000])
+def test_status_bursts_mid_move_neither_reset_the_board_nor_lose_a_step(backend, raw, burst: int) -> None:
+    seq = moving(backend, raw, drill=False, steps=6000, speed=4000, accel=40000)
+    raw.send(b'?' * burst)
+    assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.OK)
+    statuses = [x for x in raw.got if isinstance(x, P.Status)]
+    assert 1 <= len(statuses) <= burst                              # coalesced, never none
+    assert backend.probe().steps == 6000
+    no_reset_since_hello(raw)
+
+
+def test_any_flood_of_input_keeps_the_board_running(backend, raw) -> None:
+    """Garbage lines, over-long lines, frames out of sequence, full-length frames, at full rate."""
+    seq = moving(backend, raw, drill=False, steps=6000, speed=4000, accel=40000)
+    import random
+    rng = random.Random(7)
+    safe = [b for b in range(256) if b not in (P.OOB_ESTOP, P.OOB_HOLD)]
+    flood = bytearray()
+    for i in range(120):
+        kind = i % 4
+        if kind == 0:
+            flood += bytes(rng.choice(safe) for _ in range(rng.randint(1, 90))) + b'\n'
+        elif kind == 1:
+            flood += P.encode_frame(9000 + i, 'HB')                # out of sequence: err 2
+        elif kind == 2:
+            flood += P.seal('N9 MOVA 12345678 1234567 1234567 ' + '0' * 10) + b'?' * 8
+        else:
+            flood += b'x' * 200 + b'\n'                              # over-long: rs
+    raw.send(bytes(flood))
+    assert raw.wait(lambda x: isinstance(x, P.Done), 8.0) == P.Done(seq, ErrorCode.OK)
+    assert backend.probe().steps == 6000
+    raw.got.clear()
+    no_reset_since_hello(raw)
+    nxt = P.next_seq(seq)
+    raw.send(P.encode_frame(nxt, 'HB'))                             # and frames still work
+    raw.wait(lambda x: x == P.Ack(nxt), 3.0)
+
+
+def test_framed_estop_acts_whatever_its_seq(backend, raw) -> None:
+    seq = moving(backend, raw)
+    raw.send(P.encode_frame(seq, 'ESTOP'))                          # the seq of the MOVR: a "retry"
+    assert raw.wait(lambda x: isinstance(x, P.Done), 2.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(seq)   # the cached reply
+    time.sleep(0.05)
+    p = backend.probe()
+    assert not p.drill_on and backend.probe().steps == p.steps < 20000
+    backend.clear()
+    seq = moving(backend, raw, first_seq=frames(raw, ('RESET',), first_seq=seq + 1) + 1)
+    raw.send(P.encode_frame(P.next_seq(seq + 5), 'ESTOP'))         # out of sequence
+    assert raw.wait(lambda x: isinstance(x, P.Done), 2.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))).code is ErrorCode.SEQUENCE
+    assert not backend.probe().drill_on
+
+
+def _banner_after_reset(backend, raw: RawPort) -> tuple[bytes, bytes]:
+    """Reset while the board is sending: the raw bytes before the banner and the banner line."""
+    raw.send(b'?' * 20)
+    data = bytearray()
+    deadline = time.monotonic() + 2.0
+    while b'st ' not in data and time.monotonic() < deadline:     # a status line is on its way
+        data += raw.ser.read(raw.ser.in_waiting or 1)
+    backend.reset()
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        data += raw.ser.read(raw.ser.in_waiting or 1)
+        if b'ctsdr proto' in data and b'\n' in data[data.index(b'ctsdr proto'):]:
+            break
+    start = data.index(b'ctsdr proto')
+    return bytes(data[:start]), bytes(data[start:data.index(b'\n', start) + 1])
+
+
+def test_boot_banner_starts_on_a_fresh_line_after_a_cut_one(backend, raw) -> None:
+    cut_seen = False
+    for _ in range(3):
+        before, banner = _banner_after_reset(backend, raw)
+        assert before.endswith(b'\n'), f'banner glued to {before[-40:]!r}'
+        assert isinstance(P.parse_device_line(banner), P.Banner)
+        cut_seen = cut_seen or not before.endswith(b'\n\n')
+        if cut_seen or backend.name == 'sim':      # sim_stage never cuts a line
+            break
+        raw.hello()
+    assert cut_seen or backend.name == 'sim', 'the reset never cut a line: nothing was proven'
+
+
+@pytest.mark.firmware
+def test_firmware_sequence_wraps_from_9999_to_1() -> None:
+    """On the firmware itself (issue 8, review finding 9). Sending 9997 frames first would take
+    10 s of simulated time, so the harness sets the firmware's last_seq to 9997, as those frames
+    would have left it; everything after that is ordinary frames."""
+    backend = make_backend('firmware')
+    raw = RawPort(backend.port)
+    try:
+        raw.hello()
+        frames(raw, ('HB',))                                        # a reply cached for seq 1
+        backend.poke('last_seq', 9997, 2)
+        assert frames(raw, ('HB',), ('ZERO',), first_seq=9998) == 9999
+        raw.send(P.encode_frame(9999, 'ZERO'))                      # a retry across the wrap point
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Ack(9999)
+        raw.send(P.seal('N10000 HB'))                               # five digits: not a frame
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Resend(1)
+        raw.send(P.encode_frame(0, 'HB'))                           # 0 is HELLO's alone
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(0, ErrorCode.SEQUENCE)
+        assert frames(raw, ('Q',), first_seq=1) == 1                # 9999 -> 1
+        raw.send(P.encode_frame(9999, 'HB'))                        # the old number is stale now
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(9999, ErrorCode.SEQUENCE)
+        assert frames(raw, ('HB',), first_seq=2) == 2
+    finally:
+        raw.close()
+        backend.close()
