@@ -47,6 +47,7 @@ class Probe:
     last_hold_byte_t: float = math.nan      # last '!' byte it received
     estop_press_t: float = math.nan         # last press of the e-stop button
     steps_at_hold: int = -1                 # STEP pulses counted when that '!' arrived
+    last_tx_t: float = math.nan             # last byte the device sent (firmware only)
 
 
 def firmware_missing() -> str | None:
@@ -143,7 +144,8 @@ class FirmwareBackend:
         drill_off = max(f['en_fall'], f['duty_off'])
         return Probe(f['t'], int(f['steps']), int(f['pos']), _nan(f['first']), _nan(f['last']),
                      bool(f['en']) or duty_on, _nan(drill_off), _nan(f['rx']), _nan(f['nl']),
-                     _nan(f['x18']), _nan(f['hold']), _nan(f['press']), int(f['hold_steps']))
+                     _nan(f['x18']), _nan(f['hold']), _nan(f['press']), int(f['hold_steps']),
+                     _nan(f['tx']))
 
     def now(self) -> float:
         return self.probe().t

@@ -208,6 +208,28 @@ def test_boot_banner_starts_on_a_fresh_line_after_a_cut_one(backend, raw) -> Non
 
 
 @pytest.mark.firmware
+def test_firmware_uart_runs_at_115200_baud() -> None:
+    """A reply leaves at 11,520 bytes/s (simavr takes the rate when UBRR0 is written, so the
+    sketch must set U2X first, as the core does; the other order halved it)."""
+    backend = make_backend('firmware')
+    raw = RawPort(backend.port)
+    try:
+        raw.hello()
+        for seq in range(1, 4):
+            raw.send(P.encode_frame(seq, 'HB'))
+            raw.wait(lambda x, s=seq: x == P.Ack(s))
+            time.sleep(0.02)
+            p = backend.probe()
+            # last_line_t is when the newline entered simavr's UART FIFO, from where the UART
+            # delivers the frame at the baud rate: frame and reply at 10 bits a byte, + handling
+            wire_s = (len(P.encode_frame(seq, 'HB')) + len(P.seal(f'ok {seq}'))) * 10 / P.BAUD_RATE
+            assert p.last_tx_t - p.last_line_t <= wire_s + 0.0005
+    finally:
+        raw.close()
+        backend.close()
+
+
+@pytest.mark.firmware
 def test_firmware_sequence_wraps_from_9999_to_1() -> None:
     """On the firmware itself (issue 8, review finding 9). Sending 9997 frames first would take
     10 s of simulated time, so the harness sets the firmware's last_seq to 9997, as those frames

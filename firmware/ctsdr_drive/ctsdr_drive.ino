@@ -209,8 +209,8 @@ ISR(USART_UDRE_vect) {
 }
 
 void uart_begin() {
-  UBRR0 = (F_CPU / 4 / BAUD_RATE - 1) / 2;    // with U2X: 16 at 16 MHz, as the Arduino core
-  UCSR0A = _BV(U2X0);
+  UCSR0A = _BV(U2X0);                         // before UBRR0, as the core does (simavr takes
+  UBRR0 = (F_CPU / 4 / BAUD_RATE - 1) / 2;    // the rate at the UBRR write); 16 at 16 MHz
   UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);         // 8N1
   UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 }

@@ -17,7 +17,7 @@
  *         rx = last byte received, nl = last newline received, i.e. the end of the last frame,
  *         x18 / hold = when the MCU took the last 0x18 / '!' byte from its UART (simavr queues
  *         bytes from the pty in its own FIFO first, so rx is earlier under a burst: the UART
- *         delivers one byte per 87 us), hold_steps = STEP edges counted at that '!', press = last e-stop button press; the
+ *         delivers one byte per 87 us), tx = last byte the firmware sent, hold_steps = STEP edges counted at that '!', press = last e-stop button press; the
  *         drill-off time duty_off is exact to the cycle, the PWM duty is looked at after every
  *         instruction).
  *
@@ -59,7 +59,7 @@ static int dir_level = 0, step_level = 0, en_level = 0;
 static unsigned long steps = 0;
 static long net = 0;
 static long long first_step = -1, last_step = -1, en_fall = -1, duty_off = -1, last_rx = -1, last_nl = -1;
-static long long last_x18 = -1, last_hold = -1, last_press = -1;
+static long long last_x18 = -1, last_hold = -1, last_press = -1, last_tx = -1;
 static unsigned long hold_steps = 0;     /* STEP edges counted when the last '!' was taken */
 static avr_uart_t *uart0;
 static unsigned rx_read;
@@ -122,6 +122,12 @@ static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
   if ((value & 0xFF) == '\n') last_nl = (long long)avr->cycle;
 }
 
+/* Every byte the firmware sends (when its UART hands it on). */
+static void tx_hook(avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)value; (void)param;
+  last_tx = (long long)avr->cycle;
+}
+
 /* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
 static int read_duty(void) {
   if (avr->data[REG_TCCR0A] & 0x80) return avr->data[REG_OCR0A];
@@ -130,10 +136,10 @@ static int read_duty(void) {
 
 static void print_stat(double wall) {
   printf("stat t=%.6f steps=%lu net=%ld pos=%ld first=%.6f last=%.6f en=%d en_fall=%.6f duty=%d "
-         "duty_off=%.6f rx=%.6f nl=%.6f x18=%.6f hold=%.6f hold_steps=%lu press=%.6f wdtcsr=%u wall=%.6f\n",
+         "duty_off=%.6f rx=%.6f nl=%.6f x18=%.6f hold=%.6f hold_steps=%lu press=%.6f tx=%.6f wdtcsr=%u wall=%.6f\n",
          sim_s((long long)avr->cycle), steps, net, start_steps + net, sim_s(first_step), sim_s(last_step),
          en_level, sim_s(en_fall), duty, sim_s(duty_off), sim_s(last_rx), sim_s(last_nl),
-         sim_s(last_x18), sim_s(last_hold), hold_steps, sim_s(last_press), avr->data[REG_WDTCSR], wall);
+         sim_s(last_x18), sim_s(last_hold), hold_steps, sim_s(last_press), sim_s(last_tx), avr->data[REG_WDTCSR], wall);
   fflush(stdout);
 }
 
@@ -234,6 +240,7 @@ int main(int argc, char **argv) {
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 5), dir_hook, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 0), en_hook, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT), rx_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), tx_hook, NULL);
   pin_limit_min = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 1);
   pin_limit_max = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 2);
   pin_estop = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 4);
