@@ -541,3 +541,65 @@ def test_firmware_arms_the_avr_watchdog_at_250_ms() -> None:
         assert wdtcsr & wde and wdp == 0b0100, f'WDTCSR=0x{wdtcsr:02X}: expected WDE and 250 ms'
     finally:
         backend.close()
+
+
+def test_documented_edge_cases(backend, raw) -> None:
+    """Each rule docs/serial-protocol.md states for the corner cases, on both back-ends."""
+    def reply(payload: bytes | str):
+        raw.send(payload if isinstance(payload, bytes) else P.seal(payload))
+        return raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend)))
+    raw.send(b'\n\r\n')                                         # empty lines: no reply at all
+    E = ErrorCode
+    cases = [
+        ('N1', P.Rejected(1, E.BAD_FRAME)),                     # no command
+        ('N2 ', P.Rejected(2, E.BAD_FRAME)),
+        ('N3 HB ', P.Rejected(3, E.BAD_ARGUMENT)),              # trailing space: an empty argument
+        ('N004 HB', P.Ack(4)),                                  # leading zeros: N004 is N4
+        ('N00005 HB', P.Resend(5)),                             # five digits: not a frame
+        ('N5 FOO 1', P.Rejected(5, E.UNKNOWN_COMMAND)),         # command before arguments
+        ('N6 HB 1', P.Rejected(6, E.BAD_ARGUMENT)),
+        ('N7 WDT 49', P.Rejected(7, E.BAD_ARGUMENT)),
+        ('N8 WDT 5001', P.Rejected(8, E.BAD_ARGUMENT)),
+        ('N9 JOYLOCK -1', P.Rejected(9, E.BAD_ARGUMENT)),
+        ('N10 LIM 0 32001', P.Rejected(10, E.SOFT_LIMIT)),
+        ('N11 LIM 100 50', P.Rejected(11, E.SOFT_LIMIT)),
+        ('N12 LIM 0 30000', P.Ack(12)),                         # LIM is allowed in every alarm
+        ('N13 MOVA 100 1 1', P.Rejected(13, E.LOCKED)),         # state before arguments
+        ('N14 DRILL 5000 1', P.Rejected(14, E.LOCKED)),
+        ('N15 HOME 1', P.Rejected(15, E.SPEED_LIMIT)),          # HOME is allowed in NOT_HOMED
+        ('N16 ZERO', P.Ack(16)),
+        ('N17 MOVA 00000000000 1000 4000', P.Rejected(17, E.BAD_ARGUMENT)),   # 11 digits
+        ('N18 MOVA 99999 1 1', P.Rejected(18, E.SPEED_LIMIT)),  # speed before position
+        ('N19 MOVA 99999 01000 04000', P.Rejected(19, E.SOFT_LIMIT)),
+        ('N20 HOLD', P.Ack(20)),                                # nothing moves: nothing to hold
+        ('N21 ESTOP', P.Ack(21)),
+        ('N22 RESUME', P.Rejected(22, E.LOCKED)),               # ESTOP refuses before NOT_HELD
+        ('N23 DRILL 100 100', P.Rejected(23, E.LOCKED)),
+        ('N24 HOLD', P.Rejected(24, E.LOCKED)),
+        ('N25 WDT 50', P.Ack(25)),                              # settings are taken in ESTOP
+    ]
+    for payload, expected in cases:
+        assert reply(payload) == expected, payload
+    backend.set_estop_button(True)
+    assert reply('N26 RESET') == P.Rejected(26, E.LOCKED)       # button still pressed
+    backend.set_estop_button(False)
+    assert wait_for(lambda: not (status_raw(raw).limits & P.LimitBit.ESTOP_BUTTON), 1.0)
+    assert reply('N27 RESET') == P.Ack(27)
+    # the comm watchdog (50 ms): drill on, then silence
+    assert reply('N28 DRILL 100 1000') == P.Ack(28)
+    assert raw.wait(lambda x: x == P.AlarmRaised(Alarm.COMM_WATCHDOG), 2.0)
+    for payload, expected in (('N29 HOME 1', P.Rejected(29, E.LOCKED)),   # not in this alarm
+                              ('N30 DRILL 0 1', P.Rejected(30, E.LOCKED)),
+                              ('N31 LIM 0 32000', P.Ack(31)),
+                              ('N32 ZERO', P.Ack(32))):
+        assert reply(payload) == expected, payload
+    s = status_raw(raw)
+    assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)     # ZERO did not clear it
+    assert reply('N33 RESET') == P.Ack(33)
+    assert status_raw(raw).state is State.IDLE
+
+
+def status_raw(raw: RawPort) -> P.Status:
+    raw.got = [x for x in raw.got if not isinstance(x, P.Status)]
+    raw.send(bytes([P.OOB_STATUS]))
+    return raw.wait(lambda x: isinstance(x, P.Status))
