@@ -6,7 +6,10 @@ For each back-end (sim_stage, the firmware under simavr): the round trip of one 
 command (median / p95 / max over 300 HB frames), the move of 10.00 mm at 1.5 mm/s
 (STEP edges counted and the duration against the trapezoid model), and the time from the
 host's last frame until the last STEP edge and the drill output going off when the host
-goes silent mid-move (the comm watchdog).
+goes silent mid-move (the comm watchdog). Then the stops under load (issue 7), each on a
+fresh back-end, in the back-end's clock (simulated time for the firmware): the 0x18 byte behind
+a burst of `?`, the e-stop button pressed while a burst is answered, the `!` byte behind a
+burst, and how many status lines a 2000-`?` burst gets.
 """
 from __future__ import annotations
 
@@ -20,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from ctsdr_drive import protocol as P  # noqa: E402
 from ctsdr_drive.link import DriveLink  # noqa: E402
-from drive_backends import FirmwareBackend, SimBackend, cached_firmware_build, firmware_missing, wait_for  # noqa: E402
+from drive_backends import (FirmwareBackend, RawPort, SimBackend, cached_firmware_build,  # noqa: E402
+                            firmware_missing, wait_for)
 
 
 def _open(backend) -> tuple[DriveLink, list]:
@@ -71,6 +75,80 @@ def bench(backend) -> None:
     lk.close()
 
 
+def _moving(backend, drill: bool = True) -> RawPort:
+    raw = RawPort(backend.port)
+    raw.hello()
+    cmds = [('ZERO',), ('WDT', 5000)] + ([('DRILL', 320, 2000)] if drill else []) + [('MOVR', 20000, 2000, 20000)]
+    for seq, cmd in enumerate(cmds, 1):
+        raw.send(P.encode_frame(seq, *cmd))
+        raw.wait(lambda x, s=seq: x == P.Ack(s), 3.0)
+    wait_for(lambda: backend.probe().steps > 600, 3.0)
+    return raw
+
+
+def _ms(x: float) -> str:
+    return f'{1000 * x:.3f} ms'
+
+
+def bench_stops(make) -> None:
+    """Stop latencies under load; `make()` gives a fresh back-end."""
+    for burst in (0, 16, 100, 2000):
+        b = make()
+        try:
+            raw = _moving(b)
+            raw.send(b'?' * burst + bytes([P.OOB_ESTOP]))
+            raw.wait(lambda x: isinstance(x, P.Done), 5.0)
+            time.sleep(0.1)
+            p = b.probe()
+            print(f'[{b.name}] 0x18 behind {burst} "?" at 2000 steps/s: last STEP {_ms(p.last_step_t - p.last_estop_byte_t)} '
+                  f'after the byte (negative: none after it), drill off {_ms(p.drill_off_t - p.last_estop_byte_t)}')
+            raw.close()
+        finally:
+            b.close()
+    b = make()
+    try:
+        raw = _moving(b)
+        raw.send(b'?' * 15)
+        wait_for(lambda: raw.ser.in_waiting > 0, 2.0)
+        b.set_estop_button(True)
+        raw.wait(lambda x: isinstance(x, P.Done), 5.0)
+        time.sleep(0.1)
+        p = b.probe()
+        print(f'[{b.name}] button pressed while 15 "?" are answered: last STEP {_ms(p.last_step_t - p.estop_press_t)}, '
+              f'drill off {_ms(p.drill_off_t - p.estop_press_t)} after the press')
+        raw.close()
+    finally:
+        b.close()
+    b = make()
+    try:
+        raw = _moving(b, drill=False)
+        raw.send(b'?' * 16 + bytes([P.OOB_HOLD]))
+        wait_for(lambda: b.probe().t - b.probe().last_step_t > 0.15, 3.0)
+        p = b.probe()
+        ideal_steps = (2000 ** 2 - P.MIN_SPEED_SPS ** 2) / (2 * 20000)
+        print(f'[{b.name}] "!" behind 16 "?": {p.steps - p.steps_at_hold} steps after the byte (ramp from the byte: '
+              f'{ideal_steps:.0f}), last STEP {_ms(p.last_step_t - p.last_hold_byte_t)} after it (ramp '
+              f'{_ms((2000 - P.MIN_SPEED_SPS) / 20000)})')
+        raw.close()
+    finally:
+        b.close()
+    b = make()
+    try:
+        raw = _moving(b, drill=False)
+        raw.send(b'?' * 2000)
+        time.sleep(0.5)
+        raw.pump()
+        n = sum(isinstance(x, P.Status) for x in raw.got)
+        raw.got.clear()
+        raw.send(bytes([P.OOB_STATUS]))
+        s = raw.wait(lambda x: isinstance(x, P.Status), 2.0)
+        print(f'[{b.name}] 2000 "?" mid-move: {n} status lines; afterwards {s.state.name}, alarm {s.alarm.name} '
+              f'(MCU_WATCHDOG would mean the board reset)')
+        raw.close()
+    finally:
+        b.close()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--backend', choices=('sim', 'firmware', 'both'), default='both')
@@ -81,6 +159,7 @@ def main() -> int:
             bench(b)
         finally:
             b.close()
+        bench_stops(SimBackend)
     if args.backend in ('firmware', 'both'):
         reason = firmware_missing()
         if reason:
@@ -91,6 +170,7 @@ def main() -> int:
             bench(b)
         finally:
             b.close()
+        bench_stops(lambda: FirmwareBackend(cached_firmware_build()))
     return 0
 
 
