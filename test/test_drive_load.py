@@ -125,12 +125,12 @@ def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> No
 
 @pytest.mark.parametrize('burst', [64, 2000])
 def test_status_bursts_mid_move_neither_reset_the_board_nor_lose_a_step(backend, raw, burst: int) -> None:
-    seq = moving(backend, raw, drill=False, steps=6000, speed=4000, accel=40000)
-    raw.send(b'?' * burst)
+    seq = moving(backend, raw, drill=False, steps=3000, speed=4000, accel=40000)
+    raw.send(b'?' * burst)                                          # 2000: 0.17 s of bytes
     assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.OK)
     statuses = [x for x in raw.got if isinstance(x, P.Status)]
     assert 1 <= len(statuses) <= burst                              # coalesced, never none
-    assert backend.probe().steps == 6000
+    assert backend.probe().steps == 3000
     no_reset_since_hello(raw)
 
 
