@@ -123,6 +123,32 @@ def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> No
     assert backend.probe().steps == steps
 
 
+def test_stop_bytes_behind_a_frame_flood_that_fills_the_receive_buffer(backend, raw) -> None:
+    """40 Q frames sent at once take 5 ms of replies each: the firmware's 128-byte receive ring
+    fills, its reserve for stop bytes too (20 of them), and they still act at once."""
+    speed, accel = 2000, 20000
+    seq = moving(backend, raw, drill=False, steps=20000, speed=speed, accel=accel)
+    flood = b''.join(P.encode_frame(seq + i, 'Q') for i in range(1, 41))
+    raw.send(flood + bytes([P.OOB_HOLD]) * 20)
+    assert wait_for(lambda: backend.probe().t - backend.probe().last_step_t > 0.15, 3.0)
+    p = backend.probe()
+    ramp_steps = (speed ** 2 - P.MIN_SPEED_SPS ** 2) / (2 * accel)
+    first_hold_steps = p.steps_at_hold     # (the harness keeps the last '!'; all came at once)
+    assert p.steps - first_hold_steps <= ramp_steps + speed * LATENCY_S[backend.name] + 5
+    assert wait_for(lambda: fresh_status(raw).state is State.HOLD, 2.0)
+    raw.hello()
+    frames(raw, ('DRILL', 320, 2000), ('RESUME',))
+    assert wait_for(lambda: backend.probe().t - backend.probe().last_step_t < 0.01, 2.0)
+    raw.send(flood + bytes([P.OOB_ESTOP]) * 20)
+    assert raw.wait(lambda x: isinstance(x, P.Done), 5.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    time.sleep(0.1)
+    p = backend.probe()
+    first_x18 = p.last_estop_byte_t - 19 * 10 / P.BAUD_RATE       # 20 bytes back to back
+    assert p.last_step_t - first_x18 <= LATENCY_S[backend.name] and not p.drill_on
+    assert wait_for(lambda: fresh_status(raw).state is State.ESTOP, 2.0)
+    no_reset_since_hello(raw)
+
+
 @pytest.mark.parametrize('burst', [64, 2000])
 def test_status_bursts_mid_move_neither_reset_the_board_nor_lose_a_step(backend, raw, burst: int) -> None:
     seq = moving(backend, raw, drill=False, steps=3000, speed=4000, accel=40000)

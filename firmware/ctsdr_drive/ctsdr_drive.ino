@@ -711,7 +711,11 @@ void loop() {
   wdt_reset();
   poll_serial();
   handle_isr_event();
-  if (hold_unqueued) { hold_unqueued = 0; do_hold(); }
+  noInterrupts();
+  uint8_t hold_now = hold_unqueued;   // a '!' whose marker found rx_ring full
+  hold_unqueued = 0;
+  interrupts();
+  if (hold_now) do_hold();
   unsigned long now = millis();
   noInterrupts();
   // the button, or a 0x18 whose marker found rx_ring full: latched, but not yet in the state
