@@ -162,7 +162,7 @@ def test_status_bursts_mid_move_neither_reset_the_board_nor_lose_a_step(backend,
 
 def test_any_flood_of_input_keeps_the_board_running(backend, raw) -> None:
     """Garbage lines, over-long lines, frames out of sequence, full-length frames, at full rate."""
-    seq = moving(backend, raw, drill=False, steps=6000, speed=4000, accel=40000)
+    seq = moving(backend, raw, drill=False, steps=4500, speed=4000, accel=40000)   # outlasts the flood
     import random
     rng = random.Random(7)
     safe = [b for b in range(256) if b not in (P.OOB_ESTOP, P.OOB_HOLD)]
@@ -179,7 +179,7 @@ def test_any_flood_of_input_keeps_the_board_running(backend, raw) -> None:
             flood += b'x' * 200 + b'\n'                              # over-long: rs
     raw.send(bytes(flood))
     assert raw.wait(lambda x: isinstance(x, P.Done), 8.0) == P.Done(seq, ErrorCode.OK)
-    assert backend.probe().steps == 6000
+    assert backend.probe().steps == 4500
     raw.got.clear()
     no_reset_since_hello(raw)
     nxt = P.next_seq(seq)
