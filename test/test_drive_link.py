@@ -146,6 +146,15 @@ def test_reset_with_lost_banner_is_caught_by_the_sequence_check(sim: SimStage, l
     assert sim.physical.steps_emitted == steps
 
 
+def test_reset_that_cuts_a_line_is_still_seen_by_its_banner(sim: SimStage, link) -> None:
+    """The board resets while a status line is half sent: the banner must not be glued to it."""
+    lk, _ = link
+    sim.inject_garbage(b'st MOVING p=12')           # the first half of a line, then the reset
+    sim.reset()
+    assert wait_for(lambda: lk.lost_reason is not None, 2.0)
+    assert 'reset' in lk.lost_reason and lk.stats.unexpected_banners == 1
+
+
 def test_unplug_mid_move_stops_and_reconnect_finds_a_fresh_board(sim: SimStage, link) -> None:
     lk, _ = link
     lk.command('DRILL', 320, 2000)
