@@ -25,6 +25,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>rosbags</exec_depend>
+  <!-- ctsdr_bag: MCAP writing with time-bounded chunks (pip: mcap==1.6.0) -->
+  <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 

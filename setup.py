@@ -31,6 +31,8 @@ setup(
             'mock_odisi = ctsdr_interrogator.mock_odisi_node:main',
             'drive_node = ctsdr_drive.drive_node:main',
             'sim_stage = ctsdr_drive.sim_stage:main',
+            'bag_recorder = ctsdr_bag.recorder_node:main',
+            'bag_player = ctsdr_bag.player_node:main',
         ],
     },
 )

@@ -1,0 +1,254 @@
+"""The rosbag2 (format version 9) layout that ctsdr bags share with `ros2 bag`.
+
+A bag is a directory: `metadata.yaml` plus one storage file per split
+(`<name>_0.mcap`, `<name>_1.mcap`, ...). This module builds and parses the parts
+that every tool here needs: offered QoS profiles in the Jazzy text form (so
+`ros2 bag play` offers what the original publishers offered, transient-local
+included), message definitions for MCAP schemas (`ros2msg`, from rosbags'
+Jazzy typestore, so no ROS install is needed), and metadata.yaml itself.
+No ROS imports: the nodes convert rclpy's QoS into `Qos` at their edge.
+"""
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
+from rosbags.typesys import Stores, get_typestore
+from ruamel.yaml import YAML
+
+from ctsdr_bag.errors import BagError
+
+BAG_VERSION = 9
+METADATA_FILE = 'metadata.yaml'
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+#: The infinite duration as rmw reports it (what `ros2 bag record` writes for "no deadline").
+INFINITE = QosTime(sec=9223372036, nsec=854775807)
+LIBRARY = 'ctsdr_bag'
+
+__all__ = ['BAG_VERSION', 'METADATA_FILE', 'TopicRecord', 'BagMetadata', 'make_qos',
+           'qos_to_text', 'qos_from_text', 'message_definition', 'write_metadata',
+           'read_metadata', 'storage_file_name']
+
+
+def make_qos(*, reliable: bool = True, transient_local: bool = False, depth: int = 0,
+             keep_all: bool = False, history_known: bool = True) -> Qos:
+    """A QoS record the way rmw reports an offered profile (infinite deadline etc.)."""
+    if not history_known:
+        history = QosHistory.UNKNOWN
+    else:
+        history = QosHistory.KEEP_ALL if keep_all else QosHistory.KEEP_LAST
+    return Qos(history=history, depth=depth,
+               reliability=QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+               durability=(QosDurability.TRANSIENT_LOCAL if transient_local
+                           else QosDurability.VOLATILE),
+               deadline=INFINITE, lifespan=INFINITE, liveliness=QosLiveliness.AUTOMATIC,
+               liveliness_lease_duration=INFINITE, avoid_ros_namespace_conventions=False)
+
+
+def _yaml() -> YAML:
+    yaml = YAML(typ='safe')
+    yaml.default_flow_style = False
+    return yaml
+
+
+def qos_to_text(profiles: Sequence[Qos]) -> str:
+    """offered_qos_profiles as Jazzy writes it: a YAML list in one string ('' for none)."""
+    if not profiles:
+        return ''
+    stream = io.StringIO()
+    _yaml().dump(dump_qos_v9(list(profiles)), stream)
+    return stream.getvalue().strip()
+
+
+def qos_from_text(text: str | list) -> list[Qos]:
+    """Parse offered_qos_profiles in any form rosbag2 has written (v8 lists, v9 strings)."""
+    try:
+        return parse_qos(text)
+    except Exception as exc:  # rosbags raises its own error type; one type here
+        raise BagError(f'offered_qos_profiles cannot be parsed: {exc}') from None
+
+
+def message_definition(msgtype: str) -> tuple[str, str]:
+    """(ros2msg text with its dependencies, RIHS01 hash) for an MCAP schema.
+
+    An unknown type (a message package rosbags does not ship) gets an empty
+    definition, which rosbag2 also writes when it has none: the bytes still record
+    and replay, only schema-driven viewers cannot decode them.
+    """
+    try:
+        text, _ = TYPESTORE.generate_msgdef(msgtype, ros_version=2)
+        return text, TYPESTORE.hash_rihs01(msgtype)
+    except Exception:  # noqa: BLE001 - any typestore failure means "unknown type"
+        return '', ''
+
+
+def storage_file_name(bag_dir: Path, index: int, extension: str = 'mcap') -> str:
+    """rosbag2's split naming: `<bag name>_<index>.<ext>`."""
+    return f'{bag_dir.name}_{index}.{extension}'
+
+
+@dataclass
+class TopicRecord:
+    """One topic of a bag as metadata.yaml describes it."""
+
+    name: str
+    msgtype: str
+    offered_qos: list[Qos] = field(default_factory=list)
+    type_hash: str = ''
+    serialization_format: str = 'cdr'
+    message_count: int = 0
+
+
+@dataclass
+class FileRecord:
+    path: str
+    start_ns: int = 0
+    duration_ns: int = 0
+    message_count: int = 0
+
+
+@dataclass
+class BagMetadata:
+    """metadata.yaml in memory: what `ros2 bag info` prints, plus our trial data."""
+
+    storage: str = 'mcap'
+    topics: dict[str, TopicRecord] = field(default_factory=dict)
+    files: list[FileRecord] = field(default_factory=list)
+    custom_data: dict[str, str] = field(default_factory=dict)
+    ros_distro: str = 'jazzy'
+    version: int = BAG_VERSION
+    compression_format: str = ''
+    compression_mode: str = ''
+
+    @property
+    def message_count(self) -> int:
+        return sum(f.message_count for f in self.files)
+
+    @property
+    def start_ns(self) -> int:
+        starts = [f.start_ns for f in self.files if f.message_count]
+        return min(starts) if starts else 0
+
+    @property
+    def end_ns(self) -> int:
+        ends = [f.start_ns + f.duration_ns for f in self.files if f.message_count]
+        return max(ends) if ends else 0
+
+    def to_dict(self) -> dict:
+        start = self.start_ns
+        return {'rosbag2_bagfile_information': {
+            'version': self.version,
+            'storage_identifier': self.storage,
+            'relative_file_paths': [f.path for f in self.files],
+            'duration': {'nanoseconds': max(0, self.end_ns - start)},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': self.message_count,
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': t.name, 'type': t.msgtype,
+                                    'serialization_format': t.serialization_format,
+                                    'offered_qos_profiles': qos_to_text(t.offered_qos),
+                                    'type_description_hash': t.type_hash},
+                 'message_count': t.message_count}
+                for t in self.topics.values()],
+            'compression_format': self.compression_format,
+            'compression_mode': self.compression_mode,
+            'files': [{'path': f.path, 'starting_time': {'nanoseconds_since_epoch': f.start_ns},
+                       'duration': {'nanoseconds': f.duration_ns},
+                       'message_count': f.message_count} for f in self.files],
+            'custom_data': dict(self.custom_data) or None,
+            'ros_distro': self.ros_distro,
+        }}
+
+    def to_text(self, *, inner: bool = False) -> str:
+        data = self.to_dict()
+        stream = io.StringIO()
+        _yaml().dump(data['rosbag2_bagfile_information'] if inner else data, stream)
+        return stream.getvalue()
+
+
+def write_metadata(bag_dir: Path, metadata: BagMetadata) -> None:
+    """Replace metadata.yaml atomically: a crash leaves the old or the new file, never half."""
+    target = bag_dir / METADATA_FILE
+    tmp = bag_dir / (METADATA_FILE + '.tmp')
+    try:
+        with open(tmp, 'w', encoding='utf-8') as handle:
+            handle.write(metadata.to_text())
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, target)
+    except OSError as exc:
+        raise BagError(f'{target}: cannot write metadata: {exc.strerror or exc}') from None
+
+
+def _get(mapping: Mapping, key: str, kind: type, where: str):
+    value = mapping.get(key)
+    if not isinstance(value, kind):
+        raise BagError(f'{where}: {key!r} is {value!r}; expected {kind.__name__}')
+    return value
+
+
+def parse_metadata(text: str, where: str) -> BagMetadata:
+    """metadata.yaml text -> BagMetadata; BagError names what is missing or wrong."""
+    try:
+        data = YAML(typ='safe').load(text)
+    except Exception as exc:  # ruamel raises several types
+        raise BagError(f'{where}: not YAML ({str(exc).splitlines()[0]})') from None
+    if not isinstance(data, dict) or 'rosbag2_bagfile_information' not in data:
+        raise BagError(f'{where}: no rosbag2_bagfile_information; not a rosbag2 metadata file')
+    info = data['rosbag2_bagfile_information']
+    if not isinstance(info, dict):
+        raise BagError(f'{where}: rosbag2_bagfile_information is not a mapping')
+    meta = BagMetadata(storage=str(info.get('storage_identifier', '')),
+                       version=int(info.get('version', 0) or 0),
+                       ros_distro=str(info.get('ros_distro', '') or ''),
+                       compression_format=str(info.get('compression_format', '') or ''),
+                       compression_mode=str(info.get('compression_mode', '') or ''),
+                       custom_data={str(k): str(v)
+                                    for k, v in (info.get('custom_data') or {}).items()})
+    for entry in info.get('topics_with_message_count') or []:
+        topic = _get(entry, 'topic_metadata', dict, where)
+        record = TopicRecord(name=_get(topic, 'name', str, where),
+                             msgtype=_get(topic, 'type', str, where),
+                             offered_qos=qos_from_text(topic.get('offered_qos_profiles') or ''),
+                             type_hash=str(topic.get('type_description_hash', '') or ''),
+                             serialization_format=str(topic.get('serialization_format', 'cdr')),
+                             message_count=int(entry.get('message_count', 0) or 0))
+        meta.topics[record.name] = record
+    files = info.get('files')
+    if files:
+        for entry in files:
+            meta.files.append(FileRecord(
+                path=str(entry['path']),
+                start_ns=int(entry.get('starting_time', {}).get('nanoseconds_since_epoch', 0)),
+                duration_ns=int(entry.get('duration', {}).get('nanoseconds', 0)),
+                message_count=int(entry.get('message_count', 0) or 0)))
+    else:
+        meta.files = [FileRecord(path=str(p)) for p in info.get('relative_file_paths') or []]
+    return meta
+
+
+def read_metadata(bag_dir: Path) -> BagMetadata:
+    path = Path(bag_dir) / METADATA_FILE
+    try:
+        text = path.read_text(encoding='utf-8')
+    except FileNotFoundError:
+        raise BagError(f'{bag_dir}: no {METADATA_FILE}; run `ctsdr bag recover {bag_dir}` '
+                       'if this is a bag whose recorder died') from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BagError(f'{path}: cannot read: {exc}') from None
+    return parse_metadata(text, str(path))
+
+
+def storage_files(bag_dir: Path, extensions: Iterable[str] = ('.mcap', '.db3')) -> list[Path]:
+    """Storage files in a bag directory, in split order."""
+    def index(path: Path) -> tuple[int, str]:
+        stem = path.stem.rsplit('_', 1)
+        return (int(stem[1]) if len(stem) == 2 and stem[1].isdigit() else 0, path.name)
+    return sorted((p for p in Path(bag_dir).iterdir() if p.suffix in tuple(extensions)),
+                  key=index)

@@ -1,0 +1,265 @@
+"""The recorder's core without ROS: a bounded queue, one writer thread, counters, trials.
+
+Subscription callbacks only `offer()` bytes (a deque append under a lock), so the
+executor never waits on the disk; the writer thread drains the queue into a
+`BagWriter`, which puts a complete chunk on disk at least every `flush_period_s`.
+What a SIGKILL can lose is therefore bounded by the flush period plus what is
+still queued (the queue is reported on /diagnostics; it stays near empty while
+the disk keeps up). A write error (full disk, folder gone) stops the bag without
+touching what is already on disk, is kept as `error` for /diagnostics and the
+log, and every later message is counted as dropped until a new start succeeds.
+"""
+from __future__ import annotations
+
+import collections
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Callable, Mapping, NamedTuple, Sequence
+
+from rosbags.interfaces import Qos
+
+from ctsdr_bag.errors import BagError
+from ctsdr_bag.writer import BagWriter, WriterOptions
+
+
+class RecorderState(Enum):
+    IDLE = 'idle'
+    RECORDING = 'recording'
+    FAILED = 'failed'
+
+
+class _Item(NamedTuple):
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+@dataclass
+class RecorderCounters:
+    """Per topic and in total; `dropped` is by reason."""
+
+    received: collections.Counter = field(default_factory=collections.Counter)
+    written: collections.Counter = field(default_factory=collections.Counter)
+    dropped: collections.Counter = field(default_factory=collections.Counter)
+    ignored_while_idle: int = 0
+    max_queue_bytes: int = 0
+
+
+def bag_name(trial_id: str, now_s: float) -> str:
+    """`<trial>_<UTC yyyymmdd_hhmmss>`; unsafe characters of a trial id become '_'."""
+    stamp = time.strftime('%Y%m%d_%H%M%S', time.gmtime(now_s))
+    safe = re.sub(r'[^A-Za-z0-9._-]+', '_', trial_id).strip('._') if trial_id else ''
+    return f'{safe}_{stamp}' if safe else f'ctsdr_{stamp}'
+
+
+class Recorder:
+    """Thread-safe: `offer` from any callback, `start`/`stop`/`split` from services."""
+
+    def __init__(self, folder: str | Path, *, options: WriterOptions = WriterOptions(),
+                 queue_limit_bytes: int = 512 * 1024 * 1024,
+                 log: Callable[[str], None] = lambda text: None) -> None:
+        self.folder = Path(folder)
+        self.options = options
+        self.queue_limit_bytes = queue_limit_bytes
+        self.counters = RecorderCounters()
+        self.state = RecorderState.IDLE
+        self.error = ''
+        self.bag_dir: Path | None = None
+        self.bags: list[Path] = []
+        self._log = log
+        self._topics: dict[str, tuple[str, list[Qos]]] = {}
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._queue_bytes = 0
+        self._lock = threading.Lock()            # queue, counters, state
+        self._write_lock = threading.Lock()      # the writer object
+        self._wake = threading.Condition(self._lock)
+        self._writer: BagWriter | None = None
+        self._stop_thread = False
+        self._thread = threading.Thread(target=self._run, name='bag-writer', daemon=True)
+        self._thread.start()
+
+    # -- control ----------------------------------------------------------------------------
+    def start(self, custom_data: Mapping[str, str], *, name: str | None = None) -> Path:
+        """Open a new bag (stopping one in progress first). Raises BagError."""
+        self.stop()
+        bag_dir = self.folder / (name or bag_name(custom_data.get('ctsdr.trial_id', ''), time.time()))
+        with self._write_lock:
+            try:
+                writer = BagWriter(bag_dir, custom_data=custom_data, options=self.options)
+            except BagError as exc:
+                self._fail_locked(str(exc))
+                raise
+            try:
+                for topic, (msgtype, qos) in self._topics.items():
+                    writer.add_topic(topic, msgtype, qos)
+            except BagError as exc:
+                writer.abandon()
+                self._fail_locked(str(exc))
+                raise
+            self._writer = writer
+        with self._lock:
+            self.state, self.error, self.bag_dir = RecorderState.RECORDING, '', bag_dir
+            self.bags.append(bag_dir)
+        self._log(f'recording to {bag_dir}')
+        return bag_dir
+
+    def stop(self) -> Path | None:
+        """Write what is queued, close the bag (summary + metadata). Returns the bag or None."""
+        with self._lock:
+            if self.state is not RecorderState.RECORDING:
+                return None
+            self.state = RecorderState.IDLE
+        self._drain()
+        with self._write_lock:
+            writer, self._writer = self._writer, None
+            if writer is None:
+                return None
+            try:
+                writer.close()
+            except BagError as exc:
+                self._fail(str(exc))
+                writer.abandon()
+                return writer.bag_dir
+        self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')
+        return writer.bag_dir
+
+    def split(self) -> Path:
+        """Continue the bag in its next storage file (e.g. per insertion step)."""
+        self._drain()
+        with self._write_lock:
+            if self._writer is None:
+                raise BagError('not recording; nothing to split')
+            try:
+                return self._writer.split()
+            except BagError as exc:
+                self._fail_locked(str(exc))
+                raise
+
+    def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos]) -> None:
+        """A topic the node subscribed to; it goes into the open bag and every later one."""
+        self._topics[topic] = (msgtype, list(offered_qos))
+        with self._write_lock:
+            if self._writer is not None:
+                try:
+                    self._writer.add_topic(topic, msgtype, offered_qos)
+                except BagError as exc:
+                    self._fail_locked(str(exc))
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Add trial data to the open bag (e.g. node parameters that arrive after start)."""
+        with self._write_lock:
+            if self._writer is not None:
+                try:
+                    self._writer.set_custom_data(key, value)
+                except BagError as exc:
+                    self._fail_locked(str(exc))
+
+    def close(self) -> None:
+        """Stop recording and end the writer thread (node shutdown)."""
+        self.stop()
+        with self._lock:
+            self._stop_thread = True
+            self._wake.notify()
+        self._thread.join(timeout=10.0)
+
+    # -- data path --------------------------------------------------------------------------
+    def offer(self, topic: str, data: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """From a subscription callback: count and queue, never block on the disk."""
+        with self._lock:
+            if self.state is RecorderState.IDLE:
+                self.counters.ignored_while_idle += 1
+                return
+            self.counters.received[topic] += 1
+            if self.state is RecorderState.FAILED:
+                self.counters.dropped['write_failed'] += 1
+                return
+            if self._queue_bytes + len(data) > self.queue_limit_bytes:
+                self.counters.dropped['queue_full'] += 1
+                return
+            self._queue.append(_Item(topic, log_time_ns,
+                                     log_time_ns if publish_time_ns is None else publish_time_ns,
+                                     data))
+            self._queue_bytes += len(data)
+            self.counters.max_queue_bytes = max(self.counters.max_queue_bytes, self._queue_bytes)
+            self._wake.notify()
+
+    @property
+    def queue_bytes(self) -> int:
+        return self._queue_bytes
+
+    def _take(self, timeout_s: float) -> list[_Item]:
+        with self._lock:
+            if not self._queue and not self._stop_thread:
+                self._wake.wait(timeout_s)
+            items = list(self._queue)
+            self._queue.clear()
+            self._queue_bytes = 0
+            return items
+
+    def _write(self, items: list[_Item]) -> None:
+        with self._write_lock:
+            writer = self._writer
+            if writer is None:
+                with self._lock:
+                    self.counters.dropped['not_recording'] += len(items)
+                return
+            for index, item in enumerate(items):
+                try:
+                    writer.write(item.topic, item.log_time_ns, item.data,
+                                 publish_time_ns=item.publish_time_ns)
+                except BagError as exc:
+                    with self._lock:
+                        self.counters.dropped['write_failed'] += len(items) - index
+                    self._fail_locked(str(exc))
+                    return
+                with self._lock:
+                    self.counters.written[item.topic] += 1
+            try:
+                writer.flush_if_due()
+            except BagError as exc:
+                self._fail_locked(str(exc))
+
+    def _drain(self) -> None:
+        items = self._take(0.0)
+        if items:
+            self._write(items)
+
+    def _run(self) -> None:
+        # Wake at least every half flush period so an idle topic's last chunk still reaches
+        # the disk in time.
+        period = self.options.flush_period_s / 2
+        while True:
+            items = self._take(period)
+            if items:
+                self._write(items)
+            else:
+                with self._write_lock:
+                    if self._writer is not None:
+                        try:
+                            self._writer.flush_if_due()
+                        except BagError as exc:
+                            self._fail_locked(str(exc))
+            with self._lock:
+                if self._stop_thread and not self._queue:
+                    return
+
+    # -- errors -----------------------------------------------------------------------------
+    def _fail(self, text: str) -> None:
+        with self._write_lock:
+            self._fail_locked(text)
+
+    def _fail_locked(self, text: str) -> None:
+        """Caller holds _write_lock. Keep what is on disk; stop writing into this bag."""
+        if self._writer is not None:
+            self._writer.abandon()
+            self._writer = None
+        with self._lock:
+            self.state, self.error = RecorderState.FAILED, text
+        self._log(f'recording stopped: {text}; what was written before stays on disk '
+                  '(`ctsdr bag recover` completes it)')

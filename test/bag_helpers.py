@@ -1,0 +1,91 @@
+"""Helpers for the bag tests: strain messages, a recorder subprocess, reading bags back."""
+from __future__ import annotations
+
+import os
+import resource
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ctsdr_shape.strain import StrainFrame
+
+POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
+
+
+def strain_frame(gauges: int, stamp_ns: int, *, seed: int = 0,
+                 base_s_m: float = 0.38) -> StrainFrame:
+    """A bending-like frame: smooth strain along a 0.65 mm gauge pitch, NaN-free."""
+    s_m = base_s_m + np.arange(gauges) * 0.00065
+    rng = np.random.default_rng(seed)
+    strain = 400.0 * np.sin(np.linspace(0.0, 3.0, gauges)) + rng.normal(0.0, 3.0, gauges)
+    return StrainFrame.create(stamp_ns=stamp_ns, frame_id='ctsdr_fiber', s_m=s_m,
+                              strain_ue=strain)
+
+
+def header_stamp_ns(raw: bytes) -> int:
+    """header.stamp of a serialized message whose first field is a std_msgs/Header."""
+    sec, nanosec = struct.unpack_from('<iI', raw, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def start_recorder(env: dict[str, str], folder: Path, *, extra: dict[str, str] | None = None,
+                   log: Path, file_size_limit: int | None = None) -> subprocess.Popen:
+    params = {'output_folder': str(folder), 'trial_id': 'test', 'discovery_period_s': '0.2',
+              'parameter_nodes': "['none']", **(extra or {})}
+    argv = [sys.executable, '-m', 'ctsdr_bag.recorder_node', '--ros-args']
+    for name, value in params.items():
+        argv += ['-p', f'{name}:={value}']
+
+    def limit() -> None:
+        if file_size_limit is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, file_size_limit))
+
+    return subprocess.Popen(argv, env=env, stdout=open(log, 'wb'), stderr=subprocess.STDOUT,
+                            preexec_fn=limit)
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = 20.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise
+    return proc.returncode
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float, spin=None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        if spin is not None:
+            spin(0.05)
+        else:
+            time.sleep(0.05)
+    return condition()
+
+
+def only_bag(folder: Path) -> Path:
+    bags = [p for p in folder.iterdir() if p.is_dir()]
+    assert len(bags) == 1, bags
+    return bags[0]
+
+
+def read_topic(bag: Path, topic: str) -> list[tuple[int, bytes]]:
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [(t, bytes(raw)) for _, t, raw in reader.messages(connections=conns)]
+
+
+def env_without_proc_limits() -> dict[str, str]:
+    return dict(os.environ)

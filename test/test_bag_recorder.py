@@ -1,0 +1,184 @@
+"""bag_recorder over real DDS: crash loss bound, clean close, QoS and trial data, disk errors."""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bag_helpers import (header_stamp_ns, only_bag, read_topic, start_recorder, stop,
+                         strain_frame, wait_for)
+
+from ctsdr_bag.layout import read_metadata
+from ctsdr_bag.recover import recover_bag
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def pub_node(rclpy_context):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    node = rclpy.create_node('bag_test_publisher', context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    yield node, executor
+    executor.shutdown()
+    node.destroy_node()
+
+
+def _strain_publisher(node):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    return node.create_publisher(PointCloud2, 'strain',
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+
+
+def _publish_strain(pub, gauges: int, rate_hz: float, duration_s: float) -> list[int]:
+    """Publish at `rate_hz` for `duration_s`; stamps are wall-clock send times."""
+    from rclpy.serialization import serialize_message
+    from ctsdr_shape.strain_msg import frame_to_msg, set_stamp_ns
+    msg = frame_to_msg(strain_frame(gauges, 0))
+    stamps = []
+    period = 1.0 / rate_hz
+    start = time.monotonic()
+    for i in range(int(duration_s * rate_hz)):
+        delay = start + i * period - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        stamp = time.time_ns()
+        set_stamp_ns(msg.header.stamp, stamp)
+        pub.publish(serialize_message(msg))
+        stamps.append(stamp)
+    return stamps
+
+
+def _wait_matched(pub, executor, timeout_s: float = 20.0) -> None:
+    assert wait_for(lambda: pub.get_subscription_count() > 0, timeout_s,
+                    spin=lambda t: executor.spin_once(timeout_sec=t)), 'recorder never subscribed'
+    time.sleep(0.5)   # reliable matching completes on both sides
+
+
+@pytest.mark.parametrize('gauges, rate_hz', [(460, 250.0), (25_800, 31.25)])
+def test_kill9_loses_at_most_one_second(tmp_path: Path, ros_env, pub_node, gauges, rate_hz):
+    node, executor = pub_node
+    pub = _strain_publisher(node)
+    proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log')
+    try:
+        _wait_matched(pub, executor)
+        stamps = _publish_strain(pub, gauges, rate_hz, duration_s=4.0)
+        killed_ns = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        stop(proc)
+    bag = only_bag(tmp_path / 'bags')
+    report = recover_bag(bag)
+    assert any('damaged' in line for line in report.lines), report.lines
+    recorded = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')]
+    assert recorded, 'nothing survived'
+    assert read_metadata(bag).topics['/strain'].message_count == len(recorded)
+    # No hole: every message published between the first and the last surviving one is there.
+    first, last = stamps.index(recorded[0]), stamps.index(recorded[-1])
+    assert recorded == stamps[first:last + 1]
+    loss_window_s = (killed_ns - recorded[-1]) / 1e9
+    lost = len(stamps) - 1 - last
+    print(f'\n{gauges} gauges at {rate_hz} Hz: kill -9 lost the last {lost} of {len(stamps)} '
+          f'messages, loss window {loss_window_s:.3f} s')
+    assert loss_window_s <= 1.0
+
+
+def test_sigterm_closes_cleanly_with_qos_and_trial_data(tmp_path: Path, ros_env, pub_node):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    node, executor = pub_node
+    latched = node.create_publisher(String, 'odisi_node/state', QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    latched.publish(String(data='measuring'))   # before the recorder exists: latched
+    pub = _strain_publisher(node)
+    calibration = tmp_path / 'cal.yaml'
+    calibration.write_text('not read, only hashed\n')
+    proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log',
+                          extra={'tube': 'R39', 'protocol': 'free-bending',
+                                 'calibration_file': str(calibration)})
+    try:
+        _wait_matched(pub, executor)
+        stamps = _publish_strain(pub, 460, 31.25, duration_s=2.0)
+        time.sleep(1.0)
+    finally:
+        assert stop(proc, signal.SIGTERM) == 0
+    bag = only_bag(tmp_path / 'bags')
+    # Closed cleanly: readable as it is, no recovery needed.
+    assert [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')] == stamps
+    from rosbags.interfaces import QosDurability
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        state = [c for c in reader.connections if c.topic == '/odisi_node/state'][0]
+        assert state.msgcount == 1
+        assert state.ext.offered_qos_profiles[0].durability == QosDurability.TRANSIENT_LOCAL
+    report = recover_bag(bag, dry_run=True)
+    assert all('intact' in line or 'agrees' in line for line in report.lines), report.lines
+    custom = read_metadata(bag).custom_data
+    import hashlib
+    assert custom['ctsdr.tube'] == 'R39' and custom['ctsdr.trial_id'] == 'test'
+    assert custom['ctsdr.calibration_sha256'] == hashlib.sha256(
+        calibration.read_bytes()).hexdigest()
+    assert custom['ctsdr.code_version'] != 'unknown'
+
+
+def _recorder_status(node, executor, predicate, timeout_s: float):
+    from diagnostic_msgs.msg import DiagnosticArray
+    seen = []
+    sub = node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(
+        s for s in m.status if s.name.startswith('bag_recorder')), 10)
+    try:
+        ok = wait_for(lambda: any(predicate(s) for s in seen), timeout_s,
+                      spin=lambda t: executor.spin_once(timeout_sec=t))
+        return ok, seen
+    finally:
+        node.destroy_subscription(sub)
+
+
+def test_unwritable_folder_is_reported_and_node_keeps_running(tmp_path: Path, ros_env, pub_node):
+    from diagnostic_msgs.msg import DiagnosticStatus
+    node, executor = pub_node
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('')
+    proc = start_recorder(ros_env, blocker / 'bags', log=tmp_path / 'recorder.log')
+    try:
+        ok, seen = _recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
+                                    and 'cannot create' in s.message, 30.0)
+        assert ok, [s.message for s in seen]
+        assert proc.poll() is None
+    finally:
+        assert stop(proc) == 0
+    assert 'cannot create' in (tmp_path / 'recorder.log').read_text()
+
+
+def test_full_disk_keeps_what_was_written(tmp_path: Path, ros_env, pub_node):
+    """A file-size limit makes writes fail like a full disk (EFBIG instead of ENOSPC)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    node, executor = pub_node
+    pub = _strain_publisher(node)
+    proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log',
+                          file_size_limit=2_000_000)
+    try:
+        _wait_matched(pub, executor)
+        stamps = _publish_strain(pub, 460, 100.0, duration_s=6.0)   # ~3.3 MB > the limit
+        ok, seen = _recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
+                                    and 'write failed' in s.message, 20.0)
+        assert ok, [s.message for s in seen]
+        values = {kv.key: kv.value for kv in seen[-1].values}
+        assert int(values['dropped']) > 0
+        assert proc.poll() is None
+    finally:
+        assert stop(proc) == 0
+    bag = only_bag(tmp_path / 'bags')
+    recover_bag(bag)
+    recorded = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')]
+    assert len(recorded) > 100
+    first = stamps.index(recorded[0])
+    assert recorded == stamps[first:first + len(recorded)]
+    assert np.all(np.diff(recorded) > 0)
