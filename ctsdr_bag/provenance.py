@@ -11,6 +11,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Mapping
 
+from ctsdr_shape.calibration import PAPER_CALIBRATION_FILE
+
 REPO_DIR = Path(__file__).resolve().parents[1]
 
 
@@ -44,7 +46,7 @@ def code_version() -> str:
 def trial_custom_data(*, trial_id: str, tube: str, protocol: str, calibration_file: str,
                       notes: str = '', extra: Mapping[str, str] = {}) -> dict[str, str]:
     """The custom_data keys every ctsdr bag carries (README "Trial metadata")."""
-    shipped = REPO_DIR / 'ctsdr_shape' / 'data' / 'paper_calibration.yaml'
+    shipped = PAPER_CALIBRATION_FILE
     data = {
         'ctsdr.trial_id': trial_id,
         'ctsdr.tube': tube,

@@ -91,3 +91,37 @@ def subscription_qos(offered: list[Qos], depth: int) -> QoSProfile:
                                    else ReliabilityPolicy.BEST_EFFORT),
                       durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
                                   else DurabilityPolicy.VOLATILE))
+
+
+def playback_qos(offered: list[Qos], override) -> QoSProfile:
+    """Offer what the recorded publishers offered (all reliable -> reliable, all latched ->
+    transient-local), then apply an override entry (`player.QosOverride`) if given.
+
+    A bag without offered profiles (rosbags-written, e.g. `ctsdr import-odisi`) plays
+    reliable and volatile, which every subscriber matches.
+    """
+    reliable = not offered or all(q.reliability != QosReliability.BEST_EFFORT for q in offered)
+    latched = bool(offered) and all(q.durability == QosDurability.TRANSIENT_LOCAL
+                                    for q in offered)
+    depths = [q.depth for q in offered if q.depth > 0]
+    depth = max(depths) if depths else (1 if latched else 100)
+    profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                         reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                      else ReliabilityPolicy.BEST_EFFORT),
+                         durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                     else DurabilityPolicy.VOLATILE))
+    if override is not None:
+        if override.history is not None:
+            profile.history = (HistoryPolicy.KEEP_ALL if override.history == 'keep_all'
+                               else HistoryPolicy.KEEP_LAST)
+        if override.depth is not None:
+            profile.depth = override.depth
+        if override.reliability is not None:
+            profile.reliability = (ReliabilityPolicy.BEST_EFFORT
+                                   if override.reliability == 'best_effort'
+                                   else ReliabilityPolicy.RELIABLE)
+        if override.durability is not None:
+            profile.durability = (DurabilityPolicy.TRANSIENT_LOCAL
+                                  if override.durability == 'transient_local'
+                                  else DurabilityPolicy.VOLATILE)
+    return profile

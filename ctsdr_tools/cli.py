@@ -25,6 +25,12 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
                'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG'),
     Subcommand('import-odisi', 'ctsdr_tools.import_odisi',
                'convert an ODiSI export (.tsv) into a rosbag2 bag of strain messages'),
+    # ctsdr_bag verbs (README "Recorder, player and bag tools")
+    Subcommand('bag', 'ctsdr_bag.verbs.bag', 'bag info (topics, rates, gaps, trial data) and '
+               'bag recover (after a killed recorder)'),
+    Subcommand('play', 'ctsdr_bag.verbs.play', 'publish a bag with its original timing and QoS'),
+    Subcommand('reprocess', 'ctsdr_bag.verbs.reprocess',
+               'rerun shape reconstruction on recorded strain into a new bag'),
 )
 
 

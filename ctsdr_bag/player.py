@@ -1,0 +1,218 @@
+"""The player's core without ROS: options, remaps, QoS overrides and the timing loop.
+
+`Playback` walks a bag in bag-time order and calls `publish(topic, bytes)` when each
+message is due: wall time since start = (bag time - first bag time) / rate, with time
+spent paused left out, as `ros2 bag play` does. It runs on its own thread so the node's
+executor keeps serving pause/resume and /clock. No ROS imports.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Mapping
+
+from ruamel.yaml import YAML
+
+from ctsdr_bag.errors import BagError
+from ctsdr_bag.reading import BagMessage, iter_messages, open_bag
+
+QOS_KEYS = {'history': ('keep_last', 'keep_all'), 'depth': None,
+            'reliability': ('reliable', 'best_effort'),
+            'durability': ('volatile', 'transient_local')}
+
+
+@dataclass(frozen=True)
+class QosOverride:
+    """One topic's entry of a QoS override file (any field may be left out)."""
+
+    history: str | None = None
+    depth: int | None = None
+    reliability: str | None = None
+    durability: str | None = None
+
+
+@dataclass(frozen=True)
+class PlayOptions:
+    bag: Path
+    rate: float = 1.0
+    start_offset_s: float = 0.0
+    duration_s: float | None = None
+    loop: bool = False
+    topics: tuple[str, ...] = ()
+    remaps: Mapping[str, str] = field(default_factory=dict)
+    clock_hz: float = 0.0
+    qos_overrides: Mapping[str, QosOverride] = field(default_factory=dict)
+    start_paused: bool = False
+    wait_for_subscribers_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.rate <= 1000.0:
+            raise BagError(f'rate {self.rate}: expected 0 < rate <= 1000')
+        if self.start_offset_s < 0.0:
+            raise BagError(f'start offset {self.start_offset_s} s: expected >= 0')
+        if self.duration_s is not None and self.duration_s <= 0.0:
+            raise BagError(f'duration {self.duration_s} s: expected > 0')
+        if self.clock_hz < 0.0:
+            raise BagError(f'clock rate {self.clock_hz} Hz: expected >= 0 (0 = no /clock)')
+
+
+def parse_remaps(items: list[str] | tuple[str, ...]) -> dict[str, str]:
+    """['old:=new', ...] -> {old: new}; BagError for anything else."""
+    remaps: dict[str, str] = {}
+    for item in items:
+        old, sep, new = item.partition(':=')
+        if not sep or not old or not new:
+            raise BagError(f'remap {item!r}: expected OLD:=NEW')
+        remaps[old] = new
+    return remaps
+
+
+def load_qos_overrides(path: str | Path) -> dict[str, QosOverride]:
+    """The `ros2 bag play --qos-profile-overrides-path` format: {topic: {policy: value}}."""
+    try:
+        data = YAML(typ='safe').load(Path(path).read_text(encoding='utf-8'))
+    except OSError as exc:
+        raise BagError(f'{path}: cannot read the QoS override file: {exc.strerror}') from None
+    except Exception as exc:  # noqa: BLE001 - ruamel raises several types
+        raise BagError(f'{path}: not YAML: {str(exc).splitlines()[0]}') from None
+    if not isinstance(data, dict):
+        raise BagError(f'{path}: expected a mapping of topic -> QoS policies')
+    out: dict[str, QosOverride] = {}
+    for topic, entry in data.items():
+        if not isinstance(entry, dict):
+            raise BagError(f'{path}: {topic}: expected a mapping of QoS policies')
+        values: dict[str, object] = {}
+        for key, value in entry.items():
+            if key not in QOS_KEYS:
+                raise BagError(f'{path}: {topic}: unknown QoS policy {key!r}; expected one of '
+                               f'{sorted(QOS_KEYS)}')
+            allowed = QOS_KEYS[key]
+            if allowed is None:
+                if not isinstance(value, int) or value < 0:
+                    raise BagError(f'{path}: {topic}: depth {value!r}: expected an integer >= 0')
+            elif str(value).lower() not in allowed:
+                raise BagError(f'{path}: {topic}: {key} {value!r}: expected one of {allowed}')
+            values[key] = value if allowed is None else str(value).lower()
+        out[str(topic)] = QosOverride(**values)
+    return out
+
+
+def normalized(topic: str) -> str:
+    return topic if topic.startswith('/') else '/' + topic
+
+
+def lookup(mapping: Mapping[str, object], topic: str):
+    """A per-topic setting given as 'strain' or '/strain' matches either spelling."""
+    if topic in mapping:
+        return mapping[topic]
+    for key, value in mapping.items():
+        if normalized(key) == normalized(topic):
+            return value
+    return None
+
+
+class Playback:
+    """Timing and control of one playback; thread-safe pause/resume/stop."""
+
+    def __init__(self, options: PlayOptions, publish: Callable[[str, bytes], None], *,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.options = options
+        self._publish = publish
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._paused = options.start_paused
+        self._stopped = False
+        self._paused_at: float | None = clock() if self._paused else None
+        self._paused_total = 0.0
+        self.published = 0
+        self.loops_done = 0
+        self.bag_time_ns = 0
+        self.error = ''
+
+    # -- control ----------------------------------------------------------------------------
+    def pause(self) -> bool:
+        with self._cond:
+            if self._paused:
+                return False
+            self._paused, self._paused_at = True, self._clock()
+            return True
+
+    def resume(self) -> bool:
+        with self._cond:
+            if not self._paused:
+                return False
+            self._paused_total += self._clock() - (self._paused_at or self._clock())
+            self._paused, self._paused_at = False, None
+            self._cond.notify_all()
+            return True
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    # -- playing ----------------------------------------------------------------------------
+    def window(self, start_ns: int) -> tuple[int, int | None]:
+        first = start_ns + int(round(self.options.start_offset_s * 1e9))
+        last = (None if self.options.duration_s is None
+                else first + int(round(self.options.duration_s * 1e9)))
+        return first, last
+
+    def _wait_until(self, bag_ns: int, bag_zero_ns: int, wall_zero: float) -> bool:
+        """Sleep until `bag_ns` is due; False when stopped."""
+        with self._cond:
+            while True:
+                if self._stopped:
+                    return False
+                if self._paused:
+                    self._cond.wait(0.1)
+                    continue
+                due = wall_zero + self._paused_total + (bag_ns - bag_zero_ns) / 1e9 / \
+                    self.options.rate
+                delay = due - self._clock()
+                if delay <= 0:
+                    return True
+                self._cond.wait(min(delay, 0.1))
+
+    def run(self, messages: Callable[[int, int | None], Iterator[BagMessage]],
+            start_ns: int) -> None:
+        """Play the window once (or until stopped; again and again with loop)."""
+        first, last = self.window(start_ns)
+        while True:
+            wall_zero = self._clock()
+            with self._cond:
+                self._paused_total = 0.0
+                if self._paused:
+                    self._paused_at = wall_zero
+            for msg in messages(first, last):
+                if not self._wait_until(msg.log_time_ns, first, wall_zero):
+                    return
+                self.bag_time_ns = msg.log_time_ns
+                self._publish(msg.topic, msg.data)
+                self.published += 1
+            self.loops_done += 1
+            if not self.options.loop or self._stopped:
+                return
+
+
+def bag_source(options: PlayOptions, reader) -> Callable[[int, int | None],
+                                                         Iterator[BagMessage]]:
+    """Messages of the selected topics between two bag times (stop exclusive)."""
+    topics = [c.topic for c in reader.connections
+              if not options.topics or lookup({t: True for t in options.topics}, c.topic)]
+    path = str(options.bag)
+
+    def messages(first: int, last: int | None) -> Iterator[BagMessage]:
+        yield from iter_messages(reader, topics=topics, start_ns=first,
+                                 stop_ns=None if last is None else last + 1, where=path)
+    return messages
+
+
+__all__ = ['PlayOptions', 'QosOverride', 'Playback', 'parse_remaps', 'load_qos_overrides',
+           'bag_source', 'open_bag', 'lookup', 'normalized']

@@ -1,0 +1,320 @@
+"""ctsdr_bag without DDS: layout, writer, recover, info, player timing, reprocess, bad bags."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bag_helpers import POINTCLOUD2, header_stamp_ns, read_topic, strain_frame
+from rosbags.interfaces import QosDurability, QosReliability
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from ctsdr_bag.errors import BagError
+from ctsdr_bag.info import bag_info, format_info, stamp_gaps
+from ctsdr_bag.layout import make_qos, qos_from_text, qos_to_text, read_metadata
+from ctsdr_bag.player import (PlayOptions, Playback, bag_source, load_qos_overrides,
+                              parse_remaps)
+from ctsdr_bag.reading import open_bag
+from ctsdr_bag.recover import recover_bag
+from ctsdr_bag.writer import BagWriter, WriterOptions
+from ctsdr_tools.strain_bag import TYPESTORE, frame_to_bag_msg
+
+PERIOD_NS = 32_000_000
+
+
+def strain_bytes(gauges: int, stamp_ns: int) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(frame_to_bag_msg(strain_frame(gauges, stamp_ns)),
+                                         POINTCLOUD2))
+
+
+def string_bytes(text: str) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/String'](data=text),
+                                         'std_msgs/msg/String'))
+
+
+def ros2_record_layout_bag(path: Path, storage: str, *, frames: int = 20,
+                           skip: tuple[int, ...] = ()) -> list[int]:
+    """A bag in the layout `ros2 bag record` writes (v9, offered_qos_profiles, / names)."""
+    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
+    stamps = []
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        strain = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE,
+                                       offered_qos_profiles=[make_qos(reliable=True)])
+        state = writer.add_connection('/odisi_node/state', 'std_msgs/msg/String',
+                                      typestore=TYPESTORE, offered_qos_profiles=[
+                                          make_qos(reliable=True, transient_local=True)])
+        writer.write(state, 1_000_000_000, string_bytes('measuring'))
+        for i in range(frames):
+            if i in skip:
+                continue
+            stamp = 1_000_000_000 + i * PERIOD_NS
+            writer.write(strain, stamp + 1000, strain_bytes(460, stamp))
+            stamps.append(stamp)
+    # rosbag2 names split files <bag>_<n>.<ext> and says ros_distro: jazzy
+    ext = 'mcap' if storage == 'mcap' else 'db3'
+    (path / f'{path.name}.{ext}').rename(path / f'{path.name}_0.{ext}')
+    meta = path / 'metadata.yaml'
+    meta.write_text(meta.read_text().replace(f'{path.name}.{ext}', f'{path.name}_0.{ext}')
+                    .replace('ros_distro: rosbags', 'ros_distro: jazzy'))
+    return stamps
+
+
+# -- layout and writer ---------------------------------------------------------------------
+
+def test_qos_text_round_trips_in_the_jazzy_form() -> None:
+    profiles = [make_qos(reliable=False, transient_local=True, depth=5)]
+    text = qos_to_text(profiles)
+    assert 'durability: transient_local' in text and 'reliability: best_effort' in text
+    assert qos_from_text(text) == profiles
+
+
+def test_writer_bag_reads_with_rosbags_and_keeps_qos(tmp_path: Path) -> None:
+    writer = BagWriter(tmp_path / 'b', custom_data={'ctsdr.trial_id': 'T1'})
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    writer.add_topic('/state', 'std_msgs/msg/String', [make_qos(transient_local=True)])
+    for i in range(10):
+        writer.write('/strain', 10 + i, strain_bytes(460, i))
+    writer.write('/state', 5, string_bytes('x'))
+    writer.split()
+    writer.write('/strain', 100, strain_bytes(460, 100))
+    writer.close()
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / 'b') as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts == {'/strain': 11, '/state': 1}
+        state = [c for c in reader.connections if c.topic == '/state'][0]
+        assert state.ext.offered_qos_profiles[0].durability == QosDurability.TRANSIENT_LOCAL
+    meta = read_metadata(tmp_path / 'b')
+    assert meta.custom_data == {'ctsdr.trial_id': 'T1'}
+    assert [f.path for f in meta.files] == ['b_0.mcap', 'b_1.mcap']
+
+
+def test_writer_refuses_an_existing_bag_and_unknown_topics(tmp_path: Path) -> None:
+    (tmp_path / 'b').mkdir()
+    with pytest.raises(BagError, match='exists'):
+        BagWriter(tmp_path / 'b')
+    writer = BagWriter(tmp_path / 'c')
+    with pytest.raises(BagError, match='not added'):
+        writer.write('/x', 0, b'')
+    with pytest.raises(BagError, match='compression'):
+        WriterOptions(compression='gzip')
+
+
+def test_flush_puts_complete_chunks_on_disk_before_close(tmp_path: Path) -> None:
+    """What a kill -9 leaves: everything flushed is recovered, the rest is not."""
+    now = [0.0]
+    writer = BagWriter(tmp_path / 'b', options=WriterOptions(flush_period_s=0.2),
+                       clock=lambda: now[0])
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    for i in range(50):                      # 50 frames over 1.6 s of fake time
+        now[0] = i * 0.032
+        writer.write('/strain', i, strain_bytes(460, i))
+    # no close(): copy the files as a killed process would leave them
+    bag = tmp_path / 'killed'
+    bag.mkdir()
+    for f in (tmp_path / 'b').iterdir():
+        (bag / f.name.replace('b_', 'killed_')).write_bytes(f.read_bytes())
+    (bag / 'metadata.yaml').write_text((tmp_path / 'b' / 'metadata.yaml').read_text()
+                                       .replace('b_0.mcap', 'killed_0.mcap'))
+    with pytest.raises(BagError, match='ctsdr bag recover'):
+        with open_bag(bag):
+            pass
+    report = recover_bag(bag)
+    assert any('damaged' in line for line in report.lines)
+    stamps = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')]
+    # flushes happen every >= 0.2 s of fake time: at most 0.2 s + one frame is lost
+    assert stamps == list(range(len(stamps))) and len(stamps) >= 50 - 8
+    assert read_metadata(bag).topics['/strain'].message_count == len(stamps)
+    assert (bag / 'killed_0.mcap.orig').exists()
+
+
+def test_recover_of_a_truncated_file_and_missing_metadata(tmp_path: Path) -> None:
+    bag = tmp_path / 'b'
+    ticks = iter(np.arange(1000) * 0.1)
+    writer = BagWriter(bag, options=WriterOptions(flush_period_s=0.2),
+                       clock=lambda: float(next(ticks)))
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    for i in range(30):
+        writer.write('/strain', i, strain_bytes(460, i))
+    writer.close()
+    data = (bag / 'b_0.mcap').read_bytes()
+    (bag / 'b_0.mcap').write_bytes(data[: len(data) // 2])
+    (bag / 'metadata.yaml').unlink()
+    report = recover_bag(bag)
+    assert any('metadata.yaml: missing' in line for line in report.lines)
+    survivors = read_topic(bag, '/strain')
+    assert 5 < len(survivors) < 30
+    assert read_metadata(bag).topics['/strain'].message_count == len(survivors)
+
+
+# -- info ----------------------------------------------------------------------------------
+
+def test_stamp_gaps_counts_missing_frames() -> None:
+    stamps = np.arange(100) * PERIOD_NS
+    stamps = np.delete(stamps, [10, 11, 50])
+    gaps = stamp_gaps(stamps)
+    assert (gaps.gaps, gaps.missing_frames) == (2, 3)
+    assert gaps.period_s == pytest.approx(0.032)
+    assert gaps.longest_gap_s == pytest.approx(0.096)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_info_of_a_ros2_bag_record_layout_bag(tmp_path: Path, storage: str) -> None:
+    ros2_record_layout_bag(tmp_path / 'b', storage, frames=40, skip=(7, 20, 21))
+    info = bag_info(tmp_path / 'b')
+    text = format_info(info)
+    by_topic = {t.name: t for t in info.topics}
+    assert by_topic['/strain'].count == 37
+    assert by_topic['/odisi_node/state'].qos == 'reliable, transient_local'
+    gaps = info.strain_gaps['/strain']
+    assert (gaps.gaps, gaps.missing_frames) == (2, 3)
+    assert '2 gap(s), ~3 frame(s) missing' in text
+
+
+def test_info_reads_the_odisi_raw_sequence(tmp_path: Path) -> None:
+    writer = BagWriter(tmp_path / 'b')
+    writer.add_topic('/odisi_node/raw', 'std_msgs/msg/UInt8MultiArray', [make_qos()])
+    for seq in (1, 2, 3, 6, 7):
+        doc = b'{"message type":"measurement","sequence number":%d,"channel":1}\r\n' % seq
+        msg = TYPESTORE.types['std_msgs/msg/UInt8MultiArray'](
+            layout=TYPESTORE.types['std_msgs/msg/MultiArrayLayout'](dim=[], data_offset=0),
+            data=np.frombuffer(doc, np.uint8))
+        writer.write('/odisi_node/raw', seq, bytes(TYPESTORE.serialize_cdr(
+            msg, 'std_msgs/msg/UInt8MultiArray')))
+    writer.close()
+    tracker = bag_info(tmp_path / 'b').raw_sequence[1]
+    assert (tracker.gaps, tracker.missing) == (1, 2)
+
+
+# -- player core ---------------------------------------------------------------------------
+
+def test_remaps_and_qos_overrides_are_validated(tmp_path: Path) -> None:
+    assert parse_remaps(['/a:=/b']) == {'/a': '/b'}
+    with pytest.raises(BagError, match='OLD:=NEW'):
+        parse_remaps(['/a=/b'])
+    good = tmp_path / 'q.yaml'
+    good.write_text('/strain:\n  reliability: best_effort\n  depth: 5\n')
+    assert load_qos_overrides(good)['/strain'].reliability == 'best_effort'
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('/strain:\n  reliability: sometimes\n')
+    with pytest.raises(BagError, match='reliability'):
+        load_qos_overrides(bad)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_playback_keeps_timing_and_window(tmp_path: Path, storage: str) -> None:
+    stamps = ros2_record_layout_bag(tmp_path / 'b', storage, frames=20)
+    options = PlayOptions(bag=tmp_path / 'b', rate=2.0, start_offset_s=0.1, duration_s=0.3,
+                          topics=('strain',))
+    got: list[tuple[float, str, bytes]] = []
+    with open_bag(options.bag) as reader:
+        playback = Playback(options, lambda t, d: got.append((time.monotonic(), t, d)))
+        started = time.monotonic()
+        playback.run(bag_source(options, reader), reader.start_time)
+    window = [s for s in stamps if 1_000_000_000 + 100_000_000 <= s + 1000
+              <= 1_000_000_000 + 400_000_000]
+    assert [header_stamp_ns(d) for _, _, d in got] == window
+    assert {t for _, t, _ in got} == {'/strain'}
+    # at rate 2 each 32 ms step takes 16 ms of wall time (generous bounds: loaded CI)
+    steps = np.diff([t for t, _, _ in got])
+    assert 0.008 < np.median(steps) < 0.05
+    # the first message is 28 ms of bag time after the window start: 14 ms at rate 2
+    assert got[0][0] - started > 0.007
+
+
+def test_playback_pause_holds_messages(tmp_path: Path) -> None:
+    ros2_record_layout_bag(tmp_path / 'b', 'mcap', frames=5)
+    options = PlayOptions(bag=tmp_path / 'b', start_paused=True)
+    got: list[float] = []
+    import threading
+    with open_bag(options.bag) as reader:
+        playback = Playback(options, lambda t, d: got.append(time.monotonic()))
+        thread = threading.Thread(target=playback.run,
+                                  args=(bag_source(options, reader), reader.start_time))
+        thread.start()
+        time.sleep(0.5)
+        assert got == []
+        resumed = time.monotonic()
+        assert playback.resume()
+        thread.join(10)
+    assert len(got) == 6 and got[0] >= resumed
+
+
+# -- bad bags: one clear line, never a traceback -------------------------------------------
+
+def _ctsdr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _bad_bags(tmp_path: Path) -> dict[str, Path]:
+    bags = {}
+    empty = tmp_path / 'empty'
+    empty.mkdir()
+    bags['empty folder'] = empty
+    zero = tmp_path / 'zero'
+    ros2_record_layout_bag(zero, 'mcap', frames=3)
+    (zero / 'zero_0.mcap').write_bytes(b'')
+    bags['empty storage file'] = zero
+    trunc = tmp_path / 'trunc'
+    ros2_record_layout_bag(trunc, 'mcap', frames=30)
+    data = (trunc / 'trunc_0.mcap').read_bytes()
+    (trunc / 'trunc_0.mcap').write_bytes(data[: len(data) // 2])
+    bags['truncated'] = trunc
+    corrupt = tmp_path / 'corrupt'
+    ros2_record_layout_bag(corrupt, 'sqlite3', frames=3)
+    (corrupt / 'corrupt_0.db3').write_bytes(b'this is not sqlite' * 100)
+    bags['corrupt sqlite3'] = corrupt
+    yaml_bad = tmp_path / 'yamlbad'
+    ros2_record_layout_bag(yaml_bad, 'mcap', frames=3)
+    (yaml_bad / 'metadata.yaml').write_text('rosbag2_bagfile_information: [unclosed\n')
+    bags['bad metadata'] = yaml_bad
+    file_bag = tmp_path / 'plain.txt'
+    file_bag.write_text('hello')
+    bags['a file'] = file_bag
+    bags['missing'] = tmp_path / 'nothing_here'
+    return bags
+
+
+def test_bad_bags_give_one_error_line(tmp_path: Path) -> None:
+    for what, bag in _bad_bags(tmp_path).items():
+        for verb in (['bag', 'info', str(bag)], ['play', str(bag)],
+                     ['reprocess', str(bag), '-o', str(tmp_path / 'out_never')]):
+            result = _ctsdr(*verb)
+            assert result.returncode == 1, (what, verb, result.stdout, result.stderr)
+            assert 'Traceback' not in result.stderr, (what, verb, result.stderr)
+            lines = result.stderr.strip().splitlines()
+            assert len(lines) == 1 and str(bag.name) in lines[0], (what, verb, result.stderr)
+    assert not (tmp_path / 'out_never').exists()
+
+
+def test_truncated_bag_says_recover_and_recover_fixes_it(tmp_path: Path) -> None:
+    bag = _bad_bags(tmp_path)['truncated']
+    result = _ctsdr('bag', 'info', str(bag))
+    assert 'ctsdr bag recover' in result.stderr
+    result = _ctsdr('bag', 'recover', str(bag))
+    assert result.returncode == 0, result.stderr
+    assert 'damaged' in result.stdout and 'rebuilt' in result.stdout
+    assert _ctsdr('bag', 'info', str(bag)).returncode == 0
+
+
+def test_wrong_typed_strain_is_refused_clearly(tmp_path: Path) -> None:
+    bag = tmp_path / 'wrong'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/strain', 'std_msgs/msg/String', typestore=TYPESTORE)
+        writer.write(conn, 1, string_bytes('not strain'))
+    result = _ctsdr('reprocess', str(bag), '-o', str(tmp_path / 'out'))
+    assert result.returncode == 1 and 'Traceback' not in result.stderr
+    assert 'strain topic' in result.stderr
+    # a strain topic whose bytes are not a PointCloud2 is counted as malformed, not a crash
+    bag2 = tmp_path / 'wrong2'
+    with Writer(bag2, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE)
+        writer.write(conn, 1, string_bytes('not a point cloud'))
+        writer.write(conn, 2, strain_bytes(460, 2))
+    result = _ctsdr('reprocess', str(bag2), '-o', str(tmp_path / 'out2'))
+    assert result.returncode == 0, result.stderr
+    assert '2 frames -> 1 shapes' in result.stdout and 'malformed_message 1' in result.stdout
