@@ -15,6 +15,7 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -103,6 +104,10 @@ class BagPlayerNode(Node):
                 time.sleep(0.05)
             start_ns = self._reader.start_time
             self.playback.run(bag_source(self.options, self._reader), start_ns)
+            # Reliable readers still receiving the last messages would lose them if the
+            # process ended now.
+            for publisher in self._publishers_by_topic.values():
+                publisher.wait_for_all_acked(Duration(seconds=5.0))
         except BagError as exc:
             self.playback.error = str(exc)
             self.get_logger().error(str(exc))

@@ -1,7 +1,6 @@
 """Helpers for the bag tests: strain messages, a recorder subprocess, reading bags back."""
 from __future__ import annotations
 
-import os
 import resource
 import signal
 import struct
@@ -12,8 +11,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
 
+from ctsdr_bag.layout import make_qos
 from ctsdr_shape.strain import StrainFrame
+from ctsdr_tools.strain_bag import TYPESTORE, frame_to_bag_msg
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 
@@ -87,5 +89,45 @@ def read_topic(bag: Path, topic: str) -> list[tuple[int, bytes]]:
         return [(t, bytes(raw)) for _, t, raw in reader.messages(connections=conns)]
 
 
-def env_without_proc_limits() -> dict[str, str]:
-    return dict(os.environ)
+
+
+PERIOD_NS = 32_000_000
+
+
+def strain_bytes(gauges: int, stamp_ns: int) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(frame_to_bag_msg(strain_frame(gauges, stamp_ns)),
+                                         POINTCLOUD2))
+
+
+def string_bytes(text: str) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/String'](data=text),
+                                         'std_msgs/msg/String'))
+
+
+def ros2_record_layout_bag(path: Path, storage: str, *, frames: int = 20,
+                           skip: tuple[int, ...] = ()) -> list[int]:
+    """A bag in the layout `ros2 bag record` writes (v9, offered_qos_profiles, / names)."""
+    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
+    stamps = []
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        strain = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE,
+                                       offered_qos_profiles=[make_qos(reliable=True)])
+        state = writer.add_connection('/odisi_node/state', 'std_msgs/msg/String',
+                                      typestore=TYPESTORE, offered_qos_profiles=[
+                                          make_qos(reliable=True, transient_local=True)])
+        writer.write(state, 1_000_000_000, string_bytes('measuring'))
+        for i in range(frames):
+            if i in skip:
+                continue
+            stamp = 1_000_000_000 + i * PERIOD_NS
+            writer.write(strain, stamp + 1000, strain_bytes(460, stamp))
+            stamps.append(stamp)
+    # rosbag2 names split files <bag>_<n>.<ext> and says ros_distro: jazzy
+    ext = 'mcap' if storage == 'mcap' else 'db3'
+    (path / f'{path.name}.{ext}').rename(path / f'{path.name}_0.{ext}')
+    meta = path / 'metadata.yaml'
+    meta.write_text(meta.read_text().replace(f'{path.name}.{ext}', f'{path.name}_0.{ext}')
+                    .replace('ros_distro: rosbags', 'ros_distro: jazzy'))
+    return stamps
+
+

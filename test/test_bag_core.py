@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_helpers import POINTCLOUD2, header_stamp_ns, read_topic, strain_frame
-from rosbags.interfaces import QosDurability, QosReliability
+from bag_helpers import (PERIOD_NS, POINTCLOUD2, header_stamp_ns, read_topic,
+                         ros2_record_layout_bag, string_bytes, strain_bytes)
+from rosbags.interfaces import QosDurability
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from ctsdr_bag.errors import BagError
@@ -20,47 +21,7 @@ from ctsdr_bag.player import (PlayOptions, Playback, bag_source, load_qos_overri
 from ctsdr_bag.reading import open_bag
 from ctsdr_bag.recover import recover_bag
 from ctsdr_bag.writer import BagWriter, WriterOptions
-from ctsdr_tools.strain_bag import TYPESTORE, frame_to_bag_msg
-
-PERIOD_NS = 32_000_000
-
-
-def strain_bytes(gauges: int, stamp_ns: int) -> bytes:
-    return bytes(TYPESTORE.serialize_cdr(frame_to_bag_msg(strain_frame(gauges, stamp_ns)),
-                                         POINTCLOUD2))
-
-
-def string_bytes(text: str) -> bytes:
-    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/String'](data=text),
-                                         'std_msgs/msg/String'))
-
-
-def ros2_record_layout_bag(path: Path, storage: str, *, frames: int = 20,
-                           skip: tuple[int, ...] = ()) -> list[int]:
-    """A bag in the layout `ros2 bag record` writes (v9, offered_qos_profiles, / names)."""
-    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
-    stamps = []
-    with Writer(path, version=9, storage_plugin=plugin) as writer:
-        strain = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE,
-                                       offered_qos_profiles=[make_qos(reliable=True)])
-        state = writer.add_connection('/odisi_node/state', 'std_msgs/msg/String',
-                                      typestore=TYPESTORE, offered_qos_profiles=[
-                                          make_qos(reliable=True, transient_local=True)])
-        writer.write(state, 1_000_000_000, string_bytes('measuring'))
-        for i in range(frames):
-            if i in skip:
-                continue
-            stamp = 1_000_000_000 + i * PERIOD_NS
-            writer.write(strain, stamp + 1000, strain_bytes(460, stamp))
-            stamps.append(stamp)
-    # rosbag2 names split files <bag>_<n>.<ext> and says ros_distro: jazzy
-    ext = 'mcap' if storage == 'mcap' else 'db3'
-    (path / f'{path.name}.{ext}').rename(path / f'{path.name}_0.{ext}')
-    meta = path / 'metadata.yaml'
-    meta.write_text(meta.read_text().replace(f'{path.name}.{ext}', f'{path.name}_0.{ext}')
-                    .replace('ros_distro: rosbags', 'ros_distro: jazzy'))
-    return stamps
-
+from ctsdr_tools.strain_bag import TYPESTORE
 
 # -- layout and writer ---------------------------------------------------------------------
 
