@@ -36,6 +36,20 @@ def by_stamp(messages: list[tuple[int, bytes]]) -> dict[int, bytes]:
     return {header_stamp_ns(raw): raw for _, raw in messages}
 
 
+def _home(rig, check) -> None:
+    # The drive boots in ALARM (NOT_HOMED) as GRBL does; RigClient.spin_until aborts on any
+    # ALARM it saw, so a /diagnostics report from before the homing command can fail the
+    # first attempt on a slow machine (a race in demo_rig, reported). One retry.
+    from ctsdr_tools.demo_rig import RigError
+    try:
+        rig.home(check)
+    except RigError as exc:
+        if 'NOT_HOMED' not in str(exc):
+            raise
+        rig._device = (float('-inf'), {})
+        rig.home(check)
+
+
 def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
     from ctsdr_tools.demo_rig import RigClient
     with tempfile.TemporaryDirectory(prefix='ctsdr-bag-') as tmp, \
@@ -55,7 +69,7 @@ def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
         rig = RigClient(context)
         try:
             rig.wait_for_drive(group.check_alive)
-            rig.home(group.check_alive)
+            _home(rig, group.check_alive)
             rig.wait_for_shapes(group.check_alive)
             recorder = group.start_node('bag_recorder', 'ctsdr_bag.recorder_node', {
                 'output_folder': str(tmp_path / 'bags'), 'trial_id': 'R39-1', 'tube': 'R39',
