@@ -182,3 +182,13 @@ def test_full_disk_keeps_what_was_written(tmp_path: Path, ros_env, pub_node):
     first = stamps.index(recorded[0])
     assert recorded == stamps[first:first + len(recorded)]
     assert np.all(np.diff(recorded) > 0)
+
+
+@pytest.mark.parametrize('scenario', ['suite_streams', 'fast_strain_streams'])
+def test_keeps_up_at_the_lab_rates(tmp_path: Path, ros_env, scenario: str) -> None:
+    """Nominal rates only; `python -m ctsdr_bag.bench recorder` measures the margin."""
+    from ctsdr_bag import bench
+    result = bench.run_recorder(tmp_path / 'bags', ros_env, getattr(bench, scenario)(1.0),
+                                seconds=3.0)
+    assert result['got'] == result['sent']
+    assert result['diag']['dropped'] == '0'

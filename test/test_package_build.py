@@ -13,7 +13,8 @@ from conftest import REPO_ROOT
 
 pytestmark = pytest.mark.slow
 
-EXECUTABLES = ('ctsdr', 'shape_node', 'odisi_node', 'mock_odisi', 'drive_node', 'sim_stage')
+EXECUTABLES = ('ctsdr', 'shape_node', 'odisi_node', 'mock_odisi', 'drive_node', 'sim_stage',
+               'bag_recorder', 'bag_player')
 
 
 def test_colcon_build_install_tree(tmp_path: Path) -> None:
