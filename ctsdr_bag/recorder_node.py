@@ -31,6 +31,7 @@ SUITE_TOPICS = [
     'strain', 'tare', 'odisi_node/metadata', 'odisi_node/state', 'odisi_node/raw',
     'joint_states', 'drive_node/state', 'drive_node/raw_rx', 'shape', 'shape_fiber', 'tip',
     'planned_shape', 'tip_error', 'shape_error', '/diagnostics', 'trial_events',
+    '/parameter_events',
 ]
 PARAMETER_NODES = ['odisi_node', 'shape_node', 'drive_node']
 
@@ -96,6 +97,8 @@ class BagRecorderNode(Node):
                                  queue_limit_bytes=int(queue_mb) * 1024 * 1024,
                                  log=self.get_logger().info)
         self._recorded: dict[str, object] = {}
+        self._parameter_clients: dict[str, AsyncParameterClient] = {}
+        self._parameters_asked: set[str] = set()
         self._diag_pub = self.create_publisher(
             DiagnosticArray, '/diagnostics', QoSProfile(depth=10,
                                                         reliability=ReliabilityPolicy.RELIABLE))
@@ -123,28 +126,42 @@ class BagRecorderNode(Node):
         except BagError as exc:
             self.get_logger().error(f'cannot start a bag: {exc}')
             return False, str(exc)
+        self._parameters_asked = set()
         self._snapshot_parameters()
         return True, f'recording to {bag}'
 
     def _snapshot_parameters(self) -> None:
-        """Ask each listed node for its parameters; the answers go into the open bag."""
+        """Ask each listed node, once per bag, for its parameters as soon as it is up.
+
+        Called at start and on every discovery tick, so nodes started after the recorder
+        (the demo starts shape_node per tube) are captured too; later changes are in the
+        recorded /parameter_events.
+        """
+        if self.recorder.state is not RecorderState.RECORDING:
+            return
         for name in self._parameter_nodes:
-            client = AsyncParameterClient(self, name)
+            if name in self._parameters_asked:
+                continue
+            client = self._parameter_clients.get(name)
+            if client is None:
+                client = self._parameter_clients[name] = AsyncParameterClient(self, name)
             if not client.services_are_ready():
                 continue
+            self._parameters_asked.add(name)
+            bag = self.recorder.bag_dir
 
-            def got_list(future, client=client, name=name):
+            def got_list(future, client=client, name=name, bag=bag):
                 result = future.result()
                 if result is None:
                     return
                 names = list(result.result.names)
                 client.get_parameters(names, callback=lambda f: self._store_parameters(
-                    name, names, f))
+                    name, names, f, bag))
             client.list_parameters(callback=got_list)
 
-    def _store_parameters(self, node: str, names: list[str], future) -> None:
+    def _store_parameters(self, node: str, names: list[str], future, bag) -> None:
         result = future.result()
-        if result is not None:
+        if result is not None and bag == self.recorder.bag_dir:
             self.recorder.set_custom_data(f'ctsdr.parameters.{node}',
                                           _parameter_text(zip(names, result.values)))
 
@@ -169,6 +186,7 @@ class BagRecorderNode(Node):
 
     # -- topics -----------------------------------------------------------------------------
     def _discover(self) -> None:
+        self._snapshot_parameters()
         for topic in self._topics:
             name = self.resolve_topic_name(topic)
             if name in self._recorded:
