@@ -85,7 +85,7 @@ def test_kill9_loses_at_most_one_second(tmp_path: Path, ros_env, pub_node, gauge
     loss_window_s = (killed_ns - recorded[-1]) / 1e9
     lost = len(stamps) - 1 - last
     print(f'\n{gauges} gauges at {rate_hz} Hz: kill -9 lost the last {lost} of {len(stamps)} '
-          f'messages, loss window {loss_window_s:.3f} s')
+          f'messages, loss window {loss_window_s:.3f} s\n' + '\n'.join(report.lines))
     assert loss_window_s <= 1.0
 
 
