@@ -87,7 +87,8 @@ class Recorder:
     def start(self, custom_data: Mapping[str, str], *, name: str | None = None) -> Path:
         """Open a new bag (stopping one in progress first). Raises BagError."""
         self.stop()
-        bag_dir = self.folder / (name or bag_name(custom_data.get('ctsdr.trial_id', ''), time.time()))
+        trial = custom_data.get('ctsdr.trial_id', '')
+        bag_dir = self.folder / (name or bag_name(trial, time.time()))
         with self._write_lock:
             try:
                 writer = BagWriter(bag_dir, custom_data=custom_data, options=self.options)

@@ -130,3 +130,30 @@ def test_plays_an_import_odisi_bag(tmp_path: Path, ros_env, sub_node) -> None:
         output = proc.communicate()[0]
     assert proc.returncode == 0, output
     assert [header_stamp_ns(raw) for _, raw in strain] == [f.stamp_ns for f in frames]
+
+
+def test_loop_and_qos_override(tmp_path: Path, ros_env, sub_node) -> None:
+    import signal
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    node, executor = sub_node
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=5)
+    overrides = tmp_path / 'qos.yaml'
+    overrides.write_text('strain:\n  reliability: best_effort\n  depth: 7\n')
+    got: list = []
+    node.create_subscription(PointCloud2, '/strain', got.append, QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
+    spin = lambda t: executor.spin_once(timeout_sec=t)  # noqa: E731
+    proc = _play(ros_env, str(bag), '--loop', '--rate', '4', '--topics', 'strain',
+                 '--qos-profile-overrides-path', str(overrides))
+    try:
+        assert wait_for(lambda: bool(node.get_publishers_info_by_topic('/strain')), 20.0, spin)
+        offered = node.get_publishers_info_by_topic('/strain')[0].qos_profile
+        assert offered.reliability == ReliabilityPolicy.BEST_EFFORT
+        assert wait_for(lambda: len(got) >= 12, 30.0, spin)   # more than two passes of 5
+        assert proc.poll() is None                            # --loop keeps playing
+    finally:
+        proc.send_signal(signal.SIGINT)
+        output = proc.communicate(timeout=20)[0]
+    assert proc.returncode == 0, output

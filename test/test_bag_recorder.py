@@ -192,3 +192,56 @@ def test_keeps_up_at_the_lab_rates(tmp_path: Path, ros_env, scenario: str) -> No
                                 seconds=3.0)
     assert result['got'] == result['sent']
     assert result['diag']['dropped'] == '0'
+
+
+def test_services_give_one_bag_per_trial_and_split_files(tmp_path: Path, ros_env, pub_node):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from std_srvs.srv import Trigger
+    node, executor = pub_node
+    pub = _strain_publisher(node)
+    spin = lambda t: executor.spin_once(timeout_sec=t)  # noqa: E731
+
+    def call(service: str, srv=Trigger, request=None):
+        client = node.create_client(srv, f'/bag_recorder/{service}')
+        assert wait_for(client.service_is_ready, 20.0, spin), service
+        future = client.call_async(request or srv.Request())
+        assert wait_for(future.done, 20.0, spin), service
+        return future.result()
+
+    def set_trial(trial: str) -> None:
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=trial)
+        result = call('set_parameters', SetParameters, SetParameters.Request(
+            parameters=[Parameter(name='trial_id', value=value)]))
+        assert result.results[0].successful
+
+    proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log',
+                          extra={'autostart': 'false'})
+    try:
+        assert not call('stop').success                  # idle: nothing to stop
+        _wait_matched(pub, executor)
+        set_trial('trial-A')
+        answer = call('start')
+        assert answer.success and 'trial-A' in answer.message
+        first = _publish_strain(pub, 460, 50.0, duration_s=1.0)
+        time.sleep(0.5)
+        assert call('split').success
+        second = _publish_strain(pub, 460, 50.0, duration_s=1.0)
+        time.sleep(0.5)
+        assert call('stop').success
+        _publish_strain(pub, 460, 50.0, duration_s=0.5)  # idle: not recorded
+        set_trial('trial-B')
+        assert call('start').success
+        third = _publish_strain(pub, 460, 50.0, duration_s=1.0)
+        time.sleep(0.5)
+    finally:
+        assert stop(proc) == 0
+    bags = sorted(p for p in (tmp_path / 'bags').iterdir() if p.is_dir())
+    assert [b.name.split('_')[0] for b in bags] == ['trial-A', 'trial-B']
+    meta = read_metadata(bags[0])
+    assert [f.message_count for f in meta.files if f.path.endswith('_1.mcap')] and \
+        len(meta.files) == 2
+    stamps_a = [header_stamp_ns(raw) for _, raw in read_topic(bags[0], '/strain')]
+    assert stamps_a == first + second
+    assert [header_stamp_ns(raw) for _, raw in read_topic(bags[1], '/strain')] == third
+    assert read_metadata(bags[1]).custom_data['ctsdr.trial_id'] == 'trial-B'

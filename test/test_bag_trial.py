@@ -7,10 +7,8 @@ the R39 tube. Then (1) `ctsdr reprocess` on the bag and (2) a fresh shape_node f
 """
 from __future__ import annotations
 
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -24,7 +22,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 SHAPE_PARAMS = {'planned_enabled': True, 'planned_radius_m': 0.039,
                 'planned_straight_m': 0.015, 'length_m': 0.045}
-SHAPE_TOPICS = ('/shape', '/tip', '/tip_error', '/shape_error')
 
 
 def unpadded(raw: bytes) -> bytes:
@@ -95,8 +92,7 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
         assert counts.get(topic, 0) > 0, (topic, counts)
     assert info.custom_data['ctsdr.tube'] == 'R39'
     assert 'planned_radius_m: 0.039' in info.custom_data['ctsdr.parameters.shape_node']
-    live = {topic: by_stamp(read_topic(bag, topic)) for topic in SHAPE_TOPICS if topic != '/tip_error'
-            and topic != '/shape_error'}
+    live = {topic: by_stamp(read_topic(bag, topic)) for topic in ('/shape', '/tip')}
     assert len(live['/shape']) > 50
 
     # (1) offline: the parameters recorded from shape_node, the same (shipped) calibration
