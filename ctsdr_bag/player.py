@@ -130,6 +130,8 @@ class Playback:
         self.loops_done = 0
         self.bag_time_ns = 0
         self.error = ''
+        self._timebase: tuple[int, float] | None = None   # (window start ns, wall zero)
+        self._finished = False
 
     # -- control ----------------------------------------------------------------------------
     def pause(self) -> bool:
@@ -151,6 +153,23 @@ class Playback:
     @property
     def paused(self) -> bool:
         return self._paused
+
+    def current_bag_time_ns(self) -> int | None:
+        """Bag time the playback stands at now (for /clock), None before it started.
+
+        Advances with wall time times the rate between messages and stands still while
+        paused, as `ros2 bag play`'s clock does.
+        """
+        with self._cond:
+            if self._timebase is None:
+                return None
+            if self._finished:
+                return self.bag_time_ns
+            first, wall_zero = self._timebase
+            now = self._paused_at if self._paused and self._paused_at is not None \
+                else self._clock()
+            elapsed = max(0.0, now - wall_zero - self._paused_total)
+            return first + int(elapsed * self.options.rate * 1e9)
 
     def stop(self) -> None:
         with self._cond:
@@ -190,6 +209,7 @@ class Playback:
                 self._paused_total = 0.0
                 if self._paused:
                     self._paused_at = wall_zero
+                self._timebase = (first, wall_zero)
             for msg in messages(first, last):
                 if not self._wait_until(msg.log_time_ns, first, wall_zero):
                     return
@@ -198,6 +218,8 @@ class Playback:
                 self.published += 1
             self.loops_done += 1
             if not self.options.loop or self._stopped:
+                with self._cond:
+                    self._finished = True     # the clock stops at the last message
                 return
 
 

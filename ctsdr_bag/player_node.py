@@ -115,9 +115,10 @@ class BagPlayerNode(Node):
             self.done.set()
 
     def _publish_clock(self) -> None:
-        if self.playback.bag_time_ns:
+        now_ns = self.playback.current_bag_time_ns()
+        if now_ns is not None:
             msg = Clock()
-            set_stamp_ns(msg.clock, self.playback.bag_time_ns)
+            set_stamp_ns(msg.clock, now_ns)
             self._clock_pub.publish(msg)
 
     def _on_pause(self, request, response):

@@ -204,6 +204,22 @@ def test_playback_pause_holds_messages(tmp_path: Path) -> None:
     assert len(got) == 6 and got[0] >= resumed
 
 
+def test_clock_advances_with_rate_and_stands_still_while_paused(tmp_path: Path) -> None:
+    now = [100.0]
+    options = PlayOptions(bag=tmp_path / 'unused', rate=2.0)
+    playback = Playback(options, lambda t, d: None, clock=lambda: now[0])
+    assert playback.current_bag_time_ns() is None
+    playback._timebase = (5_000_000_000, 100.0)       # what run() sets when it starts
+    now[0] = 101.0
+    assert playback.current_bag_time_ns() == 7_000_000_000
+    playback.pause()
+    now[0] = 105.0
+    assert playback.current_bag_time_ns() == 7_000_000_000
+    playback.resume()
+    now[0] = 105.5
+    assert playback.current_bag_time_ns() == 8_000_000_000
+
+
 # -- bad bags: one clear line, never a traceback -------------------------------------------
 
 def _ctsdr(*args: str) -> subprocess.CompletedProcess:

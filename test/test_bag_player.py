@@ -83,6 +83,7 @@ def test_plays_a_ros2_bag_record_bag(tmp_path: Path, ros_env, sub_node, storage:
     assert 0.5 * 29 * 0.064 < span < 3.0 * 29 * 0.064
     stamps = [header_stamp_ns(raw) for _, raw in clock]
     assert stamps and 1_000_000_000 <= min(stamps) and max(stamps) <= 2_000_000_000
+    assert stamps == sorted(stamps) and len(set(stamps)) > 20   # advancing at 100 Hz
 
 
 def test_pause_resume_services(tmp_path: Path, ros_env, sub_node) -> None:
