@@ -131,7 +131,7 @@ class Playback:
         self.bag_time_ns = 0
         self.error = ''
         self._timebase: tuple[int, float] | None = None   # (window start ns, wall zero)
-        self._finished = False
+        self._final_ns: int | None = None    # where the clock stopped after the last message
 
     # -- control ----------------------------------------------------------------------------
     def pause(self) -> bool:
@@ -163,13 +163,17 @@ class Playback:
         with self._cond:
             if self._timebase is None:
                 return None
-            if self._finished:
-                return self.bag_time_ns
-            first, wall_zero = self._timebase
-            now = self._paused_at if self._paused and self._paused_at is not None \
-                else self._clock()
-            elapsed = max(0.0, now - wall_zero - self._paused_total)
-            return first + int(elapsed * self.options.rate * 1e9)
+            if self._final_ns is not None:
+                return self._final_ns
+            return self._interpolated_ns()
+
+    def _interpolated_ns(self) -> int:
+        """Caller holds the lock and has a timebase."""
+        assert self._timebase is not None
+        first, wall_zero = self._timebase
+        now = self._paused_at if self._paused and self._paused_at is not None else self._clock()
+        elapsed = max(0.0, now - wall_zero - self._paused_total)
+        return first + int(elapsed * self.options.rate * 1e9)
 
     def stop(self) -> None:
         with self._cond:
@@ -218,8 +222,8 @@ class Playback:
                 self.published += 1
             self.loops_done += 1
             if not self.options.loop or self._stopped:
-                with self._cond:
-                    self._finished = True     # the clock stops at the last message
+                with self._cond:          # the clock stops here, never going back
+                    self._final_ns = max(self.bag_time_ns, self._interpolated_ns())
                 return
 
 
