@@ -9,12 +9,15 @@ have published for the same frames and calibration (a test compares them).
 
 Parameters come, later ones winning, from: shape_node's defaults; the shape_node
 parameters the recorder stored in the bag (`ctsdr.parameters.shape_node`); a
-`--params-file` (shape_node YAML); `--param name=value`. Needs the ROS message
+`--params-file` (shape_node YAML); `--param name=value`. The calibration is
+`--calibration` when given, else the `calibration_file` those parameters name (so a
+bag recorded with a lab calibration reprocesses with it, not with the shipped one). Needs the ROS message
 packages (for rclpy's serializer) but no DDS and no running node.
 """
 from __future__ import annotations
 
 import ast
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -161,6 +164,7 @@ class ReprocessReport:
     parameters: dict[str, object] = field(default_factory=dict)
     parameter_sources: list[str] = field(default_factory=list)
     strain_topic: str = ''
+    calibration_file: str = ''
     output: Path = Path()
 
     @property
@@ -188,7 +192,7 @@ def _topic_name(namespace: str, name: str) -> str:
     return f'{namespace}/{name}'
 
 
-def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str = '',
+def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str | None = None,
               params: Mapping[str, object] = {}, params_file: str | None = None,
               use_recorded_params: bool = True, namespace: str = 'reprocessed',
               only_new: bool = False, strain_topic: str | None = None,
@@ -209,7 +213,11 @@ def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str = ''
         if params:
             values.update(params)
             report.parameter_sources.append('--param')
-        values['calibration_file'] = calibration_file
+        if calibration_file is not None:
+            values['calibration_file'] = calibration_file
+        # None: the calibration the parameters name (the recorded shape_node's, or shipped)
+        calibration_file = str(values['calibration_file'])
+        report.calibration_file = calibration_file
         try:
             pipeline = ShapePipeline(calibration_from_value(calibration_file),
                                      config_from_values(values))
@@ -269,7 +277,9 @@ def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str = ''
             report.seconds = time.perf_counter() - started
             writer.close()
         except BaseException:
+            # A half-written output is no result: leave nothing behind (as import-odisi).
             writer.abandon()
+            shutil.rmtree(output, ignore_errors=True)
             raise
     return report
 

@@ -295,3 +295,37 @@ def test_wrong_typed_strain_is_refused_clearly(tmp_path: Path) -> None:
     result = _ctsdr('reprocess', str(bag2), '-o', str(tmp_path / 'out2'))
     assert result.returncode == 0, result.stderr
     assert '2 frames -> 1 shapes' in result.stdout and 'malformed_message 1' in result.stdout
+
+
+def test_reprocess_parameters_layer_and_are_typed(tmp_path: Path) -> None:
+    from ctsdr_bag.reprocess import cli_values, params_file_values, recorded_values
+    assert cli_values(['smoothing_window=5', 'planned_enabled=true', 'length_m=0.03']) == {
+        'smoothing_window': 5, 'planned_enabled': True, 'length_m': 0.03}
+    with pytest.raises(BagError, match='not a shape_node parameter'):
+        cli_values(['nonsense=1'])
+    with pytest.raises(BagError, match='expected int'):
+        cli_values(['smoothing_window=wide'])
+    with pytest.raises(BagError, match='true or false'):
+        cli_values(['planned_enabled=maybe'])
+    recorded = recorded_values("use_sim_time: False\nplanned_radius_m: 0.039\n"
+                               "calibration_file: '/lab/cal.yaml'\nbase_s_m: 1\n")
+    assert recorded == {'planned_radius_m': 0.039, 'calibration_file': '/lab/cal.yaml',
+                        'base_s_m': 1.0}
+    params = tmp_path / 'shape_node.yaml'
+    params.write_text('shape_node:\n  ros__parameters:\n    length_m: 0.04\n')
+    assert params_file_values(params) == {'length_m': 0.04}
+
+
+def test_reprocess_uses_the_recorded_calibration_unless_told(tmp_path: Path) -> None:
+    from ctsdr_bag.reprocess import RECORDED_PARAMETERS_KEY, reprocess
+    bag = tmp_path / 'b'
+    writer = BagWriter(bag, custom_data={
+        RECORDED_PARAMETERS_KEY: f"calibration_file: '{tmp_path / 'gone.yaml'}'"})
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    writer.write('/strain', 1, strain_bytes(460, 1))
+    writer.close()
+    with pytest.raises(BagError, match='gone.yaml'):
+        reprocess(bag, tmp_path / 'out')          # the recorded file is not here: said so
+    assert not (tmp_path / 'out').exists()
+    report = reprocess(bag, tmp_path / 'out', calibration_file='')
+    assert report.shapes == 1 and report.calibration_file == ''

@@ -10,8 +10,10 @@ from ctsdr_bag.verbs import guarded
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('bag', type=Path, metavar='BAG', help='bag with recorded strain')
-    parser.add_argument('--calibration', default='', metavar='FILE',
-                        help="calibration YAML (default: the paper's, shipped with ctsdr)")
+    parser.add_argument('--calibration', default=None, metavar='FILE',
+                        help="calibration YAML (default: the calibration_file of the recorded "
+                        "shape_node parameters, else the paper's shipped with ctsdr; '' = "
+                        'the shipped one)')
     parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
                         help='a shape_node parameter (repeatable); wins over --params-file')
     parser.add_argument('--params-file', default=None, metavar='YAML',
@@ -39,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
                            strain_topic=args.strain_topic, show_progress=True)
         refused = ', '.join(f'{k} {v}' for k, v in sorted(report.refused.items())) or 'none'
         print(f'parameters from: {"; ".join(report.parameter_sources)}')
+        print(f'calibration: {report.calibration_file or "paper (shipped)"}')
         print(f'{report.strain_topic}: {report.frames} frames -> {report.shapes} shapes '
               f'(refused: {refused}) in {report.seconds:.2f} s '
               f'({report.frames_per_s:.0f} frames/s)')
