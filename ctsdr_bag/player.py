@@ -11,7 +11,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from ruamel.yaml import YAML
 
@@ -83,7 +83,7 @@ def load_qos_overrides(path: str | Path) -> dict[str, QosOverride]:
     for topic, entry in data.items():
         if not isinstance(entry, dict):
             raise BagError(f'{path}: {topic}: expected a mapping of QoS policies')
-        values: dict[str, object] = {}
+        values: dict[str, Any] = {}
         for key, value in entry.items():
             if key not in QOS_KEYS:
                 raise BagError(f'{path}: {topic}: unknown QoS policy {key!r}; expected one of '

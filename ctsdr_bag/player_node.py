@@ -18,6 +18,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
@@ -37,7 +38,7 @@ class BagPlayerNode(Node):
         self._reader_cm = open_bag(self.options.bag)
         reader = self._reader_cm.__enter__()
         self._reader = reader
-        self._publishers_by_topic = {}
+        self._publishers_by_topic: dict[str, Publisher] = {}
         try:
             for conn in reader.connections:
                 if conn.topic in self._publishers_by_topic:
@@ -116,7 +117,7 @@ class BagPlayerNode(Node):
 
     def _publish_clock(self) -> None:
         now_ns = self.playback.current_bag_time_ns()
-        if now_ns is not None:
+        if now_ns is not None and self._clock_pub is not None:
             msg = Clock()
             set_stamp_ns(msg.clock, now_ns)
             self._clock_pub.publish(msg)

@@ -208,8 +208,11 @@ class BagRecorderNode(Node):
                 received = info.get('received_timestamp') or time.time_ns()
                 recorder.offer(name, raw, received, info.get('source_timestamp') or received)
 
+            # rclpy passes the MessageInfo (receive and source stamps) to a two-argument
+            # callback; its type hints only know the one-argument form.
             self._recorded[name] = self.create_subscription(
-                cls, name, on_message, subscription_qos(offered, int(self._depth)), raw=True)
+                cls, name, on_message, subscription_qos(offered, int(self._depth)),  # type: ignore[arg-type]
+                raw=True)
             self.get_logger().info(f'recording {name} ({msgtype}, {len(infos)} publisher(s))')
 
     # -- diagnostics ------------------------------------------------------------------------

@@ -11,8 +11,8 @@ Parameters come, later ones winning, from: shape_node's defaults; the shape_node
 parameters the recorder stored in the bag (`ctsdr.parameters.shape_node`); a
 `--params-file` (shape_node YAML); `--param name=value`. The calibration is
 `--calibration` when given, else the `calibration_file` those parameters name (so a
-bag recorded with a lab calibration reprocesses with it, not with the shipped one). Needs the ROS message
-packages (for rclpy's serializer) but no DDS and no running node.
+bag recorded with a lab calibration reprocesses with it, not with the shipped one).
+Needs the ROS message packages (for rclpy's serializer) but no DDS and no running node.
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def _typed(name: str, text: object, like: object) -> object:
         value = text
     else:
         try:
-            value = type(like)(text)
+            value = float(text) if isinstance(like, float) else int(text)
         except ValueError:
             raise BagError(f'parameter {name}={text!r}: expected {type(like).__name__}') from None
     if isinstance(like, float) and isinstance(value, int) and not isinstance(value, bool):
