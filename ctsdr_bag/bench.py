@@ -63,6 +63,7 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
             time.sleep(0.05)
         time.sleep(1.0)
         sent = {topic: 0 for *_, topic in pubs}
+        cpu_start = _cpu_s(proc.pid)
         start = time.monotonic()
         next_due = [start] * len(pubs)
         while time.monotonic() - start < seconds:
@@ -75,6 +76,7 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
             sent[topic] += 1
             next_due[index] += 1.0 / rate
         elapsed = time.monotonic() - start
+        cpu_share = (_cpu_s(proc.pid) - cpu_start) / elapsed
         time.sleep(2.0)
     finally:
         proc.send_signal(signal.SIGINT)
@@ -99,7 +101,14 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
             if name in got:
                 got[name] += 1
     shutil.rmtree(folder)
-    return {'sent': sent, 'got': got, 'elapsed': elapsed, 'diag': diag_values}
+    return {'sent': sent, 'got': got, 'elapsed': elapsed, 'diag': diag_values,
+            'cpu_share': cpu_share}
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def suite_streams(factor: float) -> list:
@@ -147,7 +156,8 @@ def bench_recorder(seconds: float, factors: list[float]) -> None:
                             ('460 gauges @ 250 Hz', scenario_b)):
         print(f'\n{label}')
         print(f'{"factor":>6} {"strain Hz asked":>15} {"achieved":>9} {"sent":>7} '
-              f'{"in bag":>7} {"lost":>5} {"rec dropped":>11} {"max queue MB":>12}')
+              f'{"in bag":>7} {"lost":>5} {"rec dropped":>11} {"max queue MB":>12} '
+              f'{"recorder CPU":>12}')
         for factor in factors:
             with tempfile.TemporaryDirectory(prefix='ctsdr-bench-') as tmp:
                 result = run_recorder(Path(tmp) / 'bags', env, scenario(factor), seconds)
@@ -158,7 +168,8 @@ def bench_recorder(seconds: float, factors: list[float]) -> None:
             print(f'{factor:6.1f} {asked:15.1f} {sent["strain"] / result["elapsed"]:9.1f} '
                   f'{sum(sent.values()):7d} {sum(got.values()):7d} {lost:5d} '
                   f'{counters.get("dropped", "?"):>11} '
-                  f'{int(counters.get("queued max (bytes)", 0)) / 1e6:12.2f}')
+                  f'{int(counters.get("queued max (bytes)", 0)) / 1e6:12.2f} '
+                  f'{100 * result["cpu_share"]:11.0f}%')
 
 
 def bench_reprocess(frames: int) -> None:
