@@ -172,15 +172,20 @@ class BagMetadata:
         return stream.getvalue()
 
 
-def write_metadata(bag_dir: Path, metadata: BagMetadata) -> None:
-    """Replace metadata.yaml atomically: a crash leaves the old or the new file, never half."""
+def write_metadata(bag_dir: Path, metadata: BagMetadata, *, fsync: bool = True) -> None:
+    """Replace metadata.yaml atomically: a crash leaves the old or the new file, never half.
+
+    `fsync=False` for the recorder's periodic refresh: a killed process loses nothing
+    from the page cache, and an fsync there could stall the writer behind the data.
+    """
     target = bag_dir / METADATA_FILE
     tmp = bag_dir / (METADATA_FILE + '.tmp')
     try:
         with open(tmp, 'w', encoding='utf-8') as handle:
             handle.write(metadata.to_text())
             handle.flush()
-            os.fsync(handle.fileno())
+            if fsync:
+                os.fsync(handle.fileno())
         os.replace(tmp, target)
     except OSError as exc:
         raise BagError(f'{target}: cannot write metadata: {exc.strerror or exc}') from None

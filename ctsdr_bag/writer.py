@@ -6,9 +6,10 @@ chunk (~6 s of 460-gauge strain) and leaves a bag nothing reads. Here the offici
 `mcap` Writer closes the chunk in progress and flushes it to the OS at least every
 `flush_period_s` (and whenever it passes `chunk_size_bytes`), so a `kill -9` loses
 at most that much plus what was still queued; the page cache survives the process.
-metadata.yaml is written (atomically) when the bag opens and whenever a topic is
-added, so even a killed bag names its topics, QoS and trial data;
-`ctsdr bag recover` then rebuilds the MCAP summary and the counts.
+metadata.yaml is written (atomically) when the bag opens, whenever a topic is added
+and about once a second while writing, so even a killed bag names its topics, QoS and
+trial data with counts at most a second old; `ctsdr bag recover` then rebuilds the
+MCAP summary and the exact counts.
 
 No ROS imports. Raises BagError (an OSError underneath: full disk, unwritable folder).
 """
@@ -37,6 +38,8 @@ class WriterOptions:
     flush_period_s: float = 0.2
     chunk_size_bytes: int = 4 * 1024 * 1024
     compression: str = 'none'
+    #: metadata.yaml is refreshed (counts, times) at most this often while writing [s]
+    metadata_period_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.flush_period_s <= 10.0:
@@ -96,6 +99,7 @@ class BagWriter:
         self._oldest_unflushed: float | None = None
         self.closed = False
         self._write_metadata()
+        self._metadata_written = clock()
 
     # -- topics -----------------------------------------------------------------------------
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos] = ()) -> None:
@@ -166,6 +170,9 @@ class BagWriter:
         except OSError as exc:
             raise self._io_error(exc) from None
         self._oldest_unflushed = None
+        # Keep a killed bag's metadata.yaml within a second of what its chunks hold.
+        if self._clock() - self._metadata_written >= self.options.metadata_period_s:
+            self._write_metadata(fsync=False)
 
     # -- files ------------------------------------------------------------------------------
     def split(self) -> Path:
@@ -216,8 +223,9 @@ class BagWriter:
         return BagMetadata(storage=meta.storage, topics=meta.topics, files=files,
                            custom_data=meta.custom_data)
 
-    def _write_metadata(self) -> None:
-        write_metadata(self.bag_dir, self._metadata())
+    def _write_metadata(self, *, fsync: bool = True) -> None:
+        write_metadata(self.bag_dir, self._metadata(), fsync=fsync)
+        self._metadata_written = self._clock()
 
     def _io_error(self, exc: OSError) -> BagError:
         return BagError(f'{self._file.path}: write failed: {exc.strerror or exc}')
