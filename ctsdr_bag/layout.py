@@ -2,10 +2,11 @@
 
 A bag is a directory: `metadata.yaml` plus one storage file per split
 (`<name>_0.mcap`, `<name>_1.mcap`, ...). This module builds and parses the parts
-that every tool here needs: offered QoS profiles in the Jazzy text form (so
-`ros2 bag play` offers what the original publishers offered, transient-local
-included), message definitions for MCAP schemas (`ros2msg`, from rosbags'
-Jazzy typestore, so no ROS install is needed), and metadata.yaml itself.
+that every tool here needs: offered QoS profiles in Jazzy's forms (a YAML sequence in
+metadata.yaml, a YAML string in MCAP channel metadata; so `ros2 bag play` offers what
+the original publishers offered, transient-local included), message definitions
+for MCAP schemas (`ros2msg`, from rosbags' Jazzy typestore, so no ROS install is
+needed), and metadata.yaml itself.
 No ROS imports: the nodes convert rclpy's QoS into `Qos` at their edge.
 """
 from __future__ import annotations
@@ -32,8 +33,8 @@ INFINITE = QosTime(sec=9223372036, nsec=854775807)
 LIBRARY = 'ctsdr_bag'
 
 __all__ = ['BAG_VERSION', 'METADATA_FILE', 'TopicRecord', 'BagMetadata', 'make_qos',
-           'qos_to_text', 'qos_from_text', 'message_definition', 'write_metadata',
-           'read_metadata', 'storage_file_name']
+           'qos_to_text', 'qos_for_metadata', 'qos_from_text', 'message_definition',
+           'write_metadata', 'read_metadata', 'storage_file_name']
 
 
 def make_qos(*, reliable: bool = True, transient_local: bool = False, depth: int = 0,
@@ -58,12 +59,25 @@ def _yaml() -> YAML:
 
 
 def qos_to_text(profiles: Sequence[Qos]) -> str:
-    """offered_qos_profiles as Jazzy writes it: a YAML list in one string ('' for none)."""
+    """offered_qos_profiles as Jazzy's storage plugins write it: a YAML list in one string."""
     if not profiles:
         return ''
     stream = io.StringIO()
     _yaml().dump(dump_qos_v9(list(profiles)), stream)
     return stream.getvalue().strip()
+
+
+def qos_for_metadata(profiles: Sequence[Qos], version: int = BAG_VERSION) -> list | str:
+    """offered_qos_profiles as metadata.yaml holds it.
+
+    From version 9 rosbag2 writes (and its reader requires) a YAML sequence of profiles
+    in metadata.yaml; only the storage files (MCAP channel metadata, the sqlite3 topics
+    table) keep the profiles as one YAML string (`qos_to_text`). Version 8 and older used
+    the string in metadata.yaml too.
+    """
+    if version >= 9:
+        return dump_qos_v9(list(profiles))
+    return qos_to_text(profiles)
 
 
 def qos_from_text(text: str | list) -> list[Qos]:
@@ -152,7 +166,8 @@ class BagMetadata:
             'topics_with_message_count': [
                 {'topic_metadata': {'name': t.name, 'type': t.msgtype,
                                     'serialization_format': t.serialization_format,
-                                    'offered_qos_profiles': qos_to_text(t.offered_qos),
+                                    'offered_qos_profiles': qos_for_metadata(t.offered_qos,
+                                                                             self.version),
                                     'type_description_hash': t.type_hash},
                  'message_count': t.message_count}
                 for t in self.topics.values()],
@@ -161,7 +176,8 @@ class BagMetadata:
             'files': [{'path': f.path, 'starting_time': {'nanoseconds_since_epoch': f.start_ns},
                        'duration': {'nanoseconds': f.duration_ns},
                        'message_count': f.message_count} for f in self.files],
-            'custom_data': dict(self.custom_data) or None,
+            # rosbag2 decodes custom_data as a map (a null fails); {} when there is none.
+            'custom_data': dict(self.custom_data),
             'ros_distro': self.ros_distro,
         }}
 

@@ -179,11 +179,14 @@ def test_playback_keeps_timing_and_window(tmp_path: Path, storage: str) -> None:
               <= 1_000_000_000 + 400_000_000]
     assert [header_stamp_ns(d) for _, _, d in got] == window
     assert {t for _, t, _ in got} == {'/strain'}
-    # at rate 2 each 32 ms step takes 16 ms of wall time (generous bounds: loaded CI)
-    steps = np.diff([t for t, _, _ in got])
-    assert 0.008 < np.median(steps) < 0.05
-    # the first message is 28 ms of bag time after the window start: 14 ms at rate 2
-    assert got[0][0] - started > 0.007
+    # Never early: each message waits for (bag time - window start) / rate. On a loaded
+    # machine it may be late (then the player catches up), so only a loose upper bound.
+    window_start = 1_100_000_000
+    for wall, _, data in got:
+        due = (header_stamp_ns(data) + 1000 - window_start) / 1e9 / 2.0
+        assert wall - started >= due - 0.002
+    expected_span = (window[-1] - window[0]) / 1e9 / 2.0
+    assert got[-1][0] - got[0][0] < 5 * expected_span + 0.5
 
 
 def test_playback_pause_holds_messages(tmp_path: Path) -> None:
@@ -329,3 +332,25 @@ def test_reprocess_uses_the_recorded_calibration_unless_told(tmp_path: Path) -> 
     assert not (tmp_path / 'out').exists()
     report = reprocess(bag, tmp_path / 'out', calibration_file='')
     assert report.shapes == 1 and report.calibration_file == ''
+
+
+def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> None:
+    """rosbag2 (v9) decodes offered_qos_profiles as a sequence and custom_data as a map."""
+    import yaml
+    writer = BagWriter(tmp_path / 'b')
+    writer.add_topic('/state', 'std_msgs/msg/String', [make_qos(transient_local=True)])
+    writer.write('/state', 1, string_bytes('x'))
+    writer.close()
+    info = yaml.safe_load((tmp_path / 'b' / 'metadata.yaml').read_text())
+    info = info['rosbag2_bagfile_information']
+    assert info['version'] == 9 and info['custom_data'] == {}
+    topic = info['topics_with_message_count'][0]['topic_metadata']
+    assert isinstance(topic['offered_qos_profiles'], list)
+    assert topic['offered_qos_profiles'][0]['durability'] == 'transient_local'
+    assert topic['type_description_hash'].startswith('RIHS01_')
+    # the storage file keeps the string form, as rosbag2_storage_mcap writes it
+    from mcap.reader import make_reader
+    with open(tmp_path / 'b' / 'b_0.mcap', 'rb') as handle:
+        channel = next(iter(make_reader(handle).get_summary().channels.values()))
+    assert isinstance(channel.metadata['offered_qos_profiles'], str)
+    assert 'durability: transient_local' in channel.metadata['offered_qos_profiles']
