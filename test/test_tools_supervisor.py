@@ -1,0 +1,255 @@
+"""The supervisor against the simulated rig: real processes, real DDS, a real pty and TCP.
+
+sim_stage (in process, or the firmware under simavr) + drive_node + mock_odisi + odisi_node
++ shape_node + supervisor, each its own process (ctsdr_tools.bringup.ProcessGroup). The
+tests kill shape_node with SIGKILL mid-move with the drill on, publish a tip error beyond
+the margin, and check that the trip stops drill and stage, is latched, and is reset only
+once its cause is gone. The kill test prints the stop times the README states.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64, String
+from std_srvs.srv import SetBool, Trigger
+
+from ctsdr_drive import protocol as P
+from ctsdr_tools.bringup import ProcessGroup, free_tcp_port
+from drive_backends import make_backend
+from ros_helpers import spin_until
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+SPM = P.STEPS_PER_MM * 1000.0
+LATCHED = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class Operator:
+    """The test's own node: supervisor state and events, drive services, tip_error."""
+
+    def __init__(self, context) -> None:
+        from nav_msgs.msg import Path as PathMsg
+        self.node = context_node(context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.events: list[dict] = []
+        self.state = ''
+        self.tripped: bool | None = None
+        self.joint: JointState | None = None
+        self.shapes = 0
+        self.node.create_subscription(String, 'supervisor/events',
+                                      lambda m: self.events.append(json.loads(m.data)), LATCHED)
+        self.node.create_subscription(String, 'supervisor/state',
+                                      lambda m: setattr(self, 'state', m.data), LATCHED)
+        self.node.create_subscription(Bool, 'supervisor/tripped',
+                                      lambda m: setattr(self, 'tripped', m.data), LATCHED)
+        self.node.create_subscription(JointState, 'joint_states',
+                                      lambda m: setattr(self, 'joint', m), 10)
+        self.node.create_subscription(PathMsg, 'shape', self._on_shape, 10, raw=True)
+        self.command = self.node.create_publisher(JointState, 'drive_node/joint_command', 10)
+        self.tip_error = self.node.create_publisher(Float64, 'tip_error', 10)
+        self.supervisor_level: bytes | None = None
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.hardware_id == 'supervisor':
+                self.supervisor_level = status.level
+
+    def _on_shape(self, _raw: bytes) -> None:
+        self.shapes += 1
+
+    def spin(self, condition, timeout_s: float, what: str, check=None) -> None:
+        def done() -> bool:
+            if check is not None:
+                check()
+            return condition()
+        assert spin_until(self.executor, done, timeout_s), f'timed out waiting for {what}'
+
+    def call(self, name: str, value: bool | None = None, timeout_s: float = 10.0):
+        srv_type = Trigger if value is None else SetBool
+        client = self.node.create_client(srv_type, name)
+        self.spin(client.service_is_ready, 30.0, f'{name} ready')
+        future = client.call_async(Trigger.Request() if value is None
+                                   else SetBool.Request(data=value))
+        self.spin(future.done, timeout_s, f'{name} to answer')
+        self.node.destroy_client(client)
+        return future.result()
+
+    def trips(self) -> list[dict]:
+        return [e for e in self.events if e['event'] == 'trip']
+
+    def velocity(self, joint: str) -> float:
+        msg = self.joint
+        if msg is None or joint not in msg.name:
+            return math.nan
+        return float(msg.velocity[list(msg.name).index(joint)])
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+        self.executor.shutdown()
+
+
+def context_node(context):
+    from rclpy.node import Node
+    return Node('supervisor_test_operator', context=context)
+
+
+SHAPE_NODE = ('shape_node', 'ctsdr_shape.shape_node', {'planned_enabled': False})
+
+
+@contextmanager
+def simulated_rig(backend, env: dict[str, str], log_dir: Path,
+                  supervisor: dict | None = None) -> Iterator[ProcessGroup]:
+    port = free_tcp_port()
+    with ProcessGroup(log_dir, env=env) as group:
+        # The loaded 2-core box runs seven processes here: the demo's 1 s drive watchdog.
+        group.start_node('drive_node', 'ctsdr_drive.drive_node',
+                         {'port': backend.port, 'watchdog_ms': 1000})
+        group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
+                         {'port': port, 'tube_radius_m': 0.05})
+        group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
+                         {'host': '127.0.0.1', 'port': port})
+        group.start_node(*SHAPE_NODE)
+        group.start_node('supervisor', 'ctsdr_tools.supervisor_node', supervisor or {})
+        yield group
+
+
+def process_named(group: ProcessGroup, name: str):
+    return next(p for p in group.processes if p.name == name)
+
+
+def start_drilling_insertion(op: Operator, group: ProcessGroup, backend, *,
+                             target_m: float = 0.04) -> None:
+    check = group.check_alive
+    op.spin(lambda: op.joint is not None, 60.0, 'joint_states', check)
+    op.spin(lambda: op.shapes > 10, 60.0, 'shapes flowing', check)
+    # the supervisor is ready once it sees shapes itself (its subscriptions are matched)
+    op.spin(lambda: op.state == 'DISARMED' and op.supervisor_level == DiagnosticStatus.OK,
+            30.0, 'supervisor DISARMED and all clear', check)
+    assert op.call('drive_node/zero').success
+    assert op.call('drive_node/drill', True).success
+    op.command.publish(JointState(name=['ctsdr_insertion'], position=[target_m],
+                                  velocity=[0.0015]))
+    op.spin(lambda: backend.probe().steps > 200 and op.state == 'ARMED', 20.0,
+            'insertion under way and supervisor ARMED', check)
+    assert op.trips() == [], f'tripped before the fault: {op.trips()}'
+
+
+@pytest.fixture(params=['sim', pytest.param('firmware', marks=pytest.mark.firmware)])
+def backend(request):
+    b = make_backend(request.param)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+def test_kill_9_of_shape_node_mid_move_trips_and_stops_drill_and_stage(
+        backend, rclpy_context, ros_env, tmp_path) -> None:
+    op = Operator(rclpy_context)
+    try:
+        with simulated_rig(backend, ros_env, tmp_path / 'logs') as group:
+            start_drilling_insertion(op, group, backend)
+            shape_node = process_named(group, 'shape_node')
+            t_kill_wall, t_kill_dev = time.time(), backend.probe().t
+            os.kill(shape_node.popen.pid, signal.SIGKILL)
+            shape_node.popen.wait(timeout=5)
+            group.processes.remove(shape_node)
+            shape_node.log_file.close()
+
+            op.spin(lambda: op.trips() and any(e['event'] == 'stopped' for e in op.events),
+                    10.0, 'trip and stop events')
+            trip = op.trips()[0]
+            stopped = next(e for e in op.events if e['event'] == 'stopped')
+            assert trip['cause'] == 'shape_timeout' and trip['limit'] == pytest.approx(0.1)
+            # a stop that does not answer in time is escalated to the e-stop (a loaded box)
+            assert stopped['ok'] and (stopped['action'] == 'stop' or 'within' in
+                                      stopped.get('reason', '')), json.dumps(op.events)
+            op.spin(lambda: op.tripped is True and op.state == 'TRIPPED', 5.0, 'tripped latched')
+
+            def still() -> bool:
+                p = backend.probe()
+                return not p.drill_on and math.isfinite(p.last_step_t) and p.t - p.last_step_t > 0.3
+            op.spin(still, 10.0, 'drill off and no STEP edge for 0.3 s')
+            p = backend.probe()
+            detect_s = trip['time'] - t_kill_wall
+            command_s = stopped['requested_time'] - t_kill_wall
+            answered_s = command_s + stopped['latency_s']
+            drill_s, step_s = p.drill_off_t - t_kill_dev, p.last_step_t - t_kill_dev
+            print(f'\n[{backend.name}] kill -9 of shape_node -> trip {1e3 * detect_s:.0f} ms, '
+                  f'stop service called {1e3 * command_s:.0f} ms, answered (STOP+DSTOP acked) '
+                  f'{1e3 * answered_s:.0f} ms, drill off {1e3 * drill_s:.0f} ms, last STEP edge '
+                  f'{1e3 * step_s:.0f} ms after the kill')
+            # timeout 100 ms + confirmation 20 ms + a loaded machine: generous bounds
+            assert 0.06 <= detect_s < 1.5 and command_s < 1.5     # last shape <= 32 ms before
+            assert 0.1 <= step_s < 2.0 and 0.1 <= drill_s < 2.0
+            assert p.steps < 0.04 * SPM                              # stopped short of 40 mm
+
+            # latched: shape_node still gone -> reset refused, naming the cause
+            res = op.call('supervisor/reset')
+            assert not res.success and 'shape_timeout' in res.message
+            group.start_node(*SHAPE_NODE)
+            shapes = op.shapes
+            op.spin(lambda: op.shapes > shapes + 10, 60.0, 'shapes again', group.check_alive)
+            assert op.tripped is True and op.state == 'TRIPPED'      # no reset by itself
+            res = op.call('supervisor/reset')
+            assert res.success, res.message
+            op.spin(lambda: op.tripped is False and op.state == 'DISARMED', 5.0, 'reset state')
+            assert [e['event'] for e in op.events if e['event'].startswith('reset')] == \
+                ['reset_refused', 'reset']
+            assert len(op.trips()) == 1
+    finally:
+        op.destroy()
+
+
+def test_tip_error_beyond_the_margin_trips_until_it_is_back(rclpy_context, ros_env,
+                                                             tmp_path) -> None:
+    backend = make_backend('sim')
+    op = Operator(rclpy_context)
+    try:
+        with simulated_rig(backend, ros_env, tmp_path / 'logs') as group:
+            start_drilling_insertion(op, group, backend)
+            for _ in range(10):                                 # within the margin: no trip
+                op.tip_error.publish(Float64(data=0.0015))
+                spin_until(op.executor, lambda: False, 0.03)
+            assert op.trips() == []
+            t0 = time.time()
+            deadline = time.monotonic() + 10.0
+            while not op.trips() and time.monotonic() < deadline:
+                op.tip_error.publish(Float64(data=0.0031))
+                spin_until(op.executor, lambda: bool(op.trips()), 0.03)
+            assert op.trips(), 'no trip on a 3.1 mm tip error'
+            trip = op.trips()[0]
+            assert trip['cause'] == 'tip_deviation' and trip['value'] == pytest.approx(0.0031)
+            assert trip['limit'] == pytest.approx(0.002) and trip['time'] - t0 < 2.0
+            op.spin(lambda: not backend.probe().drill_on
+                    and backend.probe().t - backend.probe().last_step_t > 0.3, 10.0,
+                    'drill and stage stopped')
+            for _ in range(5):                                  # still off the plan
+                op.tip_error.publish(Float64(data=0.0031))
+                spin_until(op.executor, lambda: False, 0.03)
+            res = op.call('supervisor/reset')
+            assert not res.success and 'tip_deviation' in res.message
+            for _ in range(5):
+                op.tip_error.publish(Float64(data=0.0005))
+                spin_until(op.executor, lambda: False, 0.03)
+            res = op.call('supervisor/reset')
+            assert res.success, res.message
+            assert op.call('drive_node/drill', True).success     # the rig works after reset
+            assert len(op.trips()) == 1
+    finally:
+        op.destroy()
+        backend.close()
