@@ -31,6 +31,7 @@ setup(
             'mock_odisi = ctsdr_interrogator.mock_odisi_node:main',
             'drive_node = ctsdr_drive.drive_node:main',
             'sim_stage = ctsdr_drive.sim_stage:main',
+            'supervisor = ctsdr_tools.supervisor_node:main',
         ],
     },
 )
