@@ -230,11 +230,13 @@ class SupervisorNode(Node):
     def _escalate(self, sent_mono: float, sent_wall: float, why: str) -> None:
         """The controlled stop failed: latch the drive's e-stop (byte 0x18 and frame)."""
         if self._estop_client.service_is_ready():
+            escalated_after_s = round(time.monotonic() - sent_mono, 6)
             future = self._estop_client.call_async(Trigger.Request())
             future.add_done_callback(lambda f: self._event(
                 'stopped', action='estop', ok=bool(f.result() and f.result().success),
                 message=f.result().message if f.result() else 'no response', reason=why,
-                requested_time=sent_wall, latency_s=round(time.monotonic() - sent_mono, 6)))
+                requested_time=sent_wall, escalated_after_s=escalated_after_s,
+                latency_s=round(time.monotonic() - sent_mono, 6)))
             self._last_stop_result = f'{why}; e-stop requested'
         else:
             self._last_stop_result = (f'{why}; e-stop service not available either: the '
