@@ -32,6 +32,7 @@ setup(
             'drive_node = ctsdr_drive.drive_node:main',
             'sim_stage = ctsdr_drive.sim_stage:main',
             'supervisor = ctsdr_tools.supervisor_node:main',
+            'shape_world = ctsdr_tools.world_shape_node:main',
         ],
     },
 )
