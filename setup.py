@@ -33,6 +33,7 @@ setup(
             'sim_stage = ctsdr_drive.sim_stage:main',
             'supervisor = ctsdr_tools.supervisor_node:main',
             'shape_world = ctsdr_tools.world_shape_node:main',
+            'sim_arm = ctsdr_tools.sim_arm:main',
         ],
     },
 )
