@@ -78,7 +78,7 @@ def kinds(events: list[dict]) -> list[str]:
 @pytest.mark.parametrize('answer', ['refuse', 'late'])
 def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) -> None:
     drive = FakeDrive(rclpy_context, stop_answer=answer, drill_rad_s=30.0)
-    node = supervisor(rclpy_context)
+    node = supervisor(rclpy_context, restop_after_s=30.0)     # restops are tested below
     executor = MultiThreadedExecutor(num_threads=3, context=rclpy_context)
     executor.add_node(drive.node)
     executor.add_node(node)
