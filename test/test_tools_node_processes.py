@@ -1,0 +1,51 @@
+"""supervisor, shape_world and sim_arm start from their config/*.yaml through ProcessGroup.
+
+This is how a bringup profile starts them: its own process, `--params-file` of the node's
+YAML (keyed by node name). Each must come up, publish, and exit 0 on SIGINT.
+"""
+from __future__ import annotations
+
+import sys
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+
+from conftest import REPO_ROOT
+from ctsdr_tools.bringup import ProcessGroup
+from ros_helpers import spin_until
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+@pytest.mark.parametrize(('name', 'module'), [
+    ('supervisor', 'ctsdr_tools.supervisor_node'),
+    ('shape_world', 'ctsdr_tools.world_shape_node'),
+    ('sim_arm', 'ctsdr_tools.sim_arm'),
+])
+def test_node_starts_from_its_config_and_stops_cleanly(name, module, rclpy_context, ros_env,
+                                                       tmp_path) -> None:
+    from rclpy.node import Node
+    listener = Node('config_test_listener', context=rclpy_context)
+    seen: set[str] = set()
+    listener.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.update(
+        s.hardware_id for s in m.status), 10)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(listener)
+    config = REPO_ROOT / 'config' / f'{name}.yaml'
+    try:
+        with ProcessGroup(tmp_path / 'logs', env=ros_env) as group:
+            process = group.start(name, [sys.executable, '-m', module, '--ros-args', '-r',
+                                         f'__node:={name}', '--params-file', str(config)])
+
+            def up() -> bool:
+                group.check_alive()
+                if name == 'sim_arm':
+                    return listener.count_publishers('/arm_pose') > 0 and \
+                        f'/{name}/tool_command' in dict(listener.get_topic_names_and_types())
+                return name in seen
+            assert spin_until(executor, up, 60.0), process.log_tail()
+            assert group.stop(process) == 0, process.log_tail()
+    finally:
+        executor.shutdown()
+        listener.destroy_node()
