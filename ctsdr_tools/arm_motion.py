@@ -90,14 +90,16 @@ class ToolAxisMotion:
     def step(self, dt_s: float) -> bool:
         """Advance by dt_s; True when this step arrived at the goal."""
         remaining = self.goal_m - self.position_m
-        if remaining == 0.0 or dt_s <= 0.0:
+        if dt_s <= 0.0 or (remaining == 0.0 and self.state is not ArmState.MOVING):
             return False
         travel = self.speed_mps * dt_s
-        if travel >= abs(remaining):
+        if travel < abs(remaining):
+            self.position_m += math.copysign(travel, remaining)
+        if travel >= abs(remaining) or self.position_m == self.goal_m:
+            # the second test: a last increment that rounds onto the goal is an arrival too
             self.position_m = self.goal_m
             self.state = ArmState.ARRIVED
             return True
-        self.position_m += math.copysign(travel, remaining)
         return False
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import bisect
 import math
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -48,12 +49,12 @@ class RigidTransform(NamedTuple):
     rotation: Rotation
 
     @classmethod
-    def identity(cls) -> 'RigidTransform':
+    def identity(cls) -> RigidTransform:
         return cls(np.zeros(3), Rotation.identity())
 
     @classmethod
     def from_xyz_quat(cls, xyz_m: Sequence[float], quat_xyzw: Sequence[float], *,
-                      what: str = 'transform') -> 'RigidTransform':
+                      what: str = 'transform') -> RigidTransform:
         t = np.asarray(xyz_m, dtype=np.float64).reshape(-1)
         if t.size != 3 or not np.all(np.isfinite(t)):
             raise FramesError(f'{what} translation {t.tolist()}: expected 3 finite numbers (m)')
@@ -62,12 +63,12 @@ class RigidTransform(NamedTuple):
     def quat_xyzw(self) -> np.ndarray:
         return canonical_quaternion(self.rotation.as_quat())
 
-    def compose(self, other: 'RigidTransform') -> 'RigidTransform':
+    def compose(self, other: RigidTransform) -> RigidTransform:
         """T_a_b.compose(T_b_c) = T_a_c."""
         return RigidTransform(self.translation_m + self.rotation.apply(other.translation_m),
                               self.rotation * other.rotation)
 
-    def inverse(self) -> 'RigidTransform':
+    def inverse(self) -> RigidTransform:
         inv = self.rotation.inv()
         return RigidTransform(-inv.apply(self.translation_m), inv)
 

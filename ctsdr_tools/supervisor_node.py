@@ -33,7 +33,7 @@ from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from ctsdr_shape.ros_node import declare, run
-from ctsdr_tools.interlocks import (Arming, InterlockConfig, InterlockError, Interlocks, Trip,
+from ctsdr_tools.interlocks import (InterlockConfig, InterlockError, Interlocks, Trip,
                                     header_stamp_from_cdr, parse_arming)
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -203,7 +203,8 @@ class SupervisorNode(Node):
     def _request_stop(self, now: float) -> None:
         self._last_stop_s = now
         if self._stop_client.service_is_ready():
-            self._stop_in_flight = (now, time.time(), self._stop_client.call_async(Trigger.Request()))
+            future = self._stop_client.call_async(Trigger.Request())
+            self._stop_in_flight = (now, time.time(), future)
         else:
             self._escalate(now, time.time(), 'stop service not available')
 

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -137,8 +138,9 @@ class WorldShapeNode(Node):
             (msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z,
              msg.transform.rotation.w) = (float(v) for v in q)
             transforms.append(msg)
-        self._broadcaster = broadcaster_class(self)
-        self._broadcaster.sendTransform(transforms)
+        broadcaster = broadcaster_class(self)
+        broadcaster.sendTransform(transforms)
+        self._broadcaster = broadcaster          # kept: it owns the latched publisher
         self.static_tf = (f'published: {self._flange_frame} -> {self._mount_frame} -> '
                           f'{self._base_frame}')
         self.get_logger().info(f'static TF {self.static_tf}')
@@ -197,7 +199,8 @@ class WorldShapeNode(Node):
         def publish(world: Poses) -> None:
             out = Path()
             out.header.stamp, out.header.frame_id = msg.header.stamp, self._world_frame
-            for stamped, position, quat in zip(msg.poses, world.positions_m, world.quats_xyzw):
+            for stamped, position, quat in zip(msg.poses, world.positions_m,
+                                               world.quats_xyzw, strict=True):
                 pose = PoseStamped()
                 pose.header.stamp, pose.header.frame_id = stamped.header.stamp, self._world_frame
                 _fill_pose(pose.pose, position, quat)

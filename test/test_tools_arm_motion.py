@@ -41,6 +41,18 @@ def test_any_valid_goal_arrives_exactly_and_never_overshoots(goal, speed) -> Non
     assert m.position_m == goal
 
 
+def test_an_increment_that_rounds_onto_the_goal_is_an_arrival() -> None:
+    # found by hypothesis: position + travel == goal although travel < goal - position
+    goal = 0.004924693058181278
+    m = ToolAxisMotion(ArmLimits())
+    m.command(goal, goal)
+    steps = 0
+    while m.state is ArmState.MOVING and steps < 100:
+        m.step(0.2)
+        steps += 1
+    assert m.state is ArmState.ARRIVED and m.position_m == goal and steps == 5
+
+
 @pytest.mark.parametrize(('goal', 'speed', 'message'), [
     (0.07, 0.001, r'goal 0\.070000 m outside the travel \[-0\.02, 0\.06\] m'),
     (math.nan, 0.001, r'goal nan m: expected a finite number'),

@@ -147,6 +147,6 @@ def test_bad_start_pose_exits_1_with_the_reason(ros_env) -> None:
     import sys
     result = subprocess.run([sys.executable, '-m', 'ctsdr_tools.sim_arm', '--ros-args', '-p',
                              'start_quat_xyzw:=[0.0, 0.0, 0.0, 0.0]'], env=ros_env,
-                            capture_output=True, text=True, timeout=60)
+                            capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 1
     assert 'sim_arm: start pose quaternion [0.0, 0.0, 0.0, 0.0]' in result.stderr

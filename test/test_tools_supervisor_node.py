@@ -132,7 +132,7 @@ def test_drive_active_again_while_tripped_is_stopped_again(rclpy_context) -> Non
     try:
         assert spin_until(executor, lambda: len(drive.stop_calls) >= 3, 10.0)
         assert kinds(drive.events).count('restop') >= 2 and kinds(drive.events).count('trip') == 1
-        gaps = [b - a for a, b in zip(drive.stop_calls, drive.stop_calls[1:])]
+        gaps = [b - a for a, b in zip(drive.stop_calls, drive.stop_calls[1:], strict=False)]
         assert all(g >= 0.25 for g in gaps)                   # not a storm of stops
         drive.drill_rad_s = 0.0
         count = len(drive.stop_calls)
@@ -171,7 +171,7 @@ def test_bad_parameters_are_refused_by_name(rclpy_context, overrides, message) -
 def test_bad_parameter_exits_1_with_the_reason(ros_env) -> None:
     result = subprocess.run([sys.executable, '-m', 'ctsdr_tools.supervisor_node', '--ros-args',
                              '-p', 'tip_error_margin_m:=-1.0'], env=ros_env,
-                            capture_output=True, text=True, timeout=60)
+                            capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 1
     assert 'supervisor: tip_error_margin_m = -1.0: expected a finite number > 0' in \
         result.stderr
