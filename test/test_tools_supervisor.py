@@ -110,16 +110,21 @@ def context_node(context):
 SHAPE_NODE = ('shape_node', 'ctsdr_shape.shape_node', {'planned_enabled': False})
 
 
+def mock_odisi(port: int) -> tuple[str, str, dict]:
+    return 'mock_odisi', 'ctsdr_interrogator.mock_odisi_node', {'port': port,
+                                                                'tube_radius_m': 0.05}
+
+
 @contextmanager
 def simulated_rig(backend, env: dict[str, str], log_dir: Path,
-                  supervisor: dict | None = None) -> Iterator[ProcessGroup]:
-    port = free_tcp_port()
+                  supervisor: dict | None = None, port: int | None = None
+                  ) -> Iterator[ProcessGroup]:
+    port = port or free_tcp_port()
     with ProcessGroup(log_dir, env=env) as group:
         # The loaded 2-core box runs seven processes here: the demo's 1 s drive watchdog.
         group.start_node('drive_node', 'ctsdr_drive.drive_node',
                          {'port': backend.port, 'watchdog_ms': 1000})
-        group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
-                         {'port': port, 'tube_radius_m': 0.05})
+        group.start_node(*mock_odisi(port))
         group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
                          {'host': '127.0.0.1', 'port': port})
         group.start_node(*SHAPE_NODE)
@@ -249,6 +254,42 @@ def test_tip_error_beyond_the_margin_trips_until_it_is_back(rclpy_context, ros_e
             res = op.call('supervisor/reset')
             assert res.success, res.message
             assert op.call('drive_node/drill', True).success     # the rig works after reset
+            assert len(op.trips()) == 1
+    finally:
+        op.destroy()
+        backend.close()
+
+
+def test_interrogator_loss_trips_and_reset_waits_for_the_link(rclpy_context, ros_env,
+                                                               tmp_path) -> None:
+    """kill -9 of the mock ODiSI mid-move: odisi_node reports the link down at once."""
+    backend = make_backend('sim')
+    op = Operator(rclpy_context)
+    port = free_tcp_port()
+    try:
+        with simulated_rig(backend, ros_env, tmp_path / 'logs', port=port) as group:
+            start_drilling_insertion(op, group, backend)
+            mock = process_named(group, 'mock_odisi')
+            os.kill(mock.popen.pid, signal.SIGKILL)
+            mock.popen.wait(timeout=5)
+            group.processes.remove(mock)
+            mock.log_file.close()
+            op.spin(lambda: op.trips(), 10.0, 'a trip')
+            trip = op.trips()[0]
+            # the link state arrives within ms of the FIN; shapes stop at the same moment, so
+            # the 100 ms shape timeout can only be second
+            assert trip['cause'] == 'interrogator_lost' and trip['value'] == 'disconnected', trip
+            op.spin(lambda: not backend.probe().drill_on
+                    and backend.probe().t - backend.probe().last_step_t > 0.3, 10.0,
+                    'drill and stage stopped')
+            res = op.call('supervisor/reset')
+            assert not res.success and 'interrogator_lost' in res.message
+            group.start_node(*mock_odisi(port))             # the instrument is back
+            shapes = op.shapes
+            # odisi_node holds frames until the next periodic metadata (<= 5 s)
+            op.spin(lambda: op.shapes > shapes + 10, 60.0, 'shapes again', group.check_alive)
+            res = op.call('supervisor/reset')
+            assert res.success, res.message
             assert len(op.trips()) == 1
     finally:
         op.destroy()
