@@ -131,6 +131,8 @@ class SupervisorNode(Node):
         self._last_stop_s = -math.inf
         self._last_stop_result = ''
         self._published_state = ''
+        self._publishers_checked_s = -math.inf
+        self._state_topic_resolved = self.resolve_topic_name(state_topic) if state_topic else ''
         self._publish_state()
         self.create_timer(check_period_s, self._check)
         self.create_timer(diagnostics_period_s, self._publish_diagnostics)
@@ -172,9 +174,12 @@ class SupervisorNode(Node):
     # -- checking and stopping ----------------------------------------------------------------
     def _check(self) -> None:
         now = time.monotonic()
-        if self._state_topic:
-            self.interlocks.on_interrogator_publishers(
-                now, self.count_publishers(self._resolved(self._state_topic)))
+        # A graph query is costly next to the check itself, and DDS notices a dead
+        # publisher only after its lease anyway (seconds): a few times a second is enough.
+        if self._state_topic and now - self._publishers_checked_s >= 0.25:
+            self._publishers_checked_s = now
+            self.interlocks.on_interrogator_publishers(now, self.count_publishers(
+                self._state_topic_resolved))
         trip = self.interlocks.check(now)
         if trip is not None:
             self._on_trip(trip, now)
@@ -184,9 +189,6 @@ class SupervisorNode(Node):
             self._request_stop(now)
         self._watch_stop(now)
         self._publish_state()
-
-    def _resolved(self, topic: str) -> str:
-        return self.resolve_topic_name(topic)
 
     def _on_trip(self, trip: Trip, now: float) -> None:
         # Stop first, report after: the service call goes out before any logging.
