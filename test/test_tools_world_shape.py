@@ -183,3 +183,42 @@ def test_config_file_loads_with_the_declared_types(rclpy_context) -> None:
                                    [0.0, 0.0, 1.0], atol=1e-12)     # insertion = tool axis
     finally:
         node.destroy_node()
+
+
+def test_static_chain_messages_where_tf2_exists(rclpy_context, monkeypatch) -> None:
+    """The native-install branch, here with a stand-in for tf2_ros (not on PyPI).
+
+    Only the broadcaster is replaced; what is checked is the TransformStamped list the node
+    builds from its parameters: frames, parent before child, unit quaternions with w >= 0.
+    """
+    import sys
+    import types
+
+    from ctsdr_tools.world_shape_node import WorldShapeNode
+    sent: list = []
+
+    class Broadcaster:
+        def __init__(self, node) -> None:
+            self.node = node
+
+        def sendTransform(self, transforms) -> None:  # noqa: N802 - tf2_ros's name
+            sent.extend(transforms)
+
+    module = types.ModuleType('tf2_ros.static_transform_broadcaster')
+    module.StaticTransformBroadcaster = Broadcaster
+    monkeypatch.setitem(sys.modules, 'tf2_ros', types.ModuleType('tf2_ros'))
+    monkeypatch.setitem(sys.modules, 'tf2_ros.static_transform_broadcaster', module)
+    node = WorldShapeNode(context=rclpy_context, parameter_overrides=[
+        Parameter('mount_in_flange_xyz_m', value=[0.0, 0.0, 0.05]),
+        Parameter('mount_in_flange_quat_xyzw', value=[0.0, 0.0, 0.0, -2.0])])
+    try:
+        assert [(t.header.frame_id, t.child_frame_id) for t in sent] == [
+            ('lbr_link_ee', 'ctsdr_mount'), ('ctsdr_mount', 'ctsdr_base')]
+        flange = sent[0].transform
+        assert (flange.translation.z, flange.rotation.w) == (0.05, 1.0)   # -2 w: normalised
+        base = sent[1].transform.rotation
+        assert base.y == pytest.approx(-math.sqrt(0.5)) and base.w == pytest.approx(
+            math.sqrt(0.5))
+        assert node.static_tf == 'published: lbr_link_ee -> ctsdr_mount -> ctsdr_base'
+    finally:
+        node.destroy_node()
