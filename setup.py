@@ -33,6 +33,9 @@ setup(
             'sim_stage = ctsdr_drive.sim_stage:main',
             'bag_recorder = ctsdr_bag.recorder_node:main',
             'bag_player = ctsdr_bag.player_node:main',
+            'supervisor = ctsdr_tools.supervisor_node:main',
+            'shape_world = ctsdr_tools.world_shape_node:main',
+            'sim_arm = ctsdr_tools.sim_arm:main',
         ],
     },
 )
