@@ -33,6 +33,7 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- ctsdr_bag: MCAP writing with time-bounded chunks (pip: mcap==1.6.0) -->
   <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>python3-ruamel.yaml</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

@@ -9,12 +9,14 @@ drive, started first, is stopped last, after everything that could command it.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Mapping
+from typing import IO, Callable, Mapping
 
 
 class BringupError(RuntimeError):
@@ -35,6 +37,33 @@ class ManagedProcess:
         except OSError:
             return ''
         return '\n'.join(text.splitlines()[-lines:])
+
+    def wait_for_log(self, pattern: str, timeout_s: float,
+                     check: Callable[[], None] | None = None) -> re.Match[str]:
+        """The first match of `pattern` in the process's log, waiting up to `timeout_s`.
+
+        How a server started on port 0 tells its port (mock_odisi logs "listening on
+        HOST:PORT"): nothing picks a port that another process could take first.
+        """
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                match = regex.search(self.log_path.read_text(errors='replace'))
+            except OSError:
+                match = None
+            if match is not None:
+                return match
+            code = self.popen.poll()
+            if code is not None:
+                raise BringupError(f'{self.name} exited with {code} before its log showed '
+                                   f'{pattern!r}:\n{self.log_tail()}')
+            if check is not None:
+                check()
+            if time.monotonic() > deadline:
+                raise BringupError(f'{self.name}: no {pattern!r} in its log within '
+                                   f'{timeout_s:.0f} s:\n{self.log_tail()}')
+            time.sleep(0.02)
 
 
 def ros_parameter_args(parameters: Mapping[str, object]) -> list[str]:
@@ -116,3 +145,20 @@ class ProcessGroup:
 
     def __exit__(self, *exc_info) -> None:
         self.stop_all()
+
+
+MOCK_ODISI_LISTENING = r'mock ODiSI listening on [0-9.]+:(\d+)'
+
+
+def start_mock_odisi(group: ProcessGroup, parameters: Mapping[str, object] = {}, *,
+                     port: int = 0, name: str = 'mock_odisi',
+                     timeout_s: float = 30.0) -> tuple[ManagedProcess, int]:
+    """Start mock_odisi and return it with the port it bound (read from its log).
+
+    Port 0 (the default) lets the kernel choose; a restart passes the port of the first
+    run, so a client configured with it finds the instrument again.
+    """
+    process = group.start_node(name, 'ctsdr_interrogator.mock_odisi_node',
+                               {**parameters, 'port': port})
+    match = process.wait_for_log(MOCK_ODISI_LISTENING, timeout_s, group.check_alive)
+    return process, int(match.group(1))

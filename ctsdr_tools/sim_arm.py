@@ -33,26 +33,26 @@ class SimArmNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('sim_arm', **kwargs)
         self._world_frame = declare(self, 'world_frame', 'world',
-                                    'frame_id of arm_pose (the arm base / world)', True)
+                                    'frame_id of arm_pose (the arm base / world)', read_only=True)
         self.reference = RigidTransform.from_xyz_quat(
             declare(self, 'start_xyz_m', [0.6, 0.0, 0.3],
-                    'mount position at start (the reference pose), m', True),
+                    'mount position at start (the reference pose), m', read_only=True),
             declare(self, 'start_quat_xyzw', [0.0, math.sqrt(0.5), 0.0, math.sqrt(0.5)],
                     'mount orientation at start (x, y, z, w); default: tool axis along world '
-                    '+x', True), what='start pose')
+                    '+x', read_only=True), what='start pose')
         self.tool_axis = unit_axis(declare(self, 'tool_axis_in_mount', [0.0, 0.0, 1.0],
-                                           'tool (insertion) axis in ctsdr_mount', True))
+                                           'tool (insertion) axis in ctsdr_mount', read_only=True))
         self.motion = ToolAxisMotion(ArmLimits(
             min_position_m=declare(self, 'min_position_m', -0.020,
-                                   'lowest tool-axis position accepted, m', True),
+                                   'lowest tool-axis position accepted, m', read_only=True),
             max_position_m=declare(self, 'max_position_m', 0.060,
-                                   'highest tool-axis position accepted, m', True),
+                                   'highest tool-axis position accepted, m', read_only=True),
             max_speed_mps=declare(self, 'max_speed_mps', 0.005,
-                                  'fastest tool-axis speed accepted, m/s', True)))
+                                  'fastest tool-axis speed accepted, m/s', read_only=True)))
         self._default_speed_mps = declare(self, 'default_speed_mps', 0.0015,
                                           'speed of a goal without velocity, m/s (paper: '
-                                          '1.5 mm/s)', True)
-        rate_hz = declare(self, 'rate_hz', 50.0, 'arm_pose and tool_state rate, Hz', True)
+                                          '1.5 mm/s)', read_only=True)
+        rate_hz = declare(self, 'rate_hz', 50.0, 'arm_pose and tool_state rate, Hz', read_only=True)
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
             raise FramesError(f'rate_hz = {rate_hz!r}: expected 1 to 1000 Hz')
 

@@ -55,50 +55,50 @@ class SupervisorNode(Node):
         super().__init__('supervisor', **kwargs)
         self.config = InterlockConfig(
             shape_timeout_s=declare(self, 'shape_timeout_s', 0.100,
-                                    'trip when no shape arrived for this long, s', True),
+                                    'trip when no shape arrived for this long, s', read_only=True),
             tip_error_margin_m=declare(self, 'tip_error_margin_m', 0.002,
-                                       'trip when tip_error exceeds this, m (paper: 2 mm)', True),
+                                       'trip when tip_error exceeds this, m (paper: 2 mm)', read_only=True),
             tip_error_frames=declare(self, 'tip_error_frames', 3,
                                      'consecutive tip_error samples above the margin to trip',
-                                     True, int_range=(1, 100)),
+                                     read_only=True, int_range=(1, 100)),
             tip_error_max_age_s=declare(self, 'tip_error_max_age_s', 0.5,
-                                        'tip_error samples older than this are ignored, s', True),
+                                        'tip_error samples older than this are ignored, s', read_only=True),
             max_refused_frames=declare(self, 'max_refused_frames', 3,
                                        'refused strain frames within refused_window_s to trip',
-                                       True, int_range=(1, 1000)),
+                                       read_only=True, int_range=(1, 1000)),
             refused_window_s=declare(self, 'refused_window_s', 1.0,
-                                     'window for counting refused strain frames, s', True),
+                                     'window for counting refused strain frames, s', read_only=True),
             arming=parse_arming(declare(self, 'arming', 'motion',
                                         "'motion': armed while the stage moves or the drill "
-                                        "spins (joint_states); 'always'", True)),
+                                        "spins (joint_states); 'always'", read_only=True)),
             arm_insertion_speed_mps=declare(self, 'arm_insertion_speed_mps', 1e-5,
-                                            'insertion speed above which it arms, m/s', True),
+                                            'insertion speed above which it arms, m/s', read_only=True),
             arm_drill_speed_rad_s=declare(self, 'arm_drill_speed_rad_s', 0.5,
-                                          'drill speed above which it arms, rad/s', True),
+                                          'drill speed above which it arms, rad/s', read_only=True),
             disarm_delay_s=declare(self, 'disarm_delay_s', 0.5,
-                                   'stays armed this long after the drive went still, s', True),
+                                   'stays armed this long after the drive went still, s', read_only=True),
             restop_after_s=declare(self, 'restop_after_s', 1.0,
                                    'tripped and the drive active again this long after the '
-                                   'last stop: stop again, s', True))
+                                   'last stop: stop again, s', read_only=True))
         self.interlocks = Interlocks(self.config)
         drive = declare(self, 'drive_node', 'drive_node',
                         'name (relative or absolute) of the drive node whose services stop it',
-                        True)
+                        read_only=True)
         self._stop_timeout_s = declare(self, 'stop_timeout_s', 0.3,
                                        'the stop service must answer within this, else e-stop, s',
-                                       True)
+                                       read_only=True)
         self._insertion_joint = declare(self, 'insertion_joint', 'ctsdr_insertion',
-                                        'joint_states name of the insertion stage', True)
+                                        'joint_states name of the insertion stage', read_only=True)
         self._drill_joint = declare(self, 'drill_joint', 'ctsdr_drill',
-                                    'joint_states name of the drill', True)
+                                    'joint_states name of the drill', read_only=True)
         state_topic = declare(self, 'interrogator_state_topic', 'odisi_node/state',
-                              "odisi_node's link state topic; '' = not watched", True)
+                              "odisi_node's link state topic; '' = not watched", read_only=True)
         strain_topic = declare(self, 'strain_topic', 'strain',
-                               "strain topic matched against shapes; '' = not watched", True)
+                               "strain topic matched against shapes; '' = not watched", read_only=True)
         check_period_s = declare(self, 'check_period_s', 0.02, 'interlock check period, s',
-                                 True)
+                                 read_only=True)
         diagnostics_period_s = declare(self, 'diagnostics_period_s', 1.0,
-                                       '/diagnostics period, s', True)
+                                       '/diagnostics period, s', read_only=True)
         for name, value in (('stop_timeout_s', self._stop_timeout_s),
                             ('check_period_s', check_period_s),
                             ('diagnostics_period_s', diagnostics_period_s)):

@@ -74,30 +74,30 @@ class WorldShapeNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('shape_world', **kwargs)
         self._base_frame = declare(self, 'base_frame', 'ctsdr_base',
-                                   'frame of incoming shape and tip (shape_node frame_id)', True)
+                                   'frame of incoming shape and tip (shape_node frame_id)', read_only=True)
         self._mount_frame = declare(self, 'mount_frame', 'ctsdr_mount',
-                                    'frame whose pose arm_pose carries', True)
+                                    'frame whose pose arm_pose carries', read_only=True)
         self._flange_frame = declare(self, 'flange_frame', 'lbr_link_ee',
-                                     "the arm's flange frame (parent of mount_frame)", True)
+                                     "the arm's flange frame (parent of mount_frame)", read_only=True)
         self.T_mount_base = RigidTransform.from_xyz_quat(
             declare(self, 'base_in_mount_xyz_m', [0.0, 0.0, 0.0],
-                    'position of ctsdr_base in ctsdr_mount, m', True),
+                    'position of ctsdr_base in ctsdr_mount, m', read_only=True),
             declare(self, 'base_in_mount_quat_xyzw', [0.0, -math.sqrt(0.5), 0.0, math.sqrt(0.5)],
                     'orientation of ctsdr_base in ctsdr_mount (x, y, z, w); default: base +x '
-                    "along the mount's +z (the tool axis)", True), what='base_in_mount')
+                    "along the mount's +z (the tool axis)", read_only=True), what='base_in_mount')
         self.T_flange_mount = RigidTransform.from_xyz_quat(
             declare(self, 'mount_in_flange_xyz_m', [0.0, 0.0, 0.0],
-                    'position of ctsdr_mount in lbr_link_ee, m (CAD or hand-eye)', True),
+                    'position of ctsdr_mount in lbr_link_ee, m (CAD or hand-eye)', read_only=True),
             declare(self, 'mount_in_flange_quat_xyzw', [0.0, 0.0, 0.0, 1.0],
-                    'orientation of ctsdr_mount in lbr_link_ee (x, y, z, w)', True),
+                    'orientation of ctsdr_mount in lbr_link_ee (x, y, z, w)', read_only=True),
             what='mount_in_flange')
         self._max_age_s = declare(self, 'max_pose_age_s', 0.1,
                                   'refuse a shape with no arm pose this close to its stamp, s',
-                                  True)
-        keep_s = declare(self, 'pose_history_s', 2.0, 'arm poses kept for lookup, s', True)
+                                  read_only=True)
+        keep_s = declare(self, 'pose_history_s', 2.0, 'arm poses kept for lookup, s', read_only=True)
         publish_tf = declare(self, 'publish_static_tf', True,
-                             'publish the static chain on /tf_static when tf2_ros exists', True)
-        period_s = declare(self, 'diagnostics_period_s', 1.0, '/diagnostics period, s', True)
+                             'publish the static chain on /tf_static when tf2_ros exists', read_only=True)
+        period_s = declare(self, 'diagnostics_period_s', 1.0, '/diagnostics period, s', read_only=True)
         if not (math.isfinite(self._max_age_s) and self._max_age_s > 0.0):
             raise FramesError(f'max_pose_age_s = {self._max_age_s!r}: expected > 0 s')
         self.history = PoseHistory(keep_s=keep_s)

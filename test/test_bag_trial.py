@@ -16,7 +16,7 @@ from bag_helpers import header_stamp_ns, only_bag, read_topic, wait_for
 
 from ctsdr_bag.info import bag_info
 from ctsdr_bag.reprocess import reprocess
-from ctsdr_tools.bringup import ProcessGroup, free_tcp_port
+from ctsdr_tools.bringup import ProcessGroup, start_mock_odisi
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -57,9 +57,7 @@ def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
         assert wait_for(link.exists, 15.0)
         group.start_node('drive_node', 'ctsdr_drive.drive_node',
                          {'port': str(link), 'insertion_speed_mps': 0.005, 'watchdog_ms': 1000})
-        port = free_tcp_port()
-        group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
-                         {'port': port, 'tube_radius_m': 0.039})
+        _, port = start_mock_odisi(group, {'tube_radius_m': 0.039})
         group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
                          {'host': '127.0.0.1', 'port': port})
         group.start_node('shape_node', 'ctsdr_shape.shape_node', SHAPE_PARAMS)

@@ -38,11 +38,15 @@ DEPENDENCIES: dict[str, Dependency] = {
     'matplotlib': Dependency('python3-matplotlib', 'matplotlib'),
     'orjson': Dependency('python3-orjson', 'orjson'),
     'rosbags': Dependency('python3-rosbags-pip', 'rosbags'),
+    # ctsdr_bag: the MCAP writer with time-bounded chunks, and metadata.yaml as rosbags reads it
+    'mcap': Dependency('python3-mcap-pip', 'mcap'),
+    'ruamel': Dependency('python3-ruamel.yaml', 'ruamel.yaml'),
     # no rosdep key exists; checksum.py falls back to its table CRC (slower, same result)
     'fastcrc': Dependency(None, 'fastcrc', optional=True),
     'rclpy': Dependency('rclpy', 'ros-jazzy-rclpy'),
     'rcl_interfaces': Dependency('rcl_interfaces', 'ros-jazzy-rclpy'),
     'builtin_interfaces': Dependency('builtin_interfaces', 'ros-jazzy-rclpy'),
+    'rosgraph_msgs': Dependency('rosgraph_msgs', 'ros-jazzy-rclpy'),
     'std_msgs': Dependency('std_msgs', COMMON_INTERFACES),
     'geometry_msgs': Dependency('geometry_msgs', COMMON_INTERFACES),
     'nav_msgs': Dependency('nav_msgs', COMMON_INTERFACES),
@@ -54,6 +58,7 @@ DEPENDENCIES: dict[str, Dependency] = {
     'launch': Dependency('launch', NATIVE_ONLY),
     'launch_ros': Dependency('launch_ros', NATIVE_ONLY),
     'ament_index_python': Dependency('ament_index_python', NATIVE_ONLY),
+    'tf2_ros': Dependency('tf2_ros', NATIVE_ONLY),
 }
 TEST_DEPENDENCIES: dict[str, Dependency] = {
     'pytest': Dependency('python3-pytest', 'pytest'),

@@ -26,7 +26,7 @@ from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_tools.bringup import ProcessGroup, free_tcp_port
+from ctsdr_tools.bringup import MOCK_ODISI_LISTENING, ProcessGroup, start_mock_odisi
 from drive_backends import make_backend
 from ros_helpers import spin_until
 
@@ -110,21 +110,17 @@ def context_node(context):
 SHAPE_NODE = ('shape_node', 'ctsdr_shape.shape_node', {'planned_enabled': False})
 
 
-def mock_odisi(port: int) -> tuple[str, str, dict]:
-    return 'mock_odisi', 'ctsdr_interrogator.mock_odisi_node', {'port': port,
-                                                                'tube_radius_m': 0.05}
+MOCK_PARAMS = {'tube_radius_m': 0.05}
 
 
 @contextmanager
 def simulated_rig(backend, env: dict[str, str], log_dir: Path,
-                  supervisor: dict | None = None, port: int | None = None
-                  ) -> Iterator[ProcessGroup]:
-    port = port or free_tcp_port()
+                  supervisor: dict | None = None) -> Iterator[ProcessGroup]:
     with ProcessGroup(log_dir, env=env) as group:
         # The loaded 2-core box runs seven processes here: the demo's 1 s drive watchdog.
         group.start_node('drive_node', 'ctsdr_drive.drive_node',
                          {'port': backend.port, 'watchdog_ms': 1000})
-        group.start_node(*mock_odisi(port))
+        _, port = start_mock_odisi(group, MOCK_PARAMS)
         group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
                          {'host': '127.0.0.1', 'port': port})
         group.start_node(*SHAPE_NODE)
@@ -140,11 +136,12 @@ def start_drilling_insertion(op: Operator, group: ProcessGroup, backend, *,
                              target_m: float = 0.04) -> None:
     check = group.check_alive
     op.spin(lambda: op.joint is not None, 60.0, 'joint_states', check)
+    # shape_node publishes the deployed shape only once the stage knows its position
+    assert op.call('drive_node/zero').success
     op.spin(lambda: op.shapes > 10, 60.0, 'shapes flowing', check)
     # the supervisor is ready once it sees shapes itself (its subscriptions are matched)
     op.spin(lambda: op.state == 'DISARMED' and op.supervisor_level == DiagnosticStatus.OK,
             30.0, 'supervisor DISARMED and all clear', check)
-    assert op.call('drive_node/zero').success
     assert op.call('drive_node/drill', True).success
     op.command.publish(JointState(name=['ctsdr_insertion'], position=[target_m],
                                   velocity=[0.0015]))
@@ -265,11 +262,11 @@ def test_interrogator_loss_trips_and_reset_waits_for_the_link(rclpy_context, ros
     """kill -9 of the mock ODiSI mid-move: odisi_node reports the link down at once."""
     backend = make_backend('sim')
     op = Operator(rclpy_context)
-    port = free_tcp_port()
     try:
-        with simulated_rig(backend, ros_env, tmp_path / 'logs', port=port) as group:
+        with simulated_rig(backend, ros_env, tmp_path / 'logs') as group:
             start_drilling_insertion(op, group, backend)
             mock = process_named(group, 'mock_odisi')
+            port = int(mock.wait_for_log(MOCK_ODISI_LISTENING, 5.0).group(1))
             os.kill(mock.popen.pid, signal.SIGKILL)
             mock.popen.wait(timeout=5)
             group.processes.remove(mock)
@@ -284,7 +281,7 @@ def test_interrogator_loss_trips_and_reset_waits_for_the_link(rclpy_context, ros
                     'drill and stage stopped')
             res = op.call('supervisor/reset')
             assert not res.success and 'interrogator_lost' in res.message
-            group.start_node(*mock_odisi(port))             # the instrument is back
+            start_mock_odisi(group, MOCK_PARAMS, port=port)   # the instrument is back
             shapes = op.shapes
             # odisi_node holds frames until the next periodic metadata (<= 5 s)
             op.spin(lambda: op.shapes > shapes + 10, 60.0, 'shapes again', group.check_alive)
