@@ -73,3 +73,24 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
         rest['pose'] = poses[1:]
         out += rest.tobytes()
     return _ENCAPSULATION_CDR_LE + bytes(out)
+
+
+def serialize_planar_pose_stamped(*, stamp_ns: int, frame_id: str, x_m: float, y_m: float,
+                                  heading_rad: float, z_m: float = 0.0) -> bytes:
+    """Serialized geometry_msgs/PoseStamped of a planar pose (heading about +z).
+
+    Same layout as one pose of `serialize_planar_path`: header, zero padding to 8, then
+    position and orientation. rclpy's serializer leaves padding bytes undefined; here every
+    byte is defined, so two computations of one pose give equal bytes.
+    """
+    sec, nanosec = split_stamp_ns(stamp_ns)
+    out = bytearray(_header_bytes(sec, nanosec, frame_id.encode('utf-8')))
+    out += b'\x00' * _pad(len(out), 8)
+    qz, qw = heading_to_quaternion_z_w(np.float64(heading_rad))
+    out += np.array([x_m, y_m, z_m, 0.0, 0.0, qz, qw], dtype='<f8').tobytes()
+    return _ENCAPSULATION_CDR_LE + bytes(out)
+
+
+def serialize_float64(value: float) -> bytes:
+    """Serialized std_msgs/Float64."""
+    return _ENCAPSULATION_CDR_LE + np.array([value], dtype='<f8').tobytes()

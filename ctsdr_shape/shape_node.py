@@ -33,27 +33,25 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
-from ctsdr_shape.geometry import (InsertionGeometry, InsertionTracker, InsertionUnavailable,
-                                  plan_heading_in_base, plan_points_in_base)
+from ctsdr_shape.frame_output import FrameOutput, RefusalKind, shape_frame
+from ctsdr_shape.geometry import (InsertionGeometry, InsertionTracker, plan_heading_in_base,
+                                  plan_points_in_base)
 from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
+from ctsdr_shape.reconstruction import ReconstructionOptions, RegionOfInterest, Shape, TipDirection
 from ctsdr_shape.ros_node import describe, diagnostic_status, run
-from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
-                                        TipDirection)
-from ctsdr_shape.strain import StrainFrame
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
 from ctsdr_shape.trajectory import JTrajectory
 
 MAX_MARKER_POINTS = 256
 MALFORMED = 'malformed_message'
-INTERNAL_ERROR = 'internal_error'
 
 
 PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
@@ -206,6 +204,9 @@ class ShapeNode(Node):
         self._planned_pub = self.create_publisher(Path, 'planned_shape', latched)
         self._tip_error_pub = self.create_publisher(Float64, 'tip_error', reliable)
         self._shape_error_pub = self.create_publisher(Float64, 'shape_error', reliable)
+        self._publishers_by_topic = {
+            'shape_fiber': self._fiber_pub, 'shape': self._shape_pub, 'tip': self._tip_pub,
+            'tip_error': self._tip_error_pub, 'shape_error': self._shape_error_pub}
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
         self.create_service(Trigger, '~/reload_calibration', self._on_reload_calibration)
 
@@ -287,9 +288,20 @@ class ShapeNode(Node):
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         # Both views from every frame; the frame counts once, refused if either view was.
-        fiber_refusal = self._publish_fiber_view(frame)
-        deployed_refusal = self._publish_deployed(frame)
-        refusal = fiber_refusal or deployed_refusal   # the strain's own problem first
+        # frame_output is the one definition of the bytes, shared with `ctsdr reprocess`.
+        output = shape_frame(self.pipeline, self.insertion, frame,
+                             self.get_clock().now().nanoseconds, frame_id=self._frame_id,
+                             fiber_frame_id=self._fiber_frame_id)
+        for topic, data in output.messages.items():
+            self._publishers_by_topic[topic].publish(data)
+        if output.deployed is not None:
+            result = output.deployed
+            self._last_deployed = (result.insertion_m, result.deployed_m)
+            if result.errors is not None:
+                self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
+            self._marker_pub.publish(self._markers(frame.stamp_ns, result.shape))
+        self._log_refusals(output)
+        refusal = output.refusal   # the strain's own problem first
         if refusal is None:
             # Whole callback, publishing included: this is what must fit in a frame period.
             self.health.accepted(time.perf_counter() - started)
@@ -297,79 +309,48 @@ class ShapeNode(Node):
             self.health.refused(*refusal)
 
     def _on_joint_states(self, msg: JointState) -> None:
+        # the node's clock at reception: the same clock `_on_strain` asks the tracker with
         self.insertion.update(msg.name, msg.position, self.get_clock().now().nanoseconds)
 
-    def _publish_fiber_view(self, frame: StrainFrame) -> tuple[str, str] | None:
-        """The fiber-fixed view on shape_fiber; (reason, detail) when it was refused."""
-        try:
-            result = self.pipeline.process(frame)
-        except FrameRefused as exc:
-            self.get_logger().warning(f'strain frame refused: {exc}', throttle_duration_sec=5.0)
-            return exc.reason.value, exc.detail
-        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
-            self.pipeline.count_failure(INTERNAL_ERROR)   # process() counted it in already
-            self.get_logger().error(f'strain frame failed: {exc!r}', throttle_duration_sec=5.0)
-            return INTERNAL_ERROR, repr(exc)
-        shape = result.shape
-        self._fiber_pub.publish(serialize_planar_path(
-            stamp_ns=frame.stamp_ns, frame_id=self._fiber_frame_id, x_m=shape.x_m, y_m=shape.y_m,
-            heading_rad=shape.heading_rad))
-        return None
-
-    def _publish_deployed(self, frame: StrainFrame) -> tuple[str, str] | None:
-        """The shape where the drill is, at the insertion the stage reports now;
-        (reason, detail) when none was published."""
-        try:
-            insertion_m = self.insertion.insertion_m(self.get_clock().now().nanoseconds)
-        except InsertionUnavailable as exc:
-            self.pipeline.count_deployed_refusal(exc.problem.value)
-            return self._no_deployed_shape(exc)
-        try:
-            result = self.pipeline.process_deployed(frame, insertion_m)
-        except InsertionUnavailable as exc:   # out of travel, counted by the pipeline
-            return self._no_deployed_shape(exc)
-        except FrameRefused as exc:
-            self.get_logger().warning(f'deployed shape refused: {exc}',
+    def _log_refusals(self, output: FrameOutput) -> None:
+        """One throttled log line per kind of refusal (each call site throttles on its own)."""
+        fiber, deployed = output.fiber_refusal, output.deployed_refusal
+        if fiber is not None:
+            if fiber.kind is RefusalKind.FAILED:
+                self.get_logger().error(f'strain frame failed: {fiber.error!r}',
+                                        throttle_duration_sec=5.0)
+            else:
+                self.get_logger().warning(f'strain frame refused: {fiber.error}',
+                                          throttle_duration_sec=5.0)
+        if deployed is None:
+            return
+        if deployed.kind is RefusalKind.NO_INSERTION:
+            self.get_logger().warning(f'no deployed shape: {deployed.error}',
                                       throttle_duration_sec=5.0)
-            return exc.reason.value, f'deployed: {exc.detail}'
-        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
-            self.pipeline.count_deployed_refusal(INTERNAL_ERROR)
-            self.get_logger().error(f'deployed shape failed: {exc!r}', throttle_duration_sec=5.0)
-            return INTERNAL_ERROR, repr(exc)
-        self._last_deployed = (result.insertion_m, result.deployed_m)
-        shape = result.shape
-        self._shape_pub.publish(serialize_planar_path(
-            stamp_ns=frame.stamp_ns, frame_id=self._frame_id, x_m=shape.x_m, y_m=shape.y_m,
-            heading_rad=shape.heading_rad))
-        tip = PoseStamped()
-        set_stamp_ns(tip.header.stamp, frame.stamp_ns)
-        tip.header.frame_id = self._frame_id
-        tip.pose.position.x, tip.pose.position.y = float(shape.x_m[-1]), float(shape.y_m[-1])
-        qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
-        tip.pose.orientation.z, tip.pose.orientation.w = float(qz), float(qw)
-        self._tip_pub.publish(tip)
-        self._marker_pub.publish(self._markers(tip, shape.x_m, shape.y_m))
-        if result.errors is not None:
-            self._tip_error_pub.publish(Float64(data=result.errors.tip_error_m))
-            self._shape_error_pub.publish(Float64(data=result.errors.shape_error_m))
-            self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
-        return None
+        elif deployed.kind is RefusalKind.FAILED:
+            self.get_logger().error(f'deployed shape failed: {deployed.error!r}',
+                                    throttle_duration_sec=5.0)
+        else:
+            self.get_logger().warning(f'deployed shape refused: {deployed.error}',
+                                      throttle_duration_sec=5.0)
 
-    def _no_deployed_shape(self, exc: InsertionUnavailable) -> tuple[str, str]:
-        self.get_logger().warning(f'no deployed shape: {exc}', throttle_duration_sec=5.0)
-        return exc.problem.value, exc.detail
-
-    def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
+    def _markers(self, stamp_ns: int, shape: Shape) -> MarkerArray:
+        x_m, y_m = shape.x_m, shape.y_m
+        header = Header(frame_id=self._frame_id)
+        set_stamp_ns(header.stamp, stamp_ns)
         step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))
         index = np.unique(np.concatenate((np.arange(0, x_m.size, step), [x_m.size - 1])))
-        line = Marker(header=tip.header, ns='ctsdr_shape', id=0, type=Marker.LINE_STRIP,
+        line = Marker(header=header, ns='ctsdr_shape', id=0, type=Marker.LINE_STRIP,
                       action=Marker.ADD)
         line.pose.orientation.w = 1.0
         line.scale.x = 0.001
         line.color.r, line.color.g, line.color.b, line.color.a = 0.1, 0.6, 1.0, 1.0
         line.points = [Point(x=float(x), y=float(y)) for x, y in zip(x_m[index], y_m[index])]
-        tip_marker = Marker(header=tip.header, ns='ctsdr_shape', id=1, type=Marker.SPHERE,
-                            action=Marker.ADD, pose=tip.pose)
+        tip_marker = Marker(header=header, ns='ctsdr_shape', id=1, type=Marker.SPHERE,
+                            action=Marker.ADD)
+        tip_marker.pose.position.x, tip_marker.pose.position.y = float(x_m[-1]), float(y_m[-1])
+        qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
+        tip_marker.pose.orientation.z, tip_marker.pose.orientation.w = float(qz), float(qw)
         tip_marker.scale.x = tip_marker.scale.y = tip_marker.scale.z = 0.002
         tip_marker.color.r, tip_marker.color.a = 1.0, 1.0
         return MarkerArray(markers=[line, tip_marker])

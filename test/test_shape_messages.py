@@ -124,3 +124,22 @@ def test_numpy_path_equals_rclpy_serialization(n: int, frame_id: str, stamp_ns: 
     # Same length as rclpy's own bytes (padding content differs: Fast CDR leaves it unset)
     assert len(ours) == len(serialize_message(reference))
     assert deserialize_message(ours, Path) == reference
+
+
+@settings(max_examples=60, deadline=None)
+@given(frame_id=st.text(st.characters(exclude_characters='\x00', exclude_categories=('Cs',)),
+                        max_size=12),
+       stamp_ns=st.integers(0, (2 ** 31 - 1) * 1_000_000_000),
+       xyh=st.tuples(*[st.floats(-1.0, 1.0)] * 3))
+def test_numpy_tip_and_error_equal_rclpy_serialization(frame_id: str, stamp_ns: int,
+                                                       xyh: tuple[float, float, float]) -> None:
+    from std_msgs.msg import Float64
+
+    from ctsdr_shape.path_cdr import serialize_float64, serialize_planar_pose_stamped
+    x, y, heading = xyh
+    ours = serialize_planar_pose_stamped(stamp_ns=stamp_ns, frame_id=frame_id, x_m=x, y_m=y,
+                                         heading_rad=heading)
+    reference = _reference_path(stamp_ns, frame_id, [x], [y], [heading]).poses[0]
+    assert len(ours) == len(serialize_message(reference))
+    assert deserialize_message(ours, PoseStamped) == reference
+    assert serialize_float64(x) == serialize_message(Float64(data=x))
