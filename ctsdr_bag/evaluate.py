@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.trial_data import TrialData, load_trial
+from ctsdr_bag.trial_data import InsertionReplay, TrialData, load_trial
 from ctsdr_interrogator.sensing_model import TUBE_RADII_M as MOCK_TUBE_RADII_M
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
@@ -257,13 +257,10 @@ def evaluate_frames(trial: TrialData, pipeline: ShapePipeline,
                           np.array([f.stamp_ns for f in trial.frames], dtype=np.int64),
                           nan.copy(), nan.copy(), nan.copy(), nan.copy(), np.full((n, 2), np.nan),
                           [None] * n, Counter())
-    joints = trial.joints
-    j = 0
+    replay = InsertionReplay(trial.joints, tracker)   # the same rule as `ctsdr reprocess`
     for i, frame in enumerate(trial.frames):
         now = int(trial.strain_log_ns[i])
-        while j < joints.log_time_ns.size and joints.log_time_ns[j] <= now:
-            tracker.update(joints.names[j], joints.positions[j], int(joints.log_time_ns[j]))
-            j += 1
+        replay.advance_to(now)
         try:
             insertion = tracker.insertion_m(now)
             result = pipeline.process_deployed(frame, insertion)

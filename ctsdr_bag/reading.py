@@ -3,7 +3,10 @@
 Reads what `ros2 bag record` writes (MCAP and sqlite3, format versions up to 9), what
 our recorder writes and what `ctsdr import-odisi` writes, through rosbags' Reader.
 Every failure becomes a BagError that names the bag and says what to do (most often:
-`ctsdr bag recover`). No ROS imports.
+`ctsdr bag recover`). `deserialize` decodes a stored message with rosbags' Jazzy typestore,
+tolerating the alignment padding rmw_fastrtps leaves after the last field. This is the one
+reading path of ctsdr_bag: info, player, reprocess and `trial_data` (evaluate, plot,
+export, in-situ) all read through it. No ROS imports.
 """
 from __future__ import annotations
 
@@ -13,9 +16,15 @@ from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple
 
 from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.layout import METADATA_FILE
+
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+#: rmw_fastrtps pads a serialized message to a multiple of 8 bytes
+MAX_TRAILING_PADDING = 7
 
 
 class BagMessage(NamedTuple):
@@ -51,8 +60,8 @@ def open_bag(path: str | Path) -> Iterator[Reader]:
         raise BagError(f'{path}: is a file; a bag is the directory that holds {METADATA_FILE} '
                        'and the storage files')
     if not (path / METADATA_FILE).exists():
-        raise BagError(f'{path}: no {METADATA_FILE}; if its recorder died, run '
-                       f'`ctsdr bag recover {path}`')
+        raise BagError(f'{path}: not a rosbag2 bag (no {METADATA_FILE}); if its recorder '
+                       f'died, run `ctsdr bag recover {path}`')
     try:
         reader = Reader(path)
         reader.open()
@@ -92,3 +101,22 @@ def header_stamp_ns(raw: bytes) -> int | None:
     order = '<' if raw[1] in (1, 3) else '>'   # encapsulation id: CDR_LE = 1, PL_CDR_LE = 3
     sec, nanosec = struct.unpack_from(order + 'iI', raw, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+def deserialize(raw: bytes | memoryview, msgtype: str):
+    """CDR bytes -> rosbags message, accepting the rmw's trailing alignment padding.
+
+    rmw_fastrtps (Jazzy) pads a serialized message to 8 bytes, so `ros2 bag record` stores
+    up to 7 bytes past the last field; rosbags' `deserialize_cdr` refuses more than 3
+    (measured: a JointState of one joint serialized by rclpy is 4 bytes longer than
+    rosbags' own encoding). Same decoder, tolerance 7. Raises ValueError (or rosbags'
+    SerdeError) for bytes that are not a `msgtype`.
+    """
+    if len(raw) < 4 or bytes(raw[:2]) not in (b'\x00\x00', b'\x00\x01'):
+        raise ValueError('invalid or unsupported CDR encapsulation')
+    msgdef = TYPESTORE.get_msgdef(msgtype)
+    decode = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
+    message, pos = decode(memoryview(raw)[4:], 0, msgdef.cls, TYPESTORE)
+    if pos + 4 + MAX_TRAILING_PADDING < len(raw):
+        raise ValueError(f'{len(raw) - pos - 4} bytes after the end of a {msgtype}')
+    return message

@@ -1,11 +1,18 @@
 """`ctsdr reprocess`: rerun shape reconstruction on recorded strain, as shape_node would live.
 
-The per-frame work is shape_node's own: the same parameter table and
-`config_from_values`/`calibration_from_value`, rclpy's `deserialize_message` then
-`msg_to_frame`, `ShapePipeline.process`, `serialize_planar_path` for the Path, and the
-tip and error messages built field by field as the node builds them and serialized by
-rclpy as its publishers do. So the bytes written here are the bytes shape_node would
-have published for the same frames and calibration (a test compares them).
+The per-frame work is shape_node's own: the same parameter table,
+`config_from_values`/`tracker_from_values`/`calibration_from_value`, `msg_to_frame`, and
+`ctsdr_shape.frame_output.shape_frame`, the one function that makes the bytes shape_node
+publishes on shape_fiber, shape, tip, tip_error and shape_error. So the bytes written
+here are the bytes shape_node would have published for the same frames, joint states
+and calibration (a test compares them with a live node's).
+
+The deployed shape needs the insertion: the bag's joint_states are fed to the
+InsertionTracker in log-time order, each joint state logged at or before a strain
+frame's log time before that frame (`trial_data.InsertionReplay`, the rule `ctsdr
+evaluate` uses). The tracker's clock is the bag's log time (the recorder's reception
+time), standing in for the node's clock at reception live; so staleness
+(`joint_states_timeout_s`) is judged on the recorded arrival times.
 
 Parameters come, later ones winning, from: shape_node's defaults; the shape_node
 parameters the recorder stored in the bag (`ctsdr.parameters.shape_node`); a
@@ -24,28 +31,26 @@ from pathlib import Path
 from typing import Mapping
 
 import yaml
-from geometry_msgs.msg import PoseStamped
-from rclpy.serialization import deserialize_message, serialize_message
-from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Float64
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.layout import make_qos, read_metadata
 from ctsdr_bag.progress import progress
 from ctsdr_bag.provenance import code_version, file_sha256
-from ctsdr_bag.reading import iter_messages, open_bag
+from ctsdr_bag.reading import deserialize, iter_messages, open_bag
+from ctsdr_bag.trial_data import InsertionReplay, read_joint_series
 from ctsdr_bag.writer import BagWriter, WriterOptions
 from ctsdr_shape.errors import ShapeError
-from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
+from ctsdr_shape.frame_output import OUTPUT_TOPICS, shape_frame
 from ctsdr_shape.pipeline import ShapePipeline
-from ctsdr_shape.reconstruction import FrameRefused
-from ctsdr_shape.shape_node import PARAMETERS, calibration_from_value, config_from_values
-from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
+from ctsdr_shape.shape_node import (PARAMETERS, calibration_from_value, config_from_values,
+                                    tracker_from_values)
+from ctsdr_shape.strain_msg import msg_to_frame
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 RECORDED_PARAMETERS_KEY = 'ctsdr.parameters.shape_node'
-NEW_TOPICS = {'shape': 'nav_msgs/msg/Path', 'tip': 'geometry_msgs/msg/PoseStamped',
-              'tip_error': 'std_msgs/msg/Float64', 'shape_error': 'std_msgs/msg/Float64'}
+MALFORMED = 'malformed_message'
+#: what reprocess writes per frame: shape_node's per-frame topics, the same bytes
+NEW_TOPICS = OUTPUT_TOPICS
 
 
 def default_values() -> dict[str, object]:
@@ -127,38 +132,12 @@ def cli_values(items: list[str]) -> dict[str, object]:
 
 
 @dataclass
-class ShapeOutput:
-    """What shape_node publishes for one frame, as serialized bytes per topic name."""
-
-    messages: list[tuple[str, bytes]]
-
-
-def shape_messages(pipeline: ShapePipeline, frame_id: str, raw_strain: bytes) -> ShapeOutput:
-    """One strain message -> shape_node's outputs; raises FrameRefused/ShapeError like it."""
-    frame = msg_to_frame(deserialize_message(raw_strain, PointCloud2))
-    result = pipeline.process(frame)
-    shape = result.shape
-    out = [('shape', serialize_planar_path(stamp_ns=frame.stamp_ns, frame_id=frame_id,
-                                           x_m=shape.x_m, y_m=shape.y_m,
-                                           heading_rad=shape.heading_rad))]
-    tip = PoseStamped()
-    set_stamp_ns(tip.header.stamp, frame.stamp_ns)
-    tip.header.frame_id = frame_id
-    tip.pose.position.x, tip.pose.position.y = float(shape.x_m[-1]), float(shape.y_m[-1])
-    qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
-    tip.pose.orientation.z, tip.pose.orientation.w = float(qz), float(qw)
-    out.append(('tip', serialize_message(tip)))
-    if result.errors is not None:
-        out.append(('tip_error', serialize_message(Float64(data=result.errors.tip_error_m))))
-        out.append(('shape_error', serialize_message(Float64(data=result.errors.shape_error_m))))
-    return ShapeOutput(out)
-
-
-@dataclass
 class ReprocessReport:
     frames: int = 0
-    shapes: int = 0
-    refused: dict[str, int] = field(default_factory=dict)
+    shapes: int = 0                 # deployed shapes (on `shape`)
+    fiber_shapes: int = 0           # fiber-fixed views (on `shape_fiber`)
+    joint_states: int = 0           # joint states fed to the insertion tracker
+    refused: dict[str, int] = field(default_factory=dict)   # frames, by first reason
     copied: int = 0
     seconds: float = 0.0
     parameters: dict[str, object] = field(default_factory=dict)
@@ -221,10 +200,14 @@ def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str | No
         try:
             pipeline = ShapePipeline(calibration_from_value(calibration_file),
                                      config_from_values(values))
+            tracker = tracker_from_values(values)
         except ShapeError as exc:
             raise BagError(f'reprocess: {exc}') from None
         report.parameters = values
-        frame_id = str(values['frame_id'])
+        frame_id, fiber_frame_id = str(values['frame_id']), str(values['fiber_frame_id'])
+        joints = read_joint_series(reader, bag)   # first pass: joint states are small
+        report.joint_states = len(joints.names)
+        replay = InsertionReplay(joints, tracker)
         topic = report.strain_topic = _strain_topic(reader.connections, strain_topic, bag)
         new_names = {name: _topic_name(namespace, name) for name in NEW_TOPICS}
         existing = {c.topic for c in reader.connections}
@@ -261,19 +244,22 @@ def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str | No
                     continue
                 report.frames += 1
                 try:
-                    shaped = shape_messages(pipeline, frame_id, msg.data)
-                except FrameRefused as exc:
-                    key = exc.reason.value
-                    report.refused[key] = report.refused.get(key, 0) + 1
+                    frame = msg_to_frame(deserialize(msg.data, POINTCLOUD2))
+                except Exception:  # noqa: BLE001 - bytes that are no PointCloud2, a broken
+                    # contract (ShapeError): counted, as shape_node counts them
+                    pipeline.count_refusal(MALFORMED)
+                    report.refused[MALFORMED] = report.refused.get(MALFORMED, 0) + 1
                     continue
-                except Exception:  # noqa: BLE001 - bytes that are no PointCloud2 (rclpy's
-                    # RMWError), a broken contract (ShapeError): counted, as shape_node does
-                    report.refused['malformed_message'] = report.refused.get(
-                        'malformed_message', 0) + 1
-                    continue
-                for name, data in shaped.messages:
+                replay.advance_to(msg.log_time_ns)
+                output = shape_frame(pipeline, tracker, frame, msg.log_time_ns,
+                                     frame_id=frame_id, fiber_frame_id=fiber_frame_id)
+                for name, data in output.messages.items():
                     writer.write(new_names[name], msg.log_time_ns, data)
-                report.shapes += 1
+                report.shapes += output.deployed is not None
+                report.fiber_shapes += output.fiber is not None
+                if output.refusal is not None:
+                    key = output.refusal[0]
+                    report.refused[key] = report.refused.get(key, 0) + 1
             report.seconds = time.perf_counter() - started
             writer.close()
         except BaseException:

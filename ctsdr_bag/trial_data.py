@@ -1,10 +1,11 @@
 """One trial's bag as numpy: strain frames, the stage's joint states, recorded shapes.
 
-Reads any rosbag2 bag rosbags reads (MCAP or sqlite3; `ros2 bag record`, our recorder,
-`ctsdr import-odisi`) and deserializes only the topics evaluation needs, with rosbags'
-Jazzy typestore (no ROS installation, no DDS). Times are the bag's receive (log) times in
-nanoseconds, which is what live shape_node compares too: when a frame arrived, which
-joint state was the latest. Every way a bag can be unusable is one BagError line.
+Reads any rosbag2 bag through `ctsdr_bag.reading` (the one reading path: MCAP or sqlite3;
+`ros2 bag record`, our recorder, `ctsdr import-odisi`; rmw padding tolerated) and
+deserializes only the topics evaluation needs (no ROS installation, no DDS). Times are
+the bag's receive (log) times in nanoseconds, which stand in for live shape_node's clock:
+when a frame arrived, which joint state was the latest (`InsertionReplay`, shared with
+`ctsdr reprocess`). Every way a bag can be unusable is one BagError line.
 """
 from __future__ import annotations
 
@@ -13,12 +14,12 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
-import yaml
-from rosbags.rosbag2 import Reader
-from rosbags.typesys import Stores, get_typestore
 
 from ctsdr_bag.errors import BagError
+from ctsdr_bag.layout import read_metadata
+from ctsdr_bag.reading import TYPESTORE, deserialize, iter_messages, open_bag
 from ctsdr_shape.errors import ShapeError
+from ctsdr_shape.geometry import InsertionTracker
 from ctsdr_shape.strain import StrainFrame
 from ctsdr_shape.strain_msg import msg_to_frame, stamp_to_ns
 
@@ -26,8 +27,8 @@ POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 PATH = 'nav_msgs/msg/Path'
 FLOAT64 = 'std_msgs/msg/Float64'
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-METADATA_FILE = 'metadata.yaml'
+__all__ = ['TYPESTORE', 'deserialize', 'InsertionReplay', 'JointSeries', 'PathSeries',
+           'TrialData', 'load_trial', 'read_joint_series']
 
 
 @dataclass
@@ -49,6 +50,40 @@ class JointSeries:
                 if j < len(vals):
                     out[i] = vals[j]
         return out
+
+    def append(self, log: list[int], log_ns: int, msg) -> None:
+        """Add one deserialized sensor_msgs/JointState logged at `log_ns`; its time goes
+        to `log` (set `log_time_ns` from it once all are in)."""
+        log.append(int(log_ns))
+        self.names.append(list(msg.name))
+        self.positions.append([float(v) for v in msg.position])
+        self.velocities.append([float(v) for v in msg.velocity])
+
+
+class InsertionReplay:
+    """Feeds an InsertionTracker the recorded joint states as the live node received them.
+
+    The rule (one for `ctsdr evaluate` and `ctsdr reprocess`): before the strain frame
+    logged at t, every joint state logged at or before t, in log-time order, each with
+    its own log time as the reception time; the tracker is then asked at t. The bag's log
+    time (the recorder's reception clock) stands in for shape_node's clock, on which live
+    both reception and the staleness check happen.
+    """
+
+    def __init__(self, joints: JointSeries, tracker: InsertionTracker) -> None:
+        self.joints = joints
+        self.tracker = tracker
+        self._order = np.argsort(joints.log_time_ns, kind='stable')
+        self._next = 0
+
+    def advance_to(self, now_ns: int) -> None:
+        joints, order = self.joints, self._order
+        while (self._next < order.size
+               and joints.log_time_ns[order[self._next]] <= now_ns):
+            k = int(order[self._next])
+            self.tracker.update(joints.names[k], joints.positions[k],
+                                int(joints.log_time_ns[k]))
+            self._next += 1
 
 
 @dataclass
@@ -90,34 +125,6 @@ class TrialData:
         return s_m, np.vstack(rows)
 
 
-def deserialize(raw: bytes | memoryview, msgtype: str):
-    """CDR bytes -> rosbags message, accepting the rmw's trailing alignment padding.
-
-    rmw_fastrtps (Jazzy) pads a serialized message to 8 bytes, so `ros2 bag record` stores
-    up to 7 bytes past the last field; rosbags' `deserialize_cdr` refuses more than 3
-    (measured: a JointState of one joint serialized by rclpy is 4 bytes longer than
-    rosbags' own encoding). Same decoder, tolerance 7.
-    """
-    if len(raw) < 4 or bytes(raw[:2]) not in (b'\x00\x00', b'\x00\x01'):
-        raise ValueError('invalid or unsupported CDR encapsulation')
-    msgdef = TYPESTORE.get_msgdef(msgtype)
-    decode = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
-    message, pos = decode(memoryview(raw)[4:], 0, msgdef.cls, TYPESTORE)
-    if pos + 4 + 7 < len(raw):
-        raise ValueError(f'{len(raw) - pos - 4} bytes after the end of a {msgtype}')
-    return message
-
-
-def _custom_data(path: Path) -> dict[str, str]:
-    try:
-        doc = yaml.safe_load((path / METADATA_FILE).read_text())
-        info = doc.get('rosbag2_bagfile_information', {}) if isinstance(doc, dict) else {}
-        custom = info.get('custom_data') or {}
-        return {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
-    except (OSError, yaml.YAMLError, AttributeError):
-        return {}
-
-
 def _pick_topic(connections, wanted: str | None, msgtype: str, default_name: str,
                 path: Path, *, required: bool) -> str | None:
     by_topic = {c.topic: c.msgtype for c in connections}
@@ -154,50 +161,57 @@ def load_trial(path: str | Path, *, strain_topic: str | None = None,
                scalar_topics: Iterable[str] = ('tip_error', 'shape_error')) -> TrialData:
     """Read one bag; BagError (one line) when it is missing, damaged, empty or mistyped."""
     path = Path(path)
-    if not path.exists():
-        raise BagError(f'{path}: no such bag')
-    if not path.is_dir() or not (path / METADATA_FILE).exists():
-        raise BagError(f'{path}: not a rosbag2 bag (a directory with {METADATA_FILE}); if '
-                       'its recorder died, run `ctsdr bag recover` on it')
-    try:
-        with Reader(path) as reader:
-            return _read(reader, path, strain_topic, joint_topic, tuple(path_topics),
-                         tuple(scalar_topics))
-    except BagError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a damaged bag
-        text = str(exc) or type(exc).__name__
-        hint = ('; run `ctsdr bag recover` on it' if 'magic' in text or 'summary' in text
-                else '')
-        raise BagError(f'{path}: cannot read the bag: {text}{hint}') from None
+    with open_bag(path) as reader:
+        return _read(reader, path, strain_topic, joint_topic, tuple(path_topics),
+                     tuple(scalar_topics))
 
 
-def _read(reader: Reader, path: Path, strain_topic: str | None, joint_topic: str,
+def joint_topic_of(connections, path: Path, joint_topic: str = 'joint_states') -> str | None:
+    """The bag's joint_states topic (by name, else its only JointState topic), or None."""
+    return _pick_topic(connections, None, JOINT_STATE, joint_topic.lstrip('/'), path,
+                       required=False)
+
+
+def read_joint_series(reader, path: Path, joint_topic: str = 'joint_states') -> JointSeries:
+    """Every joint state of the bag's joint_states topic (empty when it has none)."""
+    joints, log = JointSeries(), []
+    name = joint_topic_of(reader.connections, path, joint_topic)
+    if name is None:
+        return joints
+    for record in iter_messages(reader, topics=[name], where=str(path)):
+        try:
+            msg = deserialize(record.data, JOINT_STATE)
+        except Exception:  # noqa: BLE001 - a damaged record is skipped, as live DDS would
+            continue
+        joints.append(log, record.log_time_ns, msg)
+    joints.log_time_ns = np.asarray(log, dtype=np.int64)
+    return joints
+
+
+def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
           path_topics: tuple[str, ...], scalar_topics: tuple[str, ...]) -> TrialData:
     connections = list(reader.connections)
     strain_name = _pick_topic(connections, strain_topic, POINTCLOUD2, 'strain', path,
                               required=True)
-    joint_name = _pick_topic(connections, None, JOINT_STATE, joint_topic.lstrip('/'), path,
-                             required=False)
+    joint_name = joint_topic_of(connections, path, joint_topic)
     by_topic = {c.topic: c.msgtype for c in connections}
     wanted_paths = {t for name in path_topics for t in (name, '/' + name)
                     if by_topic.get(t) == PATH}
     wanted_scalars = {t for name in scalar_topics for t in (name, '/' + name)
                       if by_topic.get(t) == FLOAT64}
-    keep = {strain_name, joint_name} | wanted_paths | wanted_scalars
-    selected = [c for c in connections if c.topic in keep]
+    keep = {strain_name, joint_name} - {None} | wanted_paths | wanted_scalars
 
     strain_log: list[int] = []
     frames: list[StrainFrame] = []
     malformed = 0
-    joints = JointSeries()
     joint_log: list[int] = []
+    joints = JointSeries()
     paths: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in wanted_paths}
     scalars: dict[str, tuple[list, list]] = {t: ([], []) for t in wanted_scalars}
-    for connection, log_ns, raw in reader.messages(connections=selected):
-        topic = connection.topic
+    for record in iter_messages(reader, topics=keep, where=str(path)):
+        topic, log_ns = record.topic, record.log_time_ns
         try:
-            msg = deserialize(raw, connection.msgtype)
+            msg = deserialize(record.data, record.msgtype)
         except Exception:  # noqa: BLE001 - a damaged record is counted, not fatal
             if topic == strain_name:
                 malformed += 1
@@ -210,10 +224,7 @@ def _read(reader: Reader, path: Path, strain_topic: str | None, joint_topic: str
                 continue
             strain_log.append(int(log_ns))
         elif topic == joint_name:
-            joint_log.append(int(log_ns))
-            joints.names.append(list(msg.name))
-            joints.positions.append([float(v) for v in msg.position])
-            joints.velocities.append([float(v) for v in msg.velocity])
+            joints.append(joint_log, log_ns, msg)
         elif topic in paths:
             log, stamp, frame_ids, xys = paths[topic]
             log.append(int(log_ns))
@@ -230,7 +241,7 @@ def _read(reader: Reader, path: Path, strain_topic: str | None, joint_topic: str
     order = np.argsort(np.asarray(strain_log, dtype=np.int64), kind='stable')
     joints.log_time_ns = np.asarray(joint_log, dtype=np.int64)
     return TrialData(
-        path=path, custom_data=_custom_data(path), strain_topic=strain_name,
+        path=path, custom_data=dict(read_metadata(path).custom_data), strain_topic=strain_name,
         strain_log_ns=np.asarray(strain_log, dtype=np.int64)[order],
         frames=[frames[i] for i in order], joints=joints,
         paths={t.lstrip('/'): PathSeries(np.asarray(v[0], np.int64), np.asarray(v[1], np.int64),

@@ -297,7 +297,9 @@ def test_wrong_typed_strain_is_refused_clearly(tmp_path: Path) -> None:
         writer.write(conn, 2, strain_bytes(460, 2))
     result = _ctsdr('reprocess', str(bag2), '-o', str(tmp_path / 'out2'))
     assert result.returncode == 0, result.stderr
-    assert '2 frames -> 1 shapes' in result.stdout and 'malformed_message 1' in result.stdout
+    # no joint_states: the fiber view only, the deployed shape refused for want of insertion
+    assert ('2 frames, 0 joint states -> 0 deployed shapes, 1 fiber views' in result.stdout
+            and 'malformed_message 1' in result.stdout), result.stdout
 
 
 def test_reprocess_parameters_layer_and_are_typed(tmp_path: Path) -> None:
@@ -331,7 +333,8 @@ def test_reprocess_uses_the_recorded_calibration_unless_told(tmp_path: Path) -> 
         reprocess(bag, tmp_path / 'out')          # the recorded file is not here: said so
     assert not (tmp_path / 'out').exists()
     report = reprocess(bag, tmp_path / 'out', calibration_file='')
-    assert report.shapes == 1 and report.calibration_file == ''
+    assert report.fiber_shapes == 1 and report.calibration_file == ''
+    assert report.shapes == 0 and report.refused == {'insertion_unknown': 1}
 
 
 def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> None:

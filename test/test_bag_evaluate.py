@@ -136,7 +136,7 @@ def _broken_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     (truncated / 'metadata.yaml').write_text((good / 'metadata.yaml').read_text())
     data = next(good.glob('*.mcap')).read_bytes()
     (truncated / next(good.glob('*.mcap')).name).write_bytes(data[:len(data) // 2])
-    cases['truncated'] = (truncated, 'cannot read the bag')
+    cases['truncated'] = (truncated, 'ctsdr bag recover')   # the one reading path's hint
     empty = tmp_path / 'empty'
     with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         writer.add_connection('/strain', 'sensor_msgs/msg/PointCloud2', typestore=TYPESTORE)

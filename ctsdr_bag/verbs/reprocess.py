@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="namespace of the new topics (default 'reprocessed' -> "
                         "/reprocessed/shape ...; '/' with --only-new -> /shape ...)")
     parser.add_argument('--only-new', action='store_true',
-                        help='write only the new shape topics, not the original ones')
+                        help='write only the new shape topics (shape_fiber, shape, tip, '
+                        'tip_error, shape_error), not the original ones')
     parser.add_argument('--strain-topic', default=None, help='strain topic (default: the '
                         "bag's only PointCloud2 topic named strain)")
 
@@ -42,8 +43,9 @@ def run(args: argparse.Namespace) -> int:
         refused = ', '.join(f'{k} {v}' for k, v in sorted(report.refused.items())) or 'none'
         print(f'parameters from: {"; ".join(report.parameter_sources)}')
         print(f'calibration: {report.calibration_file or "paper (shipped)"}')
-        print(f'{report.strain_topic}: {report.frames} frames -> {report.shapes} shapes '
-              f'(refused: {refused}) in {report.seconds:.2f} s '
+        print(f'{report.strain_topic}: {report.frames} frames, {report.joint_states} joint '
+              f'states -> {report.shapes} deployed shapes, {report.fiber_shapes} fiber views '
+              f'(frames refused: {refused}) in {report.seconds:.2f} s '
               f'({report.frames_per_s:.0f} frames/s)')
         print(f'wrote {args.output}' + ('' if args.only_new else
                                         f' ({report.copied} original messages copied)'))
