@@ -16,6 +16,7 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
@@ -32,6 +33,8 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- ctsdr_bag: MCAP writing with time-bounded chunks (pip: mcap==1.6.0) -->
   <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- ctsdr_bag.layout: metadata.yaml in rosbag2's YAML form (pip: ruamel.yaml==0.19.1) -->
+  <exec_depend>python3-ruamel.yaml</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

@@ -1,4 +1,4 @@
-"""`ctsdr evaluate BAG...`: the paper's tip and shape error per insertion step and per trial.
+"""The paper's tip and shape error per insertion step and per trial (`ctsdr evaluate BAG...`).
 
 Each bag is one trial. Its strain frames are reconstructed with the same code live
 shape_node runs (`ShapePipeline.process_deployed`, fed by an `InsertionTracker` replaying
@@ -17,25 +17,23 @@ window (after `settle_s`) are averaged. Ground truth (`--truth`):
   nearest insertion, resampled by arc length.
 Errors are normalised by the deployed length d (the paper's 45 mm at its last step).
 Across trials: the mean and the sample SD (n - 1) of the per-trial step means.
+ROS-free and CLI-free; the command line is `ctsdr_bag.verbs.evaluate`.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import math
-import sys
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
-import yaml
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.trial_data import InsertionReplay, TrialData, load_trial
+from ctsdr_bag.trial_data import InsertionReplay, TrialData
 from ctsdr_interrogator.sensing_model import TUBE_RADII_M as MOCK_TUBE_RADII_M
-from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
+from ctsdr_shape.calibration import Calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.geometry import InsertionTracker, InsertionUnavailable
 from ctsdr_shape.pipeline import ShapePipeline
@@ -528,130 +526,3 @@ def write_trials_csv(trials: list[TrialEvaluation], path: Path) -> None:
         writer = csv.writer(handle)
         writer.writerow(TRIAL_COLUMNS)
         writer.writerows(trial_rows(trials))
-
-
-# ------------------------------------------------------------------------------ CLI
-
-def parse_params(pairs: Sequence[str], params_file: Path | None) -> dict[str, Any]:
-    """--params-file (shape_node's ros__parameters YAML) then --param k=v (YAML values)."""
-    values: dict[str, Any] = {}
-    if params_file is not None:
-        try:
-            doc = yaml.safe_load(Path(params_file).read_text())
-            values.update(doc['shape_node']['ros__parameters'])
-        except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
-            raise BagError(f'{params_file}: not a shape_node parameter file '
-                           f'(shape_node: ros__parameters: ...): {exc}') from None
-    for pair in pairs:
-        key, sep, text = pair.partition('=')
-        if not sep or not key:
-            raise BagError(f'--param {pair!r}: expected name=value')
-        try:
-            values[key] = yaml.safe_load(text)
-        except yaml.YAMLError:
-            values[key] = text
-    return values
-
-
-def add_common_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options every bag-evaluating verb shares (evaluate, plot, export, in-situ)."""
-    parser.add_argument('bags', nargs='+', type=Path, metavar='BAG', help='one bag per trial')
-    parser.add_argument('--tube', default='',
-                        help='tube of every bag (R39, R50, R117, R-inf or a radius in m); '
-                        'default: custom_data ctsdr.tube')
-    parser.add_argument('--straight-mm', type=float, default=15.0,
-                        help="the plan's straight run (the guide, behind its exit), mm")
-    parser.add_argument('--calibration', type=Path, default=None,
-                        help="calibration YAML (default: the paper's, shipped)")
-    parser.add_argument('--params-file', type=Path, default=None,
-                        help="shape_node parameters YAML (config/shape_node.yaml layout)")
-    parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
-                        help='a shape_node parameter, e.g. tip_s_m=0.445 (repeatable)')
-    parser.add_argument('--strain-topic', default=None, help='default: strain')
-    parser.add_argument('--min-rest-s', type=float, default=0.3,
-                        help='a step is a rest of the stage at least this long, s')
-    parser.add_argument('--settle-s', type=float, default=0.1,
-                        help="frames this soon after a step's start are skipped, s")
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_arguments(parser)
-    parser.add_argument('--truth', nargs='+', default=['plan'], metavar='KIND',
-                        help="'plan' (default), 'radius R' (e.g. radius R121) or "
-                        "'centerline CSV' (insertion_mm,x_mm,y_mm)")
-    parser.add_argument('--paper', action='store_true',
-                        help="print the paper's Table I next to the last step")
-    parser.add_argument('--csv', type=Path, default=None, help='write the summary table')
-    parser.add_argument('--trials-csv', type=Path, default=None,
-                        help='write one row per trial and step')
-    parser.add_argument('--markdown', type=Path, default=None, help='write the Markdown table')
-
-
-def options_from_args(args: argparse.Namespace, truth: Truth, *,
-                      require_truth: bool = True) -> EvaluationOptions:
-    calibration = None
-    if args.calibration is not None:
-        try:
-            calibration = load_calibration(args.calibration)
-        except ShapeError as exc:
-            raise BagError(f'{args.calibration}: {exc}') from None
-    if args.tube:
-        radius_from_label(args.tube)
-    return EvaluationOptions(truth=truth, tube=args.tube, straight_m=args.straight_mm * 1e-3,
-                             calibration=calibration,
-                             overrides=parse_params(args.param, args.params_file),
-                             min_rest_s=args.min_rest_s, settle_s=args.settle_s,
-                             strain_topic=args.strain_topic, require_truth=require_truth)
-
-
-def evaluate_bags(bags: Sequence[Path], options: EvaluationOptions, *,
-                  progress: bool = True) -> list[TrialEvaluation]:
-    out = []
-    for index, bag in enumerate(bags, start=1):
-        trial = load_trial(bag, strain_topic=options.strain_topic)
-        out.append(evaluate_trial(trial, options))
-        if progress:
-            print(f'[{index}/{len(bags)}] {bag}: {len(trial.frames)} frames, '
-                  f'{len(out[-1].steps)} steps', file=sys.stderr, flush=True)
-    return out
-
-
-def split_truth(args: argparse.Namespace) -> list[str]:
-    """`--truth radius R121 BAG2`: argparse gives --truth everything; the rest are bags."""
-    values = list(args.truth)
-    take = 1 if values[:1] == ['plan'] else 2
-    args.bags = list(args.bags) + [Path(v) for v in values[take:]]
-    return values[:take]
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        truth = parse_truth(split_truth(args))
-        trials = evaluate_bags(args.bags, options_from_args(args, truth))
-        rows = summarize(trials)
-        if not rows:
-            raise BagError('no insertion step with a deployed shape in '
-                           f'{", ".join(map(str, args.bags))} (the stage never rested '
-                           f'>= {args.min_rest_s} s past the exit, or the insertion was unknown)')
-        table = markdown_table(rows, with_paper=args.paper)
-        print(table)
-        if args.markdown:
-            args.markdown.write_text(table + '\n')
-        if args.csv:
-            write_summary_csv(rows, args.csv)
-        if args.trials_csv:
-            write_trials_csv(trials, args.trials_csv)
-    except (BagError, OSError) as exc:
-        print(f'ctsdr evaluate: {exc}', file=sys.stderr)
-        return 1
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='ctsdr evaluate', description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == '__main__':
-    raise SystemExit(main())

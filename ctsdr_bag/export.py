@@ -1,4 +1,4 @@
-"""`ctsdr export BAG --csv DIR | --mat FILE`: one trial as plain tables for other tools.
+"""One trial as plain tables for other tools (`ctsdr export BAG --csv DIR | --mat FILE`).
 
 What is written (SI units, named in every column / variable):
 - the recorded strain (one row per frame, one column per gauge) and gauge positions;
@@ -8,21 +8,18 @@ What is written (SI units, named in every column / variable):
 - per insertion step, the evaluation (`evaluate`'s per-trial rows);
 - any recorded nav_msgs/Path topic (shape, shape_fiber, planned_shape) point by point.
 CSV through the csv module (pandas is not a dependency); .mat through scipy.io (v5).
+ROS-free and CLI-free; the command line is `ctsdr_bag.verbs.export`.
 """
 from __future__ import annotations
 
-import argparse
 import csv
-import sys
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
-from ctsdr_bag.errors import BagError
-from ctsdr_bag.evaluate import (TRIAL_COLUMNS, TrialEvaluation, add_common_arguments,
-                                evaluate_trial, options_from_args, parse_truth, trial_rows)
-from ctsdr_bag.trial_data import TrialData, load_trial
+from ctsdr_bag.evaluate import TRIAL_COLUMNS, TrialEvaluation, trial_rows
+from ctsdr_bag.trial_data import TrialData
 
 FRAME_COLUMNS = ('log_time_s', 'stamp_s', 'insertion_m', 'deployed_m', 'tip_x_m', 'tip_y_m',
                  'tip_error_m', 'shape_error_m')
@@ -129,32 +126,3 @@ def write_mat(tables: ExportTables, path: Path) -> None:
         'custom_data': {k.replace('.', '_'): v for k, v in trial.custom_data.items()} or 'none',
     }
     savemat(path, data, do_compression=True, long_field_names=True)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_arguments(parser)
-    target = parser.add_mutually_exclusive_group(required=True)
-    target.add_argument('--csv', type=Path, metavar='DIR', help='write CSV files into DIR')
-    target.add_argument('--mat', type=Path, metavar='FILE', help='write a MATLAB .mat file')
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        if len(args.bags) != 1:
-            raise BagError(f'export takes one bag; got {len(args.bags)}')
-        options = options_from_args(args, parse_truth(['plan']), require_truth=False)
-        trial = load_trial(args.bags[0], strain_topic=options.strain_topic)
-        tables = ExportTables(trial, evaluate_trial(trial, options))
-        if args.csv is not None:
-            files = write_csv(tables, args.csv)
-            print(f'ctsdr export: {len(files)} CSV files in {args.csv}')
-        else:
-            write_mat(tables, args.mat)
-            print(f'ctsdr export: {args.mat}')
-        if tables.skipped_layout:
-            print(f'ctsdr export: {tables.skipped_layout} strain frames with another gauge '
-                  'layout were left out of the strain table', file=sys.stderr)
-    except (BagError, OSError) as exc:
-        print(f'ctsdr export: {exc}', file=sys.stderr)
-        return 1
-    return 0

@@ -1,4 +1,4 @@
-"""`ctsdr calibrate --in-situ BAG... --tube R39 ...`: correct the jig calibration from trials.
+"""Correct the jig calibration from trials (`ctsdr calibrate --in-situ BAG... --tube R39`).
 
 The paper's jig calibration was made with the sensor in a slot; in the drill the loose fit
 lowers the measured curvature (its Discussion), which caused most of its tip error. From
@@ -28,23 +28,18 @@ at least one curved tube per direction it corrects.
 """
 from __future__ import annotations
 
-import argparse
-import datetime as dt
 import hashlib
 import math
-import sys
 from dataclasses import replace
-from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import (EvaluationOptions, TrialEvaluation, evaluate_trial,
-                                parse_params, radius_from_label, shape_values)
-from ctsdr_bag.trial_data import TrialData, load_trial
-from ctsdr_shape.calibration import (Calibration, LinearBeamModel, PowerLawModel, Provenance,
-                                     load_calibration, paper_calibration, save_calibration)
+                                radius_from_label)
+from ctsdr_bag.trial_data import TrialData
+from ctsdr_shape.calibration import (Calibration, LinearBeamModel, PowerLawModel, Provenance)
 from ctsdr_shape.errors import ShapeError
 
 
@@ -117,7 +112,7 @@ def corrected(calibration: Calibration, fit: InSituFit, provenance: Provenance) 
         raise BagError(f'the fitted gains give an invalid calibration: {exc}') from None
 
 
-def _bags_digest(trials: Sequence[Trial]) -> str:
+def bags_digest(trials: Sequence[Trial]) -> str:
     digest = hashlib.sha256()
     for trial in trials:
         digest.update(trial.data.path.name.encode())
@@ -193,75 +188,3 @@ def report(overall: InSituFit, per_tube: dict[str, InSituFit], rows: list[ErrorR
               f'{r.tip_after_mm:.3f} | {r.shape_before_mm:.3f} | {r.shape_after_mm:.3f} |'
               for r in rows]
     return '\n'.join(lines)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('--in-situ', action='store_true', required=True,
-                        help='fit from trial bags (this mode); without it, ctsdr calibrate '
-                        'fits jig data')
-    parser.add_argument('bags', nargs='+', type=Path, metavar='BAG',
-                        help='free-bending trials with known tubes, one bag per trial')
-    parser.add_argument('--tube', action='append', default=[],
-                        help='tube of the bags: once for all, or once per bag in order '
-                        '(default: custom_data ctsdr.tube)')
-    parser.add_argument('--calibration', type=Path, default=None,
-                        help="the jig calibration to correct (default: the paper's)")
-    parser.add_argument('-o', '--output', type=Path, required=True,
-                        help='where to write the corrected calibration YAML')
-    parser.add_argument('--margin-mm', type=float, default=6.0,
-                        help='gauges this close to the exit or the tip are left out, mm')
-    parser.add_argument('--straight-mm', type=float, default=15.0)
-    parser.add_argument('--params-file', type=Path, default=None)
-    parser.add_argument('--param', action='append', default=[], metavar='NAME=VALUE')
-    parser.add_argument('--report', type=Path, default=None, help='also write the report here')
-
-
-def _tubes(args: argparse.Namespace, datas: Sequence[TrialData]) -> list[str]:
-    if len(args.tube) not in (0, 1, len(datas)):
-        raise BagError(f'--tube given {len(args.tube)} times for {len(datas)} bags; give it '
-                       'once (all bags) or once per bag')
-    tubes = []
-    for index, data in enumerate(datas):
-        tube = (args.tube[index] if len(args.tube) == len(datas) and len(datas) > 1
-                else args.tube[0] if args.tube else data.tube)
-        if not tube:
-            raise BagError(f'{data.path}: which tube? no custom_data ctsdr.tube; pass --tube')
-        radius_from_label(tube)
-        tubes.append(tube)
-    return tubes
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        base = load_calibration(args.calibration) if args.calibration else paper_calibration()
-        datas = [load_trial(bag) for bag in args.bags]
-        trials = [Trial(d, t) for d, t in zip(datas, _tubes(args, datas))]
-        overrides = parse_params(args.param, args.params_file)
-        shape_values(overrides)
-        options = EvaluationOptions(straight_m=args.straight_mm * 1e-3, overrides=overrides)
-        overall, per_tube, rows = run_in_situ(trials, base, options,
-                                              margin_m=args.margin_mm * 1e-3)
-        if not any(math.isfinite(f.gain) for f in overall):
-            raise BagError('no curved tube at rest past the margin in these bags: nothing to '
-                           'fit (straight tubes carry no sensitivity information)')
-        source = str(args.calibration) if args.calibration else 'paper (shipped)'
-        provenance = Provenance(
-            date=dt.date.today().isoformat(),
-            source='in-situ: ' + ', '.join(f'{t.data.path.name} ({t.tube})' for t in trials),
-            source_sha256=_bags_digest(trials),
-            notes=(f'ctsdr calibrate --in-situ: jig calibration {source} scaled per direction '
-                   f'by kappa_true/kappa_jig = {overall.positive.gain:.5f} (positive, '
-                   f'{overall.positive.n_gauges} samples), {overall.negative.gain:.5f} '
-                   f'(negative, {overall.negative.n_gauges} samples; nan = unchanged); '
-                   f'gauges > {args.margin_mm:g} mm inside the deployed arc; jig provenance: '
-                   f'{base.provenance.source} {base.provenance.date}'))
-        save_calibration(corrected(base, overall, provenance), args.output)
-        text = report(overall, per_tube, rows)
-        print(text)
-        print(f'\nwrote {args.output}')
-        if args.report:
-            args.report.write_text(text + '\n')
-    except (BagError, ShapeError, OSError) as exc:
-        print(f'ctsdr calibrate --in-situ: {exc}', file=sys.stderr)
-        return 1
-    return 0

@@ -1,4 +1,4 @@
-"""`ctsdr plot BAG...`: the paper's figures from trial bags, as PNG and SVG.
+"""The paper's figures from trial bags, as PNG and SVG (`ctsdr plot BAG...`).
 
 - `strain_steps`: strain along the sensor at each insertion step against the position from
   the guide's exit (the paper's Fig. 6A / 7B axis: negative = behind the exit, in the rigid
@@ -7,21 +7,19 @@
 - `shapes`: reconstructed deployed shapes at every step against the truth (plan,
   measured radius or digitized centerline) in ctsdr_base (Figs. 6B / 7C).
 - `errors`: tip and shape error per step, mean +- SD across trials, per tube.
-Each figure is evaluated exactly as `ctsdr evaluate` does (same options).
+Each figure is evaluated exactly as `ctsdr evaluate` does (same options). ROS-free and
+CLI-free; the command line is `ctsdr_bag.verbs.plot`.
 """
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.evaluate import (TrialEvaluation, Truth, add_common_arguments, evaluate_bags,
-                                options_from_args, parse_truth, split_truth, summarize)
+from ctsdr_bag.evaluate import TrialEvaluation, Truth, summarize
 from ctsdr_shape.geometry import plan_points_in_base
 from ctsdr_shape.shape_node import config_from_values
 
@@ -161,25 +159,3 @@ def make_figures(trials: list[TrialEvaluation], folder: Path, truth: Truth,
     return (plot_strain_steps(trials, folder, plt)
             + plot_shapes(trials, folder, plt, truth, straight_m)
             + plot_errors(trials, folder, plt))
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_arguments(parser)
-    parser.add_argument('--truth', nargs='+', default=['plan'], metavar='KIND',
-                        help="'plan' (default), 'radius R' or 'centerline CSV'")
-    parser.add_argument('--out', type=Path, default=Path('out/plot'),
-                        help='folder for the PNG and SVG files')
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        truth = parse_truth(split_truth(args))
-        options = options_from_args(args, truth)
-        trials = evaluate_bags(args.bags, options)
-        paths = make_figures(trials, args.out, truth, options.straight_m)
-    except (BagError, OSError) as exc:
-        print(f'ctsdr plot: {exc}', file=sys.stderr)
-        return 1
-    for path in paths:
-        print(path)
-    return 0

@@ -23,27 +23,24 @@ Needs the ROS message packages (for rclpy's serializer) but no DDS and no runnin
 """
 from __future__ import annotations
 
-import ast
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
-import yaml
-
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.layout import make_qos, read_metadata
 from ctsdr_bag.progress import progress
 from ctsdr_bag.provenance import code_version, file_sha256
 from ctsdr_bag.reading import deserialize, iter_messages, open_bag
+from ctsdr_bag.shape_params import default_values, params_file_values, recorded_values
 from ctsdr_bag.trial_data import InsertionReplay, read_joint_series
 from ctsdr_bag.writer import BagWriter, WriterOptions
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.frame_output import OUTPUT_TOPICS, shape_frame
 from ctsdr_shape.pipeline import ShapePipeline
-from ctsdr_shape.shape_node import (PARAMETERS, calibration_from_value, config_from_values,
-                                    tracker_from_values)
+from ctsdr_shape.shape_node import calibration_from_value, config_from_values, tracker_from_values
 from ctsdr_shape.strain_msg import msg_to_frame
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
@@ -51,84 +48,6 @@ RECORDED_PARAMETERS_KEY = 'ctsdr.parameters.shape_node'
 MALFORMED = 'malformed_message'
 #: what reprocess writes per frame: shape_node's per-frame topics, the same bytes
 NEW_TOPICS = OUTPUT_TOPICS
-
-
-def default_values() -> dict[str, object]:
-    return {name: default for name, default, _ in PARAMETERS}
-
-
-def _typed(name: str, text: object, like: object) -> object:
-    """A value from text, of the type shape_node declares for `name`."""
-    if not isinstance(text, str):
-        value = text
-    elif isinstance(like, bool):
-        if text.lower() not in ('true', 'false'):
-            raise BagError(f'parameter {name}={text!r}: expected true or false')
-        value = text.lower() == 'true'
-    elif isinstance(like, str):
-        value = text
-    else:
-        try:
-            value = float(text) if isinstance(like, float) else int(text)
-        except ValueError:
-            raise BagError(f'parameter {name}={text!r}: expected {type(like).__name__}') from None
-    if isinstance(like, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if type(value) is not type(like):
-        raise BagError(f'parameter {name}={value!r}: expected {type(like).__name__}')
-    return value
-
-
-def recorded_values(text: str) -> dict[str, object]:
-    """The recorder's 'name: repr' lines -> values (unknown names are ignored)."""
-    defaults = default_values()
-    values: dict[str, object] = {}
-    for line in text.splitlines():
-        name, sep, value = line.partition(': ')
-        if not sep or name not in defaults:
-            continue
-        try:
-            values[name] = _typed(name, ast.literal_eval(value), defaults[name])
-        except (ValueError, SyntaxError, BagError):
-            continue
-    return values
-
-
-def params_file_values(path: str | Path) -> dict[str, object]:
-    """shape_node's keys from a ROS parameter YAML (`<node>: ros__parameters: ...`)."""
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding='utf-8'))
-    except OSError as exc:
-        raise BagError(f'{path}: cannot read: {exc.strerror}') from None
-    except yaml.YAMLError as exc:
-        raise BagError(f'{path}: not YAML: {str(exc).splitlines()[0]}') from None
-    defaults = default_values()
-    found: dict[str, object] = {}
-    if isinstance(data, dict):
-        for node in data.values():
-            params = node.get('ros__parameters') if isinstance(node, dict) else None
-            if isinstance(params, dict):
-                for name, value in params.items():
-                    if name not in defaults:
-                        raise BagError(f'{path}: {name!r} is not a shape_node parameter')
-                    found[name] = _typed(name, value, defaults[name])
-    if not found:
-        raise BagError(f'{path}: no `<node>: ros__parameters:` mapping with shape_node keys')
-    return found
-
-
-def cli_values(items: list[str]) -> dict[str, object]:
-    defaults = default_values()
-    values: dict[str, object] = {}
-    for item in items:
-        name, sep, text = item.partition('=')
-        if not sep:
-            raise BagError(f'--param {item!r}: expected NAME=VALUE')
-        if name not in defaults:
-            raise BagError(f'--param {name!r}: not a shape_node parameter; expected one of '
-                           f'{", ".join(sorted(defaults))}')
-        values[name] = _typed(name, text, defaults[name])
-    return values
 
 
 @dataclass

@@ -4,7 +4,10 @@ Where a subcommand module lives (one rule, checked by test/test_tools_cli.py): w
 code it serves. A tool that uses one wing only sits in that wing (`ctsdr calibrate` is
 `ctsdr_shape/calibration_cli.py`); a tool that spans wings, or writes bags, sits in a
 package above them (`ctsdr demo` and `ctsdr import-odisi` in `ctsdr_tools`; bag tools in
-their own package). This module only registers them: name, module, one-line summary.
+`ctsdr_bag/verbs/`, one module per verb, whose cores stay free of argparse and rclpy).
+This module only registers them: name, module, one-line summary. `ctsdr calibrate
+--in-situ` fits from trial bags, which the shape wing may not read: it is routed to
+`IN_SITU_MODULE` (the jig fit stays `ctsdr_shape.calibration_cli`).
 
 Each subcommand module exposes `add_arguments(parser)` and `run(args) -> int` (as
 ros2bag's verbs do), and is imported only when used, so `ctsdr --help` stays fast and a
@@ -28,7 +31,8 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('demo', 'ctsdr_tools.demo',
                'run the simulated rig end to end and print Table-I style errors'),
     Subcommand('calibrate', 'ctsdr_shape.calibration_cli',
-               'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG'),
+               'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG; '
+               '--in-situ BAG...: correct it from free-bending trial bags'),
     Subcommand('import-odisi', 'ctsdr_tools.import_odisi',
                'convert an ODiSI export (.tsv) into a rosbag2 bag of strain messages'),
     # ctsdr_bag verbs (README "Recorder, player and bag tools")
@@ -37,13 +41,15 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('play', 'ctsdr_bag.verbs.play', 'publish a bag with its original timing and QoS'),
     Subcommand('reprocess', 'ctsdr_bag.verbs.reprocess',
                'rerun shape reconstruction on recorded strain into a new bag'),
-    Subcommand('evaluate', 'ctsdr_bag.evaluate',
+    Subcommand('evaluate', 'ctsdr_bag.verbs.evaluate',
                "tip and shape error per insertion step and trial (the paper's Table I)"),
-    Subcommand('plot', 'ctsdr_bag.plot',
+    Subcommand('plot', 'ctsdr_bag.verbs.plot',
                'strain per step, reconstructed vs true shapes, error per step (PNG + SVG)'),
-    Subcommand('export', 'ctsdr_bag.export',
+    Subcommand('export', 'ctsdr_bag.verbs.export',
                'strain, shapes, errors and stage state of a bag as CSV or MATLAB .mat'),
 )
+
+IN_SITU_MODULE = 'ctsdr_bag.verbs.insitu'
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -66,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if cmd is None:
         parser.error(f"unknown command '{argv[0]}'; expected one of: {', '.join(by_name)}")
     if cmd.name == 'calibrate' and '--in-situ' in argv:
-        cmd = cmd._replace(module='ctsdr_bag.insitu')   # in-situ: from trial bags, not a jig
+        cmd = cmd._replace(module=IN_SITU_MODULE)   # in-situ: from trial bags, not a jig
     module = importlib.import_module(cmd.module)
     sub = argparse.ArgumentParser(prog=f'ctsdr {cmd.name}', description=cmd.summary)
     module.add_arguments(sub)

@@ -303,7 +303,7 @@ def test_wrong_typed_strain_is_refused_clearly(tmp_path: Path) -> None:
 
 
 def test_reprocess_parameters_layer_and_are_typed(tmp_path: Path) -> None:
-    from ctsdr_bag.reprocess import cli_values, params_file_values, recorded_values
+    from ctsdr_bag.shape_params import cli_values, params_file_values, recorded_values
     assert cli_values(['smoothing_window=5', 'planned_enabled=true', 'length_m=0.03']) == {
         'smoothing_window': 5, 'planned_enabled': True, 'length_m': 0.03}
     with pytest.raises(BagError, match='not a shape_node parameter'):

@@ -12,7 +12,8 @@ import pytest
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import (EvaluationOptions, Truth, evaluate_trial, find_rest_steps,
-                                load_centerlines, main, radius_from_label)
+                                load_centerlines, radius_from_label)
+from ctsdr_bag.verbs.evaluate import main
 from ctsdr_bag.trial_data import load_trial
 from evaluation_helpers import arc_points, expected_errors, model, write_trial_bag
 
@@ -166,7 +167,8 @@ def test_rmw_padding_after_the_last_field_is_accepted() -> None:
     from rosbags.serde import SerdeError
     from sensor_msgs.msg import JointState
 
-    from ctsdr_bag.trial_data import JOINT_STATE, TYPESTORE, deserialize
+    from ctsdr_bag.reading import TYPESTORE, deserialize
+    from ctsdr_bag.trial_data import JOINT_STATE
     raw = serialize_message(JointState(name=['ctsdr_insertion'], position=[0.02],
                                        velocity=[0.0]))
     with pytest.raises(SerdeError, match='size mismatch'):

@@ -3,12 +3,22 @@
 The rig of `ctsdr demo` (sim_stage on a pty, drive_node, mock_odisi on loopback TCP,
 odisi_node, shape_node) runs with bag_recorder over real DDS while the stage inserts
 the R39 tube. Then (1) `ctsdr reprocess` on the bag and (2) a fresh shape_node fed by
-`ctsdr play` must both give back the recorded shapes: bit-identical bytes, frame by frame.
+`ctsdr play` (strain and joint_states) must both give back what the live node published:
+bit-identical bytes, frame by frame, on shape_fiber, shape, tip, tip_error, shape_error.
+
+The fiber view depends on the strain alone: every frame must match. The deployed shape
+depends on which joint state was the latest when the frame arrived; the recorder and the
+live node are two DDS readers, so while the stage moves (a joint state every 20 ms) a
+joint state and a strain frame that arrive within a fraction of a millisecond can be seen
+in either order. So: every frame at rest must match; while moving, nearly all must.
 """
 from __future__ import annotations
 
+import difflib
+import struct
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +26,7 @@ from bag_helpers import header_stamp_ns, only_bag, read_topic, wait_for
 
 from ctsdr_bag.info import bag_info
 from ctsdr_bag.reprocess import reprocess
-from ctsdr_tools.bringup import ProcessGroup, free_tcp_port
+from ctsdr_tools.bringup import ProcessGroup
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -24,13 +34,64 @@ SHAPE_PARAMS = {'planned_enabled': True, 'planned_radius_m': 0.039,
                 'planned_straight_m': 0.015, 'length_m': 0.045}
 
 
-def unpadded(raw: bytes) -> bytes:
-    """DDS pads payloads to 4 bytes; compare messages without that padding."""
-    return raw.rstrip(b'\x00') if raw else raw
+PER_FRAME = ('/shape_fiber', '/shape', '/tip')
+SCALARS = ('/tip_error', '/shape_error')
+
+
+def same_bytes(received: bytes, ours: bytes) -> bool:
+    """Equal, allowing the zero padding DDS may append to reach a multiple of 4 bytes."""
+    return (received[:len(ours)] == ours and len(received) - len(ours) < 4
+            and not received[len(ours):].strip(b'\x00'))
 
 
 def by_stamp(messages: list[tuple[int, bytes]]) -> dict[int, bytes]:
     return {header_stamp_ns(raw): raw for _, raw in messages}
+
+
+def rest_stamps(bag: Path, window_ns: int = 100_000_000) -> set[int]:
+    """Strain stamps whose frame arrived while the stage stood still (every joint state
+    logged within +-window of the frame reads the same insertion)."""
+    from ctsdr_bag.reading import deserialize
+    joints = [(t, float(deserialize(raw, 'sensor_msgs/msg/JointState').position[0]))
+              for t, raw in read_topic(bag, '/joint_states')]
+    rest = set()
+    for log_ns, raw in read_topic(bag, '/strain'):
+        near = {q for t, q in joints if abs(t - log_ns) <= window_ns}
+        if len(near) == 1:
+            rest.add(header_stamp_ns(raw))
+    return rest
+
+
+def after_first_joint_state(bag: Path) -> set[int]:
+    """Strain stamps logged after the bag's first joint state. The recorder subscribes topic
+    by topic as it discovers them; frames before its first joint state had an insertion
+    live but have none in the bag (offline they are refused as insertion_unknown)."""
+    first = min(t for t, _ in read_topic(bag, '/joint_states'))
+    return {header_stamp_ns(raw) for t, raw in read_topic(bag, '/strain') if t >= first}
+
+
+def compare_per_frame(live: dict[int, bytes], other: dict[int, bytes], rest: set[int],
+                      topic: str, *, all_frames: bool,
+                      reproducible: set[int] | None = None) -> tuple[int, int]:
+    """(frames compared, mismatches); asserts the rule in the module docstring."""
+    if reproducible is not None:
+        live = {s: raw for s, raw in live.items() if s in reproducible}
+    common = set(live) & set(other)
+    assert len(common) >= len(live) - 2, (topic, len(common), len(live))
+    wrong = {s for s in common if not same_bytes(live[s], other[s])}
+    assert not (wrong & rest), (topic, 'at rest', sorted(wrong & rest)[:5])
+    if all_frames:
+        assert not wrong, (topic, len(wrong))
+    assert len(wrong) <= 0.1 * len(common), (topic, len(wrong), len(common))
+    return len(common), len(wrong)
+
+
+def compare_sequence(live: list[bytes], other: list[bytes], topic: str) -> None:
+    """Scalars carry no stamp: the live sequence must be found in ours, in order."""
+    live = [raw[:12] for raw in live]          # Float64: 4 + 8 bytes
+    matcher = difflib.SequenceMatcher(None, live, other, autojunk=False)
+    matched = sum(block.size for block in matcher.get_matching_blocks())
+    assert matched >= 0.9 * len(live) - 2, (topic, matched, len(live))
 
 
 def _home(rig, check) -> None:
@@ -57,16 +118,18 @@ def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
         assert wait_for(link.exists, 15.0)
         group.start_node('drive_node', 'ctsdr_drive.drive_node',
                          {'port': str(link), 'insertion_speed_mps': 0.005, 'watchdog_ms': 1000})
-        port = free_tcp_port()
-        group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
-                         {'port': port, 'tube_radius_m': 0.039})
-        group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
-                         {'host': '127.0.0.1', 'port': port})
-        group.start_node('shape_node', 'ctsdr_shape.shape_node', SHAPE_PARAMS)
         rig = RigClient(context)
         try:
             rig.wait_for_drive(group.check_alive)
-            _home(rig, group.check_alive)
+            _home(rig, group.check_alive)      # spin_until refuses to wait while in ALARM
+            # as `ctsdr demo`: the mock binds port 0 and reports the port it got
+            started_ns = time.time_ns()
+            group.start_node('mock_odisi', 'ctsdr_interrogator.mock_odisi_node',
+                             {'port': 0, 'tube_radius_m': 0.039})
+            port = rig.wait_for_mock_port(started_ns, group.check_alive)
+            group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
+                             {'host': '127.0.0.1', 'port': port})
+            group.start_node('shape_node', 'ctsdr_shape.shape_node', SHAPE_PARAMS)
             rig.wait_for_shapes(group.check_alive)
             recorder = group.start_node('bag_recorder', 'ctsdr_bag.recorder_node', {
                 'output_folder': str(tmp_path / 'bags'), 'trial_id': 'R39-1', 'tube': 'R39',
@@ -92,32 +155,33 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
         assert counts.get(topic, 0) > 0, (topic, counts)
     assert info.custom_data['ctsdr.tube'] == 'R39'
     assert 'planned_radius_m: 0.039' in info.custom_data['ctsdr.parameters.shape_node']
-    live = {topic: by_stamp(read_topic(bag, topic)) for topic in ('/shape', '/tip')}
-    assert len(live['/shape']) > 50
+    live = {topic: by_stamp(read_topic(bag, topic)) for topic in PER_FRAME}
+    assert len(live['/shape']) > 50 and len(live['/shape_fiber']) > 50
+    rest = rest_stamps(bag)
+    assert len(rest & set(live['/shape'])) > 20   # frames at rest at 0 mm and at 20 mm
+    lengths = {struct.unpack_from('<I', raw, 4 + 12 + len('ctsdr_base') + 1 + 1)[0]
+               for raw in live['/shape'].values()}
+    assert len(lengths) > 5                       # the deployed shape grew with insertion
 
     # (1) offline: the parameters recorded from shape_node, the same (shipped) calibration
     out = tmp_path / 'reprocessed'
     report = reprocess(bag, out, only_new=True, namespace='/')
-    assert report.frames == counts['/strain'] and not report.refused
-    from geometry_msgs.msg import PoseStamped
-    from rclpy.serialization import deserialize_message
-    for topic in ('/shape', '/tip'):
-        offline = by_stamp(read_topic(out, topic))
-        common = set(offline) & set(live[topic])
-        assert len(common) >= len(live[topic]) - 2, (topic, len(common), len(live[topic]))
-        if topic == '/shape':     # serialize_planar_path: every byte defined, padding zero
-            assert all(unpadded(offline[s]) == unpadded(live[topic][s]) for s in common)
-        else:                     # rclpy leaves CDR padding bytes undefined: compare fields
-            assert all(deserialize_message(offline[s], PoseStamped)
-                       == deserialize_message(live[topic][s], PoseStamped)
-                       for s in common), topic
-    live_errors = [unpadded(raw) for _, raw in read_topic(bag, '/tip_error')]
-    offline_errors = [raw for _, raw in read_topic(out, '/tip_error')]
-    assert set(live_errors) <= set(offline_errors) | {live_errors[0], live_errors[-1]}
+    assert report.frames == counts['/strain'] and report.joint_states == counts['/joint_states']
+    assert report.fiber_shapes == report.frames and report.shapes > 50
+    figures = []
+    for topic in PER_FRAME:
+        compared, wrong = compare_per_frame(
+            live[topic], by_stamp(read_topic(out, topic)), rest, topic,
+            all_frames=topic == '/shape_fiber',
+            reproducible=None if topic == '/shape_fiber' else after_first_joint_state(bag))
+        figures.append(f'{topic} {compared - wrong}/{compared}')
+    for topic in SCALARS:
+        compare_sequence([raw for _, raw in read_topic(bag, topic)],
+                         [raw for _, raw in read_topic(out, topic)], topic)
     print(f'\nreprocess: {report.frames} frames in {report.seconds:.2f} s '
-          f'({report.frames_per_s:.0f} frames/s)')
+          f'({report.frames_per_s:.0f} frames/s); identical: {", ".join(figures)}')
 
-    # (2) replay into a fresh shape_node
+    # (2) replay strain and joint_states into a fresh shape_node
     from nav_msgs.msg import Path as PathMsg
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -125,24 +189,27 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
     node = rclpy.create_node('replay_listener', context=rclpy_context)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    replayed: list[bytes] = []
-    node.create_subscription(PathMsg, '/shape', replayed.append,
-                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
-                             raw=True)
+    replayed: dict[str, list[bytes]] = {'/shape': [], '/shape_fiber': []}
+    for topic, got in replayed.items():
+        node.create_subscription(PathMsg, topic, got.append,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
+                                 raw=True)
     spin = lambda t: executor.spin_once(timeout_sec=t)  # noqa: E731
     with ProcessGroup(tmp_path / 'logs_replay', env=ros_env) as group:
         group.start_node('shape_node', 'ctsdr_shape.shape_node', SHAPE_PARAMS)
         assert wait_for(lambda: node.count_publishers('/shape') > 0, 30.0, spin)
         player = group.start('player', [sys.executable, '-m', 'ctsdr_tools.cli', 'play',
-                                        str(bag), '--topics', '/strain',
+                                        str(bag), '--topics', '/strain', '/joint_states',
                                         '--wait-for-subscribers', '20', '--rate', '2'])
         assert wait_for(lambda: player.popen.poll() is not None, 120.0, spin), \
             player.log_tail()
-        wait_for(lambda: len(replayed) >= counts['/strain'], 10.0, spin)
+        wait_for(lambda: len(replayed['/shape_fiber']) >= counts['/strain'], 10.0, spin)
         assert player.popen.returncode == 0, player.log_tail()
     node.destroy_node()
-    again = {header_stamp_ns(raw): unpadded(raw) for raw in replayed}
-    assert len(again) == counts['/strain']
-    common = set(again) & set(live['/shape'])
-    assert len(common) >= len(live['/shape']) - 2
-    assert all(again[s] == unpadded(live['/shape'][s]) for s in common)
+    assert len(replayed['/shape_fiber']) == counts['/strain']
+    for topic, got in replayed.items():
+        compared, wrong = compare_per_frame(
+            live[topic], {header_stamp_ns(r): r for r in got}, rest, topic,
+            all_frames=topic == '/shape_fiber',
+            reproducible=None if topic == '/shape_fiber' else after_first_joint_state(bag))
+        print(f'replay: {topic} identical {compared - wrong}/{compared}')

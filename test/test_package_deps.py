@@ -38,11 +38,17 @@ DEPENDENCIES: dict[str, Dependency] = {
     'matplotlib': Dependency('python3-matplotlib', 'matplotlib'),
     'orjson': Dependency('python3-orjson', 'orjson'),
     'rosbags': Dependency('python3-rosbags-pip', 'rosbags'),
+    'mcap': Dependency('python3-mcap-pip', 'mcap'),
+    # ctsdr_bag.layout writes metadata.yaml as rosbags does (rosbags depends on it too)
+    'ruamel': Dependency('python3-ruamel.yaml', 'ruamel.yaml'),
     # no rosdep key exists; checksum.py falls back to its table CRC (slower, same result)
     'fastcrc': Dependency(None, 'fastcrc', optional=True),
+    # ctsdr_bag.progress draws a tqdm bar when tqdm is installed, a plain line otherwise
+    'tqdm': Dependency(None, None, optional=True),
     'rclpy': Dependency('rclpy', 'ros-jazzy-rclpy'),
     'rcl_interfaces': Dependency('rcl_interfaces', 'ros-jazzy-rclpy'),
     'builtin_interfaces': Dependency('builtin_interfaces', 'ros-jazzy-rclpy'),
+    'rosgraph_msgs': Dependency('rosgraph_msgs', 'ros-jazzy-rclpy'),   # bag_player's /clock
     'std_msgs': Dependency('std_msgs', COMMON_INTERFACES),
     'geometry_msgs': Dependency('geometry_msgs', COMMON_INTERFACES),
     'nav_msgs': Dependency('nav_msgs', COMMON_INTERFACES),

@@ -46,6 +46,29 @@ def test_each_subcommand_has_the_verb_shape_and_sits_where_the_rule_says(cmd, ca
     assert f'usage: ctsdr {cmd.name}' in capsys.readouterr().out
 
 
+@pytest.mark.parametrize('cmd', [c for c in cli.SUBCOMMANDS if c.module.startswith('ctsdr_bag')]
+                         + [cli.Subcommand('calibrate', cli.IN_SITU_MODULE, '')],
+                         ids=lambda c: c.module)
+def test_bag_verbs_live_in_ctsdr_bag_verbs_and_their_cores_take_no_cli(cmd) -> None:
+    # one rule for the glue: argparse in ctsdr_bag/verbs/, the cores free of it and of rclpy
+    assert cmd.module.startswith('ctsdr_bag.verbs.'), cmd.module
+    for path in Path(importlib.util.find_spec('ctsdr_bag').origin).parent.glob('*.py'):
+        if path.stem.endswith('_node') or path.stem == 'bench':
+            continue          # ROS entry points and the benchmark script have a main
+        tree = ast.parse(path.read_text())
+        imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+        assert 'argparse' not in imported and not {'add_arguments', 'main'} & defined, path
+
+
+def test_calibrate_in_situ_is_routed_to_the_bag_verb(capsys) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(['calibrate', '--in-situ', '--help'])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert 'usage: ctsdr calibrate' in out and '--in-situ' in out and 'BAG' in out
+
+
 def test_an_unknown_command_names_the_known_ones(capsys):
     with pytest.raises(SystemExit):
         cli.main(['nonsense'])

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     def body() -> int:
-        from ctsdr_bag.reprocess import cli_values, reprocess
+        from ctsdr_bag.reprocess import reprocess
+        from ctsdr_bag.shape_params import cli_values
         report = reprocess(args.bag, args.output, calibration_file=args.calibration,
                            params=cli_values(args.param), params_file=args.params_file,
                            use_recorded_params=not args.ignore_recorded_params,
