@@ -73,8 +73,12 @@ def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (
                     sensitivity: float = 1.0, noise_ue: float = 0.0, seed: int = 0,
                     storage: str = 'mcap', tube: str | None = 'R39', rest_s: float = 1.0,
                     trial_id: str = 'trial-1', extra_joint_nan_at_s: float | None = None,
-                    transition_m: float = 0.0) -> Path:
-    """Write one trial. The strain frame at t senses the insertion of the latest joint state."""
+                    transition_m: float = 0.0, rmw_padding: bool = False) -> Path:
+    """Write one trial. The strain frame at t senses the insertion of the latest joint state.
+
+    rmw_padding: store every message as `ros2 bag record` does with rmw_fastrtps: padded
+    past its last field to a multiple of 8 bytes, with undefined (here 0xAA) bytes.
+    """
     sensing = model(radius_m, sensitivity, noise_ue, seed, transition_m)
     joint_t, joint_q = stage_profile(steps_m, rest_s=rest_s)
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
@@ -112,11 +116,15 @@ def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (
                                        quality=quality)
             events.append((T0_NS + t, 1, frame_to_bag_msg(frame)))
         for stamp, kind, msg in sorted(events, key=lambda e: (e[0], e[1])):
-            if kind == 0:
-                writer.write(joint_conn, stamp, TYPESTORE.serialize_cdr(msg, JOINT_STATE))
-            else:
-                writer.write(strain_conn, stamp, TYPESTORE.serialize_cdr(msg, POINTCLOUD2))
+            msgtype, conn = (JOINT_STATE, joint_conn) if kind == 0 else (POINTCLOUD2, strain_conn)
+            raw = bytes(TYPESTORE.serialize_cdr(msg, msgtype))
+            writer.write(conn, stamp, rmw_padded(raw) if rmw_padding else raw)
     return path
+
+
+def rmw_padded(raw: bytes) -> bytes:
+    """CDR as rmw_fastrtps serializes it: the payload padded to a multiple of 8 bytes."""
+    return raw + b'\xaa' * ((-(len(raw) - 4)) % 8)
 
 
 def arc_points(radius_m: float, arc_m: np.ndarray) -> np.ndarray:
