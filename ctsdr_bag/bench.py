@@ -189,10 +189,13 @@ def bench_reprocess(frames: int) -> None:
                     frame_to_bag_msg(_frame(gauges, stamp)), 'sensor_msgs/msg/PointCloud2')))
             writer.close()
             started = time.perf_counter()
-            report = reprocess(bag, Path(tmp) / 'out', params={'planned_enabled': True})
+            # both views per frame, as shape_node at 45 mm of insertion
+            report = reprocess(bag, Path(tmp) / 'out', params={
+                'planned_enabled': True, 'insertion_source': 'fixed', 'fixed_insertion_m': 0.045})
             total = time.perf_counter() - started
         print(f'{gauges:7d} {report.frames:7d} {total:8.2f} {report.frames / total:9.0f}'
-              f'   (pipeline loop alone {report.frames_per_s:.0f} frames/s)')
+              f'   (pipeline loop alone {report.frames_per_s:.0f} frames/s; '
+              f'{report.fiber_shapes} fiber views, {report.shapes} deployed shapes)')
 
 
 def main() -> None:
