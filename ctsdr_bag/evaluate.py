@@ -227,8 +227,8 @@ class FrameEvaluation:
 
 def shape_values(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """shape_node's parameter defaults with overrides, as the live node would hold them."""
-    from ctsdr_shape.shape_node import PARAMETERS   # the node's own table: one source of truth
-    values: dict[str, Any] = {name: default for name, default, _ in PARAMETERS}
+    from ctsdr_shape.shape_config import default_values   # the node's own table
+    values: dict[str, Any] = default_values()
     for key, value in (overrides or {}).items():
         if key not in values:
             raise BagError(f'shape parameter {key!r} does not exist; shape_node has '
@@ -239,7 +239,7 @@ def shape_values(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def build_pipeline(values: dict[str, Any], calibration: Calibration
                    ) -> tuple[ShapePipeline, InsertionTracker]:
-    from ctsdr_shape.shape_node import config_from_values, tracker_from_values
+    from ctsdr_shape.shape_config import config_from_values, tracker_from_values
     try:
         return ShapePipeline(calibration, config_from_values(values)), tracker_from_values(values)
     except (ShapeError, TypeError, ValueError) as exc:

@@ -61,7 +61,7 @@ class Trial(NamedTuple):
 def _samples(trial: Trial, evaluation: TrialEvaluation, calibration: Calibration,
              margin_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(kappa_jig, kappa_true) of the gauges well inside the deployed arc, at every step."""
-    from ctsdr_shape.shape_node import config_from_values
+    from ctsdr_shape.shape_config import config_from_values
     radius = radius_from_label(trial.tube)
     if math.isinf(radius):
         return np.zeros(0), np.zeros(0)

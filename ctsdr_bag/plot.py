@@ -21,7 +21,7 @@ import numpy as np
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import TrialEvaluation, Truth, summarize
 from ctsdr_shape.geometry import plan_points_in_base
-from ctsdr_shape.shape_node import config_from_values
+from ctsdr_shape.shape_config import config_from_values
 
 FIGURES = ('strain_steps', 'shapes', 'errors')
 

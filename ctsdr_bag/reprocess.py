@@ -40,7 +40,7 @@ from ctsdr_bag.writer import BagWriter, WriterOptions
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.frame_output import OUTPUT_TOPICS, shape_frame
 from ctsdr_shape.pipeline import ShapePipeline
-from ctsdr_shape.shape_node import calibration_from_value, config_from_values, tracker_from_values
+from ctsdr_shape.shape_config import calibration_from_value, config_from_values, tracker_from_values
 from ctsdr_shape.strain_msg import msg_to_frame
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'

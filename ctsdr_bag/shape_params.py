@@ -13,11 +13,9 @@ from pathlib import Path
 import yaml
 
 from ctsdr_bag.errors import BagError
-from ctsdr_shape.shape_node import PARAMETERS
+from ctsdr_shape.shape_config import default_values
 
-
-def default_values() -> dict[str, object]:
-    return {name: default for name, default, _ in PARAMETERS}
+__all__ = ['cli_values', 'default_values', 'params_file_values', 'recorded_values']
 
 
 def _typed(name: str, text: object, like: object) -> object:

@@ -37,123 +37,29 @@ from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
+from ctsdr_shape.calibration import Calibration
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.frame_output import FrameOutput, RefusalKind, shape_frame
-from ctsdr_shape.geometry import (InsertionGeometry, InsertionTracker, plan_heading_in_base,
+from ctsdr_shape.geometry import (InsertionTracker, plan_heading_in_base,
                                   plan_points_in_base)
 from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
-from ctsdr_shape.reconstruction import ReconstructionOptions, RegionOfInterest, Shape, TipDirection
+from ctsdr_shape.reconstruction import Shape
 from ctsdr_shape.ros_node import describe, diagnostic_status, run
+# the table and the value conversions are ROS-free, shared with the offline tools
+from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,  # noqa: F401
+                                      config_from_values, tracker_from_values)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
-from ctsdr_shape.trajectory import JTrajectory
 
 MAX_MARKER_POINTS = 256
 MALFORMED = 'malformed_message'
 
 
-PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
-    ('calibration_file', '', describe(
-        "calibration YAML (see README); '' = the paper's calibration shipped with ctsdr")),
-    ('base_s_m', 0.400, describe(
-        'fiber position of the instrument base (origin of the shape frame) [m]')),
-    ('length_m', 0.045, describe('instrument length reconstructed from the base [m]',
-                                  float_range=(1e-4, 100.0))),
-    ('tip_direction', 'increasing_s', describe(
-        "which way the tip lies along the fiber from the base: 'increasing_s' or "
-        "'decreasing_s'")),
-    ('frame_id', 'ctsdr_base', describe(
-        'frame of the deployed shape, fixed to the CT-SDR body: origin at the guide tube exit, '
-        '+x along the guide, x-y bending plane')),
-    ('fiber_frame_id', 'ctsdr_fiber_base', describe(
-        'frame of shape_fiber: origin at base_s_m on the fiber, riding with the drill')),
-    ('tip_s_m', 0.445, describe('fiber position of the instrument tip [m]')),
-    ('exit_s_at_zero_m', 0.445, describe(
-        'fiber position of the guide tube exit at zero stage insertion [m]')),
-    ('travel_m', 0.050, describe(
-        'stage travel: how far the NiTi tube leaves the guide [m]; insertions beyond it '
-        '(1 mm tolerance) are refused', float_range=(1e-4, 10.0))),
-    ('insertion_source', 'joint_states', describe(
-        "where the insertion comes from: 'joint_states' or 'fixed' (fixed_insertion_m)")),
-    ('fixed_insertion_m', 0.0, describe(
-        "stage insertion used when insertion_source is 'fixed' [m]")),
-    ('insertion_joint', 'ctsdr_insertion', describe('insertion joint in joint_states')),
-    ('joint_states_timeout_s', 0.5, describe(
-        'a joint state older than this is stale: no deployed shape [s]',
-        float_range=(0.001, 3600.0))),
-    ('max_bridge_gauges', 3, describe(
-        'longest run of invalid (NaN) gauges bridged by interpolation', int_range=(0, 1000))),
-    ('max_invalid_fraction', 0.2, describe(
-        'frames with a larger share of invalid gauges in the region are refused',
-        float_range=(0.0, 1.0))),
-    ('max_abs_strain_ue', 20_000.0, describe(
-        'plausibility bound [microstrain]: a frame with a region gauge beyond it is refused '
-        '(a fiber breaks long before 2 %)', float_range=(1.0, 1e6))),
-    ('smoothing_window', 1, describe(
-        'moving-average width over curvature, in gauges (1 = off)', int_range=(1, 1001))),
-    ('planned_enabled', False, describe(
-        'compare with a planned J-trajectory and publish tip_error / shape_error')),
-    ('planned_straight_m', 0.015, describe(
-        'planned straight run before the arc [m]', float_range=(0.0, 100.0))),
-    ('planned_radius_m', 0.0, describe(
-        'planned arc radius [m] (the NiTi tube); 0 = straight (R-infinity)',
-        float_range=(0.0, 1000.0))),
-    ('planned_bend_sign', 1, describe('planned bend toward +y (1) or -y (-1)',
-                                       int_range=(-1, 1))),
-    ('stale_timeout_s', 1.0, describe(
-        'diagnostics warn when no strain arrived for this long [s]', float_range=(0.01, 3600.0))),
-    ('diagnostics_period_s', 1.0, describe('period of /diagnostics [s]', read_only=True,
-                                            float_range=(0.05, 60.0))),
-)
-
-
-def config_from_values(values: dict[str, object]) -> ShapeConfig:
-    """Parameter values -> ShapeConfig; raises ShapeError naming a bad value."""
-    try:
-        tip = TipDirection(values['tip_direction'])
-    except ValueError:
-        raise ShapeError(f"tip_direction = {values['tip_direction']!r}: expected "
-                         "'increasing_s' or 'decreasing_s'") from None
-    region = RegionOfInterest(base_s_m=float(values['base_s_m']),
-                              length_m=float(values['length_m']), tip_direction=tip)
-    options = ReconstructionOptions(max_bridge_gauges=int(values['max_bridge_gauges']),
-                                    max_invalid_fraction=float(values['max_invalid_fraction']),
-                                    smoothing_window=int(values['smoothing_window']),
-                                    max_abs_strain_ue=float(values['max_abs_strain_ue']))
-    geometry = InsertionGeometry(tip_s_m=float(values['tip_s_m']),
-                                 exit_s_at_zero_m=float(values['exit_s_at_zero_m']),
-                                 travel_m=float(values['travel_m']), tip_direction=tip)
-    plan = None
-    if values['planned_enabled']:
-        radius = float(values['planned_radius_m'])
-        if int(values['planned_bend_sign']) == 0:
-            raise ShapeError('planned_bend_sign = 0: expected 1 or -1')
-        plan = JTrajectory(straight_m=float(values['planned_straight_m']),
-                           radius_m=math.inf if radius == 0.0 else radius,
-                           bend_sign=int(values['planned_bend_sign']))
-    return ShapeConfig(region=region, options=options, plan=plan, geometry=geometry)
-
-
-def tracker_from_values(values: dict[str, object],
-                        previous: InsertionTracker | None = None) -> InsertionTracker:
-    """Parameter values -> InsertionTracker (keeping what `previous` has seen)."""
-    source = values['insertion_source']
-    if source not in ('joint_states', 'fixed'):
-        raise ShapeError(f"insertion_source = {source!r}: expected 'joint_states' or 'fixed'")
-    fixed = float(values['fixed_insertion_m']) if source == 'fixed' else None
-    if fixed is not None and not math.isfinite(fixed):
-        raise ShapeError(f'fixed_insertion_m = {fixed!r}: expected a finite insertion [m]')
-    settings = {'joint_name': str(values['insertion_joint']),
-                'stale_after_s': float(values['joint_states_timeout_s']),
-                'fixed_insertion_m': fixed}
-    return (previous.reconfigured(**settings) if previous is not None
-            else InsertionTracker(**settings))
-
-
-def calibration_from_value(path: str) -> Calibration:
-    return paper_calibration() if not path else load_calibration(path)
+PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = tuple(
+    (name, default, describe(i.description, read_only=i.read_only, float_range=i.float_range,
+                             int_range=i.int_range))
+    for name, default, i in SHAPE_PARAMETERS)
 
 
 class _Pending(NamedTuple):

@@ -357,3 +357,12 @@ def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> N
         channel = next(iter(make_reader(handle).get_summary().channels.values()))
     assert isinstance(channel.metadata['offered_qos_profiles'], str)
     assert 'durability: transient_local' in channel.metadata['offered_qos_profiles']
+
+
+def test_offline_tools_import_no_rclpy() -> None:
+    # reprocess and evaluate run shape_node's code through its ROS-free modules
+    code = ('import sys, ctsdr_bag, ctsdr_bag.reprocess, ctsdr_bag.evaluate, ctsdr_bag.plot, '
+            'ctsdr_bag.export, ctsdr_bag.insitu, ctsdr_bag.verbs.reprocess, '
+            'ctsdr_bag.verbs.evaluate, ctsdr_bag.verbs.insitu; '
+            'sys.exit(int(any(m.startswith("rclpy") for m in sys.modules)))')
+    assert subprocess.run([sys.executable, '-c', code], timeout=120).returncode == 0
