@@ -4,9 +4,12 @@ Topics with type, count, rate and offered QoS; duration; the trial metadata
 (custom_data); and for every strain topic the gaps in its stream. The strain
 PointCloud2 has no sequence number, so gaps come from the header stamps: a step
 longer than 1.5 nominal periods (the median step) is a gap, and the frames it
-misses are round(step / period) - 1. If the interrogator's `~/raw` frames were
-recorded, their `sequence number` gives the instrument's own count of missed
-measurements as well. No ROS imports.
+misses are round(step / period) - 1. Each gap is listed with where it starts; a gap
+during which the interrogator client reported state changes (`odisi_node/state`:
+disconnected, connected, ... measuring) is a stop of the stream, e.g. a tube change
+with the instrument restarted, not frames lost in transport, and is labelled so. If the
+interrogator's `~/raw` frames were recorded, their `sequence number` gives the
+instrument's own count of missed measurements as well. No ROS imports.
 """
 from __future__ import annotations
 
@@ -14,18 +17,32 @@ import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from ctsdr_bag.layout import read_metadata
 from ctsdr_bag.progress import progress
-from ctsdr_bag.reading import header_stamp_ns, iter_messages, open_bag
+from ctsdr_bag.reading import deserialize, header_stamp_ns, iter_messages, open_bag
 from ctsdr_interrogator.session import SequenceTracker
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
+STRING = 'std_msgs/msg/String'
 RAW_SEQUENCE = re.compile(rb'"sequence number"\s*:\s*(\d+)')
 RAW_CHANNEL = re.compile(rb'"channel"\s*:\s*(\d+)')
 GAP_FACTOR = 1.5
+#: String topics whose messages are the interrogator client's state (odisi_node ~/state)
+INTERROGATOR_STATE = re.compile(r'odisi[^/]*/state$')
+GAPS_LISTED = 10
+
+
+class Gap(NamedTuple):
+    """One gap of a strain stream."""
+
+    start_s: float            # header stamp of the frame before it, from the first frame
+    length_s: float           # stamp step across it
+    missing: int              # round(step / period) - 1
+    states: tuple[str, ...]   # interrogator states logged during it (empty: none)
 
 
 @dataclass
@@ -38,6 +55,12 @@ class StreamGaps:
     missing_frames: int
     longest_gap_s: float
     backwards: int
+    gap_list: list[Gap] = field(default_factory=list)
+
+    @property
+    def stopped_frames(self) -> int:
+        """Frames 'missing' in gaps the interrogator reported a state change in."""
+        return sum(g.missing for g in self.gap_list if g.states)
 
 
 @dataclass
@@ -76,8 +99,13 @@ class BagInfo:
         return sum(t.count for t in self.topics)
 
 
-def stamp_gaps(stamps_ns: np.ndarray) -> StreamGaps:
-    """Gaps in a stream of acquisition stamps whose nominal period is their median step."""
+def stamp_gaps(stamps_ns: np.ndarray, log_ns: np.ndarray | None = None,
+               states: Sequence[tuple[int, str]] = ()) -> StreamGaps:
+    """Gaps in a stream of acquisition stamps whose nominal period is their median step.
+
+    `log_ns` (the frames' log times) and `states` ((log time, state) of the interrogator)
+    label each gap with the states logged between the frames around it.
+    """
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     if stamps.size < 3:
         return StreamGaps(int(stamps.size), 0.0, 0, 0, 0.0, 0)
@@ -88,10 +116,18 @@ def stamp_gaps(stamps_ns: np.ndarray) -> StreamGaps:
         return StreamGaps(int(stamps.size), 0.0, 0, 0, 0.0, int((steps <= 0).sum()))
     long_steps = forward[forward > GAP_FACTOR * period]
     missing = int(np.sum(np.rint(long_steps / period) - 1))
+    gap_list = []
+    for i in np.flatnonzero(steps > GAP_FACTOR * period):
+        during: tuple[str, ...] = ()
+        if log_ns is not None:
+            lo, hi = int(log_ns[i]), int(log_ns[i + 1])
+            during = tuple(state for t, state in states if lo <= t <= hi)
+        gap_list.append(Gap((int(stamps[i]) - int(stamps[0])) / 1e9, float(steps[i]) / 1e9,
+                            int(np.rint(steps[i] / period) - 1), during))
     return StreamGaps(frames=int(stamps.size), period_s=period / 1e9, gaps=int(long_steps.size),
                       missing_frames=missing,
                       longest_gap_s=float(long_steps.max()) / 1e9 if long_steps.size else 0.0,
-                      backwards=int((steps <= 0).sum()))
+                      backwards=int((steps <= 0).sum()), gap_list=gap_list)
 
 
 def _qos_summary(qos_list) -> str:
@@ -109,6 +145,8 @@ def bag_info(path: str | Path, *, show_progress: bool = False) -> BagInfo:
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         stamps: dict[str, list[int]] = defaultdict(list)
+        logs: dict[str, list[int]] = defaultdict(list)
+        states: list[tuple[int, str]] = []
         trackers: dict[int, SequenceTracker] = {}
         types = {c.topic: c.msgtype for c in reader.connections}
         qos = {c.topic: _qos_summary(getattr(c.ext, 'offered_qos_profiles', [])) for c in
@@ -117,6 +155,8 @@ def bag_info(path: str | Path, *, show_progress: bool = False) -> BagInfo:
                          and t.rstrip('/').split('/')[-1] == 'strain'}
         raw_topics = {t for t, m in types.items() if m == 'std_msgs/msg/UInt8MultiArray'
                       and t.endswith('/raw')}
+        state_topics = {t for t, m in types.items() if m == 'std_msgs/msg/String'
+                        and INTERROGATOR_STATE.search(t)}
         total = reader.message_count
         for msg in progress(iter_messages(reader, where=str(path)), total=total,
                             desc='reading', enabled=show_progress):
@@ -127,6 +167,12 @@ def bag_info(path: str | Path, *, show_progress: bool = False) -> BagInfo:
                 stamp = header_stamp_ns(msg.data)
                 if stamp is not None:
                     stamps[msg.topic].append(stamp)
+                    logs[msg.topic].append(msg.log_time_ns)
+            elif msg.topic in state_topics:
+                try:
+                    states.append((msg.log_time_ns, str(deserialize(msg.data, STRING).data)))
+                except Exception:  # noqa: BLE001 - a damaged record labels nothing
+                    pass
             elif msg.topic in raw_topics:
                 seq = RAW_SEQUENCE.search(msg.data)
                 if seq:
@@ -142,7 +188,8 @@ def bag_info(path: str | Path, *, show_progress: bool = False) -> BagInfo:
     return BagInfo(path=path, storage=meta.storage, files=[f.path for f in meta.files],
                    start_ns=start_ns, end_ns=end_ns, topics=topics,
                    custom_data=dict(meta.custom_data),
-                   strain_gaps={t: stamp_gaps(np.array(s)) for t, s in stamps.items()},
+                   strain_gaps={t: stamp_gaps(np.array(s), np.array(logs[t]), states)
+                                for t, s in stamps.items()},
                    raw_sequence=trackers)
 
 
@@ -165,8 +212,18 @@ def format_info(info: BagInfo) -> str:
         lines += ['', f'strain stream {topic}: {gaps.frames} frames, period '
                   f'{gaps.period_s * 1e3:.3f} ms (median of header-stamp steps)']
         if gaps.gaps:
+            stopped = gaps.stopped_frames
             lines.append(f'  {gaps.gaps} gap(s), ~{gaps.missing_frames} frame(s) missing, '
-                         f'longest {gaps.longest_gap_s * 1e3:.1f} ms')
+                         f'longest {gaps.longest_gap_s * 1e3:.1f} ms'
+                         + (f'; ~{stopped} of them while the interrogator stopped (below)'
+                            if stopped else ''))
+            for gap in gaps.gap_list[:GAPS_LISTED]:
+                note = (f'; interrogator meanwhile: {", ".join(gap.states)} (stream stopped, '
+                        'not lost)' if gap.states else '')
+                lines.append(f'    at {gap.start_s:.3f} s: {gap.length_s * 1e3:.1f} ms, '
+                             f'~{gap.missing} frame(s){note}')
+            if len(gaps.gap_list) > GAPS_LISTED:
+                lines.append(f'    ... {len(gaps.gap_list) - GAPS_LISTED} more')
         else:
             lines.append('  no gaps')
         if gaps.backwards:

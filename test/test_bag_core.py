@@ -366,3 +366,26 @@ def test_offline_tools_import_no_rclpy() -> None:
             'ctsdr_bag.verbs.evaluate, ctsdr_bag.verbs.insitu; '
             'sys.exit(int(any(m.startswith("rclpy") for m in sys.modules)))')
     assert subprocess.run([sys.executable, '-c', code], timeout=120).returncode == 0
+
+
+def test_info_tells_a_stopped_interrogator_from_lost_frames(tmp_path: Path) -> None:
+    # a demo run with two tubes: the mock and odisi_node restart between them (measured:
+    # a 2.7 s gap with disconnected .. measuring on odisi_node/state); one frame lost later
+    writer = BagWriter(tmp_path / 'b')
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    writer.add_topic('/odisi_node/state', 'std_msgs/msg/String', [make_qos()])
+    stamps = [1_000_000_000 + i * PERIOD_NS for i in range(200) if not 50 <= i < 130 and i != 170]
+    for stamp in stamps:
+        writer.write('/strain', stamp + 1000, strain_bytes(460, stamp))
+    for k, state in enumerate(('disconnected', 'connected', 'measuring')):
+        writer.write('/odisi_node/state', 1_000_000_000 + 60 * PERIOD_NS + k, string_bytes(state))
+    writer.close()
+    gaps = bag_info(tmp_path / 'b').strain_gaps['/strain']
+    assert [(g.missing, g.states) for g in gaps.gap_list] == [
+        (80, ('disconnected', 'connected', 'measuring')), (1, ())]
+    assert gaps.stopped_frames == 80
+    text = format_info(bag_info(tmp_path / 'b'))
+    assert '2 gap(s), ~81 frame(s) missing' in text and '~80 of them while the interrogator' in text
+    assert f'at {49 * 0.032:.3f} s: {81 * 32.0:.1f} ms, ~80 frame(s); interrogator meanwhile: ' \
+           'disconnected, connected, measuring (stream stopped, not lost)' in text
+    assert f'at {169 * 0.032:.3f} s: 64.0 ms, ~1 frame(s)\n' in text + '\n'
