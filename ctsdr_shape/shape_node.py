@@ -33,129 +33,33 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
+from ctsdr_shape.calibration import Calibration
 from ctsdr_shape.errors import ShapeError
-from ctsdr_shape.geometry import (InsertionGeometry, InsertionTracker, InsertionUnavailable,
-                                  plan_heading_in_base, plan_points_in_base)
+from ctsdr_shape.frame_output import FrameOutput, RefusalKind, shape_frame
+from ctsdr_shape.geometry import (InsertionTracker, plan_heading_in_base,
+                                  plan_points_in_base)
 from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
+from ctsdr_shape.reconstruction import Shape
 from ctsdr_shape.ros_node import describe, diagnostic_status, run
-from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
-                                        TipDirection)
-from ctsdr_shape.strain import StrainFrame
+# the table and the value conversions are ROS-free, shared with the offline tools
+from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,  # noqa: F401
+                                      config_from_values, tracker_from_values)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
-from ctsdr_shape.trajectory import JTrajectory
 
 MAX_MARKER_POINTS = 256
 MALFORMED = 'malformed_message'
-INTERNAL_ERROR = 'internal_error'
 
 
-PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = (
-    ('calibration_file', '', describe(
-        "calibration YAML (see README); '' = the paper's calibration shipped with ctsdr")),
-    ('base_s_m', 0.400, describe(
-        'fiber position of the instrument base (origin of the shape frame) [m]')),
-    ('length_m', 0.045, describe('instrument length reconstructed from the base [m]',
-                                  float_range=(1e-4, 100.0))),
-    ('tip_direction', 'increasing_s', describe(
-        "which way the tip lies along the fiber from the base: 'increasing_s' or "
-        "'decreasing_s'")),
-    ('frame_id', 'ctsdr_base', describe(
-        'frame of the deployed shape, fixed to the CT-SDR body: origin at the guide tube exit, '
-        '+x along the guide, x-y bending plane')),
-    ('fiber_frame_id', 'ctsdr_fiber_base', describe(
-        'frame of shape_fiber: origin at base_s_m on the fiber, riding with the drill')),
-    ('tip_s_m', 0.445, describe('fiber position of the instrument tip [m]')),
-    ('exit_s_at_zero_m', 0.445, describe(
-        'fiber position of the guide tube exit at zero stage insertion [m]')),
-    ('travel_m', 0.050, describe(
-        'stage travel: how far the NiTi tube leaves the guide [m]; insertions beyond it '
-        '(1 mm tolerance) are refused', float_range=(1e-4, 10.0))),
-    ('insertion_source', 'joint_states', describe(
-        "where the insertion comes from: 'joint_states' or 'fixed' (fixed_insertion_m)")),
-    ('fixed_insertion_m', 0.0, describe(
-        "stage insertion used when insertion_source is 'fixed' [m]")),
-    ('insertion_joint', 'ctsdr_insertion', describe('insertion joint in joint_states')),
-    ('joint_states_timeout_s', 0.5, describe(
-        'a joint state older than this is stale: no deployed shape [s]',
-        float_range=(0.001, 3600.0))),
-    ('max_bridge_gauges', 3, describe(
-        'longest run of invalid (NaN) gauges bridged by interpolation', int_range=(0, 1000))),
-    ('max_invalid_fraction', 0.2, describe(
-        'frames with a larger share of invalid gauges in the region are refused',
-        float_range=(0.0, 1.0))),
-    ('max_abs_strain_ue', 20_000.0, describe(
-        'plausibility bound [microstrain]: a frame with a region gauge beyond it is refused '
-        '(a fiber breaks long before 2 %)', float_range=(1.0, 1e6))),
-    ('smoothing_window', 1, describe(
-        'moving-average width over curvature, in gauges (1 = off)', int_range=(1, 1001))),
-    ('planned_enabled', False, describe(
-        'compare with a planned J-trajectory and publish tip_error / shape_error')),
-    ('planned_straight_m', 0.015, describe(
-        'planned straight run before the arc [m]', float_range=(0.0, 100.0))),
-    ('planned_radius_m', 0.0, describe(
-        'planned arc radius [m] (the NiTi tube); 0 = straight (R-infinity)',
-        float_range=(0.0, 1000.0))),
-    ('planned_bend_sign', 1, describe('planned bend toward +y (1) or -y (-1)',
-                                       int_range=(-1, 1))),
-    ('stale_timeout_s', 1.0, describe(
-        'diagnostics warn when no strain arrived for this long [s]', float_range=(0.01, 3600.0))),
-    ('diagnostics_period_s', 1.0, describe('period of /diagnostics [s]', read_only=True,
-                                            float_range=(0.05, 60.0))),
-)
-
-
-def config_from_values(values: dict[str, object]) -> ShapeConfig:
-    """Parameter values -> ShapeConfig; raises ShapeError naming a bad value."""
-    try:
-        tip = TipDirection(values['tip_direction'])
-    except ValueError:
-        raise ShapeError(f"tip_direction = {values['tip_direction']!r}: expected "
-                         "'increasing_s' or 'decreasing_s'") from None
-    region = RegionOfInterest(base_s_m=float(values['base_s_m']),
-                              length_m=float(values['length_m']), tip_direction=tip)
-    options = ReconstructionOptions(max_bridge_gauges=int(values['max_bridge_gauges']),
-                                    max_invalid_fraction=float(values['max_invalid_fraction']),
-                                    smoothing_window=int(values['smoothing_window']),
-                                    max_abs_strain_ue=float(values['max_abs_strain_ue']))
-    geometry = InsertionGeometry(tip_s_m=float(values['tip_s_m']),
-                                 exit_s_at_zero_m=float(values['exit_s_at_zero_m']),
-                                 travel_m=float(values['travel_m']), tip_direction=tip)
-    plan = None
-    if values['planned_enabled']:
-        radius = float(values['planned_radius_m'])
-        if int(values['planned_bend_sign']) == 0:
-            raise ShapeError('planned_bend_sign = 0: expected 1 or -1')
-        plan = JTrajectory(straight_m=float(values['planned_straight_m']),
-                           radius_m=math.inf if radius == 0.0 else radius,
-                           bend_sign=int(values['planned_bend_sign']))
-    return ShapeConfig(region=region, options=options, plan=plan, geometry=geometry)
-
-
-def tracker_from_values(values: dict[str, object],
-                        previous: InsertionTracker | None = None) -> InsertionTracker:
-    """Parameter values -> InsertionTracker (keeping what `previous` has seen)."""
-    source = values['insertion_source']
-    if source not in ('joint_states', 'fixed'):
-        raise ShapeError(f"insertion_source = {source!r}: expected 'joint_states' or 'fixed'")
-    fixed = float(values['fixed_insertion_m']) if source == 'fixed' else None
-    if fixed is not None and not math.isfinite(fixed):
-        raise ShapeError(f'fixed_insertion_m = {fixed!r}: expected a finite insertion [m]')
-    settings = {'joint_name': str(values['insertion_joint']),
-                'stale_after_s': float(values['joint_states_timeout_s']),
-                'fixed_insertion_m': fixed}
-    return (previous.reconfigured(**settings) if previous is not None
-            else InsertionTracker(**settings))
-
-
-def calibration_from_value(path: str) -> Calibration:
-    return paper_calibration() if not path else load_calibration(path)
+PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = tuple(
+    (name, default, describe(i.description, read_only=i.read_only, float_range=i.float_range,
+                             int_range=i.int_range))
+    for name, default, i in SHAPE_PARAMETERS)
 
 
 class _Pending(NamedTuple):
@@ -206,6 +110,9 @@ class ShapeNode(Node):
         self._planned_pub = self.create_publisher(Path, 'planned_shape', latched)
         self._tip_error_pub = self.create_publisher(Float64, 'tip_error', reliable)
         self._shape_error_pub = self.create_publisher(Float64, 'shape_error', reliable)
+        self._publishers_by_topic = {
+            'shape_fiber': self._fiber_pub, 'shape': self._shape_pub, 'tip': self._tip_pub,
+            'tip_error': self._tip_error_pub, 'shape_error': self._shape_error_pub}
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
         self.create_service(Trigger, '~/reload_calibration', self._on_reload_calibration)
 
@@ -287,9 +194,20 @@ class ShapeNode(Node):
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         # Both views from every frame; the frame counts once, refused if either view was.
-        fiber_refusal = self._publish_fiber_view(frame)
-        deployed_refusal = self._publish_deployed(frame)
-        refusal = fiber_refusal or deployed_refusal   # the strain's own problem first
+        # frame_output is the one definition of the bytes, shared with `ctsdr reprocess`.
+        output = shape_frame(self.pipeline, self.insertion, frame,
+                             self.get_clock().now().nanoseconds, frame_id=self._frame_id,
+                             fiber_frame_id=self._fiber_frame_id)
+        for topic, data in output.messages.items():
+            self._publishers_by_topic[topic].publish(data)
+        if output.deployed is not None:
+            result = output.deployed
+            self._last_deployed = (result.insertion_m, result.deployed_m)
+            if result.errors is not None:
+                self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
+            self._marker_pub.publish(self._markers(frame.stamp_ns, result.shape))
+        self._log_refusals(output)
+        refusal = output.refusal   # the strain's own problem first
         if refusal is None:
             # Whole callback, publishing included: this is what must fit in a frame period.
             self.health.accepted(time.perf_counter() - started)
@@ -297,79 +215,48 @@ class ShapeNode(Node):
             self.health.refused(*refusal)
 
     def _on_joint_states(self, msg: JointState) -> None:
+        # the node's clock at reception: the same clock `_on_strain` asks the tracker with
         self.insertion.update(msg.name, msg.position, self.get_clock().now().nanoseconds)
 
-    def _publish_fiber_view(self, frame: StrainFrame) -> tuple[str, str] | None:
-        """The fiber-fixed view on shape_fiber; (reason, detail) when it was refused."""
-        try:
-            result = self.pipeline.process(frame)
-        except FrameRefused as exc:
-            self.get_logger().warning(f'strain frame refused: {exc}', throttle_duration_sec=5.0)
-            return exc.reason.value, exc.detail
-        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
-            self.pipeline.count_failure(INTERNAL_ERROR)   # process() counted it in already
-            self.get_logger().error(f'strain frame failed: {exc!r}', throttle_duration_sec=5.0)
-            return INTERNAL_ERROR, repr(exc)
-        shape = result.shape
-        self._fiber_pub.publish(serialize_planar_path(
-            stamp_ns=frame.stamp_ns, frame_id=self._fiber_frame_id, x_m=shape.x_m, y_m=shape.y_m,
-            heading_rad=shape.heading_rad))
-        return None
-
-    def _publish_deployed(self, frame: StrainFrame) -> tuple[str, str] | None:
-        """The shape where the drill is, at the insertion the stage reports now;
-        (reason, detail) when none was published."""
-        try:
-            insertion_m = self.insertion.insertion_m(self.get_clock().now().nanoseconds)
-        except InsertionUnavailable as exc:
-            self.pipeline.count_deployed_refusal(exc.problem.value)
-            return self._no_deployed_shape(exc)
-        try:
-            result = self.pipeline.process_deployed(frame, insertion_m)
-        except InsertionUnavailable as exc:   # out of travel, counted by the pipeline
-            return self._no_deployed_shape(exc)
-        except FrameRefused as exc:
-            self.get_logger().warning(f'deployed shape refused: {exc}',
+    def _log_refusals(self, output: FrameOutput) -> None:
+        """One throttled log line per kind of refusal (each call site throttles on its own)."""
+        fiber, deployed = output.fiber_refusal, output.deployed_refusal
+        if fiber is not None:
+            if fiber.kind is RefusalKind.FAILED:
+                self.get_logger().error(f'strain frame failed: {fiber.error!r}',
+                                        throttle_duration_sec=5.0)
+            else:
+                self.get_logger().warning(f'strain frame refused: {fiber.error}',
+                                          throttle_duration_sec=5.0)
+        if deployed is None:
+            return
+        if deployed.kind is RefusalKind.NO_INSERTION:
+            self.get_logger().warning(f'no deployed shape: {deployed.error}',
                                       throttle_duration_sec=5.0)
-            return exc.reason.value, f'deployed: {exc.detail}'
-        except Exception as exc:  # noqa: BLE001 - one odd frame must not end live shape sensing
-            self.pipeline.count_deployed_refusal(INTERNAL_ERROR)
-            self.get_logger().error(f'deployed shape failed: {exc!r}', throttle_duration_sec=5.0)
-            return INTERNAL_ERROR, repr(exc)
-        self._last_deployed = (result.insertion_m, result.deployed_m)
-        shape = result.shape
-        self._shape_pub.publish(serialize_planar_path(
-            stamp_ns=frame.stamp_ns, frame_id=self._frame_id, x_m=shape.x_m, y_m=shape.y_m,
-            heading_rad=shape.heading_rad))
-        tip = PoseStamped()
-        set_stamp_ns(tip.header.stamp, frame.stamp_ns)
-        tip.header.frame_id = self._frame_id
-        tip.pose.position.x, tip.pose.position.y = float(shape.x_m[-1]), float(shape.y_m[-1])
-        qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
-        tip.pose.orientation.z, tip.pose.orientation.w = float(qz), float(qw)
-        self._tip_pub.publish(tip)
-        self._marker_pub.publish(self._markers(tip, shape.x_m, shape.y_m))
-        if result.errors is not None:
-            self._tip_error_pub.publish(Float64(data=result.errors.tip_error_m))
-            self._shape_error_pub.publish(Float64(data=result.errors.shape_error_m))
-            self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
-        return None
+        elif deployed.kind is RefusalKind.FAILED:
+            self.get_logger().error(f'deployed shape failed: {deployed.error!r}',
+                                    throttle_duration_sec=5.0)
+        else:
+            self.get_logger().warning(f'deployed shape refused: {deployed.error}',
+                                      throttle_duration_sec=5.0)
 
-    def _no_deployed_shape(self, exc: InsertionUnavailable) -> tuple[str, str]:
-        self.get_logger().warning(f'no deployed shape: {exc}', throttle_duration_sec=5.0)
-        return exc.problem.value, exc.detail
-
-    def _markers(self, tip: PoseStamped, x_m: np.ndarray, y_m: np.ndarray) -> MarkerArray:
+    def _markers(self, stamp_ns: int, shape: Shape) -> MarkerArray:
+        x_m, y_m = shape.x_m, shape.y_m
+        header = Header(frame_id=self._frame_id)
+        set_stamp_ns(header.stamp, stamp_ns)
         step = max(1, int(math.ceil(x_m.size / MAX_MARKER_POINTS)))
         index = np.unique(np.concatenate((np.arange(0, x_m.size, step), [x_m.size - 1])))
-        line = Marker(header=tip.header, ns='ctsdr_shape', id=0, type=Marker.LINE_STRIP,
+        line = Marker(header=header, ns='ctsdr_shape', id=0, type=Marker.LINE_STRIP,
                       action=Marker.ADD)
         line.pose.orientation.w = 1.0
         line.scale.x = 0.001
         line.color.r, line.color.g, line.color.b, line.color.a = 0.1, 0.6, 1.0, 1.0
         line.points = [Point(x=float(x), y=float(y)) for x, y in zip(x_m[index], y_m[index])]
-        tip_marker = Marker(header=tip.header, ns='ctsdr_shape', id=1, type=Marker.SPHERE,
-                            action=Marker.ADD, pose=tip.pose)
+        tip_marker = Marker(header=header, ns='ctsdr_shape', id=1, type=Marker.SPHERE,
+                            action=Marker.ADD)
+        tip_marker.pose.position.x, tip_marker.pose.position.y = float(x_m[-1]), float(y_m[-1])
+        qz, qw = heading_to_quaternion_z_w(shape.heading_rad[-1])
+        tip_marker.pose.orientation.z, tip_marker.pose.orientation.w = float(qz), float(qw)
         tip_marker.scale.x = tip_marker.scale.y = tip_marker.scale.z = 0.002
         tip_marker.color.r, tip_marker.color.a = 1.0, 1.0
         return MarkerArray(markers=[line, tip_marker])

@@ -97,7 +97,8 @@ class RigClient:
 
     # -- waiting ----------------------------------------------------------------------------
     def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str,
-                   check: Callable[[], None] | None = None) -> None:
+                   check: Callable[[], None] | None = None, *,
+                   expected_alarm: str | None = None) -> None:
         started = time.monotonic()
         deadline = started + timeout_s
         while not condition():
@@ -108,7 +109,9 @@ class RigClient:
             # only a report made during this wait counts: the one before it may still show
             # the boot alarm that the command being waited on clears
             state = self.device_state_since(started)
-            if state in ('ALARM', 'ESTOP'):
+            if state == 'ALARM' and self._device[1].get('alarm') == expected_alarm:
+                pass    # the alarm the command being waited on clears (NOT_HOMED for HOME)
+            elif state in ('ALARM', 'ESTOP'):
                 raise RigError(f"drive in {state} ({self._device[1].get('alarm')}) while "
                                f'waiting for {what}')
             self._executor.spin_once(timeout_sec=0.02)
@@ -152,7 +155,7 @@ class RigClient:
         self._call(self._home, Trigger.Request(), 'homing', check)
         accepted = time.monotonic()
         self.spin_until(lambda: self.device_state_since(accepted) == 'IDLE', 120.0,
-                        'homing to finish (device IDLE)', check)
+                        'homing to finish (device IDLE)', check, expected_alarm='NOT_HOMED')
         self.wait_motion_done(0.0, 10.0, check)
 
     def stop(self) -> None:

@@ -297,11 +297,13 @@ def test_wrong_typed_strain_is_refused_clearly(tmp_path: Path) -> None:
         writer.write(conn, 2, strain_bytes(460, 2))
     result = _ctsdr('reprocess', str(bag2), '-o', str(tmp_path / 'out2'))
     assert result.returncode == 0, result.stderr
-    assert '2 frames -> 1 shapes' in result.stdout and 'malformed_message 1' in result.stdout
+    # no joint_states: the fiber view only, the deployed shape refused for want of insertion
+    assert ('2 frames, 0 joint states -> 0 deployed shapes, 1 fiber views' in result.stdout
+            and 'malformed_message 1' in result.stdout), result.stdout
 
 
 def test_reprocess_parameters_layer_and_are_typed(tmp_path: Path) -> None:
-    from ctsdr_bag.reprocess import cli_values, params_file_values, recorded_values
+    from ctsdr_bag.shape_params import cli_values, params_file_values, recorded_values
     assert cli_values(['smoothing_window=5', 'planned_enabled=true', 'length_m=0.03']) == {
         'smoothing_window': 5, 'planned_enabled': True, 'length_m': 0.03}
     with pytest.raises(BagError, match='not a shape_node parameter'):
@@ -331,7 +333,8 @@ def test_reprocess_uses_the_recorded_calibration_unless_told(tmp_path: Path) -> 
         reprocess(bag, tmp_path / 'out')          # the recorded file is not here: said so
     assert not (tmp_path / 'out').exists()
     report = reprocess(bag, tmp_path / 'out', calibration_file='')
-    assert report.shapes == 1 and report.calibration_file == ''
+    assert report.fiber_shapes == 1 and report.calibration_file == ''
+    assert report.shapes == 0 and report.refused == {'insertion_unknown': 1}
 
 
 def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> None:
@@ -354,3 +357,35 @@ def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> N
         channel = next(iter(make_reader(handle).get_summary().channels.values()))
     assert isinstance(channel.metadata['offered_qos_profiles'], str)
     assert 'durability: transient_local' in channel.metadata['offered_qos_profiles']
+
+
+def test_offline_tools_import_no_rclpy() -> None:
+    # reprocess and evaluate run shape_node's code through its ROS-free modules
+    code = ('import sys, ctsdr_bag, ctsdr_bag.reprocess, ctsdr_bag.evaluate, ctsdr_bag.plot, '
+            'ctsdr_bag.export, ctsdr_bag.insitu, ctsdr_bag.verbs.reprocess, '
+            'ctsdr_bag.verbs.evaluate, ctsdr_bag.verbs.insitu; '
+            'sys.exit(int(any(m.startswith("rclpy") for m in sys.modules)))')
+    assert subprocess.run([sys.executable, '-c', code], timeout=120).returncode == 0
+
+
+def test_info_tells_a_stopped_interrogator_from_lost_frames(tmp_path: Path) -> None:
+    # a demo run with two tubes: the mock and odisi_node restart between them (measured:
+    # a 2.7 s gap with disconnected .. measuring on odisi_node/state); one frame lost later
+    writer = BagWriter(tmp_path / 'b')
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    writer.add_topic('/odisi_node/state', 'std_msgs/msg/String', [make_qos()])
+    stamps = [1_000_000_000 + i * PERIOD_NS for i in range(200) if not 50 <= i < 130 and i != 170]
+    for stamp in stamps:
+        writer.write('/strain', stamp + 1000, strain_bytes(460, stamp))
+    for k, state in enumerate(('disconnected', 'connected', 'measuring')):
+        writer.write('/odisi_node/state', 1_000_000_000 + 60 * PERIOD_NS + k, string_bytes(state))
+    writer.close()
+    gaps = bag_info(tmp_path / 'b').strain_gaps['/strain']
+    assert [(g.missing, g.states) for g in gaps.gap_list] == [
+        (80, ('disconnected', 'connected', 'measuring')), (1, ())]
+    assert gaps.stopped_frames == 80
+    text = format_info(bag_info(tmp_path / 'b'))
+    assert '2 gap(s), ~81 frame(s) missing' in text and '~80 of them while the interrogator' in text
+    assert f'at {49 * 0.032:.3f} s: {81 * 32.0:.1f} ms, ~80 frame(s); interrogator meanwhile: ' \
+           'disconnected, connected, measuring (stream stopped, not lost)' in text
+    assert f'at {169 * 0.032:.3f} s: 64.0 ms, ~1 frame(s)\n' in text + '\n'

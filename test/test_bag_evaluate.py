@@ -12,7 +12,8 @@ import pytest
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import (EvaluationOptions, Truth, evaluate_trial, find_rest_steps,
-                                load_centerlines, main, radius_from_label)
+                                load_centerlines, radius_from_label)
+from ctsdr_bag.verbs.evaluate import main
 from ctsdr_bag.trial_data import load_trial
 from evaluation_helpers import arc_points, expected_errors, model, write_trial_bag
 
@@ -136,7 +137,7 @@ def _broken_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     (truncated / 'metadata.yaml').write_text((good / 'metadata.yaml').read_text())
     data = next(good.glob('*.mcap')).read_bytes()
     (truncated / next(good.glob('*.mcap')).name).write_bytes(data[:len(data) // 2])
-    cases['truncated'] = (truncated, 'cannot read the bag')
+    cases['truncated'] = (truncated, 'ctsdr bag recover')   # the one reading path's hint
     empty = tmp_path / 'empty'
     with Writer(empty, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         writer.add_connection('/strain', 'sensor_msgs/msg/PointCloud2', typestore=TYPESTORE)
@@ -166,7 +167,8 @@ def test_rmw_padding_after_the_last_field_is_accepted() -> None:
     from rosbags.serde import SerdeError
     from sensor_msgs.msg import JointState
 
-    from ctsdr_bag.trial_data import JOINT_STATE, TYPESTORE, deserialize
+    from ctsdr_bag.reading import TYPESTORE, deserialize
+    from ctsdr_bag.trial_data import JOINT_STATE
     raw = serialize_message(JointState(name=['ctsdr_insertion'], position=[0.02],
                                        velocity=[0.0]))
     with pytest.raises(SerdeError, match='size mismatch'):
