@@ -30,7 +30,8 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.commands import RPM_PER_RAD_S, VMIN_MPS, MotionSettings
+from ctsdr_drive.commands import (RPM_PER_RAD_S, VMIN_MPS, MotionSettings, drill_args,
+                                  speed_args, target_steps)
 from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings
 from ctsdr_drive.protocol import DriveError
 from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
@@ -226,21 +227,46 @@ class DriveNode(Node):
 
     def _on_joint_command(self, msg: JointState) -> None:
         try:
-            if len(msg.position) not in (0, len(msg.name)) or len(msg.velocity) not in (0, len(msg.name)):
-                raise DriveError('joint_command: position/velocity must be empty or match name')
-            for i, name in enumerate(msg.name):
-                pos = msg.position[i] if msg.position else math.nan
-                vel = msg.velocity[i] if msg.velocity else math.nan
-                if name == self._joint_names[0]:
-                    if not math.isfinite(pos):
-                        raise DriveError(f'{name}: needs a finite position (m), got {pos!r}')
-                    self.controller.move_to(pos, vel if math.isfinite(vel) and vel > 0 else None)
-                elif name == self._joint_names[1]:
-                    self.controller.set_drill(vel)
-                else:
-                    raise DriveError(f'unknown joint {name!r}; expected {self._joint_names}')
+            actions = self._joint_command_actions(msg)
         except DriveError as exc:
             self._reject('joint_command', exc)
+            return
+        try:
+            for action in actions:
+                action()
+        except DriveError as exc:
+            self._reject('joint_command', exc)
+
+    def _joint_command_actions(self, msg: JointState) -> list[Callable[[], None]]:
+        """Check the whole command before any of it is sent: one bad joint, duplicate or speed
+        refuses all of it (a refused command must not have started the drill or a move).
+        Speed: an absent velocity or 0 is `insertion_speed_mps`; anything else (negative,
+        infinite, NaN) must pass the speed check, never silently become the default."""
+        names = list(msg.name)
+        if len(msg.position) not in (0, len(names)) or len(msg.velocity) not in (0, len(names)):
+            raise DriveError('position/velocity must be empty or match name')
+        if len(set(names)) != len(names):
+            raise DriveError(f'a joint is named twice in {names}')
+        c = self.controller
+        motion, spm = c.motion, c.steps_per_m
+        actions: list[Callable[[], None]] = []
+        for i, name in enumerate(names):
+            pos = msg.position[i] if msg.position else math.nan
+            vel = msg.velocity[i] if msg.velocity else 0.0
+            if name == self._joint_names[0]:
+                if not math.isfinite(pos):
+                    raise DriveError(f'{name}: needs a finite position (m), got {pos!r}')
+                speed = None if vel == 0.0 else vel
+                target_steps(pos, motion, spm)          # raises before anything is sent
+                speed_args(speed, motion, spm)
+                actions.append(functools.partial(c.move_to, pos, speed))
+            elif name == self._joint_names[1]:
+                drill_speed = msg.velocity[i] if msg.velocity else math.nan
+                drill_args(drill_speed, motion)
+                actions.append(functools.partial(c.set_drill, drill_speed))
+            else:
+                raise DriveError(f'unknown joint {name!r}; expected {self._joint_names}')
+        return actions
 
     def _on_position_cmd(self, msg: Float64) -> None:
         try:

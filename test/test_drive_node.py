@@ -190,6 +190,37 @@ def test_node_validates_before_sending(in_process) -> None:
     assert 'rpm' not in node.controller.last_error and node.controller.last_error.startswith('joint_command')
 
 
+def test_joint_command_is_checked_whole_before_anything_is_sent(in_process) -> None:
+    """A joint_command with one bad part sends nothing, not its good parts; a negative or
+    infinite speed is refused, never replaced by the default speed (found by a hostile
+    publisher: the stage moved and the drill started on commands that were 'refused')."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    sent: list[str] = []
+    link_command = node.controller.link.command
+    node.controller.link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
+    before = node.controller.rejected
+    hostile = (
+        JointState(name=['ctsdr_insertion', 'elbow'], position=[0.01, 0.0]),
+        JointState(name=['ctsdr_drill', 'ctsdr_insertion'], position=[0.0, 0.07],
+                   velocity=[30.0, 0.0]),
+        JointState(name=['ctsdr_drill', 'ctsdr_drill'], velocity=[30.0, 1e9]),
+        JointState(name=['ctsdr_insertion', 'ctsdr_insertion'], position=[0.01, 0.02]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[-0.002]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[math.inf]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[-math.inf]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[math.nan]),
+    )
+    for cmd in hostile:
+        c.cmd_pub.publish(cmd)
+    assert c.spin(lambda: node.controller.rejected >= before + len(hostile), 3.0), \
+        f'{node.controller.rejected - before} of {len(hostile)} refused'
+    assert c.caught_up(node)
+    assert set(sent) == {'HB'}, sent
+    assert backend.probe().steps == 0 and not backend.probe().drill_on
+
+
 def _levels(c: Client, start: int) -> list[tuple[int, str]]:
     return [(ord(x.status[0].level), x.status[0].message) for x in c.diags[start:]]
 
