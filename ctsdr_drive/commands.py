@@ -34,9 +34,13 @@ class MotionSettings:
     drill_accel_rad_s2: float = 640.0 / RPM_PER_RAD_S    # 320 rpm in 0.5 s
 
     def __post_init__(self) -> None:
-        if self.soft_limit_min_m > self.soft_limit_max_m:
-            raise DriveError(f'soft_limit_min_m {self.soft_limit_min_m} > soft_limit_max_m '
-                             f'{self.soft_limit_max_m}')
+        # Settings that contradict each other are refused here, when they are set, rather
+        # than letting every later default move (or ~/drill true) fail.
+        for low, high in (('soft_limit_min_m', 'soft_limit_max_m'),
+                          ('insertion_speed_mps', 'max_speed_mps'),
+                          ('drill_speed_rad_s', 'max_drill_speed_rad_s')):
+            if getattr(self, low) > getattr(self, high):
+                raise DriveError(f'{low} {getattr(self, low)} > {high} {getattr(self, high)}')
 
 
 def steps_per_m(banner: P.Banner | None) -> float:

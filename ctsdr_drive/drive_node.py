@@ -134,6 +134,11 @@ class DriveNode(Node):
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole batch (the device checks new soft limits too); applied in post-set."""
         values = {p.name: p.value for p in params}
+        try:
+            dataclasses.replace(self.controller.motion, **{name: float(value) for name, value
+                                                           in values.items() if name in MOTION_FIELDS})
+        except DriveError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
         if 'soft_limit_min_m' in values or 'soft_limit_max_m' in values:
             motion = self.controller.motion
             try:

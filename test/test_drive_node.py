@@ -424,6 +424,25 @@ def test_a_connect_that_ends_after_close_leaves_no_link(in_process) -> None:
     assert node.controller.link is None and node.state is not DriveState.CONNECTED
 
 
+def test_motion_parameters_that_contradict_each_other_are_refused(in_process) -> None:
+    """A default speed above the speed limit (or a drill speed above the drill limit) would
+    make every default move (or ~/drill true) fail later; the set is refused now, whole."""
+    node, c, backend = in_process
+    motion = node.controller.motion
+    for batch in ([Parameter('max_speed_mps', value=0.001)],              # default 0.0015 above it
+                  [Parameter('insertion_speed_mps', value=0.008)],        # above max 0.005
+                  [Parameter('max_drill_speed_rad_s', value=10.0)],      # default 33.5 above it
+                  [Parameter('step_m', value=0.002), Parameter('drill_speed_rad_s', value=41.0),
+                   Parameter('max_drill_speed_rad_s', value=40.0)]):
+        result = node.set_parameters_atomically(batch)
+        assert not result.successful, batch
+        assert node.controller.motion == motion
+        assert all(node.get_parameter(p.name).value == getattr(motion, p.name) for p in batch)
+    ok = node.set_parameters_atomically([Parameter('max_speed_mps', value=0.001),
+                                         Parameter('insertion_speed_mps', value=0.001)])
+    assert ok.successful and node.controller.motion.max_speed_mps == 0.001
+
+
 def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
     """A limit between two steps: the node refuses what the firmware would, before sending it."""
     node, c, backend = in_process
