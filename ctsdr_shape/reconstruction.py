@@ -44,6 +44,7 @@ class RefusalReason(enum.Enum):
     GAP_TOO_LONG = 'invalid_gap_too_long'
     BAD_POSITIONS = 'bad_gauge_positions'
     IMPLAUSIBLE_STRAIN = 'implausible_strain'
+    REGION_NOT_COVERED = 'region_not_covered'
 
 
 class FrameRefused(ShapeError):
@@ -214,6 +215,28 @@ def _bridge_invalid(arc_m: np.ndarray, kappa: np.ndarray,
     return bridged, n_invalid
 
 
+COVERAGE_SPACINGS = 1.5
+"""A region end may lie this many (median) gauge spacings from the nearest gauge."""
+
+
+def _check_coverage(s_window: np.ndarray, arc: np.ndarray, region: RegionOfInterest) -> None:
+    """The end cells reach the region's ends, so the gauges must reach them too.
+
+    A region end between two gauges is normal (up to a spacing); one far beyond the last
+    gauge (a fiber shorter than the region, or a misplaced tip or exit) would stretch
+    one gauge's curvature over the uncovered length and publish an absurd shape.
+    """
+    spacing = float(np.median(np.diff(s_window))) if s_window.size > 1 else 0.0
+    allowed = COVERAGE_SPACINGS * spacing + 1e-9
+    before, after = float(arc[0]), float(region.length_m - arc[-1])
+    if before > allowed or after > allowed:
+        raise FrameRefused(RefusalReason.REGION_NOT_COVERED,
+                           f'{max(before, after):.6g} m of the region '
+                           f"{'before its first' if before > allowed else 'past its last'} "
+                           f'gauge is not covered (gauge spacing {spacing:.6g} m); the region '
+                           'must lie on the gauged fiber')
+
+
 def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration,
                 region: RegionOfInterest, *,
                 options: ReconstructionOptions = ReconstructionOptions()) -> Shape:
@@ -227,6 +250,7 @@ def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration
         raise FrameRefused(RefusalReason.TOO_FEW_GAUGES,
                            f'{arc.size} gauges in [{region.base_s_m}, +{region.length_m}] m '
                            f'({region.tip_direction.value}); need at least {options.min_gauges}')
+    _check_coverage(s[window], arc, region)
     strain = np.asarray(strain_ue, dtype=np.float64)[window]
     implausible = np.abs(strain) > options.max_abs_strain_ue   # NaN (invalid) compares False
     if implausible.any():

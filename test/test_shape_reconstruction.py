@@ -131,6 +131,36 @@ def test_region_outside_the_fiber_is_refused() -> None:
         reconstruct(s, np.zeros(s.size), CAL, RegionOfInterest(1.0, 0.045))
 
 
+@pytest.mark.parametrize('region', [
+    RegionOfInterest(base_s_m=0.5, length_m=1e300),        # tip_s_m = 1e300: far past the fiber
+    RegionOfInterest(base_s_m=-5.0, length_m=5.5),         # exit_s_at_zero_m = -5: before it
+    RegionOfInterest(base_s_m=0.61, length_m=0.045),       # the fiber ends at 0.6494 m, 5.6 mm short
+    RegionOfInterest(base_s_m=0.02, length_m=0.045, tip_direction=TipDirection.DECREASING_S),
+])
+def test_region_the_gauges_do_not_cover_is_refused(region) -> None:
+    """The end cells reach the region's ends: a region beyond the gauges would stretch the
+    last gauge's curvature over it (found from outside: tip_s_m = 1e300 published a 7 m tip
+    at level OK). Refused instead, naming the uncovered length."""
+    s = fiber()
+    with pytest.raises(FrameRefused) as info:
+        reconstruct(s, strain_for(np.full(s.size, 20.0)), CAL, region)
+    assert info.value.reason is RefusalReason.REGION_NOT_COVERED
+    assert 'not covered' in str(info.value)
+
+
+def test_region_ends_between_gauges_are_covered() -> None:
+    """Region ends that fall between gauges (up to a pitch from one) are normal."""
+    s = fiber()
+    for base in (0.1, 0.1 + PITCH_M / 2, 0.1 + 0.99 * PITCH_M):
+        shape = reconstruct(s, strain_for(np.full(s.size, 25.0)), CAL,
+                            RegionOfInterest(base_s_m=base, length_m=0.045))
+        assert math.isclose(shape.arc_length_m[-1], 0.045)
+    # the fiber's last gauge 0.3 mm before the region end is still covered
+    shape = reconstruct(s, strain_for(np.full(s.size, 25.0)), CAL,
+                        RegionOfInterest(base_s_m=s[-1] + 0.0003 - 0.045, length_m=0.045))
+    assert math.isclose(shape.arc_length_m[-1], 0.045)
+
+
 def test_unordered_positions_are_refused() -> None:
     s = fiber(200)
     s[50] = np.nan
