@@ -68,6 +68,11 @@ class InsertionGeometry:
                                  'position [m]')
         if not (math.isfinite(self.travel_m) and self.travel_m > 0.0):
             raise ShapeError(f'travel_m = {self.travel_m!r}: expected a stage travel > 0 [m]')
+        if self.max_deployed_m < MIN_DEPLOYED_M:
+            # Not an error a frame can report: every frame would be 'nothing deployed'.
+            raise ShapeError(f'tip_s_m = {self.tip_s_m!r} and exit_s_at_zero_m = '
+                             f'{self.exit_s_at_zero_m!r}: the tip never deploys past the exit '
+                             f'within travel_m = {self.travel_m!r} ({self.tip_direction.value})')
 
     @property
     def _sign(self) -> float:

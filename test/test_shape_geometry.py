@@ -55,6 +55,17 @@ def test_geometry_moves_the_exit_along_the_fiber() -> None:
         InsertionGeometry(tip_s_m=math.nan)
 
 
+@pytest.mark.parametrize('tip_s_m, exit_s_at_zero_m', [
+    (0.445, 1e308),          # the exit never reaches the tip: nothing ever deploys
+    (0.445, 0.5),            # 55 mm behind the tip, the stage travels 50 mm
+])
+def test_geometry_that_never_deploys_is_refused(tip_s_m: float, exit_s_at_zero_m: float) -> None:
+    """Found from outside: exit_s_at_zero_m = 1e308 was accepted, and shape_node then
+    published the single exit point at every insertion with /diagnostics OK."""
+    with pytest.raises(ShapeError, match='never deploys'):
+        InsertionGeometry(tip_s_m=tip_s_m, exit_s_at_zero_m=exit_s_at_zero_m, travel_m=0.05)
+
+
 def test_plan_in_base_puts_the_straight_run_behind_the_exit() -> None:
     plan = JTrajectory(0.015, 0.039)
     xy = plan_points_in_base(plan, np.array([-0.015, -0.005, 0.0]))
