@@ -13,6 +13,8 @@ from typing import Any, Callable, Mapping
 import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterImmutableException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -57,6 +59,17 @@ def diagnostic_status(report: HealthReport, *, name: str, hardware_id: str,
                             values=[KeyValue(key=k, value=v) for k, v in merged.items()])
 
 
+PARAMETER_ERRORS = (InvalidParameterTypeException, InvalidParameterValueException,
+                    ParameterImmutableException)
+"""What rclpy raises while declaring a parameter whose configured value it refuses."""
+
+
+def _one_line(exc: BaseException) -> str:
+    """rcl's messages span lines and end in C source locations (', at /project/src/...')."""
+    text = ' '.join(str(exc).split())
+    return text.split(', at /', 1)[0]
+
+
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],
         args: list[str] | None = None) -> int:
     """Spin the node until shutdown; returns the exit code.
@@ -70,7 +83,12 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
     ros2/rclpy#398). That is still a normal shutdown (exit 0); an RCLError while the
     context is still valid is a real failure and is raised.
     """
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as exc:
+        # rcl refuses the command line itself: a params file it cannot open or parse.
+        print(f'{prog}: {_one_line(exc)}', file=sys.stderr)
+        return 1
     node = None
     code = 0
     try:
@@ -81,8 +99,10 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
     except _rclpy.RCLError:
         if rclpy.ok():
             raise
-    except errors as exc:
-        print(f'{prog}: {exc}', file=sys.stderr)
+    except (*errors, *PARAMETER_ERRORS) as exc:
+        # PARAMETER_ERRORS: a value of the wrong type or out of its declared range, from a
+        # params file or -p: the user's configuration, not a bug, so one line too.
+        print(f'{prog}: {_one_line(exc)}', file=sys.stderr)
         code = 1
     finally:
         if node is not None:

@@ -80,3 +80,36 @@ def test_an_rcl_error_while_the_context_is_valid_is_still_raised(ros_env) -> Non
     code, output = _run_probe('error', ros_env)
     assert code == 1 and 'RCLError: injected while the context is valid' in output, output
     assert 'destroy_node ran' in output, output
+
+
+NODES = ['ctsdr_shape.shape_node', 'ctsdr_interrogator.odisi_node',
+         'ctsdr_interrogator.mock_odisi_node', 'ctsdr_drive.drive_node']
+
+
+@pytest.mark.parametrize('module', NODES)
+@pytest.mark.parametrize('case', ['wrong_type', 'out_of_range', 'unparsable_file', 'missing_file'])
+def test_bad_parameters_end_every_node_with_one_line(module: str, case: str, ros_env,
+                                                     tmp_path) -> None:
+    """A user's params file or -p override that rclpy refuses is a configuration error like
+    any other: exit 1 and one line naming it, no traceback (found from outside: each of
+    these printed rclpy's traceback)."""
+    node = module.rsplit('.', 1)[1].removesuffix('_node') + '_node'
+    node = {'mock_odisi_node': 'mock_odisi'}.get(node, node)
+    bad_file = tmp_path / 'params.yaml'
+    bad_file.write_text(f'{node}: [\n')
+    double, out_of_range = {'shape_node': ('tip_s_m', 'length_m:=-1.0'),
+                            'odisi_node': ('hold_s', 'port:=99999'),
+                            'mock_odisi': ('insertion_m', 'channel:=9'),
+                            'drive_node': ('reconnect_period_s', 'reconnect_period_s:=0.0')}[node]
+    args = {'wrong_type': ['-p', f'{double}:=abc'],
+            'out_of_range': ['-p', out_of_range],
+            'unparsable_file': ['--params-file', str(bad_file)],
+            'missing_file': ['--params-file', str(tmp_path / 'missing.yaml')]}[case]
+    result = subprocess.run([sys.executable, '-m', module, '--ros-args', *args], env=ros_env,
+                            capture_output=True, text=True, timeout=60)
+    # rcl logs its own '[ERROR] [rcl]: Failed to parse global arguments' before we can act
+    lines = [line for line in result.stderr.splitlines()
+             if line.strip() and not line.startswith('[ERROR] [')]
+    assert result.returncode == 1, result.stderr
+    assert 'Traceback' not in result.stderr, result.stderr
+    assert len(lines) == 1 and lines[0].startswith(f'{node}: '), result.stderr
