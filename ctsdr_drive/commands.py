@@ -62,7 +62,8 @@ def target_steps(target_m: float, motion: MotionSettings, spm: float) -> int:
     """
     lo_m, hi_m = motion.soft_limit_min_m, motion.soft_limit_max_m
     lo, hi = limits_to_steps(lo_m, hi_m, spm)
-    steps = round(target_m * spm) if math.isfinite(target_m) else None
+    scaled = target_m * spm          # 1e308 m is finite, its steps are not
+    steps = round(scaled) if math.isfinite(scaled) else None
     if steps is None or not lo <= steps <= hi:
         raise DriveError(f'insertion target {target_m!r} m outside soft limits [{lo_m}, {hi_m}] m '
                          f'(steps {lo}..{hi})')

@@ -40,7 +40,10 @@ def test_soft_limits_are_whole_steps_inside_the_limits() -> None:
     assert steps_per_m(None) == SPM
 
 
-@pytest.mark.parametrize('target_m', [0.0200013, 0.0200013 + 1e-9, -0.001, math.nan, math.inf])
+# 1e308 and -1e308: finite in metres, infinite in steps (found from outside: one such
+# Float64 on ~/insertion_position_cmd ended drive_node with an OverflowError)
+@pytest.mark.parametrize('target_m', [0.0200013, 0.0200013 + 1e-9, -0.001, math.nan, math.inf,
+                                      1e308, -1e308, 1e300])
 def test_targets_the_firmware_would_refuse_are_refused(target_m: float) -> None:
     motion = MotionSettings(soft_limit_max_m=0.0200013)
     with pytest.raises(DriveError, match='outside soft limits'):

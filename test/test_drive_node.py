@@ -212,10 +212,16 @@ def test_joint_command_is_checked_whole_before_anything_is_sent(in_process) -> N
         JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[-math.inf]),
         JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[math.nan]),
     )
+    from std_msgs.msg import Float64
+    position_pub = c.node.create_publisher(Float64, f'{c.ns}/insertion_position_cmd', 10)
+    assert c.spin(lambda: position_pub.get_subscription_count() > 0, 5.0)
+    for value in (1e308, -1e308, math.inf, math.nan):     # 1e308 m overflowed the steps
+        position_pub.publish(Float64(data=value))
+    hostile += (JointState(name=['ctsdr_insertion'], position=[1e308]),) * 4
     for cmd in hostile:
         c.cmd_pub.publish(cmd)
-    assert c.spin(lambda: node.controller.rejected >= before + len(hostile), 3.0), \
-        f'{node.controller.rejected - before} of {len(hostile)} refused'
+    assert c.spin(lambda: node.controller.rejected >= before + len(hostile) + 4, 3.0), \
+        f'{node.controller.rejected - before} of {len(hostile) + 4} refused'
     assert c.caught_up(node)
     assert set(sent) == {'HB'}, sent
     assert backend.probe().steps == 0 and not backend.probe().drill_on
