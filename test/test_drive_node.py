@@ -218,8 +218,10 @@ def test_joint_command_is_checked_whole_before_anything_is_sent(in_process) -> N
     for value in (1e308, -1e308, math.inf, math.nan):     # 1e308 m overflowed the steps
         position_pub.publish(Float64(data=value))
     hostile += (JointState(name=['ctsdr_insertion'], position=[1e308]),) * 4
-    for cmd in hostile:
+    for cmd in hostile:         # a few at a time: the subscription keeps the last 10
+        count = node.controller.rejected
         c.cmd_pub.publish(cmd)
+        c.spin(lambda: node.controller.rejected > count, 1.0)
     assert c.spin(lambda: node.controller.rejected >= before + len(hostile) + 4, 3.0), \
         f'{node.controller.rejected - before} of {len(hostile) + 4} refused'
     assert c.caught_up(node)
