@@ -236,11 +236,16 @@ class DriveNode(Node):
         except DriveError as exc:
             self._reject('joint_command', exc)
             return
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('joint_command', DriveError(f'internal error: {exc!r}'))
+            return
         try:
             for action in actions:
                 action()
         except DriveError as exc:
             self._reject('joint_command', exc)
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('joint_command', DriveError(f'internal error: {exc!r}'))
 
     def _joint_command_actions(self, msg: JointState) -> list[Callable[[], None]]:
         """Check the whole command before any of it is sent: one bad joint, duplicate or speed
@@ -278,6 +283,8 @@ class DriveNode(Node):
             self.controller.move_to(msg.data)
         except DriveError as exc:
             self._reject('insertion_position_cmd', exc)
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('insertion_position_cmd', DriveError(f'internal error: {exc!r}'))
 
     def _trigger(self, response: Trigger.Response | SetBool.Response, action: Callable[[], object],
                  what: str) -> Trigger.Response | SetBool.Response:

@@ -432,6 +432,29 @@ def test_a_connect_that_ends_after_close_leaves_no_link(in_process) -> None:
     assert node.controller.link is None and node.state is not DriveState.CONNECTED
 
 
+def test_an_unexpected_error_in_a_command_callback_does_not_end_the_node(in_process,
+                                                                        monkeypatch) -> None:
+    """Nothing a publisher sends ends the node: a bug reached by a command is refused and
+    reported, not raised out of the executor (that would end drive_node for everyone)."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+
+    def bug(*_args, **_kwargs):
+        raise ValueError('a bug reached by a command')
+    monkeypatch.setattr(node.controller, 'move_to', bug)
+    from std_msgs.msg import Float64
+    position_pub = c.node.create_publisher(Float64, f'{c.ns}/insertion_position_cmd', 10)
+    assert c.spin(lambda: position_pub.get_subscription_count() > 0, 5.0)
+    before = node.controller.rejected
+    position_pub.publish(Float64(data=0.01))
+    assert c.spin(lambda: node.controller.rejected > before, 3.0)
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.01]))
+    assert c.spin(lambda: node.controller.rejected > before + 1, 3.0)
+    assert 'a bug reached by a command' in node.controller.last_error
+    assert c.call('stop').success            # still serving
+
+
 def test_motion_parameters_that_contradict_each_other_are_refused(in_process) -> None:
     """A default speed above the speed limit (or a drill speed above the drill limit) would
     make every default move (or ~/drill true) fail later; the set is refused now, whole."""
