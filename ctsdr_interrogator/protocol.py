@@ -440,6 +440,11 @@ def _sensor(doc: Any) -> SensorConfig:
         raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} '
                           f'describes {sensor.gauge_count} gauges; expected at most '
                           f'{MAX_GAUGES_PER_SENSOR}')
+    if not gages and not segments and sensor.gauge_count == 0:
+        # Read as one full-fiber segment, it would describe nothing any measurement matches.
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} lists no '
+                          f"gages or segments and its 'length (m)' = {sensor.length_m} / "
+                          f"'gage pitch (mm)' = {pitch_mm} gives no gauge; expected both > 0")
     check_positions(sensor)
     return sensor
 

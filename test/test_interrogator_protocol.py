@@ -241,3 +241,22 @@ def test_any_bytes_decode_or_raise_decode_error(data):
         decode_message(data, received_ns=0)
     except DecodeError:
         pass
+
+
+@pytest.mark.parametrize('sensor', [
+    {'channel': 1, 'length (m)': -5, 'gage pitch (mm)': 0.65},
+    {'channel': 1, 'length (m)': 0.065},
+    {'channel': 1, 'gage pitch (mm)': 0.65},
+    {'channel': 1},
+    {'channel': 1, 'length (m)': 0.0001, 'gage pitch (mm)': 0.65},    # shorter than a pitch
+])
+def test_full_fiber_sensor_without_a_usable_length_and_pitch_is_refused(sensor):
+    """A sensor listing neither gages nor segments is read as length / pitch gauges. When
+    that is no gauge at all the metadata describes nothing a measurement could match, so
+    it is refused and the layout before it stays in force (found from outside: such a
+    metadata replaced a good layout, and every good measurement after it was dropped)."""
+    doc = {'message type': 'metadata', 'system status': 'measuring', 'sensors': [sensor]}
+    with pytest.raises(DecodeError) as info:
+        decode_message(json.dumps(doc).encode(), received_ns=0)
+    assert info.value.reason is DropReason.BAD_VALUE
+    assert 'no gauge' in str(info.value)

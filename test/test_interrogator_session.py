@@ -302,11 +302,13 @@ def _metadata_with(*sensors: dict) -> bytes:
 
 
 def test_a_sensor_without_layout_or_pitch_is_survived():
-    """No gages, no segments, no pitch: no positions, so its measurements are dropped."""
+    """No gages, no segments, no pitch: it describes no gauge, so the metadata is dropped
+    like any other bad layout and the layout from before stays in force (it used to
+    replace the layout and make every good measurement after it a metadata_mismatch)."""
     session = started()
     events = session.feed(_metadata_with({'channel': 1}) + measurement_frame(2), 1)
-    assert strain(events) == []
-    assert dict(session.stats.drops) == {'metadata_mismatch': 1}
+    assert len(strain(events)) == 1
+    assert dict(session.stats.drops) == {'bad_value': 1}
 
 
 @pytest.mark.parametrize('sensor', [
