@@ -84,7 +84,7 @@ class DriveNode(Node):
                 ('~/zero', Trigger, c.zero, 'present position is now 0 m'),
                 ('~/step_forward', Trigger, lambda: c.step(True), 'step forward started'),
                 ('~/step_backward', Trigger, lambda: c.step(False), 'step backward started')):
-            self.create_service(srv_type, name, self._trigger_service(action, what))
+            self.create_service(srv_type, name, self._trigger_service(action, what, name))
         self.create_service(SetBool, '~/drill', self._srv_drill)
         self.create_service(SetBool, '~/hold', self._srv_hold)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -287,25 +287,29 @@ class DriveNode(Node):
             self._reject('insertion_position_cmd', DriveError(f'internal error: {exc!r}'))
 
     def _trigger(self, response: Trigger.Response | SetBool.Response, action: Callable[[], object],
-                 what: str) -> Trigger.Response | SetBool.Response:
+                 what: str, service: str) -> Trigger.Response | SetBool.Response:
+        # A refusal is labelled by the service, never by `what` (the success text: a refused
+        # ~/stop read 'stage and drill stopped: stop refused ...' on /diagnostics).
         try:
             action()
             response.success, response.message = True, what
         except DriveError as exc:
-            self._reject(what, exc)
+            self._reject(service, exc)
             response.success, response.message = False, str(exc)
         return response
 
-    def _trigger_service(self, action: Callable[[], object], what: str
+    def _trigger_service(self, action: Callable[[], object], what: str, service: str
                          ) -> Callable[[Trigger.Request, Trigger.Response], Trigger.Response]:
-        return lambda _req, res: self._trigger(res, action, what)
+        return lambda _req, res: self._trigger(res, action, what, service)
 
     def _srv_drill(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         speed = self.controller.motion.drill_speed_rad_s if req.data else 0.0
-        return self._trigger(res, lambda: self.controller.drill(req.data), f'drill ramping to {speed:.2f} rad/s')
+        return self._trigger(res, lambda: self.controller.drill(req.data), f'drill ramping to {speed:.2f} rad/s',
+                             '~/drill')
 
     def _srv_hold(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
-        return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed')
+        return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed',
+                             '~/hold')
 
     # --- shutdown ----------------------------------------------------------------------------------
     def safe_stop(self) -> None:

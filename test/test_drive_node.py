@@ -455,6 +455,19 @@ def test_an_unexpected_error_in_a_command_callback_does_not_end_the_node(in_proc
     assert c.call('stop').success            # still serving
 
 
+def test_a_refused_service_call_is_reported_by_its_name_not_its_success_text(in_process) -> None:
+    """/diagnostics read 'stage and drill stopped: stop refused: node is FAULT' for a ~/stop
+    that did not stop anything: the refusal was labelled with the success message."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    node.set_parameters([Parameter('step_m', value=0.070)])
+    res = c.call('step_forward')
+    assert not res.success
+    assert node.controller.last_rejection.startswith('~/step_forward: '), node.controller.last_rejection
+    assert 'started' not in node.controller.last_rejection
+
+
 def test_motion_parameters_that_contradict_each_other_are_refused(in_process) -> None:
     """A default speed above the speed limit (or a drill speed above the drill limit) would
     make every default move (or ~/drill true) fail later; the set is refused now, whole."""
