@@ -105,7 +105,9 @@ class MockOdisiNode(Node):
         config = MockConfig(host=host, port=port, sequence_start=sequence_start,
                             decimals=None if decimals < 0 else decimals,
                             faults=tuple(ScheduledFault.parse(f) for f in faults if f))
-        self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=None)
+        # Stale after 1 s: a client that connects and never reads fills the TCP window and
+        # stalls the stream; that is not OK, though a client is connected.
+        self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=1.0)
         self._joint_health = FrameHealth(what='joint states', stale_timeout_s=None)
         self._pending: dict[str, object] = {}
         self.mock = MockOdisi(source, config, on_sent=self._on_sent).start()
@@ -192,7 +194,11 @@ class MockOdisiNode(Node):
         fresh = joint is not None and time.monotonic() - joint[1] <= self._joint_timeout_s
         source = ('joint_states' if fresh
                   else 'profile' if self._profile_period_s > 0.0 else 'parameter')
-        if stats.connected:
+        if stats.connected and sent.level > Level.OK:
+            level = Level.WARN
+            message = (f'client connected but {sent.message}: it is not reading (TCP '
+                       'backpressure), or the source has ended')
+        elif stats.connected:
             level, message = Level.OK, f'streaming at {float(sent.values["rate [Hz]"]):.1f} Hz'
         else:
             level, message = Level.WARN, 'no client connected'

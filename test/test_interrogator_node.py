@@ -499,3 +499,30 @@ def test_mock_with_a_bad_calibration_says_so_in_one_line(argv, ros_env, tmp_path
     assert result.returncode != 0 and 'Traceback' not in output, output
     (line,) = [ln for ln in output.splitlines() if ln.startswith('mock_odisi: ')]
     assert 'calibration' in line, output
+
+
+def test_mock_node_is_not_ok_while_a_client_that_does_not_read_stalls_it(ros):
+    """Found from outside: a client that connects and never reads fills the TCP window, the
+    mock sends nothing more, and /diagnostics said OK 'streaming at 0.0 Hz'."""
+    context, executor, add = ros
+    mock_node = add(_mock_node(context, gauge_count=25_800))
+    probe = Probe(context)
+    add(probe.node)
+
+    def mock_status():
+        for array in reversed(probe.diagnostics):
+            for status in array.status:
+                if status.name.startswith('mock_odisi'):
+                    return status
+        return None
+    client = socket.create_connection(('127.0.0.1', mock_node.mock.port))
+    client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    try:
+        assert spin_until(executor, lambda: mock_node.mock.stats.measurements_sent > 0, TIMEOUT_S)
+        stalled = lambda: (mock_status() is not None and mock_status().level[0] == 1   # noqa: E731
+                           and 'not reading' in mock_status().message)
+        assert spin_until(executor, stalled, TIMEOUT_S), mock_status()
+        sent = mock_node.mock.stats.measurements_sent
+        assert sent < 40, f'{sent} measurements of 1 MB could not have been taken by 4 KiB'
+    finally:
+        client.close()
