@@ -304,8 +304,8 @@ class DriveNode(Node):
 
     def _srv_drill(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         speed = self.controller.motion.drill_speed_rad_s if req.data else 0.0
-        return self._trigger(res, lambda: self.controller.drill(req.data), f'drill ramping to {speed:.2f} rad/s',
-                             '~/drill')
+        return self._trigger(res, lambda: self.controller.drill(req.data),
+                             f'drill ramping to {speed:.2f} rad/s', '~/drill')
 
     def _srv_hold(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed',
