@@ -111,7 +111,8 @@ class OdisiNode(Node):
         if not period > 0.0:   # a 0 s timer would keep the executor busy forever
             raise InterrogatorError(f'diagnostics_period_s = {period}: expected > 0')
 
-        self._channels = tuple(int(c) for c in channels)
+        # an empty list on the command line arrives as a parameter without a value (None)
+        self._channels = tuple(int(c) for c in channels or ())
         frame_ids = tuple(channel_frame_id(frame_id, c, self._channels) for c in self._channels)
         self._lock = threading.Lock()
         self._session = OdisiSession(SessionConfig(

@@ -357,13 +357,16 @@ def test_a_non_positive_diagnostics_period_is_refused(rclpy_context):
             start_odisi_node(rclpy_context, free_port(), diagnostics_period_s=period_s)
 
 
-def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env):
+# '[]': rclpy reads an empty list as a parameter with no value (None); it raised a TypeError
+@pytest.mark.parametrize('channels', ['[1, 1]', '[]'])
+def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env, channels):
     """A launch file or the demo must see a refused configuration as a failure."""
     result = subprocess.run(
         [sys.executable, '-m', 'ctsdr_interrogator.odisi_node', '--ros-args', '-p',
-         'channels:=[1, 1]'], env=ros_env, capture_output=True, text=True, timeout=60)
+         f'channels:={channels}'], env=ros_env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 1, (result.returncode, result.stdout, result.stderr)
     assert 'channel numbers 1..8' in result.stdout + result.stderr
+    assert 'Traceback' not in result.stderr
 
 
 class StreamingServer:
