@@ -104,7 +104,7 @@ class MockOdisiNode(Node):
                                  rate_hz=model_cfg.rate_hz, insertion_m=self._insertion)
         config = MockConfig(host=host, port=port, sequence_start=sequence_start,
                             decimals=None if decimals < 0 else decimals,
-                            faults=tuple(ScheduledFault.parse(f) for f in faults if f))
+                            faults=tuple(ScheduledFault.parse(f) for f in faults or () if f))
         # Stale after 1 s: a client that connects and never reads fills the TCP window and
         # stalls the stream; that is not OK, though a client is connected.
         self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=1.0)

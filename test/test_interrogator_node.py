@@ -529,3 +529,23 @@ def test_mock_node_is_not_ok_while_a_client_that_does_not_read_stalls_it(ros):
         assert sent < 40, f'{sent} measurements of 1 MB could not have been taken by 4 KiB'
     finally:
         client.close()
+
+
+def test_mock_node_starts_with_an_empty_fault_list_from_the_command_line(ros_env):
+    """`-p faults:=[]` (or `faults: []` in a params file) means no faults; rclpy hands the
+    empty list over as a parameter without a value, which raised a TypeError."""
+    proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_interrogator.mock_odisi_node',
+                             '--ros-args', '-p', 'faults:=[]', '-p', 'port:=0'], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        lines = []
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if 'listening on' in line or not line:
+                break
+        assert any('listening on' in line for line in lines), ''.join(lines)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
