@@ -477,7 +477,16 @@ def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
         status = SystemStatus(system_status.strip().lower())
     except ValueError:
         status = SystemStatus.OTHER
-    sensors = tuple(_sensor(entry) for entry in _get(doc, 'sensors', list, default=[]))
+    entries = _get(doc, 'sensors', list, default=[])
+    # Bounded before any layout is built: each costs up to ~13 ms (1,000,000 gauges).
+    if len(entries) > 8:
+        raise DecodeError(DropReason.BAD_VALUE, f"'sensors' lists {len(entries)} entries; "
+                          'expected at most one per channel 1..8')
+    sensors = tuple(_sensor(entry) for entry in entries)
+    channels = [sensor.channel for sensor in sensors]
+    if len(set(channels)) != len(channels):
+        raise DecodeError(DropReason.BAD_VALUE, f"'sensors' describes channels {channels}; "
+                          'expected each channel once')
 
     def text(key: str) -> str:
         value = doc.get(key, '')

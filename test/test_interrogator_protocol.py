@@ -260,3 +260,21 @@ def test_full_fiber_sensor_without_a_usable_length_and_pitch_is_refused(sensor):
         decode_message(json.dumps(doc).encode(), received_ns=0)
     assert info.value.reason is DropReason.BAD_VALUE
     assert 'no gauge' in str(info.value)
+
+
+@pytest.mark.parametrize('channels', [[1, 1], list(range(1, 9)) * 2 + [1] * 5000])
+def test_metadata_with_a_channel_twice_is_refused_before_its_layouts_are_built(channels):
+    """The instrument has at most 8 channels, each described once. Found from outside: a
+    3 KB metadata repeating one 1,000,000-gauge full-fiber sensor 50 times took 0.7 s of
+    the reader thread (13 ms per layout), so a 4 MiB one would have stalled it for minutes;
+    and which of the repeated sensors a measurement matched was arbitrary."""
+    import time
+    doc = {'message type': 'metadata', 'system status': 'measuring',
+           'sensors': [{'channel': c, 'length (m)': 649.99, 'gage pitch (mm)': 0.65}
+                       for c in channels]}
+    started = time.perf_counter()
+    with pytest.raises(DecodeError) as info:
+        decode_message(json.dumps(doc).encode(), received_ns=0)
+    assert info.value.reason is DropReason.BAD_VALUE
+    assert 'channel' in str(info.value)
+    assert time.perf_counter() - started < 2.0      # at most 8 layouts built (~0.1 s)
