@@ -34,9 +34,13 @@ class MotionSettings:
     drill_accel_rad_s2: float = 640.0 / RPM_PER_RAD_S    # 320 rpm in 0.5 s
 
     def __post_init__(self) -> None:
-        if self.soft_limit_min_m > self.soft_limit_max_m:
-            raise DriveError(f'soft_limit_min_m {self.soft_limit_min_m} > soft_limit_max_m '
-                             f'{self.soft_limit_max_m}')
+        # Settings that contradict each other are refused here, when they are set, rather
+        # than letting every later default move (or ~/drill true) fail.
+        for low, high in (('soft_limit_min_m', 'soft_limit_max_m'),
+                          ('insertion_speed_mps', 'max_speed_mps'),
+                          ('drill_speed_rad_s', 'max_drill_speed_rad_s')):
+            if getattr(self, low) > getattr(self, high):
+                raise DriveError(f'{low} {getattr(self, low)} > {high} {getattr(self, high)}')
 
 
 def steps_per_m(banner: P.Banner | None) -> float:
@@ -58,7 +62,8 @@ def target_steps(target_m: float, motion: MotionSettings, spm: float) -> int:
     """
     lo_m, hi_m = motion.soft_limit_min_m, motion.soft_limit_max_m
     lo, hi = limits_to_steps(lo_m, hi_m, spm)
-    steps = round(target_m * spm) if math.isfinite(target_m) else None
+    scaled = target_m * spm          # 1e308 m is finite, its steps are not
+    steps = round(scaled) if math.isfinite(scaled) else None
     if steps is None or not lo <= steps <= hi:
         raise DriveError(f'insertion target {target_m!r} m outside soft limits [{lo_m}, {hi_m}] m '
                          f'(steps {lo}..{hi})')

@@ -30,7 +30,8 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.commands import RPM_PER_RAD_S, VMIN_MPS, MotionSettings
+from ctsdr_drive.commands import (RPM_PER_RAD_S, VMIN_MPS, MotionSettings, drill_args,
+                                  speed_args, target_steps)
 from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings
 from ctsdr_drive.protocol import DriveError
 from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
@@ -83,7 +84,7 @@ class DriveNode(Node):
                 ('~/zero', Trigger, c.zero, 'present position is now 0 m'),
                 ('~/step_forward', Trigger, lambda: c.step(True), 'step forward started'),
                 ('~/step_backward', Trigger, lambda: c.step(False), 'step backward started')):
-            self.create_service(srv_type, name, self._trigger_service(action, what))
+            self.create_service(srv_type, name, self._trigger_service(action, what, name))
         self.create_service(SetBool, '~/drill', self._srv_drill)
         self.create_service(SetBool, '~/hold', self._srv_hold)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -133,6 +134,11 @@ class DriveNode(Node):
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole batch (the device checks new soft limits too); applied in post-set."""
         values = {p.name: p.value for p in params}
+        try:
+            dataclasses.replace(self.controller.motion, **{name: float(value) for name, value
+                                                           in values.items() if name in MOTION_FIELDS})
+        except DriveError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
         if 'soft_limit_min_m' in values or 'soft_limit_max_m' in values:
             motion = self.controller.motion
             try:
@@ -226,48 +232,84 @@ class DriveNode(Node):
 
     def _on_joint_command(self, msg: JointState) -> None:
         try:
-            if len(msg.position) not in (0, len(msg.name)) or len(msg.velocity) not in (0, len(msg.name)):
-                raise DriveError('joint_command: position/velocity must be empty or match name')
-            for i, name in enumerate(msg.name):
-                pos = msg.position[i] if msg.position else math.nan
-                vel = msg.velocity[i] if msg.velocity else math.nan
-                if name == self._joint_names[0]:
-                    if not math.isfinite(pos):
-                        raise DriveError(f'{name}: needs a finite position (m), got {pos!r}')
-                    self.controller.move_to(pos, vel if math.isfinite(vel) and vel > 0 else None)
-                elif name == self._joint_names[1]:
-                    self.controller.set_drill(vel)
-                else:
-                    raise DriveError(f'unknown joint {name!r}; expected {self._joint_names}')
+            actions = self._joint_command_actions(msg)
         except DriveError as exc:
             self._reject('joint_command', exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('joint_command', DriveError(f'internal error: {exc!r}'))
+            return
+        try:
+            for action in actions:
+                action()
+        except DriveError as exc:
+            self._reject('joint_command', exc)
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('joint_command', DriveError(f'internal error: {exc!r}'))
+
+    def _joint_command_actions(self, msg: JointState) -> list[Callable[[], None]]:
+        """Check the whole command before any of it is sent: one bad joint, duplicate or speed
+        refuses all of it (a refused command must not have started the drill or a move).
+        Speed: an absent velocity or 0 is `insertion_speed_mps`; anything else (negative,
+        infinite, NaN) must pass the speed check, never silently become the default."""
+        names = list(msg.name)
+        if len(msg.position) not in (0, len(names)) or len(msg.velocity) not in (0, len(names)):
+            raise DriveError('position/velocity must be empty or match name')
+        if len(set(names)) != len(names):
+            raise DriveError(f'a joint is named twice in {names}')
+        c = self.controller
+        motion, spm = c.motion, c.steps_per_m
+        actions: list[Callable[[], None]] = []
+        for i, name in enumerate(names):
+            pos = msg.position[i] if msg.position else math.nan
+            vel = msg.velocity[i] if msg.velocity else 0.0
+            if name == self._joint_names[0]:
+                if not math.isfinite(pos):
+                    raise DriveError(f'{name}: needs a finite position (m), got {pos!r}')
+                speed = None if vel == 0.0 else vel
+                target_steps(pos, motion, spm)          # raises before anything is sent
+                speed_args(speed, motion, spm)
+                actions.append(functools.partial(c.move_to, pos, speed))
+            elif name == self._joint_names[1]:
+                drill_speed = msg.velocity[i] if msg.velocity else math.nan
+                drill_args(drill_speed, motion)
+                actions.append(functools.partial(c.set_drill, drill_speed))
+            else:
+                raise DriveError(f'unknown joint {name!r}; expected {self._joint_names}')
+        return actions
 
     def _on_position_cmd(self, msg: Float64) -> None:
         try:
             self.controller.move_to(msg.data)
         except DriveError as exc:
             self._reject('insertion_position_cmd', exc)
+        except Exception as exc:  # noqa: BLE001 - nothing a publisher sends may end the node
+            self._reject('insertion_position_cmd', DriveError(f'internal error: {exc!r}'))
 
     def _trigger(self, response: Trigger.Response | SetBool.Response, action: Callable[[], object],
-                 what: str) -> Trigger.Response | SetBool.Response:
+                 what: str, service: str) -> Trigger.Response | SetBool.Response:
+        # A refusal is labelled by the service, never by `what` (the success text: a refused
+        # ~/stop read 'stage and drill stopped: stop refused ...' on /diagnostics).
         try:
             action()
             response.success, response.message = True, what
         except DriveError as exc:
-            self._reject(what, exc)
+            self._reject(service, exc)
             response.success, response.message = False, str(exc)
         return response
 
-    def _trigger_service(self, action: Callable[[], object], what: str
+    def _trigger_service(self, action: Callable[[], object], what: str, service: str
                          ) -> Callable[[Trigger.Request, Trigger.Response], Trigger.Response]:
-        return lambda _req, res: self._trigger(res, action, what)
+        return lambda _req, res: self._trigger(res, action, what, service)
 
     def _srv_drill(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         speed = self.controller.motion.drill_speed_rad_s if req.data else 0.0
-        return self._trigger(res, lambda: self.controller.drill(req.data), f'drill ramping to {speed:.2f} rad/s')
+        return self._trigger(res, lambda: self.controller.drill(req.data),
+                             f'drill ramping to {speed:.2f} rad/s', '~/drill')
 
     def _srv_hold(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
-        return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed')
+        return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed',
+                             '~/hold')
 
     # --- shutdown ----------------------------------------------------------------------------------
     def safe_stop(self) -> None:

@@ -440,6 +440,11 @@ def _sensor(doc: Any) -> SensorConfig:
         raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} '
                           f'describes {sensor.gauge_count} gauges; expected at most '
                           f'{MAX_GAUGES_PER_SENSOR}')
+    if not gages and not segments and sensor.gauge_count == 0:
+        # Read as one full-fiber segment, it would describe nothing any measurement matches.
+        raise DecodeError(DropReason.BAD_VALUE, f'sensor on channel {sensor.channel} lists no '
+                          f"gages or segments and its 'length (m)' = {sensor.length_m} / "
+                          f"'gage pitch (mm)' = {pitch_mm} gives no gauge; expected both > 0")
     check_positions(sensor)
     return sensor
 
@@ -472,7 +477,16 @@ def _metadata(doc: dict, json_text: bytes, received_ns: int) -> Metadata:
         status = SystemStatus(system_status.strip().lower())
     except ValueError:
         status = SystemStatus.OTHER
-    sensors = tuple(_sensor(entry) for entry in _get(doc, 'sensors', list, default=[]))
+    entries = _get(doc, 'sensors', list, default=[])
+    # Bounded before any layout is built: each costs up to ~13 ms (1,000,000 gauges).
+    if len(entries) > 8:
+        raise DecodeError(DropReason.BAD_VALUE, f"'sensors' lists {len(entries)} entries; "
+                          'expected at most one per channel 1..8')
+    sensors = tuple(_sensor(entry) for entry in entries)
+    channels = [sensor.channel for sensor in sensors]
+    if len(set(channels)) != len(channels):
+        raise DecodeError(DropReason.BAD_VALUE, f"'sensors' describes channels {channels}; "
+                          'expected each channel once')
 
     def text(key: str) -> str:
         value = doc.get(key, '')

@@ -190,6 +190,45 @@ def test_node_validates_before_sending(in_process) -> None:
     assert 'rpm' not in node.controller.last_error and node.controller.last_error.startswith('joint_command')
 
 
+def test_joint_command_is_checked_whole_before_anything_is_sent(in_process) -> None:
+    """A joint_command with one bad part sends nothing, not its good parts; a negative or
+    infinite speed is refused, never replaced by the default speed (found by a hostile
+    publisher: the stage moved and the drill started on commands that were 'refused')."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    sent: list[str] = []
+    link_command = node.controller.link.command
+    node.controller.link.command = lambda name, *args: (sent.append(name), link_command(name, *args))[1]
+    before = node.controller.rejected
+    hostile = (
+        JointState(name=['ctsdr_insertion', 'elbow'], position=[0.01, 0.0]),
+        JointState(name=['ctsdr_drill', 'ctsdr_insertion'], position=[0.0, 0.07],
+                   velocity=[30.0, 0.0]),
+        JointState(name=['ctsdr_drill', 'ctsdr_drill'], velocity=[30.0, 1e9]),
+        JointState(name=['ctsdr_insertion', 'ctsdr_insertion'], position=[0.01, 0.02]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[-0.002]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[math.inf]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[-math.inf]),
+        JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[math.nan]),
+    )
+    from std_msgs.msg import Float64
+    position_pub = c.node.create_publisher(Float64, f'{c.ns}/insertion_position_cmd', 10)
+    assert c.spin(lambda: position_pub.get_subscription_count() > 0, 5.0)
+    for value in (1e308, -1e308, math.inf, math.nan):     # 1e308 m overflowed the steps
+        position_pub.publish(Float64(data=value))
+    hostile += (JointState(name=['ctsdr_insertion'], position=[1e308]),) * 4
+    for cmd in hostile:         # a few at a time: the subscription keeps the last 10
+        count = node.controller.rejected
+        c.cmd_pub.publish(cmd)
+        c.spin(lambda: node.controller.rejected > count, 1.0)
+    assert c.spin(lambda: node.controller.rejected >= before + len(hostile) + 4, 3.0), \
+        f'{node.controller.rejected - before} of {len(hostile) + 4} refused'
+    assert c.caught_up(node)
+    assert set(sent) == {'HB'}, sent
+    assert backend.probe().steps == 0 and not backend.probe().drill_on
+
+
 def _levels(c: Client, start: int) -> list[tuple[int, str]]:
     return [(ord(x.status[0].level), x.status[0].message) for x in c.diags[start:]]
 
@@ -391,6 +430,61 @@ def test_a_connect_that_ends_after_close_leaves_no_link(in_process) -> None:
     node.close()
     node.controller._connect()                                     # the supervisor finishing late
     assert node.controller.link is None and node.state is not DriveState.CONNECTED
+
+
+def test_an_unexpected_error_in_a_command_callback_does_not_end_the_node(in_process,
+                                                                        monkeypatch) -> None:
+    """Nothing a publisher sends ends the node: a bug reached by a command is refused and
+    reported, not raised out of the executor (that would end drive_node for everyone)."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+
+    def bug(*_args, **_kwargs):
+        raise ValueError('a bug reached by a command')
+    monkeypatch.setattr(node.controller, 'move_to', bug)
+    from std_msgs.msg import Float64
+    position_pub = c.node.create_publisher(Float64, f'{c.ns}/insertion_position_cmd', 10)
+    assert c.spin(lambda: position_pub.get_subscription_count() > 0, 5.0)
+    before = node.controller.rejected
+    position_pub.publish(Float64(data=0.01))
+    assert c.spin(lambda: node.controller.rejected > before, 3.0)
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.01]))
+    assert c.spin(lambda: node.controller.rejected > before + 1, 3.0)
+    assert 'a bug reached by a command' in node.controller.last_error
+    assert c.call('stop').success            # still serving
+
+
+def test_a_refused_service_call_is_reported_by_its_name_not_its_success_text(in_process) -> None:
+    """/diagnostics read 'stage and drill stopped: stop refused: node is FAULT' for a ~/stop
+    that did not stop anything: the refusal was labelled with the success message."""
+    node, c, backend = in_process
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    node.set_parameters([Parameter('step_m', value=0.070)])
+    res = c.call('step_forward')
+    assert not res.success
+    assert node.controller.last_rejection.startswith('~/step_forward: '), node.controller.last_rejection
+    assert 'started' not in node.controller.last_rejection
+
+
+def test_motion_parameters_that_contradict_each_other_are_refused(in_process) -> None:
+    """A default speed above the speed limit (or a drill speed above the drill limit) would
+    make every default move (or ~/drill true) fail later; the set is refused now, whole."""
+    node, c, backend = in_process
+    motion = node.controller.motion
+    for batch in ([Parameter('max_speed_mps', value=0.001)],              # default 0.0015 above it
+                  [Parameter('insertion_speed_mps', value=0.008)],        # above max 0.005
+                  [Parameter('max_drill_speed_rad_s', value=10.0)],      # default 33.5 above it
+                  [Parameter('step_m', value=0.002), Parameter('drill_speed_rad_s', value=41.0),
+                   Parameter('max_drill_speed_rad_s', value=40.0)]):
+        result = node.set_parameters_atomically(batch)
+        assert not result.successful, batch
+        assert node.controller.motion == motion
+        assert all(node.get_parameter(p.name).value == getattr(motion, p.name) for p in batch)
+    ok = node.set_parameters_atomically([Parameter('max_speed_mps', value=0.001),
+                                         Parameter('insertion_speed_mps', value=0.001)])
+    assert ok.successful and node.controller.motion.max_speed_mps == 0.001
 
 
 def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:

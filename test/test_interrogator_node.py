@@ -357,13 +357,16 @@ def test_a_non_positive_diagnostics_period_is_refused(rclpy_context):
             start_odisi_node(rclpy_context, free_port(), diagnostics_period_s=period_s)
 
 
-def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env):
+# '[]': rclpy reads an empty list as a parameter with no value (None); it raised a TypeError
+@pytest.mark.parametrize('channels', ['[1, 1]', '[]'])
+def test_a_configuration_error_exits_non_zero_with_the_reason(ros_env, channels):
     """A launch file or the demo must see a refused configuration as a failure."""
     result = subprocess.run(
         [sys.executable, '-m', 'ctsdr_interrogator.odisi_node', '--ros-args', '-p',
-         'channels:=[1, 1]'], env=ros_env, capture_output=True, text=True, timeout=60)
+         f'channels:={channels}'], env=ros_env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 1, (result.returncode, result.stdout, result.stderr)
     assert 'channel numbers 1..8' in result.stdout + result.stderr
+    assert 'Traceback' not in result.stderr
 
 
 class StreamingServer:
@@ -499,3 +502,50 @@ def test_mock_with_a_bad_calibration_says_so_in_one_line(argv, ros_env, tmp_path
     assert result.returncode != 0 and 'Traceback' not in output, output
     (line,) = [ln for ln in output.splitlines() if ln.startswith('mock_odisi: ')]
     assert 'calibration' in line, output
+
+
+def test_mock_node_is_not_ok_while_a_client_that_does_not_read_stalls_it(ros):
+    """Found from outside: a client that connects and never reads fills the TCP window, the
+    mock sends nothing more, and /diagnostics said OK 'streaming at 0.0 Hz'."""
+    context, executor, add = ros
+    mock_node = add(_mock_node(context, gauge_count=25_800))
+    probe = Probe(context)
+    add(probe.node)
+
+    def mock_status():
+        for array in reversed(probe.diagnostics):
+            for status in array.status:
+                if status.name.startswith('mock_odisi'):
+                    return status
+        return None
+    client = socket.create_connection(('127.0.0.1', mock_node.mock.port))
+    client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    try:
+        assert spin_until(executor, lambda: mock_node.mock.stats.measurements_sent > 0, TIMEOUT_S)
+        stalled = lambda: (mock_status() is not None and mock_status().level[0] == 1   # noqa: E731
+                           and 'not reading' in mock_status().message)
+        assert spin_until(executor, stalled, TIMEOUT_S), mock_status()
+        sent = mock_node.mock.stats.measurements_sent
+        assert sent < 40, f'{sent} measurements of 1 MB could not have been taken by 4 KiB'
+    finally:
+        client.close()
+
+
+def test_mock_node_starts_with_an_empty_fault_list_from_the_command_line(ros_env):
+    """`-p faults:=[]` (or `faults: []` in a params file) means no faults; rclpy hands the
+    empty list over as a parameter without a value, which raised a TypeError."""
+    proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_interrogator.mock_odisi_node',
+                             '--ros-args', '-p', 'faults:=[]', '-p', 'port:=0'], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        lines = []
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if 'listening on' in line or not line:
+                break
+        assert any('listening on' in line for line in lines), ''.join(lines)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
