@@ -57,8 +57,7 @@ def firmware_missing() -> str | None:
         if shutil.which(tool) is None:
             missing.append(tool)
     for path, pkg in ((ARDUINO_MK, 'arduino-mk'), (ARDUINO_CORE, 'arduino-core-avr'),
-                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev'),
-                      (SIMAVR_INCLUDE / 'parts' / 'uart_pty.h', 'libsimavr-dev')):
+                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev')):
         if not path.exists():
             missing.append(f'{path} ({pkg})')
     if missing:
@@ -86,7 +85,7 @@ def build_firmware(out_dir: Path) -> FirmwareBuild:
         raise RuntimeError(f'firmware build left no ELF in {obj}')
     harness = out_dir / 'ctsdr_fil'
     result = subprocess.run(['gcc', '-O2', '-Wall', f'-I{SIMAVR_INCLUDE}', '-o', str(harness),
-                             str(HARNESS_SRC), '-lsimavrparts', '-lsimavr', '-lpthread'],
+                             str(HARNESS_SRC), '-lsimavr', '-lutil', '-lpthread'],
                             capture_output=True, text=True, timeout=120)
     if result.returncode != 0:
         raise RuntimeError(f'harness build failed:\n{result.stderr}')

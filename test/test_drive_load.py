@@ -187,6 +187,18 @@ def test_any_flood_of_input_keeps_the_board_running(backend, raw) -> None:
     raw.wait(lambda x: x == P.Ack(nxt), 3.0)
 
 
+def test_a_long_line_the_device_does_not_answer_yet_never_stalls_its_input(backend, raw) -> None:
+    """1000 bytes and no newline: the device says nothing until the line ends, and must still
+    take every byte that follows (simavr's uart_pty stopped feeding the UART when its buffer
+    held bytes and the firmware had nothing to send: the board went deaf, and any test that
+    sent a long line checked a deaf board)."""
+    raw.send(b'A' * 1000)
+    time.sleep(0.3)                                                 # 87 ms of bytes, and silence
+    raw.send(b'\n' + P.encode_frame(1, 'HB'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Resend)), 3.0) == P.Resend(1)
+    raw.wait(lambda x: x == P.Ack(1), 3.0)
+
+
 def test_framed_estop_acts_whatever_its_seq(backend, raw) -> None:
     seq = moving(backend, raw)
     raw.send(P.encode_frame(seq, 'ESTOP'))                          # the seq of the MOVR: a "retry"

@@ -1,8 +1,12 @@
 /* ctsdr_fil: firmware-in-the-loop harness for the ctsdr drive firmware under simavr.
  *
  * Loads the compiled sketch (ELF) into a simulated ATmega328P at 16 MHz, bridges its UART to
- * a pseudo-terminal through simavr's uart_pty part and points LINK (our own symlink, never
- * /tmp/simavr-uart0, which every instance overwrites) at it. It plays the machine around the
+ * a pseudo-terminal of its own and points LINK (our own symlink) at it. Not simavr's uart_pty
+ * part: its thread moves bytes from the pty to the UART only when select() wakes it, and with
+ * a partly moved read buffer it waits for nothing but output, so a long line the firmware did
+ * not answer yet (no output) stopped all further input for good (and it overwrote the shared
+ * /tmp/simavr-uart0). Here the main loop tops up the UART's input FIFO every simulated
+ * millisecond; the UART model delivers one byte per 87 us from it, as a real line does. It plays the machine around the
  * Nano: counts STEP edges with DIR, opens the limit switches from the carriage position the
  * steps imply, holds the e-stop button and joystick, and reads the drill output (PWM duty of
  * OC0A and the DRILL_EN pin). Simulated time is paced to the wall clock unless --free, and never
@@ -21,12 +25,14 @@
  *         drill-off time duty_off is exact to the cycle, the PWM duty is looked at after every
  *         instruction).
  *
- * Build: gcc -O2 -o ctsdr_fil ctsdr_fil.c $(pkg-config --cflags --libs simavr simavrparts) -lpthread
+ * Build: gcc -O2 -o ctsdr_fil ctsdr_fil.c $(pkg-config --cflags --libs simavr) -lutil
  */
 #define _GNU_SOURCE
 #include <errno.h>
 #include <fcntl.h>
 #include <poll.h>
+#include <pty.h>
+#include <termios.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -39,7 +45,6 @@
 #include <simavr/avr_extint.h>
 #include <simavr/avr_ioport.h>
 #include <simavr/avr_uart.h>
-#include <simavr/parts/uart_pty.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
 
@@ -51,7 +56,11 @@
 #define REG_WDTCSR 0x60
 
 static avr_t *avr;
-static uart_pty_t uart;
+static int pty_master = -1;
+static char pty_name[256];
+static uint8_t host_buf[4096];           /* bytes read from the pty, not yet in the UART */
+static size_t host_len = 0, host_done = 0;
+static avr_irq_t *uart_in;
 static avr_irq_t *pin_limit_min, *pin_limit_max, *pin_estop, *adc0;
 
 static long start_steps = 2000, max_switch = 32400;
@@ -124,8 +133,26 @@ static void rx_hook(avr_irq_t *irq, uint32_t value, void *param) {
 
 /* Every byte the firmware sends (when its UART hands it on). */
 static void tx_hook(avr_irq_t *irq, uint32_t value, void *param) {
-  (void)irq; (void)value; (void)param;
+  (void)irq; (void)param;
   last_tx = (long long)avr->cycle;
+  uint8_t b = (uint8_t)value;
+  if (pty_master >= 0 && write(pty_master, &b, 1) != 1) { /* nobody reading: lost, as on a UART */ }
+}
+
+/* Host -> UART: keep the UART's input FIFO topped up from the pty (the UART paces delivery). */
+static void feed_uart(void) {
+  if (!uart0 || pty_master < 0) return;
+  for (;;) {
+    if (host_done == host_len) {
+      ssize_t n = read(pty_master, host_buf, sizeof host_buf);
+      if (n <= 0) return;
+      host_len = (size_t)n;
+      host_done = 0;
+    }
+    /* full as simavr's fifo_declare.h has it (its functions are not exported) */
+    if (((uart0->input.write + 1) & (uart_fifo_fifo_size - 1)) == uart0->input.read) return;
+    avr_raise_irq(uart_in, host_buf[host_done++]);
+  }
 }
 
 /* Duty the drill sees on D6: OC0A's compare value when the PWM output is connected, else the pin. */
@@ -247,19 +274,31 @@ int main(int argc, char **argv) {
   adc0 = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0);
   set_inputs_idle();
 
-  /* uart_pty_connect prints its own note on stdout; ours comes after it. */
   for (avr_io_t *io = avr->io_port; io; io = io->next)
     if (io->kind && !strcmp(io->kind, "uart") && ((avr_uart_t *)io)->name == '0') uart0 = (avr_uart_t *)io;
   if (!uart0) { fprintf(stderr, "no uart0 in simavr\n"); return 1; }
   rx_read = uart0->input.read;
-  uart_pty_init(avr, &uart);
-  uart_pty_connect(&uart, '0');
-  unlink(argv[2]);
-  if (symlink(uart.pty.slavename, argv[2]) != 0) {
-    fprintf(stderr, "cannot link %s -> %s: %s\n", argv[2], uart.pty.slavename, strerror(errno));
+  uint32_t uart_flags = 0;             /* binary data: no copy of the output on our stdout */
+  avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &uart_flags);
+  uart_flags &= ~AVR_UART_FLAG_STDIO;
+  avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &uart_flags);
+  uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+  int pty_slave = -1;                  /* kept open: reads never see EIO while no host has it open */
+  if (openpty(&pty_master, &pty_slave, pty_name, NULL, NULL) < 0) {
+    fprintf(stderr, "cannot open a pty: %s\n", strerror(errno));
     return 1;
   }
-  printf("pty %s\n", uart.pty.slavename);
+  struct termios tio;
+  tcgetattr(pty_slave, &tio);
+  cfmakeraw(&tio);
+  tcsetattr(pty_slave, TCSANOW, &tio);
+  fcntl(pty_master, F_SETFL, fcntl(pty_master, F_GETFL) | O_NONBLOCK);
+  unlink(argv[2]);
+  if (symlink(pty_name, argv[2]) != 0) {
+    fprintf(stderr, "cannot link %s -> %s: %s\n", argv[2], pty_name, strerror(errno));
+    return 1;
+  }
+  printf("pty %s\n", pty_name);
   fflush(stdout);
 
   fcntl(0, F_SETFL, fcntl(0, F_GETFL) | O_NONBLOCK);
@@ -280,6 +319,7 @@ int main(int argc, char **argv) {
     duty = d;
     if (avr->cycle < next_check) continue;
     next_check = avr->cycle + F_CPU / 1000;             /* every simulated millisecond */
+    feed_uart();                /* 64 bytes of FIFO last 5.6 ms at 115200 baud: never starved */
     double wall = wall_now() - t0;
     if (paced) {
       double ahead = (double)avr->cycle / F_CPU - wall;
@@ -295,7 +335,7 @@ int main(int argc, char **argv) {
     for (;;) {
       char ch;
       ssize_t n = read(0, &ch, 1);
-      if (n == 0) { unlink(argv[2]); _exit(0); }   /* parent gone: no uart_pty_stop (it can hang) */
+      if (n == 0) { unlink(argv[2]); _exit(0); }   /* parent gone */
       if (n < 0) break;
       if (ch == '\n') {
         cmd[cmd_len] = 0;
