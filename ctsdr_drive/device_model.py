@@ -101,6 +101,7 @@ class DeviceModel:
         self.motion = _Motion()
         self.held: _Motion | None = None
         self._done_code: ErrorCode | None = None
+        self._done_after_reply: int | None = None      # a move of no length, finished at once
         self._assembler = P.LineAssembler(take_oob=True, max_len=P.MAX_FRAME_LEN)
         self._set_drill_output(now)
         self._now = now
@@ -232,6 +233,9 @@ class DeviceModel:
         self.last_seq = seq
         self.cached_reply = reply
         self._emit(reply)
+        if self._done_after_reply is not None:
+            self._done(self._done_after_reply, ErrorCode.OK)
+            self._done_after_reply = None
 
     # --- commands ------------------------------------------------------------------------------
     def _moving(self) -> bool:
@@ -346,7 +350,11 @@ class DeviceModel:
     def _start(self, target: int, speed: float, accel: float, seq: int, *, host: bool,
                state: State, homing: bool = False) -> None:
         if target == self.position:
-            self._done(seq, ErrorCode.OK)
+            # finished at once; a host frame's done follows its ok (accepted, then finished)
+            if host:
+                self._done_after_reply = seq
+            else:
+                self._done(seq, ErrorCode.OK)
             self.state = State.IDLE
             return
         self.motion = _Motion(target=target, speed_max=float(speed), accel=float(accel),

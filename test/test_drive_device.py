@@ -210,6 +210,20 @@ def test_move_10mm_at_1_5mm_s_is_exact_and_takes_the_trapezoid_time(backend, lin
 
 # --- stop, hold, resume, home, drill --------------------------------------------------------------
 
+def test_a_move_of_no_length_is_answered_ok_before_its_done(backend, raw) -> None:
+    """MOVR 0, MOVA to where the stage is, JOG at the limit it runs towards: finished at once,
+    yet `ok` (accepted) comes first and `done` (finished) after it, as for every move."""
+    raw.send(P.encode_frame(1, 'ZERO'))
+    raw.wait(lambda x: x == P.Ack(1))
+    for seq, cmd in ((2, ('MOVR', 0, 1000, 1000)), (3, ('MOVA', 0, 1000, 1000)),
+                     (4, ('JOG', -1000, 1000))):
+        raw.send(P.encode_frame(seq, *cmd))
+        done = P.Done(seq, ErrorCode.OK)
+        assert wait_for(lambda: raw.pump() or done in raw.got, 2.0), raw.got
+        assert P.Ack(seq) in raw.got[:raw.got.index(done)], f'{cmd}: done before ok: {raw.got}'
+        raw.got.clear()
+
+
 def test_stop_hold_resume(backend, link) -> None:
     lk, events = link
     unlocked(lk)

@@ -108,6 +108,8 @@ uint8_t joy_locked = 0, joy_was_pushed = 0, joy_pushed = 0;
 uint16_t last_seq = 0;
 uint8_t have_cache = 0, cache_code = 0;
 unsigned long last_frame_ms = 0, last_tick_ms = 0;
+uint8_t done_after_reply = 0;         // a host move of no length: its done goes out after its ok
+uint16_t done_after_reply_seq = 0;
 uint8_t done_code_pending = E_OK;     // why a controlled stop happened (STOPPED or WATCHDOG)
 
 struct Move { int32_t target; int32_t speed; int32_t accel; uint16_t seq; uint8_t host; };
@@ -341,7 +343,9 @@ void start_move(int32_t tgt, int32_t speed, int32_t accel, uint16_t seq, uint8_t
                 uint8_t seek_home) {
   motion.target = tgt; motion.speed = speed; motion.accel = accel; motion.seq = seq; motion.host = host;
   if (tgt == pos) {
-    send_code("done", seq, E_OK);
+    // finished at once; a host frame's done follows its ok (accepted, then finished)
+    if (host) { done_after_reply = 1; done_after_reply_seq = seq; }
+    else send_code("done", seq, E_OK);
     state = ST_IDLE;
     return;
   }
@@ -625,6 +629,7 @@ void handle_line(char *line, uint8_t len) {
   cache_code = code;
   have_cache = 1;
   if (code == E_OK) send_code("ok", seq, -1); else send_code("err", seq, code);
+  if (done_after_reply) { done_after_reply = 0; send_code("done", done_after_reply_seq, E_OK); }
 }
 
 // At most one ring's worth per call, so that loop() (and wdt_reset) comes round whatever the input.
