@@ -237,6 +237,17 @@ class DeviceModel:
             self._done(self._done_after_reply, ErrorCode.OK)
             self._done_after_reply = None
 
+    def set_estop_button(self, pressed: bool, now: float) -> bytes:
+        """The button's pin changed: a press latches the e-stop at once, as the firmware's
+        pin-change interrupt does (a press shorter than a tick is never missed)."""
+        self._now = now
+        if pressed and not self.physical.estop_button:
+            self.physical.estop_press_t = now
+            if self.state is not State.ESTOP:
+                self._estop(now)
+        self.physical.estop_button = pressed
+        return self._take()
+
     # --- commands ------------------------------------------------------------------------------
     def _moving(self) -> bool:
         return self.state in (State.MOVING, State.JOG, State.HOMING, State.HOLD)

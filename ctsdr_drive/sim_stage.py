@@ -116,9 +116,7 @@ class SimStage:
 
     def set_estop_button(self, pressed: bool) -> None:
         with self._lock:
-            if pressed and not self.model.physical.estop_button:
-                self.model.physical.estop_press_t = self.now()
-            self.model.physical.estop_button = pressed
+            self._write(self.model.set_estop_button(pressed, self.now()))
 
     def set_joystick(self, x: float) -> None:
         with self._lock:

@@ -104,6 +104,21 @@ def test_estop_button_during_a_status_burst_stops_at_once(backend, raw) -> None:
     assert not p.drill_on
 
 
+def test_a_press_shorter_than_a_tick_still_latches_the_estop(backend, raw) -> None:
+    """Pressed and released at once: the firmware's pin-change interrupt latches the edge;
+    sim_stage looked at the level once per 1 ms tick and missed it (the move went on)."""
+    seq = moving(backend, raw)
+    backend.set_estop_button(True)
+    backend.set_estop_button(False)
+    assert raw.wait(lambda x: isinstance(x, P.Done), 2.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    time.sleep(0.05)
+    p = backend.probe()
+    bound = LATENCY_S[backend.name]
+    assert p.last_step_t - p.estop_press_t <= bound and p.drill_off_t - p.estop_press_t <= bound
+    assert not p.drill_on
+    assert fresh_status(raw).state is State.ESTOP                   # latched, button released
+
+
 def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> None:
     speed, accel, steps = 2000, 20000, 2400
     seq = moving(backend, raw, drill=False, steps=steps, speed=speed, accel=accel)
