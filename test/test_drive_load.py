@@ -119,6 +119,23 @@ def test_a_press_shorter_than_a_tick_still_latches_the_estop(backend, raw) -> No
     assert fresh_status(raw).state is State.ESTOP                   # latched, button released
 
 
+def test_a_board_that_boots_with_the_button_pressed_is_in_estop(backend, raw) -> None:
+    """No press edge at boot, yet the button is pressed: ESTOP (not a NOT_HOMED that ZERO
+    would unlock with the button still pressed); RESET once released, then NOT_HOMED."""
+    backend.set_estop_button(True)
+    backend.reset()
+    time.sleep(0.3)
+    raw.hello()
+    s = fresh_status(raw)
+    assert s.state is State.ESTOP and s.alarm is Alarm.NOT_HOMED, s
+    raw.send(P.encode_frame(1, 'ZERO'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(1, ErrorCode.LOCKED)
+    backend.set_estop_button(False)
+    frames(raw, ('RESET',), first_seq=2)
+    s = fresh_status(raw)
+    assert s.state is State.ALARM and s.alarm is Alarm.NOT_HOMED, s
+
+
 def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> None:
     speed, accel, steps = 2000, 20000, 2400
     seq = moving(backend, raw, drill=False, steps=steps, speed=speed, accel=accel)
