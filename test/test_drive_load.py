@@ -231,13 +231,14 @@ def test_a_long_line_the_device_does_not_answer_yet_never_stalls_its_input(backe
     raw.wait(lambda x: x == P.Ack(1), 3.0)
 
 
-@pytest.mark.parametrize('flood', [b'?' * 40, b'N9 HB*00\n' * 4, b'A' * 40, P.seal('N12345 HB') * 3])
+@pytest.mark.parametrize('flood', [b'?' * 40, b'N9 HB*00\n' * 4, b'A' * 40, P.seal('N12345 HB') * 3],
+                         ids=['status', 'bad checksum', 'endless line', 'five-digit seq'])
 def test_a_flood_that_is_no_valid_frame_never_keeps_a_move_alive(backend, raw, flood: bytes) -> None:
     """Status requests, lines failing their checksum, an endless line, a five-digit seq: none of
     them is a frame from a live host, so none feeds the communication watchdog."""
     seq = frames(raw, ('ZERO',), ('WDT', 250), ('DRILL', 320, 2000), ('MOVR', 20000, 2000, 20000))
     t_last = backend.probe().last_line_t
-    deadline = time.monotonic() + 1.5
+    deadline = time.monotonic() + 0.8                               # 3 x the watchdog time
     while time.monotonic() < deadline:                               # about line rate
         raw.send(flood)
         time.sleep(len(flood) / 11520)
