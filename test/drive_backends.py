@@ -175,6 +175,18 @@ class FirmwareBackend:
     def set_estop_button(self, pressed: bool) -> None:
         self._ask(f'estop {int(pressed)}')
 
+    def pulse_estop_button(self) -> None:
+        """Pressed and released within one simulated instant: gone before any interrupt runs."""
+        with self._lock:
+            self._proc.stdin.write('estop 1\nestop 0\n')     # read and handled in the same cycle
+            self._proc.stdin.flush()
+            replies = 0
+            while replies < 2:
+                line = self._proc.stdout.readline()
+                if not line:
+                    raise RuntimeError('harness exited')
+                replies += line.startswith('ok')
+
     def unplug(self) -> None:
         """The USB cable is pulled: the board loses power and its port disappears."""
         self._proc.kill()
@@ -230,6 +242,12 @@ class SimBackend:
 
     def set_estop_button(self, pressed: bool) -> None:
         self.sim.set_estop_button(pressed)
+
+    def pulse_estop_button(self) -> None:
+        """Pressed and released between two ticks of sim_stage."""
+        with self.sim._lock:
+            self.sim.set_estop_button(True)
+            self.sim.set_estop_button(False)
 
     def unplug(self) -> None:
         self.sim.unplug()

@@ -105,11 +105,11 @@ def test_estop_button_during_a_status_burst_stops_at_once(backend, raw) -> None:
 
 
 def test_a_press_shorter_than_a_tick_still_latches_the_estop(backend, raw) -> None:
-    """Pressed and released at once: the firmware's pin-change interrupt latches the edge;
-    sim_stage looked at the level once per 1 ms tick and missed it (the move went on)."""
+    """Pressed and released before anything looked at the pin: the firmware's pin-change
+    interrupt read a released pin and did nothing, sim_stage looked at the level once per 1 ms
+    tick; both missed the press and the move went on. Any change from released now latches."""
     seq = moving(backend, raw)
-    backend.set_estop_button(True)
-    backend.set_estop_button(False)
+    backend.pulse_estop_button()
     assert raw.wait(lambda x: isinstance(x, P.Done), 2.0) == P.Done(seq, ErrorCode.ESTOPPED)
     time.sleep(0.05)
     p = backend.probe()

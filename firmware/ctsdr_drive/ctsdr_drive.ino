@@ -137,8 +137,14 @@ static inline void estop_now() {
   PORTB &= ~_BV(PB0);                 // D8: drill relay off
 }
 
-ISR(PCINT0_vect) {                    // D12 (PB4) changed
-  if (PINB & ESTOP_BIT) estop_now();
+volatile uint8_t estop_pin_seen = 0;  // the D12 level the last pin-change interrupt read
+
+// Any change from the released state latches, also a press that was over before this ran (a
+// pulse shorter than the interrupt latency reads released here, yet it changed the pin twice).
+ISR(PCINT0_vect) {                    // D12 (PB4) changed: PCMSK0 has that pin alone
+  uint8_t pressed = (PINB & ESTOP_BIT) != 0;
+  if (pressed || !estop_pin_seen) estop_now();
+  estop_pin_seen = pressed;
 }
 
 // --- step generation: one tick every 1/STEP_TICK_HZ s -----------------------------------------
@@ -694,6 +700,7 @@ void setup() {
   pinMode(PIN_ESTOP, INPUT_PULLUP);
   uart_begin();
   noInterrupts();
+  estop_pin_seen = (PINB & ESTOP_BIT) != 0;   // the level before any change
   PCMSK0 = _BV(PCINT4);                       // D12: the e-stop button
   PCICR |= _BV(PCIE0);
   TCCR1A = 0;
