@@ -140,6 +140,11 @@ BURSTS = {
         s + 1, False),
     'status burst mid-move then e-stop': lambda s: (
         _frames(s, ('DRILL', 320, 2000), ('MOVR', 20000, 2000, 20000)) + b'?' * 50 + X18, s + 2, True),
+    'moves of no length: ok before done': lambda s: (
+        _frames(s, ('MOVR', 0, 1000, 1000), ('MOVA', 0, 1000, 1000), ('JOG', -1000, 1000)), s + 3, False),
+    'a long line without a newline, NUL and high-bit bytes, then frames': lambda s: (
+        b'A' * 700 + b'\n' + b'N1 H\x00B*00\n' + bytes(range(0x80, 0x100)) + b'\n'
+        + P.encode_frame(s, 'HB'), s + 1, False),
     # (no RESUME in the burst: whether the hold's ramp has ended by then is a matter of timing)
     'hold under a status burst, then e-stop': lambda s: (
         P.encode_frame(s, 'MOVR', 20000, 2000, 20000) + b'?' * 30 + HOLD + b'?' * 30 + X18, s + 1, True),
