@@ -613,6 +613,30 @@ def test_documented_edge_cases(backend, raw) -> None:
     assert status_raw(raw).state is State.IDLE
 
 
+def test_n0_hello_ignores_what_follows_the_word(backend, raw) -> None:
+    """Rule 2 comes before the argument checks: a handshake with a trailing space, arguments or
+    leading zeros is still a handshake (banner, ok 0, numbering restarts)."""
+    for payload in ('N0 HELLO 5', 'N0 HELLO ', 'N000 HELLO'):
+        for seq in (1, 2):
+            raw.send(P.encode_frame(seq, 'HB'))
+            raw.wait(lambda x, s=seq: x == P.Ack(s))
+        raw._in_hello = True                                        # let its ok 0 through
+        try:
+            raw.send(P.seal(payload))
+            raw.wait(lambda x: x == P.Ack(0))
+        finally:
+            raw._in_hello = False
+        raw.send(P.encode_frame(1, 'HB'))                           # N1 is next again, not stale
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(1), payload
+        raw.send(P.encode_frame(0, 'HELLO'))
+        raw._in_hello = True
+        try:
+            raw.wait(lambda x: x == P.Ack(0))
+        finally:
+            raw._in_hello = False
+        raw.got.clear()
+
+
 def status_raw(raw: RawPort) -> P.Status:
     raw.got = [x for x in raw.got if not isinstance(x, P.Status)]
     raw.send(bytes([P.OOB_STATUS]))
