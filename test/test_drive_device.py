@@ -356,8 +356,9 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     stop_s = p.last_step_t - p.last_line_t
     drill_s = p.drill_off_t - p.last_line_t
     assert not p.drill_on and p.steps < 20000
-    # watchdog time + deceleration (v/a) + one firmware loop / sim tick of slack
-    assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.05
+    # watchdog time + the controlled stop's ramp ((v - 100)/a, the document) + a loop / tick of
+    # slack; the lower bound fails an abrupt stop (0.25 s), which the document rules out
+    assert 0.25 + 0.8 * (speed - P.MIN_SPEED_SPS) / accel <= stop_s <= 0.25 + speed / accel + 0.05
     assert 0.25 <= drill_s <= 0.30
     s = status(lk)
     assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
