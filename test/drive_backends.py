@@ -57,8 +57,7 @@ def firmware_missing() -> str | None:
         if shutil.which(tool) is None:
             missing.append(tool)
     for path, pkg in ((ARDUINO_MK, 'arduino-mk'), (ARDUINO_CORE, 'arduino-core-avr'),
-                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev'),
-                      (SIMAVR_INCLUDE / 'parts' / 'uart_pty.h', 'libsimavr-dev')):
+                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev')):
         if not path.exists():
             missing.append(f'{path} ({pkg})')
     if missing:
@@ -86,7 +85,7 @@ def build_firmware(out_dir: Path) -> FirmwareBuild:
         raise RuntimeError(f'firmware build left no ELF in {obj}')
     harness = out_dir / 'ctsdr_fil'
     result = subprocess.run(['gcc', '-O2', '-Wall', f'-I{SIMAVR_INCLUDE}', '-o', str(harness),
-                             str(HARNESS_SRC), '-lsimavrparts', '-lsimavr', '-lpthread'],
+                             str(HARNESS_SRC), '-lsimavr', '-lutil', '-lpthread'],
                             capture_output=True, text=True, timeout=120)
     if result.returncode != 0:
         raise RuntimeError(f'harness build failed:\n{result.stderr}')
@@ -176,6 +175,18 @@ class FirmwareBackend:
     def set_estop_button(self, pressed: bool) -> None:
         self._ask(f'estop {int(pressed)}')
 
+    def pulse_estop_button(self) -> None:
+        """Pressed and released within one simulated instant: gone before any interrupt runs."""
+        with self._lock:
+            self._proc.stdin.write('estop 1\nestop 0\n')     # read and handled in the same cycle
+            self._proc.stdin.flush()
+            replies = 0
+            while replies < 2:
+                line = self._proc.stdout.readline()
+                if not line:
+                    raise RuntimeError('harness exited')
+                replies += line.startswith('ok')
+
     def unplug(self) -> None:
         """The USB cable is pulled: the board loses power and its port disappears."""
         self._proc.kill()
@@ -231,6 +242,12 @@ class SimBackend:
 
     def set_estop_button(self, pressed: bool) -> None:
         self.sim.set_estop_button(pressed)
+
+    def pulse_estop_button(self) -> None:
+        """Pressed and released between two ticks of sim_stage."""
+        with self.sim._lock:
+            self.sim.set_estop_button(True)
+            self.sim.set_estop_button(False)
 
     def unplug(self) -> None:
         self.sim.unplug()

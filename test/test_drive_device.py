@@ -210,6 +210,20 @@ def test_move_10mm_at_1_5mm_s_is_exact_and_takes_the_trapezoid_time(backend, lin
 
 # --- stop, hold, resume, home, drill --------------------------------------------------------------
 
+def test_a_move_of_no_length_is_answered_ok_before_its_done(backend, raw) -> None:
+    """MOVR 0, MOVA to where the stage is, JOG at the limit it runs towards: finished at once,
+    yet `ok` (accepted) comes first and `done` (finished) after it, as for every move."""
+    raw.send(P.encode_frame(1, 'ZERO'))
+    raw.wait(lambda x: x == P.Ack(1))
+    for seq, cmd in ((2, ('MOVR', 0, 1000, 1000)), (3, ('MOVA', 0, 1000, 1000)),
+                     (4, ('JOG', -1000, 1000))):
+        raw.send(P.encode_frame(seq, *cmd))
+        done = P.Done(seq, ErrorCode.OK)
+        assert wait_for(lambda: raw.pump() or done in raw.got, 2.0), raw.got
+        assert P.Ack(seq) in raw.got[:raw.got.index(done)], f'{cmd}: done before ok: {raw.got}'
+        raw.got.clear()
+
+
 def test_stop_hold_resume(backend, link) -> None:
     lk, events = link
     unlocked(lk)
@@ -342,8 +356,9 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     stop_s = p.last_step_t - p.last_line_t
     drill_s = p.drill_off_t - p.last_line_t
     assert not p.drill_on and p.steps < 20000
-    # watchdog time + deceleration (v/a) + one firmware loop / sim tick of slack
-    assert 0.25 <= stop_s <= 0.25 + speed / accel + 0.05
+    # watchdog time + the controlled stop's ramp ((v - 100)/a, the document) + a loop / tick of
+    # slack; the lower bound fails an abrupt stop (0.25 s), which the document rules out
+    assert 0.25 + 0.8 * (speed - P.MIN_SPEED_SPS) / accel <= stop_s <= 0.25 + speed / accel + 0.05
     assert 0.25 <= drill_s <= 0.30
     s = status(lk)
     assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
@@ -597,6 +612,30 @@ def test_documented_edge_cases(backend, raw) -> None:
     assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)     # ZERO did not clear it
     assert reply('N33 RESET') == P.Ack(33)
     assert status_raw(raw).state is State.IDLE
+
+
+def test_n0_hello_ignores_what_follows_the_word(backend, raw) -> None:
+    """Rule 2 comes before the argument checks: a handshake with a trailing space, arguments or
+    leading zeros is still a handshake (banner, ok 0, numbering restarts)."""
+    for payload in ('N0 HELLO 5', 'N0 HELLO ', 'N000 HELLO'):
+        for seq in (1, 2):
+            raw.send(P.encode_frame(seq, 'HB'))
+            raw.wait(lambda x, s=seq: x == P.Ack(s))
+        raw._in_hello = True                                        # let its ok 0 through
+        try:
+            raw.send(P.seal(payload))
+            raw.wait(lambda x: x == P.Ack(0))
+        finally:
+            raw._in_hello = False
+        raw.send(P.encode_frame(1, 'HB'))                           # N1 is next again, not stale
+        assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(1), payload
+        raw.send(P.encode_frame(0, 'HELLO'))
+        raw._in_hello = True
+        try:
+            raw.wait(lambda x: x == P.Ack(0))
+        finally:
+            raw._in_hello = False
+        raw.got.clear()
 
 
 def status_raw(raw: RawPort) -> P.Status:

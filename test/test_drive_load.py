@@ -104,6 +104,38 @@ def test_estop_button_during_a_status_burst_stops_at_once(backend, raw) -> None:
     assert not p.drill_on
 
 
+def test_a_press_shorter_than_a_tick_still_latches_the_estop(backend, raw) -> None:
+    """Pressed and released before anything looked at the pin: the firmware's pin-change
+    interrupt read a released pin and did nothing, sim_stage looked at the level once per 1 ms
+    tick; both missed the press and the move went on. Any change from released now latches."""
+    seq = moving(backend, raw)
+    backend.pulse_estop_button()
+    assert raw.wait(lambda x: isinstance(x, P.Done), 2.0) == P.Done(seq, ErrorCode.ESTOPPED)
+    time.sleep(0.05)
+    p = backend.probe()
+    bound = LATENCY_S[backend.name]
+    assert p.last_step_t - p.estop_press_t <= bound and p.drill_off_t - p.estop_press_t <= bound
+    assert not p.drill_on
+    assert fresh_status(raw).state is State.ESTOP                   # latched, button released
+
+
+def test_a_board_that_boots_with_the_button_pressed_is_in_estop(backend, raw) -> None:
+    """No press edge at boot, yet the button is pressed: ESTOP (not a NOT_HOMED that ZERO
+    would unlock with the button still pressed); RESET once released, then NOT_HOMED."""
+    backend.set_estop_button(True)
+    backend.reset()
+    time.sleep(0.3)
+    raw.hello()
+    s = fresh_status(raw)
+    assert s.state is State.ESTOP and s.alarm is Alarm.NOT_HOMED, s
+    raw.send(P.encode_frame(1, 'ZERO'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Rejected(1, ErrorCode.LOCKED)
+    backend.set_estop_button(False)
+    frames(raw, ('RESET',), first_seq=2)
+    s = fresh_status(raw)
+    assert s.state is State.ALARM and s.alarm is Alarm.NOT_HOMED, s
+
+
 def test_hold_byte_behind_a_status_burst_decelerates_at_once(backend, raw) -> None:
     speed, accel, steps = 2000, 20000, 2400
     seq = moving(backend, raw, drill=False, steps=steps, speed=speed, accel=accel)
@@ -185,6 +217,37 @@ def test_any_flood_of_input_keeps_the_board_running(backend, raw) -> None:
     nxt = P.next_seq(seq)
     raw.send(P.encode_frame(nxt, 'HB'))                             # and frames still work
     raw.wait(lambda x: x == P.Ack(nxt), 3.0)
+
+
+def test_a_long_line_the_device_does_not_answer_yet_never_stalls_its_input(backend, raw) -> None:
+    """1000 bytes and no newline: the device says nothing until the line ends, and must still
+    take every byte that follows (simavr's uart_pty stopped feeding the UART when its buffer
+    held bytes and the firmware had nothing to send: the board went deaf, and any test that
+    sent a long line checked a deaf board)."""
+    raw.send(b'A' * 1000)
+    time.sleep(0.3)                                                 # 87 ms of bytes, and silence
+    raw.send(b'\n' + P.encode_frame(1, 'HB'))
+    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Resend)), 3.0) == P.Resend(1)
+    raw.wait(lambda x: x == P.Ack(1), 3.0)
+
+
+@pytest.mark.parametrize('flood', [b'?' * 40, b'N9 HB*00\n' * 4, b'A' * 40, P.seal('N12345 HB') * 3],
+                         ids=['status', 'bad checksum', 'endless line', 'five-digit seq'])
+def test_a_flood_that_is_no_valid_frame_never_keeps_a_move_alive(backend, raw, flood: bytes) -> None:
+    """Status requests, lines failing their checksum, an endless line, a five-digit seq: none of
+    them is a frame from a live host, so none feeds the communication watchdog."""
+    seq = frames(raw, ('ZERO',), ('WDT', 250), ('DRILL', 320, 2000), ('MOVR', 20000, 2000, 20000))
+    t_last = backend.probe().last_line_t
+    deadline = time.monotonic() + 0.8                               # 3 x the watchdog time
+    while time.monotonic() < deadline:                               # about line rate
+        raw.send(flood)
+        time.sleep(len(flood) / 11520)
+        raw.pump()
+    assert raw.wait(lambda x: isinstance(x, P.Done), 3.0) == P.Done(seq, ErrorCode.WATCHDOG)
+    p = backend.probe()
+    assert not p.drill_on
+    assert 0.2 < p.drill_off_t - t_last < 0.6                       # the 250 ms, not the flood
+    assert p.steps < 20000
 
 
 def test_framed_estop_acts_whatever_its_seq(backend, raw) -> None:
