@@ -22,8 +22,8 @@ import numpy as np
 from ctsdr_shape.calibration import Calibration
 from ctsdr_shape.geometry import (InsertionGeometry, InsertionProblem, InsertionUnavailable,
                                   plan_points_in_base)
-from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RegionOfInterest,
-                                        Shape, reconstruct)
+from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RefusalReason,
+                                        RegionOfInterest, Shape, reconstruct)
 from ctsdr_shape.strain import StrainFrame
 from ctsdr_shape.trajectory import JTrajectory, ShapeErrors, shape_errors
 
@@ -69,6 +69,28 @@ def errors_against_plan_deployed(shape: Shape, plan: JTrajectory) -> ShapeErrors
     first d past the guide's exit, at equal arc length; normalised by d."""
     truth = plan_points_in_base(plan, shape.arc_length_m[1:])
     return shape_errors(shape.xy_m[1:], truth, length_m=float(shape.arc_length_m[-1]))
+
+
+def straight_shape(length_m: float) -> Shape:
+    """A straight deployed stretch of `length_m` along +x from the exit."""
+    arc = np.array([0.0, length_m])
+    zero = np.zeros(2)
+    return Shape(arc_length_m=arc, x_m=arc.copy(), y_m=zero.copy(), heading_rad=zero.copy(),
+                 curvature_per_m=zero.copy(), gauge_s_m=np.zeros(0), bridged_gauges=0)
+
+
+def too_short_to_resolve(s_m: np.ndarray, deployed_m: float, min_gauges: int) -> bool:
+    """Whether `deployed_m` is shorter than `min_gauges` gauge spacings of this fiber.
+
+    Such a stretch cannot hold enough gauges to resolve its curvature: it leaves the guide
+    at every insertion's start, so refusing it would blank the shape (and trip the
+    supervisor's shape timeout) each time the stage starts. It is drawn straight: over
+    2 mm even the tightest tube (R39) bends the tip only 2^2 / (2 * 39) = 0.05 mm.
+    """
+    if s_m.size < 2:
+        return False
+    spacing = float(np.median(np.diff(s_m)))
+    return np.isfinite(spacing) and 0.0 < deployed_m < min_gauges * spacing
 
 
 def exit_point_shape() -> Shape:
@@ -136,8 +158,11 @@ class ShapePipeline:
             shape = reconstruct(frame.s_m, frame.strain_ue, self.calibration, region,
                                 options=config.options)
         except FrameRefused as exc:
-            self.counters.refused_deployed[exc.reason.value] += 1
-            raise
+            if not (exc.reason is RefusalReason.TOO_FEW_GAUGES and too_short_to_resolve(
+                    frame.s_m, deployed, config.options.min_gauges)):
+                self.counters.refused_deployed[exc.reason.value] += 1
+                raise
+            shape = straight_shape(deployed)
         errors = (errors_against_plan_deployed(shape, config.plan)
                   if config.plan is not None else None)
         self.counters.deployed_out += 1

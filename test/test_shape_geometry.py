@@ -141,3 +141,30 @@ def test_tracker_refuses_unknown_nan_and_stale_insertion() -> None:
     assert fixed.insertion_m(10**18) == 0.03
     with pytest.raises(ShapeError, match='fixed insertion nan'):
         InsertionTracker(fixed_insertion_m=math.nan)
+
+
+@pytest.mark.parametrize('insertion_m', [1e-5, 0.0003, 0.0007, 0.00125])
+def test_the_first_millimetres_out_of_the_guide_give_a_straight_shape_not_a_refusal(
+        insertion_m: float) -> None:
+    # Every insertion starts here: fewer than three gauges (0.65 mm apart) have left the
+    # guide. A refusal would blank the shape and trip the supervisor's shape timeout at the
+    # start of every step (seen on the simulated rig). Drawn straight, the error is what
+    # an arc of that length bends away from its chord, a few hundredths of a millimetre.
+    pipeline = pipeline_for(0.039)
+    result = pipeline.process_deployed(mock_frame(0.039, insertion_m), insertion_m)
+    assert result.shape.arc_length_m[-1] == pytest.approx(insertion_m)
+    assert result.shape.x_m[-1] == pytest.approx(insertion_m) and result.shape.y_m[-1] == 0.0
+    assert result.errors.tip_error_m < insertion_m ** 2 / (2 * 0.039) + 1e-9
+    assert pipeline.counters.refused_deployed == {}
+
+
+def test_a_long_stretch_without_gauges_is_still_refused() -> None:
+    # Only a stretch shorter than three spacings of the fiber's own gauges is drawn
+    # straight; a fiber that ends before the tip is refused as before.
+    pipeline = pipeline_for(0.039)
+    frame = mock_frame(0.039, 0.030)
+    cut = frame.s_m < 0.420
+    short = StrainFrame.create(stamp_ns=0, frame_id='f', s_m=frame.s_m[cut],
+                               strain_ue=frame.strain_ue[cut])
+    with pytest.raises(Exception, match='too_few_gauges|region_not_covered'):
+        pipeline.process_deployed(short, 0.010)
