@@ -70,6 +70,13 @@ def after_first_joint_state(bag: Path) -> set[int]:
     return {header_stamp_ns(raw) for t, raw in read_topic(bag, '/strain') if t >= first}
 
 
+def recorded_strain(bag: Path) -> set[int]:
+    """Stamps of the strain frames in the bag. The recorder subscribes topic by topic as it
+    discovers them, so on a loaded machine shape_fiber may be recorded from frames whose
+    strain came before the strain subscription: those cannot be reprocessed."""
+    return {header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')}
+
+
 def compare_per_frame(live: dict[int, bytes], other: dict[int, bytes], rest: set[int],
                       topic: str, *, all_frames: bool,
                       reproducible: set[int] | None = None) -> tuple[int, int]:
@@ -159,7 +166,8 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
         compared, wrong = compare_per_frame(
             live[topic], by_stamp(read_topic(out, topic)), rest, topic,
             all_frames=topic == '/shape_fiber',
-            reproducible=None if topic == '/shape_fiber' else after_first_joint_state(bag))
+            reproducible=recorded_strain(bag) if topic == '/shape_fiber'
+            else after_first_joint_state(bag))
         figures.append(f'{topic} {compared - wrong}/{compared}')
     for topic in SCALARS:
         compare_sequence([raw for _, raw in read_topic(bag, topic)],
@@ -197,5 +205,6 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
         compared, wrong = compare_per_frame(
             live[topic], {header_stamp_ns(r): r for r in got}, rest, topic,
             all_frames=topic == '/shape_fiber',
-            reproducible=None if topic == '/shape_fiber' else after_first_joint_state(bag))
+            reproducible=recorded_strain(bag) if topic == '/shape_fiber'
+            else after_first_joint_state(bag))
         print(f'replay: {topic} identical {compared - wrong}/{compared}')
