@@ -23,6 +23,15 @@ mock_odisi:
     noise_ue: 3.0
     null_probability: 0.001
     seed: 0
+    # drilling mode (README, mock_odisi: which values are the paper's and which are ours)
+    drilling: false              # true: Sawbones drilling; can be switched at run time
+    phantom_entry_m: 0.0         # stage insertion where the tip enters bone; 0 = the paper
+    drilled_radius_m: -1.0       # < 0: the paper's (R117->R121, R50->R53, R39->R46); 0 = straight
+    vibration_ue: 20.0           # ours: amplitude at 320 rpm, at the rotation frequency
+    tissue_noise_ue: 10.0        # ours: tool-tissue noise SD on the gauges in bone
+    drill_spin_threshold_rad_s: 0.5
+    drill_joint_name: ctsdr_drill  # joint_states velocity [rad/s] = the drill speed
+    drill_speed_rad_s: 0.0       # used without joint_states
     joint_name: ctsdr_insertion
     joint_states_timeout_s: 1.0
     insertion_m: 0.050           # used without joint_states; full travel

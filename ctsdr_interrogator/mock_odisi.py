@@ -43,7 +43,8 @@ from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.mock_sources import (DataSource, ExportSource, ModelConfig, ModelSource,
                                              build_model)
 from ctsdr_interrogator.protocol import UINT32_MODULUS, SystemStatus
-from ctsdr_interrogator.sensing_model import scripted_insertion_m, tube_radius_m
+from ctsdr_interrogator.sensing_model import (drilled_radius_from_text, scripted_insertion_m,
+                                              tube_radius_m)
 from ctsdr_shape.errors import ShapeError
 
 
@@ -319,6 +320,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--ideal', action='store_true',
                         help='no sensitivity loss, transition ramp, noise or null gauges')
     parser.add_argument('--calibration', default='', help='calibration YAML (default: paper)')
+    parser.add_argument('--drilling', action='store_true',
+                        help='drilling mode: the path past the phantom entry follows the '
+                             'drilled radius; vibration and tissue noise while spinning')
+    parser.add_argument('--phantom-entry-m', type=float, default=defaults.phantom_entry_m,
+                        help='stage insertion at which the tip enters the phantom [m]')
+    parser.add_argument('--drilled-radius', default='',
+                        help='drilled radius (R46, a radius in metres, 0 = straight); '
+                             "default: the paper's for the tube (R117->R121, R50->R53, "
+                             'R39->R46)')
+    parser.add_argument('--drill-rpm', type=float, default=0.0,
+                        help='constant drill speed [rpm] (the node takes it from joint_states)')
     parser.add_argument('--sequence-start', type=int, default=-1)
     parser.add_argument('--fault', action='append', default=[],
                         help=f'kind@N, repeatable; kinds: {", ".join(f.value for f in Fault)}')
@@ -338,7 +350,10 @@ def build_from_args(args: argparse.Namespace) -> MockOdisi:
     else:
         cfg = ModelConfig(rate_hz=args.rate_hz, gauge_count=args.gauges, ideal=args.ideal,
                           tube_radius_m=tube_radius_m(args.tube),
-                          calibration_file=args.calibration)
+                          calibration_file=args.calibration, drilling=args.drilling,
+                          phantom_entry_m=args.phantom_entry_m,
+                          drilled_radius_m=(drilled_radius_from_text(args.drilled_radius)
+                                            if args.drilled_radius else -1.0))
         model = build_model(cfg)
         full = cfg.travel_m
         fixed = full if args.insertion_m is None else args.insertion_m
@@ -346,7 +361,8 @@ def build_from_args(args: argparse.Namespace) -> MockOdisi:
         source = ModelSource(model, channel=cfg.channel, rate_hz=cfg.rate_hz,
                              insertion_m=(lambda t: scripted_insertion_m(
                                  t, full_m=full, period_s=period)) if period > 0
-                             else (lambda t: fixed))
+                             else (lambda t: fixed),
+                             drill_rad_s=lambda t: args.drill_rpm * 2.0 * math.pi / 60.0)
     return MockOdisi(source, config)
 
 

@@ -5,7 +5,10 @@ joint `joint_name` (default `ctsdr_insertion`), position in metres, as the drive
 node publishes it; subscribed best effort, so reliable and best-effort
 publishers both match. Without a fresh joint state (`joint_states_timeout_s`) the
 insertion comes from the `insertion_m` parameter, or from a scripted triangle
-profile when `profile_period_s` > 0. Faults: the `faults` parameter schedules
+profile when `profile_period_s` > 0. The drill speed comes from the same joint_states,
+joint `drill_joint_name` (default `ctsdr_drill`), velocity in rad/s (else the
+`drill_speed_rad_s` parameter); it matters only in the drilling mode (`drilling: true`,
+see sensing_model.Drilling), whose parameters can change at run time. Faults: the `faults` parameter schedules
 `kind@N`; setting `inject_fault` to a kind applies it at the next measurement.
 Without ROS: `python -m ctsdr_interrogator.mock_odisi`.
 
@@ -16,6 +19,7 @@ mock then silently ignores the drive.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import sys
@@ -74,9 +78,28 @@ class MockOdisiNode(Node):
             noise_ue=ro('noise_ue', d.noise_ue, 'strain noise, standard deviation [ue]'),
             null_probability=ro('null_probability', d.null_probability, 'chance a gauge reads '
                                 'null per measurement'),
-            seed=ro('seed', d.seed, 'noise seed'))
+            seed=ro('seed', d.seed, 'noise seed'),
+            drilling=p('drilling', d.drilling, 'drilling mode: drilled path past the phantom '
+                       'entry, vibration and tissue noise while the drill spins'),
+            phantom_entry_m=p('phantom_entry_m', d.phantom_entry_m, 'stage insertion at '
+                              'which the tip enters the phantom [m]; 0 = before the stage '
+                              'moves (the paper)'),
+            drilled_radius_m=p('drilled_radius_m', d.drilled_radius_m, 'radius of the '
+                               "drilled path [m]; < 0 = the paper's for the tube (R117->R121, "
+                               'R50->R53, R39->R46, straight->straight); 0 = straight'),
+            vibration_ue=p('vibration_ue', d.vibration_ue, 'vibration amplitude at 320 rpm '
+                           '[ue], at the rotation frequency, scaled with the speed'),
+            tissue_noise_ue=p('tissue_noise_ue', d.tissue_noise_ue, 'tool-tissue noise SD '
+                              'on the gauges in bone while spinning [ue]'),
+            drill_spin_threshold_rad_s=p('drill_spin_threshold_rad_s',
+                                         d.drill_spin_threshold_rad_s, 'the drill spins '
+                                         'above this |speed| [rad/s]'))
         self._joint_name = ro('joint_name', 'ctsdr_insertion', 'insertion joint in '
                               'joint_states')
+        self._drill_joint_name = ro('drill_joint_name', 'ctsdr_drill', 'drill joint in '
+                                    'joint_states (velocity, rad/s)')
+        self._drill_fixed_rad_s = p('drill_speed_rad_s', 0.0, 'drill speed without '
+                                    'joint_states [rad/s]')
         self._joint_timeout_s = ro('joint_states_timeout_s', 1.0, 'joint state older than '
                                    'this is ignored [s]')
         self._insertion_m = p('insertion_m', model_cfg.travel_m,
@@ -96,12 +119,17 @@ class MockOdisiNode(Node):
 
         self._lock = threading.Lock()
         self._joint: tuple[float, float] | None = None  # (position m, monotonic s)
+        self._drill: tuple[float, float] | None = None  # (velocity rad/s, monotonic s)
         self._full_m = model_cfg.travel_m
+        self._model_cfg = model_cfg
+        self._model = None
         if export_file:
             source: DataSource = ExportSource.from_file(export_file, speed=replay_speed)
         else:
-            source = ModelSource(build_model(model_cfg), channel=model_cfg.channel,
-                                 rate_hz=model_cfg.rate_hz, insertion_m=self._insertion)
+            self._model = build_model(model_cfg)
+            source = ModelSource(self._model, channel=model_cfg.channel,
+                                 rate_hz=model_cfg.rate_hz, insertion_m=self._insertion,
+                                 drill_rad_s=self._drill_speed)
         config = MockConfig(host=host, port=port, sequence_start=sequence_start,
                             decimals=None if decimals < 0 else decimals,
                             faults=tuple(ScheduledFault.parse(f) for f in faults or () if f))
@@ -128,6 +156,11 @@ class MockOdisiNode(Node):
             self._sent_health.accepted()
 
     def _on_joint_states(self, msg: JointState) -> None:
+        if self._drill_joint_name in msg.name:
+            j = msg.name.index(self._drill_joint_name)
+            if j < len(msg.velocity) and math.isfinite(msg.velocity[j]):
+                with self._lock:
+                    self._drill = (float(msg.velocity[j]), time.monotonic())
         if self._joint_name not in msg.name:
             self._joint_health.refused('no_joint', f'{self._joint_name!r} not in '
                                        f'{list(msg.name)[:4]}')
@@ -151,9 +184,27 @@ class MockOdisiNode(Node):
             return scripted_insertion_m(t_s, full_m=self._full_m, period_s=period)
         return fixed
 
+    def _drill_speed(self, t_s: float) -> float:
+        with self._lock:
+            drill, fixed = self._drill, self._drill_fixed_rad_s
+        if drill is not None and time.monotonic() - drill[1] <= self._joint_timeout_s:
+            return drill[0]
+        return fixed
+
     def _validate_parameters(self, params) -> SetParametersResult:
         """Phase 1: check the whole set and change nothing."""
         pending: dict[str, object] = {}
+        drilling_fields = {f.name for f in dataclasses.fields(ModelConfig)} & {
+            'drilling', 'phantom_entry_m', 'drilled_radius_m', 'vibration_ue',
+            'tissue_noise_ue', 'drill_spin_threshold_rad_s'}
+        changes = {p.name: p.value for p in params if p.name in drilling_fields}
+        if changes:
+            try:
+                candidate = dataclasses.replace(self._model_cfg, **changes)
+                pending['drilling_mode'] = (candidate, candidate.drilling_mode)
+            except (InterrogatorError, TypeError) as exc:
+                self._pending = {}
+                return SetParametersResult(successful=False, reason=str(exc))
         for param in params:
             if param.name == 'inject_fault' and param.value:
                 try:
@@ -163,7 +214,7 @@ class MockOdisiNode(Node):
                     return SetParametersResult(successful=False, reason=(
                         f'inject_fault {param.value!r}: expected one of '
                         f'{[f.value for f in Fault]}'))
-            elif param.name in ('insertion_m', 'profile_period_s'):
+            elif param.name in ('insertion_m', 'profile_period_s', 'drill_speed_rad_s'):
                 value = float(param.value)
                 if not math.isfinite(value) or (param.name == 'profile_period_s'
                                                 and value < 0.0):
@@ -181,6 +232,12 @@ class MockOdisiNode(Node):
         with self._lock:
             self._insertion_m = pending.get('insertion_m', self._insertion_m)
             self._profile_period_s = pending.get('profile_period_s', self._profile_period_s)
+            self._drill_fixed_rad_s = pending.get('drill_speed_rad_s',
+                                                  self._drill_fixed_rad_s)
+        if 'drilling_mode' in pending:
+            self._model_cfg, mode = pending['drilling_mode']
+            if self._model is not None:   # an export replay has no model to drill with
+                self._model.drilling = mode
         fault = pending.get('inject_fault')
         if fault is not None:
             self.mock.inject(fault)
@@ -210,6 +267,8 @@ class MockOdisiNode(Node):
             'faults done': ', '.join(stats.faults_done) or 'none',
             'insertion source': source,
             'insertion [m]': f'{self._insertion(0.0):.6f}' if source != 'profile' else 'profile',
+            'drill speed [rad/s]': f'{self._drill_speed(0.0):.3f}',
+            'drilling': self._describe_drilling(),
         }
         values.update({f'joint states {k}': v for k, v in joints.values.items()})
         report = HealthReport(worst(level, joints.level), message, sent.values)
@@ -219,6 +278,14 @@ class MockOdisiNode(Node):
                         f'{self.mock.config.instrument.serial_number}', values=values)])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(array)
+
+    def _describe_drilling(self) -> str:
+        mode = None if self._model is None else self._model.drilling
+        if mode is None:
+            return 'off'
+        radius = 'straight' if math.isinf(mode.drilled_radius_m) \
+            else f'R{mode.drilled_radius_m * 1e3:.0f}'
+        return f'on: drilled {radius}, phantom entry at {mode.entry_m * 1e3:.1f} mm'
 
     def destroy_node(self) -> None:
         self.mock.stop()

@@ -20,7 +20,8 @@ import numpy as np
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.export_file import ExportFile, read_export
 from ctsdr_interrogator.protocol import Gage, Segment, SensorConfig
-from ctsdr_interrogator.sensing_model import Effects, FiberLayout, SensingModel, tube_radius_m
+from ctsdr_interrogator.sensing_model import (Drilling, Effects, FiberLayout, SensingModel,
+                                              paper_drilled_radius_m, tube_radius_m)
 from ctsdr_shape.calibration import load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.geometry import InsertionGeometry
@@ -56,10 +57,12 @@ class ModelSource(DataSource):
     """The physical model, with insertion from a callback (joint_states, parameter, profile)."""
 
     def __init__(self, model: SensingModel, *, channel: int, rate_hz: float,
-                 insertion_m: Callable[[float], float], sensor_name: str = 'ctsdr_ssa') -> None:
+                 insertion_m: Callable[[float], float], sensor_name: str = 'ctsdr_ssa',
+                 drill_rad_s: Callable[[float], float] = lambda t_s: 0.0) -> None:
         self.model = model
         self.rate_hz = rate_hz
         self.insertion_m = insertion_m
+        self.drill_rad_s = drill_rad_s
         layout = model.layout
         self._count = layout.gauge_count
         self.sensor = SensorConfig(
@@ -69,7 +72,8 @@ class ModelSource(DataSource):
             segments=(Segment('default', layout.first_gauge_s_m, layout.gauge_count, 0),))
 
     def frame(self, t_s: float) -> Frame:
-        strain, quality = self.model.measure(self.insertion_m(t_s))
+        strain, quality = self.model.measure(self.insertion_m(t_s),
+                                             drill_rad_s=self.drill_rad_s(t_s), t_s=t_s)
         return Frame(strain[:self._count], quality[:self._count])
 
     def shortened(self, drop: int) -> 'ModelSource':
@@ -106,6 +110,24 @@ class ModelConfig:
     noise_ue: float = Effects.noise_ue
     null_probability: float = Effects.null_probability
     seed: int = 0
+    # drilling mode (sensing_model.Drilling); drilled_radius_m < 0: the paper's for the tube
+    drilling: bool = False
+    phantom_entry_m: float = 0.0
+    drilled_radius_m: float = -1.0
+    vibration_ue: float = Drilling.vibration_ue
+    tissue_noise_ue: float = Drilling.tissue_noise_ue
+    drill_spin_threshold_rad_s: float = Drilling.spin_threshold_rad_s
+
+    @property
+    def drilling_mode(self) -> Drilling | None:
+        """The Drilling these fields describe (None when off); raises on bad values."""
+        drilled = (paper_drilled_radius_m(tube_radius_m(self.tube_radius_m))
+                   if self.drilled_radius_m < 0.0 else tube_radius_m(self.drilled_radius_m))
+        # checked while off too, so a bad value is refused when set, not when switched on
+        mode = Drilling(drilled_radius_m=drilled, entry_m=self.phantom_entry_m,
+                        vibration_ue=self.vibration_ue, tissue_noise_ue=self.tissue_noise_ue,
+                        spin_threshold_rad_s=self.drill_spin_threshold_rad_s)
+        return mode if self.drilling else None
 
     @property
     def geometry(self) -> InsertionGeometry:
@@ -126,7 +148,8 @@ def build_model(cfg: ModelConfig) -> SensingModel:
                          first_gauge_s_m=cfg.first_gauge_s_m, lead_in_m=cfg.lead_in_m)
     trajectory = JTrajectory(cfg.straight_m, tube_radius_m(cfg.tube_radius_m), cfg.bend_sign)
     return SensingModel(layout=layout, trajectory=trajectory, calibration=calibration,
-                        effects=effects, geometry=cfg.geometry, seed=cfg.seed)
+                        effects=effects, geometry=cfg.geometry, seed=cfg.seed,
+                        drilling=cfg.drilling_mode)
 
 
 def sensor_from_export(export: ExportFile) -> SensorConfig:

@@ -24,6 +24,17 @@ paper's effects (Discussion), each switchable off (`Effects.ideal()`):
 - `transition_m`: strain rises linearly over this length instead of a step
   (a moving average of that width over the strain profile);
 - `noise_ue`: Gaussian noise; `null_probability`: gauges reported as null.
+
+Drilling (`Drilling`, off unless given): the paper drilled PCF 5 Sawbones phantoms and
+measured the drilled paths after halving them: R121, R53, R46 for the R117, R50, R39
+tubes (`PAPER_DRILLED_RADII_M`). The tip enters the phantom at stage insertion
+`entry_m`; the arc the tip cut before that (0 .. deployed(entry) from the exit) is free
+bending with the tube's radius, the arc cut after it follows the drilled radius (the
+path in bone is fixed in space, so arc x from the exit was cut when d was x). While the
+drill spins (|speed| > `spin_threshold_rad_s`) the instrument's gauges (CT-SDR entry to
+tip) carry a vibration at the rotation frequency, amplitude `vibration_ue` scaled by
+speed / 320 rpm, and the gauges in bone a tool-tissue Gaussian noise `tissue_noise_ue`;
+a stopped drill adds nothing (the paper recorded with the drill at 0 rpm).
 """
 from __future__ import annotations
 
@@ -39,6 +50,9 @@ from ctsdr_shape.trajectory import JTrajectory
 
 MAX_GAUGES = 38_500
 TUBE_RADII_M = {'R39': 0.039, 'R50': 0.050, 'R117': 0.117, 'straight': math.inf}
+#: The paper's drilled radii (halved phantoms, SolidWorks): tube radius -> drilled radius.
+PAPER_DRILLED_RADII_M = {0.117: 0.121, 0.050: 0.053, 0.039: 0.046, math.inf: math.inf}
+PAPER_DRILL_SPEED_RAD_S = 320.0 * 2.0 * math.pi / 60.0     # 320 rpm, both protocols
 
 
 @dataclass(frozen=True)
@@ -79,6 +93,71 @@ class Effects:
         return cls(sensitivity=1.0, transition_m=0.0, noise_ue=0.0, null_probability=0.0)
 
 
+def paper_drilled_radius_m(tube_radius_m: float) -> float:
+    """The drilled radius the paper measured for a tube; other tubes: the tube's own."""
+    for tube, drilled in PAPER_DRILLED_RADII_M.items():
+        if tube == tube_radius_m or (math.isfinite(tube) and math.isfinite(tube_radius_m)
+                                     and abs(tube - tube_radius_m) < 1e-6):
+            return drilled
+    return tube_radius_m
+
+
+@dataclass(frozen=True)
+class Drilling:
+    """The drilling mode: phantom entry, drilled radius, spin vibration and tissue noise.
+
+    `entry_m`: stage insertion at which the tip enters the phantom (0: before the stage
+    moves, as in the paper, where the arm drilled the straight run into the phantom);
+    `drilled_radius_m`: radius of the path cut in bone (inf = straight);
+    `vibration_ue`: vibration amplitude at `reference_rad_s`, scaled linearly with the
+    speed; its frequency is the rotation frequency; `tissue_noise_ue`: SD of the tool-tissue
+    noise on the gauges in bone while spinning.
+    """
+
+    drilled_radius_m: float
+    entry_m: float = 0.0
+    vibration_ue: float = 20.0
+    tissue_noise_ue: float = 10.0
+    reference_rad_s: float = PAPER_DRILL_SPEED_RAD_S
+    spin_threshold_rad_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = (
+            ('drilled_radius_m', self.drilled_radius_m,
+             not math.isnan(self.drilled_radius_m) and self.drilled_radius_m > 0.0,
+             '> 0 (inf = straight)'),
+            ('phantom_entry_m', self.entry_m, math.isfinite(self.entry_m)
+             and self.entry_m >= 0.0, 'a finite stage insertion >= 0'),
+            ('vibration_ue', self.vibration_ue, math.isfinite(self.vibration_ue)
+             and self.vibration_ue >= 0.0, 'finite and >= 0'),
+            ('tissue_noise_ue', self.tissue_noise_ue, math.isfinite(self.tissue_noise_ue)
+             and self.tissue_noise_ue >= 0.0, 'finite and >= 0'),
+            ('reference_rad_s', self.reference_rad_s, math.isfinite(self.reference_rad_s)
+             and self.reference_rad_s > 0.0, 'finite and > 0'),
+            ('drill_spin_threshold_rad_s', self.spin_threshold_rad_s,
+             math.isfinite(self.spin_threshold_rad_s) and self.spin_threshold_rad_s >= 0.0,
+             'finite and >= 0'),
+        )
+        for name, value, ok, expected in checks:
+            if not ok:
+                raise InterrogatorError(f'drilling: {name} = {value}: expected {expected}')
+
+    def spinning(self, drill_rad_s: float) -> bool:
+        return math.isfinite(drill_rad_s) and abs(drill_rad_s) > self.spin_threshold_rad_s
+
+
+def drilled_radius_from_text(text: str) -> float:
+    """'R46' (mm, as the paper names the drilled paths) / 'straight' / '0.046' (m) / '0'."""
+    value = text.strip()
+    if value[:1] in 'Rr' and value not in TUBE_RADII_M:
+        try:
+            return tube_radius_m(float(value[1:]) * 1e-3)
+        except ValueError:
+            raise InterrogatorError(f'drilled radius {text!r}: expected R<mm>, straight or '
+                                    'a radius in metres') from None
+    return tube_radius_m(value)
+
+
 def tube_radius_m(value: str | float) -> float:
     """'R50' / 'straight' / 0.05 / 0 or inf (straight) -> radius in metres."""
     if isinstance(value, str):
@@ -98,7 +177,8 @@ class SensingModel:
 
     def __init__(self, *, layout: FiberLayout, trajectory: JTrajectory,
                  calibration: Calibration, effects: Effects,
-                 geometry: InsertionGeometry = InsertionGeometry(), seed: int = 0) -> None:
+                 geometry: InsertionGeometry = InsertionGeometry(), seed: int = 0,
+                 drilling: Drilling | None = None) -> None:
         exit_full = geometry.exit_s_m(geometry.travel_m)
         if geometry.tip_direction.value != 'increasing_s' or layout.lead_in_m > exit_full:
             raise InterrogatorError(
@@ -114,6 +194,19 @@ class SensingModel:
         self._rng = np.random.default_rng(seed)
         window = int(round(effects.transition_m / layout.pitch_m))
         self._window = window | 1 if window > 1 else 0   # odd, so the ramp stays centred
+        self.drilling = drilling
+
+    @property
+    def drilling(self) -> Drilling | None:
+        return self._drilling[0]
+
+    @drilling.setter
+    def drilling(self, drilling: Drilling | None) -> None:
+        """Switch the mode at run time; one reference swap, so a measurement on another
+        thread sees the old mode or the new one, never half of each."""
+        drilled = None if drilling is None else JTrajectory(
+            self.trajectory.straight_m, drilling.drilled_radius_m, self.trajectory.bend_sign)
+        self._drilling = (drilling, drilled)
 
     def stage_m(self, insertion_m: float) -> float:
         """The insertion the stage can physically have: clipped to 0 .. travel."""
@@ -130,8 +223,41 @@ class SensingModel:
         # a nanometre of slack so float round-off never moves a gauge off the tip
         inside = (x >= -1e-9) & (x <= deployed + 1e-9)
         # the plan's straight run is the guide, behind the exit: deployed = the arc
-        return np.where(inside, self.trajectory.curvature_per_m(
-            self.trajectory.straight_m + np.maximum(x, 1e-12)), 0.0)
+        arc = self.trajectory.straight_m + np.maximum(x, 1e-12)
+        kappa = self.trajectory.curvature_per_m(arc)
+        drilling, drilled = self._drilling
+        if drilling is not None:
+            in_bone = x >= self.geometry.deployed_m(self.stage_m(drilling.entry_m)) - 1e-9
+            kappa = np.where(in_bone, drilled.curvature_per_m(arc), kappa)
+        return np.where(inside, kappa, 0.0)
+
+    def in_bone(self, insertion_m: float) -> np.ndarray:
+        """Gauges along the path cut in the phantom (all False without drilling)."""
+        drilling = self._drilling[0]
+        if drilling is None:
+            return np.zeros(self.positions_m.size, dtype=bool)
+        q = self.stage_m(insertion_m)
+        x = self.geometry.position_from_exit_m(self.positions_m, q)
+        entry = self.geometry.deployed_m(self.stage_m(drilling.entry_m))
+        return (x >= entry - 1e-9) & (x <= self.geometry.deployed_m(q) + 1e-9)
+
+    def drilling_strain_ue(self, insertion_m: float, drill_rad_s: float,
+                           t_s: float) -> np.ndarray:
+        """Vibration and tool-tissue noise while the drill spins; zeros otherwise."""
+        drilling = self._drilling[0]
+        out = np.zeros(self.positions_m.size)
+        if drilling is None or not drilling.spinning(drill_rad_s):
+            return out
+        x = self.geometry.position_from_exit_m(self.positions_m, self.stage_m(insertion_m))
+        tip_x = self.geometry.deployed_m(self.stage_m(insertion_m))
+        # the rotating instrument: from the CT-SDR entry (end of the lead-in) to the tip
+        instrument = (self.positions_m >= self.layout.lead_in_m) & (x <= tip_x + 1e-9)
+        amplitude = drilling.vibration_ue * abs(drill_rad_s) / drilling.reference_rad_s
+        out[instrument] = amplitude * math.sin(drill_rad_s * t_s)
+        bone = self.in_bone(insertion_m)
+        if drilling.tissue_noise_ue > 0.0 and bone.any():
+            out[bone] += self._rng.normal(0.0, drilling.tissue_noise_ue, int(bone.sum()))
+        return out
 
     def clean_strain_ue(self, insertion_m: float) -> np.ndarray:
         """Strain with the systematic effects (sensitivity, transition), without noise."""
@@ -142,9 +268,15 @@ class SensingModel:
             strain = np.convolve(padded, np.ones(self._window) / self._window, mode='valid')
         return strain
 
-    def measure(self, insertion_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """One measurement: (strain_ue with NaN for null gauges, quality factor)."""
-        strain = self.clean_strain_ue(insertion_m)
+    def measure(self, insertion_m: float, *, drill_rad_s: float = 0.0,
+                t_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """One measurement: (strain_ue with NaN for null gauges, quality factor).
+
+        drill_rad_s and t_s matter only in the drilling mode (the vibration's phase is
+        drill_rad_s * t_s: the instrument's angle at a constant speed).
+        """
+        strain = self.clean_strain_ue(insertion_m) + self.drilling_strain_ue(
+            insertion_m, drill_rad_s, t_s)
         n = strain.size
         quality = np.ones(n)
         if self.effects.noise_ue > 0.0:

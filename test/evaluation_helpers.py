@@ -73,14 +73,24 @@ def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (
                     sensitivity: float = 1.0, noise_ue: float = 0.0, seed: int = 0,
                     storage: str = 'mcap', tube: str | None = 'R39', rest_s: float = 1.0,
                     trial_id: str = 'trial-1', extra_joint_nan_at_s: float | None = None,
-                    transition_m: float = 0.0, rmw_padding: bool = False) -> Path:
+                    transition_m: float = 0.0, rmw_padding: bool = False,
+                    sensing: SensingModel | None = None, drill_rad_s: float = 0.0,
+                    drill_at_rest: bool = False) -> Path:
     """Write one trial. The strain frame at t senses the insertion of the latest joint state.
+
+    sensing: a model to measure with instead of the one built from the arguments (e.g. the
+    drilling mode). drill_rad_s: the `ctsdr_drill` velocity while the stage moves (the
+    paper's cycle: spin, insert, stop, record), also at rest with drill_at_rest.
 
     rmw_padding: store every message as `ros2 bag record` does with rmw_fastrtps: padded
     past its last field to a multiple of 8 bytes, with undefined (here 0xAA) bytes.
     """
-    sensing = model(radius_m, sensitivity, noise_ue, seed, transition_m)
+    if sensing is None:
+        sensing = model(radius_m, sensitivity, noise_ue, seed, transition_m)
     joint_t, joint_q = stage_profile(steps_m, rest_s=rest_s)
+    # spinning from the first sample that moves to the one that arrives; still at rest
+    moving = np.concatenate(([False], joint_q[1:] != joint_q[:-1]))
+    joint_drill = np.where(moving | drill_at_rest, drill_rad_s, 0.0)
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     types = TYPESTORE.types
     with Writer(path, version=9, storage_plugin=plugin) as writer:
@@ -93,7 +103,7 @@ def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (
             '/joint_states', JOINT_STATE, typestore=TYPESTORE,
             offered_qos_profiles=[qos(QosReliability.RELIABLE)])
         events: list[tuple[int, int, object]] = []
-        for t, q in zip(joint_t, joint_q):
+        for t, q, w in zip(joint_t, joint_q, joint_drill):
             position = q
             if extra_joint_nan_at_s is not None and abs(t * 1e-9 - extra_joint_nan_at_s) < 0.01:
                 position = math.nan
@@ -104,13 +114,15 @@ def write_trial_bag(path: Path, *, radius_m: float, steps_m: Sequence[float] = (
                                                                nanosec=stamp % 10**9),
                     frame_id=''),
                 name=['ctsdr_insertion', 'ctsdr_drill'],
-                position=np.array([position, 0.0]), velocity=np.array([0.0, 0.0]),
+                position=np.array([position, 0.0]), velocity=np.array([0.0, w]),
                 effort=np.array([], dtype=np.float64))
             events.append((stamp, 0, msg))
         # strain 5 ms after its period starts, so it never ties with a joint state
         for t in range(5_000_000, int(joint_t[-1]), STRAIN_PERIOD_NS):
-            q = float(joint_q[np.searchsorted(joint_t, t, side='right') - 1])
-            strain, quality = sensing.measure(q)
+            latest = np.searchsorted(joint_t, t, side='right') - 1
+            strain, quality = sensing.measure(float(joint_q[latest]),
+                                              drill_rad_s=float(joint_drill[latest]),
+                                              t_s=t * 1e-9)
             frame = StrainFrame.create(stamp_ns=T0_NS + t, frame_id='ctsdr_fiber_ch1',
                                        s_m=sensing.positions_m, strain_ue=strain,
                                        quality=quality)
