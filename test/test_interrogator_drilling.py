@@ -202,3 +202,135 @@ def test_a_trial_recorded_while_spinning_is_noisy_but_unbiased(tmp_path: Path):
     step, = result.steps
     assert 1e-5 < step.tip_error_sd_m < 1e-3        # 20 ue vibration + 10 ue tissue noise
     assert step.tip_error_m < 1e-3
+
+
+# ------------------------------------------------------------------------ the node, over DDS
+
+def _drilling_node(context, **params):
+    from rclpy.parameter import Parameter
+
+    from ctsdr_interrogator.mock_odisi_node import MockOdisiNode
+
+    overrides = {'port': 0, 'ideal': True, 'decimals': -1, 'tube_radius_m': 0.039,
+                 'drilling': True, 'diagnostics_period_s': 0.2, **params}
+    return MockOdisiNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+
+
+@pytest.mark.ros
+def test_the_node_drills_with_the_drill_speed_from_joint_states(rclpy_context):
+    """mock_odisi -> TCP -> odisi_node -> /strain, with a fake drive publishing the insertion
+    and the drill speed: the drilled R46 at rest, a disturbed strain while spinning."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from ctsdr_shape.calibration import paper_calibration
+    from ctsdr_shape.strain_msg import msg_to_frame
+    from ros_helpers import spin_until
+    from test_interrogator_node import Probe, start_odisi_node
+
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    mock_node = _drilling_node(rclpy_context)
+    probe = Probe(rclpy_context)
+    odisi = start_odisi_node(rclpy_context, mock_node.mock.port)
+    driver = Node('fake_drive', context=rclpy_context)
+    joints = driver.create_publisher(JointState, 'joint_states', 10)
+    nodes = [mock_node, probe.node, odisi, driver]
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        x = mock_node._model.positions_m - (0.445 - 0.050)
+        deployed = (x >= -1e-9) & (x <= 0.050 + 1e-9)
+        expected = paper_calibration().strain_ue(np.where(deployed, 1.0 / 0.046, 0.0))
+
+        seen = [0]
+
+        def latest(drill_rad_s: float):
+            """Publish the drive's state; the newest strain frame if one came since."""
+            joints.publish(JointState(name=['ctsdr_insertion', 'ctsdr_drill'],
+                                      position=[0.050, 0.0], velocity=[0.0, drill_rad_s]))
+            if len(probe.strain) == seen[0]:
+                return None
+            seen[0] = len(probe.strain)
+            return msg_to_frame(probe.strain[-1][1])
+
+        def clean() -> bool:
+            frame = latest(0.0)
+            return frame is not None and np.allclose(frame.strain_ue, expected, atol=1e-9)
+        assert spin_until(executor, clean, 30.0), 'never the drilled R46 with the drill stopped'
+
+        disturbed: list[float] = []
+
+        def spinning() -> bool:
+            frame = latest(SPIN)
+            if frame is not None:
+                disturbed.append(float(np.abs(frame.strain_ue - expected)[deployed].max()))
+            return len(disturbed) >= 5 and min(disturbed[-3:]) > 1.0
+        assert spin_until(executor, spinning, 30.0), disturbed
+        assert max(disturbed) < 100.0          # 20 ue vibration + 10 ue SD tissue noise
+
+        def diag_says_drilling() -> bool:
+            values = {}
+            for array in reversed(probe.diagnostics):
+                for status in array.status:
+                    if status.name.startswith('mock_odisi'):
+                        values = {kv.key: kv.value for kv in status.values}
+                        break
+                if values:
+                    break
+            return values.get('drilling', '').startswith('on: drilled R46')
+        assert spin_until(executor, diag_says_drilling, 10.0)
+        # stopped again: the noise goes with the spin
+        assert spin_until(executor, clean, 30.0)
+    finally:
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+
+
+@pytest.mark.ros
+def test_the_node_validates_drilling_parameters_in_two_phases(rclpy_context):
+    from rclpy.parameter import Parameter
+
+    node = _drilling_node(rclpy_context, phantom_entry_m=0.010)
+    try:
+        assert node._model.drilling.entry_m == 0.010
+        # one bad value refuses the whole batch, with its name, and changes nothing
+        result = node.set_parameters_atomically([Parameter('phantom_entry_m', value=0.020),
+                                                 Parameter('vibration_ue', value=-5.0)])
+        assert not result.successful and 'vibration_ue = -5.0' in result.reason
+        assert node.get_parameter('phantom_entry_m').value == 0.010
+        assert node._model.drilling.entry_m == 0.010
+        result = node.set_parameters_atomically([Parameter('drill_speed_rad_s',
+                                                           value=math.nan)])
+        assert not result.successful and 'drill_speed_rad_s' in result.reason
+        # a good batch applies together
+        result = node.set_parameters_atomically([Parameter('phantom_entry_m', value=0.020),
+                                                 Parameter('drilled_radius_m', value=0.060)])
+        assert result.successful
+        assert node._model.drilling.entry_m == 0.020
+        assert node._model.drilling.drilled_radius_m == 0.060
+        # switched off at run time: free bending of the tube again
+        assert node.set_parameters([Parameter('drilling', value=False)])[0].successful
+        assert node._model.drilling is None
+        kappa = node._model.curvature_per_m(0.050)
+        assert radii_of(kappa) == {0.039}
+        # and a bad value is refused while off too
+        assert not node.set_parameters([Parameter('phantom_entry_m',
+                                                  value=-1.0)])[0].successful
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_a_bad_drilling_parameter_at_start_exits_non_zero_with_the_reason(ros_env):
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, '-m', 'ctsdr_interrogator.mock_odisi_node', '--ros-args',
+         '-p', 'port:=0', '-p', 'drilling:=true', '-p', 'phantom_entry_m:=-0.01'],
+        env=ros_env, capture_output=True, text=True, timeout=60)
+    assert result.returncode != 0
+    assert 'phantom_entry_m = -0.01' in result.stderr + result.stdout
