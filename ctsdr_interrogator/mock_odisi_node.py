@@ -8,8 +8,8 @@ insertion comes from the `insertion_m` parameter, or from a scripted triangle
 profile when `profile_period_s` > 0. The drill speed comes from the same joint_states,
 joint `drill_joint_name` (default `ctsdr_drill`), velocity in rad/s (else the
 `drill_speed_rad_s` parameter); it matters only in the drilling mode (`drilling: true`,
-see sensing_model.Drilling), whose parameters can change at run time. Faults: the `faults` parameter schedules
-`kind@N`; setting `inject_fault` to a kind applies it at the next measurement.
+see sensing_model.Drilling), whose parameters can change at run time. Faults: the
+`faults` parameter schedules `kind@N`; setting `inject_fault` to a kind applies it at the next measurement.
 Without ROS: `python -m ctsdr_interrogator.mock_odisi`.
 
 /diagnostics: WARN while no client is connected; the measurements sent (rate, count)

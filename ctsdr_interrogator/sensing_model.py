@@ -215,7 +215,7 @@ class SensingModel:
     def deployed_m(self, insertion_m: float) -> float:
         return self.geometry.deployed_m(self.stage_m(insertion_m))
 
-    def curvature_per_m(self, insertion_m: float) -> np.ndarray:
+    def curvature_per_m(self, insertion_m: float, *, _mode: tuple | None = None) -> np.ndarray:
         """True curvature of the fiber at each gauge."""
         q = self.stage_m(insertion_m)
         x = self.geometry.position_from_exit_m(self.positions_m, q)
@@ -225,15 +225,15 @@ class SensingModel:
         # the plan's straight run is the guide, behind the exit: deployed = the arc
         arc = self.trajectory.straight_m + np.maximum(x, 1e-12)
         kappa = self.trajectory.curvature_per_m(arc)
-        drilling, drilled = self._drilling
-        if drilling is not None:
+        drilling, drilled = _mode or self._drilling
+        if drilling is not None and drilled is not None:
             in_bone = x >= self.geometry.deployed_m(self.stage_m(drilling.entry_m)) - 1e-9
             kappa = np.where(in_bone, drilled.curvature_per_m(arc), kappa)
         return np.where(inside, kappa, 0.0)
 
-    def in_bone(self, insertion_m: float) -> np.ndarray:
+    def in_bone(self, insertion_m: float, *, _mode: tuple | None = None) -> np.ndarray:
         """Gauges along the path cut in the phantom (all False without drilling)."""
-        drilling = self._drilling[0]
+        drilling = (_mode or self._drilling)[0]
         if drilling is None:
             return np.zeros(self.positions_m.size, dtype=bool)
         q = self.stage_m(insertion_m)
@@ -241,10 +241,11 @@ class SensingModel:
         entry = self.geometry.deployed_m(self.stage_m(drilling.entry_m))
         return (x >= entry - 1e-9) & (x <= self.geometry.deployed_m(q) + 1e-9)
 
-    def drilling_strain_ue(self, insertion_m: float, drill_rad_s: float,
-                           t_s: float) -> np.ndarray:
+    def drilling_strain_ue(self, insertion_m: float, drill_rad_s: float, t_s: float, *,
+                           _mode: tuple | None = None) -> np.ndarray:
         """Vibration and tool-tissue noise while the drill spins; zeros otherwise."""
-        drilling = self._drilling[0]
+        mode = _mode or self._drilling
+        drilling = mode[0]
         out = np.zeros(self.positions_m.size)
         if drilling is None or not drilling.spinning(drill_rad_s):
             return out
@@ -254,14 +255,14 @@ class SensingModel:
         instrument = (self.positions_m >= self.layout.lead_in_m) & (x <= tip_x + 1e-9)
         amplitude = drilling.vibration_ue * abs(drill_rad_s) / drilling.reference_rad_s
         out[instrument] = amplitude * math.sin(drill_rad_s * t_s)
-        bone = self.in_bone(insertion_m)
+        bone = self.in_bone(insertion_m, _mode=mode)
         if drilling.tissue_noise_ue > 0.0 and bone.any():
             out[bone] += self._rng.normal(0.0, drilling.tissue_noise_ue, int(bone.sum()))
         return out
 
-    def clean_strain_ue(self, insertion_m: float) -> np.ndarray:
+    def clean_strain_ue(self, insertion_m: float, *, _mode: tuple | None = None) -> np.ndarray:
         """Strain with the systematic effects (sensitivity, transition), without noise."""
-        kappa = self.curvature_per_m(insertion_m) * self.effects.sensitivity
+        kappa = self.curvature_per_m(insertion_m, _mode=_mode) * self.effects.sensitivity
         strain = self.calibration.strain_ue(kappa)
         if self._window:
             padded = np.pad(strain, self._window // 2, mode='edge')
@@ -275,8 +276,9 @@ class SensingModel:
         drill_rad_s and t_s matter only in the drilling mode (the vibration's phase is
         drill_rad_s * t_s: the instrument's angle at a constant speed).
         """
-        strain = self.clean_strain_ue(insertion_m) + self.drilling_strain_ue(
-            insertion_m, drill_rad_s, t_s)
+        mode = self._drilling   # one mode for the whole frame, even if swapped meanwhile
+        strain = self.clean_strain_ue(insertion_m, _mode=mode) + self.drilling_strain_ue(
+            insertion_m, drill_rad_s, t_s, _mode=mode)
         n = strain.size
         quality = np.ones(n)
         if self.effects.noise_ue > 0.0:
