@@ -227,7 +227,7 @@ class SensingModel:
         kappa = self.trajectory.curvature_per_m(arc)
         drilling, drilled = _mode or self._drilling
         if drilling is not None and drilled is not None:
-            in_bone = x >= self.geometry.deployed_m(self.stage_m(drilling.entry_m)) - 1e-9
+            in_bone = x >= self.geometry.deployed_m(drilling.entry_m) - 1e-9
             kappa = np.where(in_bone, drilled.curvature_per_m(arc), kappa)
         return np.where(inside, kappa, 0.0)
 
@@ -238,7 +238,7 @@ class SensingModel:
             return np.zeros(self.positions_m.size, dtype=bool)
         q = self.stage_m(insertion_m)
         x = self.geometry.position_from_exit_m(self.positions_m, q)
-        entry = self.geometry.deployed_m(self.stage_m(drilling.entry_m))
+        entry = self.geometry.deployed_m(drilling.entry_m)
         return (x >= entry - 1e-9) & (x <= self.geometry.deployed_m(q) + 1e-9)
 
     def drilling_strain_ue(self, insertion_m: float, drill_rad_s: float, t_s: float, *,
