@@ -71,8 +71,10 @@ def test_the_phantom_entry_splits_free_bending_from_drilling():
     free, bone = (x >= 0.0) & (x < 0.020 - 1e-6), (x > 0.020 + 1e-6) & (x <= 0.050)
     assert radii_of(kappa[free]) == {0.039} and radii_of(kappa[bone]) == {0.046}
     assert np.array_equal(model.in_bone(q)[free | bone], bone[free | bone])
-    # an entry past the travel: the tip never reaches bone
-    assert radii_of(drilling_model(phantom_entry_m=0.080).curvature_per_m(q)) == {0.039}
+    # an entry past the travel: the tip never reaches bone, not even a gauge on the tip
+    late = drilling_model(phantom_entry_m=0.080, pitch_m=0.0005)    # gauge 890 at 0.445 m
+    assert np.isclose(late.positions_m, 0.445, atol=1e-12).any()
+    assert radii_of(late.curvature_per_m(q)) == {0.039} and not late.in_bone(q).any()
 
 
 def test_noise_only_while_the_drill_spins():
