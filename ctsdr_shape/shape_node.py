@@ -48,7 +48,7 @@ from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.reconstruction import Shape
 from ctsdr_shape.ros_node import describe, diagnostic_status, run
 # the table and the value conversions are ROS-free, shared with the offline tools
-from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,  # noqa: F401
+from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
 

@@ -28,9 +28,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ctsdr_drive import protocol as P  # noqa: E402
-from ctsdr_drive.link import DriveLink  # noqa: E402
-from drive_backends import (FirmwareBackend, RawPort, SimBackend, cached_firmware_build,  # noqa: E402
+from ctsdr_drive import protocol as P
+from ctsdr_drive.link import DriveLink
+from drive_backends import (FirmwareBackend, RawPort, SimBackend, cached_firmware_build,
                             firmware_missing, wait_for)
 
 

@@ -201,7 +201,7 @@ def test_static_chain_messages_where_tf2_exists(rclpy_context, monkeypatch) -> N
         def __init__(self, node) -> None:
             self.node = node
 
-        def sendTransform(self, transforms) -> None:  # noqa: N802 - tf2_ros's name
+        def sendTransform(self, transforms) -> None:  # tf2_ros's name
             sent.extend(transforms)
 
     module = types.ModuleType('tf2_ros.static_transform_broadcaster')
