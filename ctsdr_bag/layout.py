@@ -84,7 +84,7 @@ def qos_from_text(text: str | list) -> list[Qos]:
     """Parse offered_qos_profiles in any form rosbag2 has written (v8 lists, v9 strings)."""
     try:
         return parse_qos(text)
-    except Exception as exc:  # rosbags raises its own error type; one type here
+    except Exception as exc:  # noqa: BLE001 - rosbags raises its own error type; one type here
         raise BagError(f'offered_qos_profiles cannot be parsed: {exc}') from None
 
 
@@ -218,7 +218,7 @@ def parse_metadata(text: str, where: str) -> BagMetadata:
     """metadata.yaml text -> BagMetadata; BagError names what is missing or wrong."""
     try:
         data = YAML(typ='safe').load(text)
-    except Exception as exc:  # ruamel raises several types
+    except Exception as exc:  # noqa: BLE001 - ruamel raises several types
         raise BagError(f'{where}: not YAML ({str(exc).splitlines()[0]})') from None
     if not isinstance(data, dict) or 'rosbag2_bagfile_information' not in data:
         raise BagError(f'{where}: no rosbag2_bagfile_information; not a rosbag2 metadata file')
