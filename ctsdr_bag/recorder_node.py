@@ -204,7 +204,7 @@ class BagRecorderNode(Node):
             self.recorder.add_topic(name, msgtype, offered)
             recorder = self.recorder
 
-            def on_message(raw: bytes, info, name=name) -> None:
+            def on_message(raw: bytes, info, name=name, recorder=recorder) -> None:
                 received = info.get('received_timestamp') or time.time_ns()
                 recorder.offer(name, raw, received, info.get('source_timestamp') or received)
 

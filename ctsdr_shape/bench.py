@@ -20,7 +20,7 @@ import numpy as np
 from ctsdr_shape.calibration import paper_calibration
 from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.path_cdr import serialize_planar_path
-from ctsdr_shape.reconstruction import RegionOfInterest, integrate_forward_euler, reconstruct
+from ctsdr_shape.reconstruction import RegionOfInterest, Shape, integrate_forward_euler, reconstruct
 
 SIZES = (70, 460, 25_800)
 PITCH_M = 0.00065
@@ -61,22 +61,23 @@ def main(argv: list[str] | None = None) -> int:
                 .normal(0, 3, n)
             region = RegionOfInterest(base_s_m=0.0, length_m=float(s[-1]))
 
-            def ours_reconstruct() -> object:
+            # each timed function binds this size's inputs (B023): no late binding to the loop
+            def ours_reconstruct(s=s, strain=strain, region=region) -> Shape:
                 return reconstruct(s, strain, calibration, region)
 
-            def euler_reconstruct() -> object:
+            def euler_reconstruct(strain=strain, n=n) -> object:
                 kappa = calibration.curvature_per_m(strain)
                 return integrate_forward_euler(kappa, np.full(n, PITCH_M))
 
             shape = ours_reconstruct()
             repeat = args.repeat if n < 10_000 else max(5, args.repeat // 10)
 
-            def ours_publish() -> None:
+            def ours_publish(shape=shape) -> None:
                 publisher.publish(serialize_planar_path(
                     stamp_ns=123, frame_id='ctsdr_base', x_m=shape.x_m, y_m=shape.y_m,
                     heading_rad=shape.heading_rad))
 
-            def naive_publish() -> None:
+            def naive_publish(shape=shape) -> None:
                 path = Path()
                 path.header.frame_id = 'ctsdr_base'
                 half = 0.5 * shape.heading_rad

@@ -94,7 +94,7 @@ def test_live_and_offline_per_step_errors_agree(shape_process, rclpy_context,
             send_strain(q)
             time.sleep(0.03)
             executor.spin_once(timeout_sec=0.0)
-        assert spin_until(executor, lambda: len(live['tip_error']) >= before[0] + 10
+        assert spin_until(executor, lambda before=before: len(live['tip_error']) >= before[0] + 10
                           and len(live['shape_error']) >= before[1] + 10, 20.0)
         live_by_step.append((q, live['tip_error'][before[0]:], live['shape_error'][before[1]:]))
         send_joint(q + 0.001)                      # moving on

@@ -87,7 +87,7 @@ def test_sim_stage_and_firmware_answer_alike(pair, steps) -> None:
         port.hello()
         for i, cmd in enumerate(SETUP, start=1):
             port.send(P.encode_frame(i, *cmd))
-            port.wait(lambda x: isinstance(x, (P.Ack, P.Rejected)) and x.seq == i, 2.0)
+            port.wait(lambda x, i=i: isinstance(x, (P.Ack, P.Rejected)) and x.seq == i, 2.0)
         port.got.clear()
     seq = len(SETUP)
     for cmd, mode in steps:
@@ -173,7 +173,7 @@ def test_sim_stage_and_firmware_answer_bursts_alike(pair, name: str) -> None:
         port.hello()
         for i, cmd in enumerate(SETUP, start=1):
             port.send(P.encode_frame(i, *cmd))
-            port.wait(lambda x: isinstance(x, (P.Ack, P.Rejected)) and x.seq == i, 2.0)
+            port.wait(lambda x, i=i: isinstance(x, (P.Ack, P.Rejected)) and x.seq == i, 2.0)
         port.got.clear()
         data, q_seq, moved = BURSTS[name](len(SETUP) + 1)
         answers.append(_burst_answer(port, data, q_seq, moved))

@@ -219,7 +219,7 @@ def test_a_move_of_no_length_is_answered_ok_before_its_done(backend, raw) -> Non
                      (4, ('JOG', -1000, 1000))):
         raw.send(P.encode_frame(seq, *cmd))
         done = P.Done(seq, ErrorCode.OK)
-        assert wait_for(lambda: raw.pump() or done in raw.got, 2.0), raw.got
+        assert wait_for(lambda done=done: raw.pump() or done in raw.got, 2.0), raw.got
         assert P.Ack(seq) in raw.got[:raw.got.index(done)], f'{cmd}: done before ok: {raw.got}'
         raw.got.clear()
 

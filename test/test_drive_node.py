@@ -221,7 +221,7 @@ def test_joint_command_is_checked_whole_before_anything_is_sent(in_process) -> N
     for cmd in hostile:         # a few at a time: the subscription keeps the last 10
         count = node.controller.rejected
         c.cmd_pub.publish(cmd)
-        c.spin(lambda: node.controller.rejected > count, 1.0)
+        c.spin(lambda count=count: node.controller.rejected > count, 1.0)
     assert c.spin(lambda: node.controller.rejected >= before + len(hostile) + 4, 3.0), \
         f'{node.controller.rejected - before} of {len(hostile) + 4} refused'
     assert c.caught_up(node)
@@ -448,7 +448,7 @@ def test_an_unexpected_error_in_a_command_callback_does_not_end_the_node(in_proc
     assert c.spin(lambda: position_pub.get_subscription_count() > 0, 5.0)
     before = node.controller.rejected
     position_pub.publish(Float64(data=0.01))
-    assert c.spin(lambda: node.controller.rejected > before, 3.0)
+    assert c.spin(lambda before=before: node.controller.rejected > before, 3.0)
     c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.01]))
     assert c.spin(lambda: node.controller.rejected > before + 1, 3.0)
     assert 'a bug reached by a command' in node.controller.last_error
@@ -496,7 +496,7 @@ def test_soft_limits_agree_with_the_device_to_the_step(in_process) -> None:
     for target in (0.0200013, 0.0200013 + 1e-9):          # 8000.52 steps: the device allows 8000
         before = node.controller.rejected
         c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[target]))
-        assert c.spin(lambda: node.controller.rejected > before, 3.0)
+        assert c.spin(lambda before=before: node.controller.rejected > before, 3.0)
         assert 'outside soft limits' in node.controller.last_error, node.controller.last_error
     assert c.caught_up(node)
     assert backend.probe().steps == 0

@@ -149,7 +149,8 @@ def test_deployed_shape_follows_the_stage(shape_process, rclpy_context) -> None:
         count, errors = len(peer.shapes), len(peer.tip_errors)
         stamp += 1
         peer.send(frame_at(q, stamp))
-        assert peer.wait(lambda: len(peer.shapes) > count and len(peer.tip_errors) > errors), \
+        assert peer.wait(lambda count=count, errors=errors: len(peer.shapes) > count
+                         and len(peer.tip_errors) > errors), \
             f'no deployed shape at {q} m'
         path = peer.shapes[-1]
         assert path.header.frame_id == 'ctsdr_base' and path.header.stamp.nanosec == stamp
