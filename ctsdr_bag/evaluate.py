@@ -447,7 +447,7 @@ def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> l
                 steps[-1].s_m))
     rows = []
     last_step = {}
-    for (tube, truth, q), steps in groups.items():
+    for tube, truth, q in groups:
         last_step[(tube, truth)] = max(q, last_step.get((tube, truth), -math.inf))
     for (tube, truth, q), steps in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1],
                                                                           kv[0][2])):

@@ -112,7 +112,7 @@ def test_live_and_offline_per_step_errors_agree(shape_process, rclpy_context,
 
     offline = evaluate_trial(load_trial(bag), EvaluationOptions(settle_s=0.0))
     assert [round(s.step.insertion_m, 4) for s in offline.steps] == [0.005, 0.020, 0.040]
-    for step, (q, tips, shapes) in zip(offline.steps, live_by_step):
+    for step, (_, tips, shapes) in zip(offline.steps, live_by_step):
         assert step.frames == 10
         assert step.tip_error_m == pytest.approx(float(np.mean(tips)), abs=1e-12)
         assert step.shape_error_m == pytest.approx(float(np.mean(shapes)), abs=1e-12)

@@ -159,7 +159,10 @@ def test_a_client_that_reconnects_finds_the_instrument_still_measuring():
         again = _read_session(mock.port, session, strain_count(3))
     finally:
         mock.stop()
-    states = lambda events: [e.state for e in events if isinstance(e, StateEvent)]
+
+    def states(events):
+        return [e.state for e in events if isinstance(e, StateEvent)]
+
     assert states(first)[:4] == [LinkState.CONNECTED, LinkState.ACKNOWLEDGED,
                                  LinkState.STOPPED, LinkState.MEASURING]
     assert any(isinstance(e, TareEvent) for e in first)

@@ -155,7 +155,10 @@ def test_node_survives_every_injected_fault_and_reports_it(ros):
         probe = Probe(context)
         add(probe.node)
         add(start_odisi_node(context, mock.port))
-        widths = lambda: {m.width for _, m in probe.strain}
+
+        def widths():
+            return {m.width for _, m in probe.strain}
+
         assert spin_until(executor, lambda: mock.stats.clients >= 2 and len(probe.strain) > 100,
                           TIMEOUT_S * 2), (mock.stats, len(probe.strain))
         assert spin_until(executor, lambda: int(probe.diag().get('strain published', 0))
