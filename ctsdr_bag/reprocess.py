@@ -170,14 +170,15 @@ def reprocess(bag: str | Path, output: str | Path, *, calibration_file: str | No
                     report.refused[MALFORMED] = report.refused.get(MALFORMED, 0) + 1
                     continue
                 replay.advance_to(msg.log_time_ns)
-                output = shape_frame(pipeline, tracker, frame, msg.log_time_ns,
+                # not `output`: that is the folder the cleanup below removes
+                result = shape_frame(pipeline, tracker, frame, msg.log_time_ns,
                                      frame_id=frame_id, fiber_frame_id=fiber_frame_id)
-                for name, data in output.messages.items():
+                for name, data in result.messages.items():
                     writer.write(new_names[name], msg.log_time_ns, data)
-                report.shapes += output.deployed is not None
-                report.fiber_shapes += output.fiber is not None
-                if output.refusal is not None:
-                    key = output.refusal[0]
+                report.shapes += result.deployed is not None
+                report.fiber_shapes += result.fiber is not None
+                if result.refusal is not None:
+                    key = result.refusal[0]
                     report.refused[key] = report.refused.get(key, 0) + 1
             report.seconds = time.perf_counter() - started
             writer.close()

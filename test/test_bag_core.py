@@ -337,6 +337,35 @@ def test_reprocess_uses_the_recorded_calibration_unless_told(tmp_path: Path) -> 
     assert report.shapes == 0 and report.refused == {'insertion_unknown': 1}
 
 
+def test_reprocess_interrupted_after_frames_leaves_no_output(tmp_path: Path, monkeypatch) -> None:
+    """Ctrl-C (or a full disk) mid-run removes the half-written bag, also after frames went out.
+
+    The loop's per-frame result was called `output` and shadowed the output folder, so the
+    cleanup handed shutil.rmtree a FrameOutput, which ignore_errors swallowed: the half bag
+    stayed whenever the failure came after the first frame (found by mypy).
+    """
+    from ctsdr_bag import reprocess as module
+    bag = tmp_path / 'b'
+    writer = BagWriter(bag)
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    for i in range(3):
+        writer.write('/strain', 1 + i * PERIOD_NS, strain_bytes(460, 1 + i * PERIOD_NS))
+    writer.close()
+    real, calls = module.shape_frame, []
+
+    def interrupted_on_second_frame(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, 'shape_frame', interrupted_on_second_frame)
+    with pytest.raises(KeyboardInterrupt):
+        module.reprocess(bag, tmp_path / 'out', calibration_file='')
+    assert len(calls) == 2
+    assert not (tmp_path / 'out').exists()
+
+
 def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> None:
     """rosbag2 (v9) decodes offered_qos_profiles as a sequence and custom_data as a map."""
     import yaml
