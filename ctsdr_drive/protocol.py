@@ -23,7 +23,7 @@ import enum
 import re
 import sys
 from dataclasses import dataclass
-from typing import NamedTuple, Union
+from typing import NamedTuple, TypeVar, Union
 
 PROTOCOL_VERSION = 1
 FIRMWARE_VERSION = '0.1.0'
@@ -335,7 +335,10 @@ def _int(text: str) -> int:
     return int(text)
 
 
-def _enum(cls: type[enum.IntEnum], value: int | str) -> enum.IntEnum:
+_E = TypeVar('_E', bound=enum.IntEnum)
+
+
+def _enum(cls: type[_E], value: int | str) -> _E:
     try:
         return cls[value] if isinstance(value, str) else cls(value)
     except (KeyError, ValueError):

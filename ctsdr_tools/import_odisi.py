@@ -45,9 +45,9 @@ def run(args: argparse.Namespace) -> int:
         print(f'import-odisi: the files cover channels {channels}; expected one file per '
               'channel', file=sys.stderr)
         return 1
-    for export in (e.info for e in exports):
-        if export.units and export.units.strip().lower() != 'microstrain':
-            print(f"import-odisi: {export.path.name}: units {export.units!r}, not "
+    for info in (e.info for e in exports):
+        if info.units and info.units.strip().lower() != 'microstrain':
+            print(f"import-odisi: {info.path.name}: units {info.units!r}, not "
                   'microstrain; values are written as they are', file=sys.stderr)
     if args.output.exists():
         if not args.force:
