@@ -361,6 +361,7 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
                   if frames.shapes[i] is not None]
         if not picked:
             continue
+        picked_shapes = [s for s in (frames.shapes[i] for i in picked) if s is not None]
         deployed = float(np.median(frames.deployed_m[picked]))
         if deployed < options.min_deployed_m:
             continue
@@ -369,8 +370,8 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             nearest = min(curves, key=lambda q: abs(q - step.insertion_m))
             if abs(nearest - step.insertion_m) > 5e-4:
                 continue                  # no centerline digitized at this step
-            pairs = np.array([_centerline_errors(frames.shapes[i], curves[nearest])
-                              for i in picked])
+            pairs = np.array([_centerline_errors(shape_i, curves[nearest])
+                              for shape_i in picked_shapes])
             tip, shape = pairs[:, 0], pairs[:, 1]
         else:
             tip, shape = frames.tip_error_m[picked], frames.shape_error_m[picked]
@@ -382,7 +383,7 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             tip_error_m=float(np.mean(tip)), tip_error_sd_m=float(np.std(tip)),
             shape_error_m=float(np.mean(shape)), shape_error_sd_m=float(np.std(shape)),
             tip_xy_m=np.mean(frames.tip_xy_m[picked], axis=0),
-            shape_xy_m=frames.shapes[picked[-1]].xy_m, strain_mean_ue=strain, s_m=s_ref))
+            shape_xy_m=picked_shapes[-1].xy_m, strain_mean_ue=strain, s_m=s_ref))
     return TrialEvaluation(trial_id=trial.trial_id, bag=trial.path, tube=tube or 'unknown',
                            truth='none' if unknown_tube else options.truth.describe(plan_radius), plan_radius_m=plan_radius,
                            steps=evaluations, frames=frames, values=values)
@@ -446,7 +447,7 @@ def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> l
                 0.0, steps[0].tip_xy_m, steps[-1].shape_xy_m, steps[-1].strain_mean_ue,
                 steps[-1].s_m))
     rows = []
-    last_step = {}
+    last_step: dict[tuple[str, str], float] = {}
     for tube, truth, q in groups:
         last_step[(tube, truth)] = max(q, last_step.get((tube, truth), -math.inf))
     for (tube, truth, q), steps in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1],

@@ -174,7 +174,7 @@ def joint_topic_of(connections, path: Path, joint_topic: str = 'joint_states') -
 
 def read_joint_series(reader, path: Path, joint_topic: str = 'joint_states') -> JointSeries:
     """Every joint state of the bag's joint_states topic (empty when it has none)."""
-    joints, log = JointSeries(), []
+    joints, log = JointSeries(), list[int]()
     name = joint_topic_of(reader.connections, path, joint_topic)
     if name is None:
         return joints
@@ -193,13 +193,14 @@ def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
     connections = list(reader.connections)
     strain_name = _pick_topic(connections, strain_topic, POINTCLOUD2, 'strain', path,
                               required=True)
+    assert strain_name is not None          # required=True raises instead
     joint_name = joint_topic_of(connections, path, joint_topic)
     by_topic = {c.topic: c.msgtype for c in connections}
     wanted_paths = {t for name in path_topics for t in (name, '/' + name)
                     if by_topic.get(t) == PATH}
     wanted_scalars = {t for name in scalar_topics for t in (name, '/' + name)
                       if by_topic.get(t) == FLOAT64}
-    keep = {strain_name, joint_name} - {None} | wanted_paths | wanted_scalars
+    keep = {t for t in (strain_name, joint_name) if t is not None} | wanted_paths | wanted_scalars
 
     strain_log: list[int] = []
     frames: list[StrainFrame] = []

@@ -220,7 +220,7 @@ class DriveLink:
                 continue
             now = time.monotonic()
             for line in assembler.feed(data):
-                if not line:
+                if not isinstance(line, bytes) or not line:   # take_oob=False: no int bytes
                     if line is None:
                         self.stats.bad_lines += 1
                     continue

@@ -123,8 +123,9 @@ def parse_timestamp_ns(text: str, offset_s: int = 0) -> int:
                 continue
     if stamp is None:
         raise InterrogatorError(f'timestamp {text!r}: expected e.g. 2025-10-09 08:53:20.250125')
-    if stamp.tzinfo is not None:
-        offset_s = int(stamp.utcoffset().total_seconds())
+    offset = stamp.utcoffset()
+    if offset is not None:                 # an aware stamp: its own offset wins
+        offset_s = int(offset.total_seconds())
         stamp = stamp.replace(tzinfo=None)
     delta = stamp - _dt.datetime(1970, 1, 1)
     micros = (delta.days * 86_400 + delta.seconds) * 1_000_000 + delta.microseconds

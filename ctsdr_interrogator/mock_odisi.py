@@ -173,9 +173,11 @@ class MockOdisi:
     # -- serving ---------------------------------------------------------------------
     def _serve(self) -> None:
         self._first_tick = self._tick_now()
+        server = self._server
+        assert server is not None               # start() binds it before this thread runs
         while not self._stop.is_set():
             try:
-                conn, _ = self._server.accept()
+                conn, _ = server.accept()
             except socket.timeout:
                 continue
             except OSError:

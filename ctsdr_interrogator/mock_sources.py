@@ -136,6 +136,8 @@ def sensor_from_export(export: ExportFile) -> SensorConfig:
     if not np.isfinite(pitch) or pitch <= 0.0:
         pitch = float(np.median(np.diff(x))) if x.size > 1 else 0.65e-3
     even = x.size > 0 and np.allclose(x, x[0] + np.arange(x.size) * pitch, atol=1e-7)
+    gages: tuple[Gage, ...]
+    segments: tuple[Segment, ...]
     if even:
         gages, segments = (), (Segment('default', float(x[0]), int(x.size), 0),)
     else:

@@ -411,14 +411,14 @@ def _sensor(doc: Any) -> SensorConfig:
         raise DecodeError(DropReason.WRONG_TYPE, f"a 'sensors' entry is {type(doc).__name__}; "
                           'expected an object')
     pitch_mm = _get_number(doc, 'gage pitch (mm)', default=math.nan)
-    gages = []
+    gages: list[Gage] = []
     for entry in _get(doc, 'gages', list, default=[]):
         if not isinstance(entry, dict):
             raise DecodeError(DropReason.WRONG_TYPE, "a 'gages' entry is not an object")
         gages.append(Gage(name=str(_get(entry, 'gage name', (str, int), default='')),
                           location_m=_get_number(entry, 'location (mm)') * 1e-3,
                           index=_get_int(entry, 'index', 0, 10_000_000, default=len(gages))))
-    segments = []
+    segments: list[Segment] = []
     for entry in _get(doc, 'segments', list, default=[]):
         if not isinstance(entry, dict):
             raise DecodeError(DropReason.WRONG_TYPE, "a 'segments' entry is not an object")

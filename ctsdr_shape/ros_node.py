@@ -91,6 +91,7 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
         return 1
     node = None
     code = 0
+    refused: tuple[type[BaseException], ...] = (*errors, *PARAMETER_ERRORS)
     try:
         node = make_node()
         rclpy.spin(node)
@@ -99,7 +100,7 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
     except _rclpy.RCLError:
         if rclpy.ok():
             raise
-    except (*errors, *PARAMETER_ERRORS) as exc:
+    except refused as exc:
         # PARAMETER_ERRORS: a value of the wrong type or out of its declared range, from a
         # params file or -p: the user's configuration, not a bug, so one line too.
         print(f'{prog}: {_one_line(exc)}', file=sys.stderr)
