@@ -19,6 +19,7 @@ import threading
 import time
 import tty
 from pathlib import Path
+from typing import Any
 
 from ctsdr_drive.device_model import DeviceModel, Physical
 from ctsdr_drive.protocol import DriveError, ResetCause
@@ -208,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--start-mm', type=float, default=None,
                         help='carriage position above the min switch at power-up, mm (default 5)')
     args = parser.parse_args(argv)
-    options: dict[str, object] = {}
+    options: dict[str, Any] = {}
     if args.config:
         import yaml
         try:

@@ -21,6 +21,7 @@ import math
 import sys
 import threading
 import time
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
@@ -109,7 +110,7 @@ class MockOdisiNode(Node):
         # stalls the stream; that is not OK, though a client is connected.
         self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=1.0)
         self._joint_health = FrameHealth(what='joint states', stale_timeout_s=None)
-        self._pending: dict[str, object] = {}
+        self._pending: dict[str, Any] = {}
         self.mock = MockOdisi(source, config, on_sent=self._on_sent).start()
         # best effort matches reliable and best-effort publishers alike; a stale joint
         # state times out anyway (joint_states_timeout_s)
@@ -153,7 +154,7 @@ class MockOdisiNode(Node):
 
     def _validate_parameters(self, params) -> SetParametersResult:
         """Phase 1: check the whole set and change nothing."""
-        pending: dict[str, object] = {}
+        pending: dict[str, Any] = {}
         for param in params:
             if param.name == 'inject_fault' and param.value:
                 try:

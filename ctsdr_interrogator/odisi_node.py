@@ -30,6 +30,7 @@ import functools
 import sys
 import threading
 import time
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
@@ -138,7 +139,7 @@ class OdisiNode(Node):
                          if self._publish_raw else None)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._publish_state(LinkState.DISCONNECTED)
-        self._pending_changes: dict[str, object] = {}
+        self._pending_changes: dict[str, Any] = {}
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         # Instrument silence is normal when stopped: the link state reports it, not staleness.
@@ -160,7 +161,7 @@ class OdisiNode(Node):
 
     def _validate_parameters(self, params) -> SetParametersResult:
         """Phase 1 (ros2/demos): check the whole set, change nothing."""
-        changes: dict[str, object] = {}
+        changes: dict[str, Any] = {}
         for param in params:
             try:
                 if param.name == 'checksum_mode':

@@ -7,7 +7,7 @@ pipeline and insertion tracker from the same values without importing rclpy.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from ctsdr_shape.calibration import Calibration, load_calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
@@ -88,7 +88,7 @@ SHAPE_PARAMETERS: tuple[tuple[str, object, ParameterInfo], ...] = (
 
 
 
-def config_from_values(values: dict[str, object]) -> ShapeConfig:
+def config_from_values(values: dict[str, Any]) -> ShapeConfig:
     """Parameter values -> ShapeConfig; raises ShapeError naming a bad value."""
     try:
         tip = TipDirection(values['tip_direction'])
@@ -115,7 +115,7 @@ def config_from_values(values: dict[str, object]) -> ShapeConfig:
     return ShapeConfig(region=region, options=options, plan=plan, geometry=geometry)
 
 
-def tracker_from_values(values: dict[str, object],
+def tracker_from_values(values: dict[str, Any],
                         previous: InsertionTracker | None = None) -> InsertionTracker:
     """Parameter values -> InsertionTracker (keeping what `previous` has seen)."""
     source = values['insertion_source']
@@ -124,9 +124,9 @@ def tracker_from_values(values: dict[str, object],
     fixed = float(values['fixed_insertion_m']) if source == 'fixed' else None
     if fixed is not None and not math.isfinite(fixed):
         raise ShapeError(f'fixed_insertion_m = {fixed!r}: expected a finite insertion [m]')
-    settings = {'joint_name': str(values['insertion_joint']),
-                'stale_after_s': float(values['joint_states_timeout_s']),
-                'fixed_insertion_m': fixed}
+    settings: dict[str, Any] = {'joint_name': str(values['insertion_joint']),
+                                'stale_after_s': float(values['joint_states_timeout_s']),
+                                'fixed_insertion_m': fixed}
     return (previous.reconfigured(**settings) if previous is not None
             else InsertionTracker(**settings))
 
@@ -135,6 +135,6 @@ def calibration_from_value(path: str) -> Calibration:
     return paper_calibration() if not path else load_calibration(path)
 
 
-def default_values() -> dict[str, object]:
+def default_values() -> dict[str, Any]:
     """Every shape_node parameter at its default."""
     return {name: default for name, default, _ in SHAPE_PARAMETERS}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -129,7 +129,7 @@ class ShapeNode(Node):
             f"{self._calibration_file or 'paper (shipped)'}")
 
     # -- parameters -------------------------------------------------------------------------
-    def _values(self, overrides: list[Parameter] | None = None) -> dict[str, object]:
+    def _values(self, overrides: list[Parameter] | None = None) -> dict[str, Any]:
         values = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
         for param in overrides or []:
             values[param.name] = param.value
