@@ -24,7 +24,7 @@ from ctsdr_interrogator.framer import CHECKSUM_SEPARATOR, TERMINATOR
 try:  # a missing wheel must not stop the node; the table version is just slower
     from fastcrc import crc16 as _fast
 except ImportError:  # pragma: no cover
-    _fast = None
+    _fast = None  # type: ignore[assignment]
 
 POLY_ANSI = 0x8005
 

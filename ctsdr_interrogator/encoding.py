@@ -67,8 +67,8 @@ def time_fields(stamp_ns: int) -> dict[str, int]:
             'microseconds': micros}
 
 
-def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Sequence[Any],
-                         quality: Sequence[Any], instrument: Instrument,
+def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Sequence[Any] | np.ndarray,
+                         quality: Sequence[Any] | np.ndarray, instrument: Instrument,
                          gauge_count: int | None = None) -> dict[str, Any]:
     doc: dict[str, Any] = {'message type': 'measurement', 'message version': MEASUREMENT_VERSION,
                            'product': instrument.product,
@@ -81,7 +81,8 @@ def measurement_document(*, sequence: int, stamp_ns: int, channel: int, data: Se
     return doc
 
 
-def tare_document(*, channel: int, data: Sequence[Any], instrument: Instrument) -> dict[str, Any]:
+def tare_document(*, channel: int, data: Sequence[Any] | np.ndarray,
+                  instrument: Instrument) -> dict[str, Any]:
     return {'message type': 'tare', 'message version': MEASUREMENT_VERSION,
             'product': instrument.product, 'system serial number': instrument.serial_number,
             'channel': channel, 'number of gages': len(data), 'data': data}

@@ -65,7 +65,7 @@ class HealthReport:
 class LatencySummary(NamedTuple):
     """Milliseconds; every figure is NaN when there were no samples."""
 
-    count: int
+    count: int  # type: ignore[assignment]  # shadows tuple.count; kept for its readers
     mean_ms: float
     median_ms: float
     p95_ms: float

@@ -30,7 +30,7 @@ def _header_bytes(stamp_sec: int, stamp_nanosec: int, frame_id: bytes) -> bytes:
             + np.array([len(frame_id) + 1], '<u4').tobytes() + frame_id + b'\x00')
 
 
-def heading_to_quaternion_z_w(heading_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def heading_to_quaternion_z_w(heading_rad: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """A rotation about +z by heading: (z, w) of the unit quaternion (x = y = 0)."""
     half = 0.5 * np.asarray(heading_rad, dtype=np.float64)
     return np.sin(half), np.cos(half)

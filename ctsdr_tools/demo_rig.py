@@ -56,10 +56,13 @@ class RigClient:
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                       reliable)
         self.node.create_subscription(Path, 'shape', self.shapes.append, reliable)
+        # rclpy types the callback's message by msg_type, and std_msgs has no stubs
         self.node.create_subscription(Float64, 'tip_error',
-                                      lambda m: self.tip_errors.append(m.data), reliable)
+                                      lambda m: self.tip_errors.append(m.data),  # type: ignore[attr-defined]
+                                      reliable)
         self.node.create_subscription(Float64, 'shape_error',
-                                      lambda m: self.shape_errors.append(m.data), reliable)
+                                      lambda m: self.shape_errors.append(m.data),  # type: ignore[attr-defined]
+                                      reliable)
         self._command_pub = self.node.create_publisher(JointState, f'{drive_node}/joint_command',
                                                        reliable)
         self._home = self.node.create_client(Trigger, f'{drive_node}/home')

@@ -9,7 +9,7 @@ reads it with its default plugins), mcap on request. Bag format version 9 (Jazzy
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Final, Iterable, Mapping
 
 import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -21,7 +21,7 @@ from ctsdr_shape.strain_msg import frame_to_msg, msg_to_frame
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STORAGES = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}
-BAG_VERSION = 9
+BAG_VERSION: Final = 9      # Final: rosbags' Writer takes Literal[8, 9]
 
 
 def frame_to_bag_msg(frame: StrainFrame):
