@@ -385,7 +385,8 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             tip_xy_m=np.mean(frames.tip_xy_m[picked], axis=0),
             shape_xy_m=picked_shapes[-1].xy_m, strain_mean_ue=strain, s_m=s_ref))
     return TrialEvaluation(trial_id=trial.trial_id, bag=trial.path, tube=tube or 'unknown',
-                           truth='none' if unknown_tube else options.truth.describe(plan_radius), plan_radius_m=plan_radius,
+                           truth='none' if unknown_tube else options.truth.describe(plan_radius),
+                           plan_radius_m=plan_radius,
                            steps=evaluations, frames=frames, values=values)
 
 

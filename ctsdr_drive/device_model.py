@@ -169,7 +169,8 @@ class DeviceModel:
             flags |= Flag.WATCHDOG_ARMED
         if abs(self.physical.joystick) > 0.5:
             flags |= Flag.JOY_ACTIVE
-        return P.Status(self.state, self.position, round(self.motion.speed) * self.motion.direction if self.motion.running else 0,
+        speed = round(self.motion.speed) * self.motion.direction if self.motion.running else 0
+        return P.Status(self.state, self.position, speed,
                         round(self.rpm), round(self.rpm_target), self.limits(), flags, self.alarm)
 
     def receive(self, data: bytes, now: float) -> bytes:
@@ -278,7 +279,8 @@ class DeviceModel:
             if self.state is State.ESTOP:
                 if self.physical.estop_button:
                     return ErrorCode.LOCKED
-                self.state, self.alarm = (State.IDLE, Alarm.NONE) if self.homed else (State.ALARM, Alarm.NOT_HOMED)
+                self.state, self.alarm = ((State.IDLE, Alarm.NONE) if self.homed
+                                          else (State.ALARM, Alarm.NOT_HOMED))
                 return ErrorCode.OK
             if self.state is State.ALARM:
                 if not self.homed or self.alarm in (Alarm.NOT_HOMED, Alarm.HOMING_FAILED, Alarm.MCU_WATCHDOG):
@@ -347,7 +349,8 @@ class DeviceModel:
             else:
                 speed, accel = a[1], a[2]
                 target = a[0] if c == 'MOVA' else self.position + a[0]
-            if not (P.MIN_SPEED_SPS <= speed <= P.MAX_SPEED_SPS and P.MIN_ACCEL_SPS2 <= accel <= P.MAX_ACCEL_SPS2):
+            if not (P.MIN_SPEED_SPS <= speed <= P.MAX_SPEED_SPS
+                    and P.MIN_ACCEL_SPS2 <= accel <= P.MAX_ACCEL_SPS2):
                 return ErrorCode.SPEED_LIMIT
             if not self.soft_lo <= target <= self.soft_hi:
                 return ErrorCode.SOFT_LIMIT

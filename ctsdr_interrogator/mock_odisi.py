@@ -10,12 +10,12 @@ sends the acknowledgement. The first client then sees the user press Arm
 measurements follow at `rate_hz`, metadata every `metadata_period_s`. Arm and
 Start are not repeated per connection: a client that reconnects gets the
 acknowledgement and then the running stream, whose next periodic metadata says
-`measuring` (the reported quirk: measurements before any `measuring` metadata). Frames are JSON + CRLF + 4 hex checksum + NUL. The
-instrument measures whether or not a client listens: sequence numbers and
-stamps follow the wall clock (by default the sequence number is the count of
-measurement periods since the Unix epoch, mod 2^32), so a client that
-reconnects - or a mock that was restarted - shows the missed measurements as
-a sequence gap, as on the real unit.
+`measuring` (the reported quirk: measurements before any `measuring` metadata).
+Frames are JSON + CRLF + 4 hex checksum + NUL. The instrument measures whether
+or not a client listens: sequence numbers and stamps follow the wall clock (by
+default the sequence number is the count of measurement periods since the Unix
+epoch, mod 2^32), so a client that reconnects - or a mock that was restarted -
+shows the missed measurements as a sequence gap, as on the real unit.
 
 What it measures comes from a data source (`mock_sources`: the physical model,
 or an ODiSI export file replayed through the protocol). Faults on demand (`Fault`), by schedule

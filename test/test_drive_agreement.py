@@ -52,7 +52,8 @@ command = st.one_of(
     st.tuples(st.sampled_from(['FOO', 'mova', 'HELLO', ''])),
     st.tuples(st.just('MOVR'), any_int),                         # wrong arity
 )
-step = st.tuples(command, st.sampled_from(['next'] * 6 + ['same', 'skip', 'corrupt', 'oob_status', 'oob_estop']))
+step = st.tuples(command, st.sampled_from(['next'] * 6 + ['same', 'skip', 'corrupt', 'oob_status',
+                                                          'oob_estop']))
 
 
 def _exchange(port: RawPort, data: bytes, seq: int | None) -> list:
@@ -133,7 +134,8 @@ BURSTS = {
         b'?'.join(P.encode_frame(s + i, 'HB') for i in range(10)) + b'?' * 20, s + 10, False),
     'stop bytes inside frames': lambda s: (
         P.encode_frame(s, 'HB')[:3] + b'?' + HOLD + P.encode_frame(s, 'HB')[3:]
-        + P.encode_frame(s + 1, 'MOVR', 400, 1000, 4000)[:5] + X18 + P.encode_frame(s + 1, 'MOVR', 400, 1000, 4000)[5:]
+        + P.encode_frame(s + 1, 'MOVR', 400, 1000, 4000)[:5] + X18
+        + P.encode_frame(s + 1, 'MOVR', 400, 1000, 4000)[5:]
         + P.encode_frame(s + 2, 'RESUME'), s + 3, False),
     'framed estop with the last seq and with a stale one': lambda s: (
         P.encode_frame(s - 1, 'ESTOP') + P.encode_frame(s, 'RESET') + P.encode_frame(s - 5, 'ESTOP'),

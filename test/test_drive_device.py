@@ -113,7 +113,8 @@ def test_checksum_error_gets_resend_and_executes_nothing(backend, raw) -> None:
 
 def test_sequence_errors_are_refused(backend, raw) -> None:
     raw.send(P.encode_frame(5, 'ZERO'))
-    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Rejected(5, ErrorCode.SEQUENCE)
+    assert (raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend)))
+            == P.Rejected(5, ErrorCode.SEQUENCE))
     raw.send(P.encode_frame(1, 'HB'))
     assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(1)
     raw.send(P.encode_frame(3, 'HB'))

@@ -586,7 +586,8 @@ def test_kill_9_of_the_node_trips_the_device_watchdog(node_process) -> None:
     speed, accel = 0.005 * SPM, 0.05 * SPM
     print(f'\n[{any_backend.name}] kill -9: last STEP {1000 * stop_s:.1f} ms, drill off '
           f'{1000 * drill_s:.1f} ms after the last frame from the host '
-          f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms after the kill)')
+          f'({1000 * (p.last_step_t - t_kill):.1f} / {1000 * (p.drill_off_t - t_kill):.1f} ms '
+          'after the kill)')
     # The safety property: the device watchdog (never before its 250 ms) turns the drill off and
     # stops the stage well short of the target. The bound is generous for a loaded CI box; the
     # tight figures (250 ms + the v/a = 100 ms controlled stop) are test/bench_drive.py's.

@@ -182,4 +182,5 @@ def test_model_failed_homing_stays_locked_through_estop_and_reset() -> None:
         m.receive(P.encode_frame(seq, cmd), t)
     assert m.state is State.ALARM and not m.homed
     seq = P.next_seq(seq)
-    assert _lines(m.receive(P.encode_frame(seq, 'MOVR', 400, 1000, 4000), t)) == [P.Rejected(seq, ErrorCode.LOCKED)]
+    assert (_lines(m.receive(P.encode_frame(seq, 'MOVR', 400, 1000, 4000), t))
+            == [P.Rejected(seq, ErrorCode.LOCKED)])

@@ -10,8 +10,8 @@ import yaml
 from hypothesis import given, strategies as st
 
 from ctsdr_shape.calibration import (PAPER_CALIBRATION_FILE, Calibration, LinearBeamModel,
-                                     PowerLawModel, Provenance, calibration_from_yaml, load_calibration, paper_calibration,
-                                     save_calibration)
+                                     PowerLawModel, Provenance, calibration_from_yaml, load_calibration,
+                                     paper_calibration, save_calibration)
 from ctsdr_shape.errors import ShapeError
 
 
