@@ -25,6 +25,7 @@ import math
 import sys
 import threading
 import time
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
@@ -137,7 +138,7 @@ class MockOdisiNode(Node):
         # stalls the stream; that is not OK, though a client is connected.
         self._sent_health = FrameHealth(what='measurements sent', stale_timeout_s=1.0)
         self._joint_health = FrameHealth(what='joint states', stale_timeout_s=None)
-        self._pending: dict[str, object] = {}
+        self._pending: dict[str, Any] = {}
         self.mock = MockOdisi(source, config, on_sent=self._on_sent).start()
         # best effort matches reliable and best-effort publishers alike; a stale joint
         # state times out anyway (joint_states_timeout_s)
@@ -193,7 +194,7 @@ class MockOdisiNode(Node):
 
     def _validate_parameters(self, params) -> SetParametersResult:
         """Phase 1: check the whole set and change nothing."""
-        pending: dict[str, object] = {}
+        pending: dict[str, Any] = {}
         drilling_fields = {f.name for f in dataclasses.fields(ModelConfig)} & {
             'drilling', 'phantom_entry_m', 'drilled_radius_m', 'vibration_ue',
             'tissue_noise_ue', 'drill_spin_threshold_rad_s'}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -48,7 +48,7 @@ from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.reconstruction import Shape
 from ctsdr_shape.ros_node import describe, diagnostic_status, run
 # the table and the value conversions are ROS-free, shared with the offline tools
-from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,  # noqa: F401
+from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
 
@@ -129,7 +129,7 @@ class ShapeNode(Node):
             f"{self._calibration_file or 'paper (shipped)'}")
 
     # -- parameters -------------------------------------------------------------------------
-    def _values(self, overrides: list[Parameter] | None = None) -> dict[str, object]:
+    def _values(self, overrides: list[Parameter] | None = None) -> dict[str, Any]:
         values = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
         for param in overrides or []:
             values[param.name] = param.value

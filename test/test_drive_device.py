@@ -113,7 +113,8 @@ def test_checksum_error_gets_resend_and_executes_nothing(backend, raw) -> None:
 
 def test_sequence_errors_are_refused(backend, raw) -> None:
     raw.send(P.encode_frame(5, 'ZERO'))
-    assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend))) == P.Rejected(5, ErrorCode.SEQUENCE)
+    assert (raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected, P.Resend)))
+            == P.Rejected(5, ErrorCode.SEQUENCE))
     raw.send(P.encode_frame(1, 'HB'))
     assert raw.wait(lambda x: isinstance(x, (P.Ack, P.Rejected))) == P.Ack(1)
     raw.send(P.encode_frame(3, 'HB'))
@@ -219,7 +220,7 @@ def test_a_move_of_no_length_is_answered_ok_before_its_done(backend, raw) -> Non
                      (4, ('JOG', -1000, 1000))):
         raw.send(P.encode_frame(seq, *cmd))
         done = P.Done(seq, ErrorCode.OK)
-        assert wait_for(lambda: raw.pump() or done in raw.got, 2.0), raw.got
+        assert wait_for(lambda done=done: raw.pump() or done in raw.got, 2.0), raw.got
         assert P.Ack(seq) in raw.got[:raw.got.index(done)], f'{cmd}: done before ok: {raw.got}'
         raw.got.clear()
 

@@ -144,7 +144,7 @@ def test_bad_drilling_parameters_are_refused_with_their_name(change, match):
         build_model(cfg)
     # refused while the mode is off too: a bad value never waits to be switched on
     with pytest.raises(InterrogatorError, match=match):
-        dataclasses.replace(cfg, drilling=False).drilling_mode
+        _ = dataclasses.replace(cfg, drilling=False).drilling_mode
     with pytest.raises(InterrogatorError, match='drilled radius'):
         drilled_radius_from_text('Rx')
     with pytest.raises(InterrogatorError, match='drilled_radius_m'):
