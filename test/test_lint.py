@@ -36,6 +36,7 @@ def test_ruff_check_is_clean() -> None:
     assert result.returncode == 0, f'ruff findings:\n{result.stdout}{result.stderr}'
 
 
+@pytest.mark.timeout(600)    # a cold cache on a loaded 2-core box: minutes, not the usual 10 s
 def test_mypy_is_clean() -> None:
     # packages, cache dir and per-module options come from pyproject.toml
     result = _run([str(_tool('mypy')), '--config-file', 'pyproject.toml'])
