@@ -215,11 +215,24 @@ def _get(mapping: Mapping, key: str, kind: type, where: str):
 
 
 def parse_metadata(text: str, where: str) -> BagMetadata:
-    """metadata.yaml text -> BagMetadata; BagError names what is missing or wrong."""
+    """metadata.yaml text -> BagMetadata; BagError names what is missing or wrong.
+
+    A field of the wrong kind (`version: nine`, a list where a mapping belongs) is a
+    BagError too, never a ValueError or AttributeError out of a conversion: recover reads
+    the old metadata of a damaged bag, where anything may be found.
+    """
     try:
         data = YAML(typ='safe').load(text)
     except Exception as exc:  # ruamel raises several types
         raise BagError(f'{where}: not YAML ({str(exc).splitlines()[0]})') from None
+    try:
+        return _parse_metadata(data, where)
+    except (ValueError, TypeError, AttributeError, KeyError) as exc:
+        raise BagError(f'{where}: not rosbag2 metadata (a field of the wrong kind: '
+                       f'{type(exc).__name__}: {exc})') from None
+
+
+def _parse_metadata(data, where: str) -> BagMetadata:
     if not isinstance(data, dict) or 'rosbag2_bagfile_information' not in data:
         raise BagError(f'{where}: no rosbag2_bagfile_information; not a rosbag2 metadata file')
     info = data['rosbag2_bagfile_information']
