@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -39,6 +40,7 @@ class BagPlayerNode(Node):
         reader = self._reader_cm.__enter__()
         self._reader = reader
         self._publishers_by_topic: dict[str, Publisher] = {}
+        skipped: list[str] = []
         try:
             for conn in reader.connections:
                 if conn.topic in self._publishers_by_topic:
@@ -49,15 +51,27 @@ class BagPlayerNode(Node):
                 name = lookup(self.options.remaps, conn.topic) or conn.topic
                 offered = list(getattr(conn.ext, 'offered_qos_profiles', []) or [])
                 qos = playback_qos(offered, lookup(self.options.qos_overrides, conn.topic))
-                self._publishers_by_topic[conn.topic] = self.create_publisher(
-                    message_class(conn.msgtype), name, qos)
+                try:
+                    kind = message_class(conn.msgtype)
+                except BagError as exc:
+                    # As `ros2 bag play`: a topic of a type not installed here is skipped
+                    # with a warning; the others still play.
+                    skipped.append(conn.topic)
+                    self.get_logger().warning(f'{conn.topic} not played: {exc}')
+                    continue
+                self._publishers_by_topic[conn.topic] = self.create_publisher(kind, name, qos)
         except BagError:
             self._reader_cm.__exit__(None, None, None)
             raise
         if not self._publishers_by_topic:
             self._reader_cm.__exit__(None, None, None)
+            if skipped:
+                raise BagError(f'{self.options.bag}: nothing to play: the message types of '
+                               f'{skipped} are not installed here')
             raise BagError(f'{self.options.bag}: none of the topics {list(self.options.topics)}'
                            f' is in the bag ({sorted(c.topic for c in reader.connections)})')
+        if skipped:
+            self.options = replace(self.options, topics=tuple(self._publishers_by_topic))
         self.playback = Playback(self.options, self._publish)
         self._clock_pub = None
         if self.options.clock_hz > 0:

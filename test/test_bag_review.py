@@ -17,8 +17,8 @@ GOOD_HEAD = 'rosbag2_bagfile_information:\n  storage_identifier: mcap\n'
 @pytest.mark.parametrize('body', [
     '  version: nine\n',
     '  version: 9\n  topics_with_message_count: [text]\n',
-    '  version: 9\n  topics_with_message_count: [{topic_metadata: {name: /a, type: t}, '
-    'message_count: many}]\n',
+    ('  version: 9\n  topics_with_message_count: [{topic_metadata: {name: /a, type: t}, '
+     'message_count: many}]\n'),
     '  version: 9\n  custom_data: [a, b]\n',
     '  version: 9\n  files: [a.mcap]\n',
     '  version: 9\n  files: [{path: a.mcap, starting_time: 5}]\n',
@@ -35,8 +35,55 @@ def test_recover_of_a_bag_whose_metadata_lies_about_its_version_is_no_traceback(
     meta = bag / 'metadata.yaml'
     meta.write_text(meta.read_text().replace('version: 9', 'version: nine'))
     done = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'bag', 'recover', str(bag)],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
     assert 'Traceback' not in done.stderr, done.stderr
     assert done.returncode == 0, done.stderr
     assert 'metadata.yaml: missing or unreadable; rebuilt from the files' in done.stdout
     assert 'version: 9' in meta.read_text()
+
+
+def _bag_with_an_unknown_type(path: Path, frames: int = 10) -> None:
+    from bag_helpers import PERIOD_NS, POINTCLOUD2, TYPESTORE, strain_bytes
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        weird = writer.add_connection('/weird', 'other_lab_msgs/msg/Weird',
+                                      msgdef='int32 a\n', rihs01='RIHS01_' + '0' * 64)
+        strain = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE)
+        for i in range(frames):
+            stamp = 1_000_000_000 + i * PERIOD_NS
+            writer.write(weird, stamp, b'\x00\x01\x00\x00\x05\x00\x00\x00')
+            writer.write(strain, stamp + 1, strain_bytes(460, stamp))
+
+
+@pytest.mark.slow
+def test_player_skips_a_topic_of_a_type_not_installed_and_plays_the_others(
+        tmp_path: Path, ros_env, rclpy_context) -> None:
+    import rclpy
+    from bag_helpers import wait_for
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    bag = tmp_path / 'bag'
+    _bag_with_an_unknown_type(bag)
+    node = rclpy.create_node('review_subscriber', context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    got: list = []
+    node.create_subscription(PointCloud2, '/strain', got.append,
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE),
+                             raw=True)
+    proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_tools.cli', 'play', str(bag),
+                             '--wait-for-subscribers', '20'], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: proc.poll() is not None and len(got) == 10, 40.0,
+                 lambda t: executor.spin_once(timeout_sec=t))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        output = proc.communicate()[0]
+        executor.shutdown()
+        node.destroy_node()
+    assert proc.returncode == 0, output
+    assert "/weird not played: message type 'other_lab_msgs/msg/Weird'" in output
+    assert len(got) == 10
