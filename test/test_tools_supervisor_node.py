@@ -71,18 +71,38 @@ def supervisor(context, **overrides):
         Parameter(k, value=v) for k, v in params.items()])
 
 
+def await_round_trips(executor, node, timeout_s: float = 10.0) -> None:
+    """Block until the supervisor's stop and e-stop clients each got a reply to a call."""
+    for client in (node._stop_client, node._estop_client):
+        assert spin_until(executor, client.service_is_ready, timeout_s), client.srv_name
+        deadline = time.monotonic() + timeout_s
+        while True:
+            future = client.call_async(Trigger.Request())
+            if spin_until(executor, future.done, 2.0):
+                break
+            future.cancel()                    # the request or its reply was lost: again
+            assert time.monotonic() < deadline, f'no reply from {client.srv_name}'
+
+
 def kinds(events: list[dict]) -> list[str]:
     return [e['event'] for e in events]
 
 
 @pytest.mark.parametrize('answer', ['refuse', 'late'])
 def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) -> None:
-    drive = FakeDrive(rclpy_context, stop_answer=answer, drill_rad_s=30.0)
+    drive = FakeDrive(rclpy_context, stop_answer=answer, drill_rad_s=0.0)   # not armed yet
     node = supervisor(rclpy_context, restop_after_s=30.0)     # restops are tested below
     executor = MultiThreadedExecutor(num_threads=3, context=rclpy_context)
     executor.add_node(drive.node)
     executor.add_node(node)
     try:
+        # Arm only once both of the supervisor's own clients have had an answer back: a
+        # server being discovered (service_is_ready) does not mean its reply reaches this
+        # client yet, and a reply lost then turns 'refuse' into a timeout.
+        await_round_trips(executor, node)
+        drive.stop_calls.clear()
+        drive.estop_calls.clear()
+        drive.drill_rad_s = 30.0
         # the drill spins and no shape ever comes: armed, then shape_timeout
         assert spin_until(executor, lambda: drive.estop_calls, 10.0), kinds(drive.events)
         assert len(drive.stop_calls) == 1
