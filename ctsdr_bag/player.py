@@ -175,6 +175,11 @@ class Playback:
         elapsed = max(0.0, now - wall_zero - self._paused_total)
         return first + int(elapsed * self.options.rate * 1e9)
 
+    @property
+    def stopped(self) -> bool:
+        """True once stop() was called (shutdown), not when the window was simply played."""
+        return self._stopped
+
     def stop(self) -> None:
         with self._cond:
             self._stopped = True

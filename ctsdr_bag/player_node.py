@@ -120,12 +120,18 @@ class BagPlayerNode(Node):
             start_ns = self._reader.start_time
             self.playback.run(bag_source(self.options, self._reader), start_ns)
             # Reliable readers still receiving the last messages would lose them if the
-            # process ended now.
-            for publisher in self._publishers_by_topic.values():
-                publisher.wait_for_all_acked(Duration(seconds=5.0))
+            # process ended now. Not after a stop (Ctrl-C): the context is gone then.
+            if not self.playback.stopped:
+                for publisher in self._publishers_by_topic.values():
+                    publisher.wait_for_all_acked(Duration(seconds=5.0))
         except BagError as exc:
             self.playback.error = str(exc)
             self.get_logger().error(str(exc))
+        except Exception:  # noqa: BLE001 - rclpy's RCLError and InvalidHandle share no base
+            # Ctrl-C / SIGTERM shut the context down before destroy_node() stops this
+            # thread: a publish or ack wait in between fails, and that is the shutdown.
+            if self.context.ok():
+                raise
         finally:
             self.done.set()
 

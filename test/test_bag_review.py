@@ -87,3 +87,42 @@ def test_player_skips_a_topic_of_a_type_not_installed_and_plays_the_others(
     assert proc.returncode == 0, output
     assert "/weird not played: message type 'other_lab_msgs/msg/Weird'" in output
     assert len(got) == 10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('sig', ['SIGINT', 'SIGTERM'])
+def test_stopping_a_looping_player_is_a_clean_exit(tmp_path: Path, ros_env, rclpy_context,
+                                                   sig: str) -> None:
+    """--loop never ends by itself: Ctrl-C or a launch's SIGTERM is how it is stopped."""
+    import signal
+
+    import rclpy
+    from bag_helpers import wait_for
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=20)
+    node = rclpy.create_node('review_loop_subscriber', context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    got: list = []
+    node.create_subscription(PointCloud2, '/strain', got.append,
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE),
+                             raw=True)
+    proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_tools.cli', 'play', str(bag),
+                             '--loop', '--wait-for-subscribers', '20'], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for(lambda: len(got) >= 25, 40.0,      # into the second pass
+                        lambda t: executor.spin_once(timeout_sec=t))
+        proc.send_signal(getattr(signal, sig))
+        output = proc.communicate(timeout=30)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        executor.shutdown()
+        node.destroy_node()
+    assert 'Traceback' not in output, output
+    assert proc.returncode == 0, output
