@@ -127,7 +127,7 @@ class BagPlayerNode(Node):
         except BagError as exc:
             self.playback.error = str(exc)
             self.get_logger().error(str(exc))
-        except Exception:  # noqa: BLE001 - rclpy's RCLError and InvalidHandle share no base
+        except Exception:  # rclpy's RCLError and InvalidHandle share no base
             # Ctrl-C / SIGTERM shut the context down before destroy_node() stops this
             # thread: a publish or ack wait in between fails, and that is the shutdown.
             if self.context.ok():

@@ -45,6 +45,11 @@ def _diagnose(path: Path, exc: Exception) -> str:
         return f'{path}: a storage file is not MCAP ({text})'
     if 'seems to be empty' in text:
         return f'{path}: a storage file is empty (0 bytes); nothing was recorded'
+    if 'files are missing' in text:
+        # rosbags words it 'Some database files are missing' for MCAP files too
+        missing = text.split(':', 1)[1].strip() if ':' in text else text
+        return (f'{path}: a storage file that {METADATA_FILE} lists is not there: {missing} '
+                '(deleted or not copied with the bag)')
     if 'database' in text.lower() or 'sqlite' in text.lower():
         return f'{path}: the sqlite3 storage file is damaged or not a database ({text})'
     return f'{path}: cannot read the bag: {text}'

@@ -126,3 +126,16 @@ def test_stopping_a_looping_player_is_a_clean_exit(tmp_path: Path, ros_env, rclp
         node.destroy_node()
     assert 'Traceback' not in output, output
     assert proc.returncode == 0, output
+
+
+def test_a_storage_file_missing_from_the_bag_is_named_not_called_a_damaged_sqlite3_file(
+        tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=5)
+    (bag / 'bag_0.mcap').unlink()
+    done = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'bag', 'info', str(bag)],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 1 and 'Traceback' not in done.stderr
+    assert 'sqlite3' not in done.stderr, done.stderr
+    assert 'not there' in done.stderr and 'bag_0.mcap' in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
