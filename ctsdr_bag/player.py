@@ -7,6 +7,7 @@ executor keeps serving pause/resume and /clock. No ROS imports.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,13 +49,17 @@ class PlayOptions:
     wait_for_subscribers_s: float = 0.0
 
     def __post_init__(self) -> None:
+        for name, value in (('start offset', self.start_offset_s),
+                            ('duration', self.duration_s)):
+            if value is not None and not math.isfinite(value):
+                raise BagError(f'{name} {value} s: expected a finite number')
         if not 0.0 < self.rate <= 1000.0:
             raise BagError(f'rate {self.rate}: expected 0 < rate <= 1000')
         if self.start_offset_s < 0.0:
             raise BagError(f'start offset {self.start_offset_s} s: expected >= 0')
         if self.duration_s is not None and self.duration_s <= 0.0:
             raise BagError(f'duration {self.duration_s} s: expected > 0')
-        if self.clock_hz < 0.0:
+        if not (math.isfinite(self.clock_hz) and self.clock_hz >= 0.0):
             raise BagError(f'clock rate {self.clock_hz} Hz: expected >= 0 (0 = no /clock)')
 
 

@@ -64,12 +64,13 @@ class BagPlayerNode(Node):
             self._reader_cm.__exit__(None, None, None)
             raise
         if not self._publishers_by_topic:
+            in_bag = sorted({c.topic for c in reader.connections})   # before the reader closes
             self._reader_cm.__exit__(None, None, None)
             if skipped:
                 raise BagError(f'{self.options.bag}: nothing to play: the message types of '
                                f'{skipped} are not installed here')
             raise BagError(f'{self.options.bag}: none of the topics {list(self.options.topics)}'
-                           f' is in the bag ({sorted(c.topic for c in reader.connections)})')
+                           f' is in the bag ({in_bag})')
         if skipped:
             self.options = replace(self.options, topics=tuple(self._publishers_by_topic))
         self.playback = Playback(self.options, self._publish)

@@ -139,3 +139,20 @@ def test_a_storage_file_missing_from_the_bag_is_named_not_called_a_damaged_sqlit
     assert 'sqlite3' not in done.stderr, done.stderr
     assert 'not there' in done.stderr and 'bag_0.mcap' in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize('args, expected', [
+    (['--topics', '/nope'], "none of the topics ['/nope'] is in the bag"),
+    (['--start-offset', 'inf'], 'start offset inf s: expected a finite number'),
+    (['--duration', 'nan'], 'duration nan s: expected a finite number'),
+    (['--clock', 'nan'], 'clock rate nan Hz'),
+])
+def test_play_option_and_topic_errors_are_one_line(tmp_path: Path, ros_env, args,
+                                                   expected: str) -> None:
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=5)
+    done = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'play', str(bag), *args],
+                          env=ros_env, capture_output=True, text=True, timeout=120, check=False)
+    assert 'Traceback' not in done.stderr, done.stderr
+    assert done.returncode == 1
+    assert expected in done.stderr, done.stderr
