@@ -13,11 +13,15 @@ ROS-free and CLI-free; the command line is `ctsdr_bag.verbs.export`.
 from __future__ import annotations
 
 import csv
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import TRIAL_COLUMNS, TrialEvaluation, trial_rows
 from ctsdr_bag.trial_data import TrialData
 
@@ -58,12 +62,30 @@ def _num(value: float) -> str:
 
 
 def write_csv(tables: ExportTables, folder: Path) -> list[Path]:
-    folder.mkdir(parents=True, exist_ok=True)
+    """All CSV files, or none: they are written into a scratch folder beside `folder` and
+    moved in only once every one is complete, so a full disk leaves no half table."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise BagError(f'{folder}: exists and is not a folder')
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f'.{folder.name}.', suffix='.partial',
+                                    dir=folder.parent))
+    try:
+        names = _write_csv_files(tables, scratch)
+        folder.mkdir(exist_ok=True)
+        for name in names:
+            os.replace(scratch / name, folder / name)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return [folder / name for name in names]
+
+
+def _write_csv_files(tables: ExportTables, folder: Path) -> list[str]:
     written = []
     trial, evaluation = tables.trial, tables.evaluation
 
     def out(name: str) -> Path:
-        written.append(folder / name)
+        written.append(name)
         return folder / name
 
     _write_csv(out('gauges.csv'), ('gauge', 's_m'),
@@ -125,4 +147,20 @@ def write_mat(tables: ExportTables, path: Path) -> None:
         'step_shape_error_m': np.array([s.shape_error_m for s in steps]),
         'custom_data': {k.replace('.', '_'): v for k, v in trial.custom_data.items()} or 'none',
     }
-    savemat(path, data, do_compression=True, long_field_names=True)
+    path = Path(path)
+    if path.is_dir():
+        raise BagError(f'{path}: is a folder; --mat takes a file name (e.g. trial.mat)')
+    # Written beside the target and renamed into place: a full disk leaves the old file
+    # (or none), never half a .mat.
+    handle, scratch = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.partial',
+                                       dir=path.parent if str(path.parent) else '.')
+    try:
+        with os.fdopen(handle, 'wb') as stream:
+            savemat(stream, data, do_compression=True, long_field_names=True)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(scratch, 0o666 & ~umask)           # as open() would have made it
+        os.replace(scratch, path)
+    except BaseException:
+        Path(scratch).unlink(missing_ok=True)
+        raise

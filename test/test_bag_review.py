@@ -156,3 +156,40 @@ def test_play_option_and_topic_errors_are_one_line(tmp_path: Path, ros_env, args
     assert 'Traceback' not in done.stderr, done.stderr
     assert done.returncode == 1
     assert expected in done.stderr, done.stderr
+
+
+_EXPORT_UNDER_A_SIZE_LIMIT = '''
+import resource, signal, sys
+from ctsdr_tools.cli import main
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)      # a size limit is then EFBIG, not death
+limit = int(sys.argv[1])
+resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+sys.exit(main(sys.argv[2:]))
+'''
+
+
+@pytest.mark.parametrize('target', ['--csv', '--mat'])
+def test_export_on_a_full_disk_leaves_no_half_written_output(tmp_path: Path,
+                                                             target: str) -> None:
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=20)     # strain.csv alone is ~100 kB
+    out = tmp_path / ('csv' if target == '--csv' else 'trial.mat')
+    limit = '20000' if target == '--csv' else '3000'   # the .mat is ~6 kB
+    done = subprocess.run([sys.executable, '-c', _EXPORT_UNDER_A_SIZE_LIMIT, limit, 'export',
+                           str(bag), target, str(out)], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 1 and 'Traceback' not in done.stderr, done.stderr
+    assert 'ctsdr export:' in done.stderr
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ['bag'], left                     # no table, no scratch file or folder
+
+
+def test_export_mat_to_a_folder_is_one_clear_line(tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=5)
+    done = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'export', str(bag), '--mat',
+                           str(tmp_path)], capture_output=True, text=True, timeout=120,
+                          check=False)
+    assert done.returncode == 1
+    assert done.stderr.strip() == (f'ctsdr export: {tmp_path}: is a folder; --mat takes a '
+                                   'file name (e.g. trial.mat)')
