@@ -193,3 +193,20 @@ def test_export_mat_to_a_folder_is_one_clear_line(tmp_path: Path) -> None:
     assert done.returncode == 1
     assert done.stderr.strip() == (f'ctsdr export: {tmp_path}: is a folder; --mat takes a '
                                    'file name (e.g. trial.mat)')
+
+
+def test_plot_on_a_full_disk_leaves_no_truncated_figure(tmp_path: Path) -> None:
+    from evaluation_helpers import write_trial_bag
+    bag = write_trial_bag(tmp_path / 'R39-0', radius_m=0.039, sensitivity=0.9,
+                          steps_m=(0.01, 0.03), trial_id='R39-0')
+    out = tmp_path / 'plot'
+    out.mkdir()
+    done = subprocess.run([sys.executable, '-c', _EXPORT_UNDER_A_SIZE_LIMIT, '40000', 'plot',
+                           str(bag), '--out', str(out)], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 1 and 'Traceback' not in done.stderr, done.stderr
+    for path in out.iterdir():              # what is there is whole; no scratch is left
+        data = path.read_bytes()
+        assert path.suffix in ('.png', '.svg'), path.name
+        assert data.endswith(b'IEND\xaeB`\x82') if path.suffix == '.png' else \
+            data.rstrip().endswith(b'</svg>'), path.name
