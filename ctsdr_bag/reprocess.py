@@ -71,8 +71,10 @@ class ReprocessReport:
 
 
 def _strain_topic(connections, wanted: str | None, bag: Path) -> str:
-    strain = [c.topic for c in connections if c.msgtype == POINTCLOUD2
-              and c.topic.rstrip('/').split('/')[-1] == 'strain']
+    # One name once: a topic may come as several connections (metadata.yaml listing it
+    # twice, one per storage file); evaluate and export count topics by name too.
+    strain = list(dict.fromkeys(c.topic for c in connections if c.msgtype == POINTCLOUD2
+                                and c.topic.rstrip('/').split('/')[-1] == 'strain'))
     if wanted:
         names = {c.topic for c in connections}
         for name in (wanted, '/' + wanted.lstrip('/'), wanted.lstrip('/')):

@@ -210,3 +210,21 @@ def test_plot_on_a_full_disk_leaves_no_truncated_figure(tmp_path: Path) -> None:
         assert path.suffix in ('.png', '.svg'), path.name
         assert data.endswith(b'IEND\xaeB`\x82') if path.suffix == '.png' else \
             data.rstrip().endswith(b'</svg>'), path.name
+
+
+def test_reprocess_takes_a_strain_topic_listed_twice_as_one_topic(tmp_path: Path) -> None:
+    """evaluate and export already did; reprocess refused it as 'several strain topics'."""
+    import yaml
+    bag = tmp_path / 'bag'
+    ros2_record_layout_bag(bag, 'mcap', frames=5)
+    meta = bag / 'metadata.yaml'
+    data = yaml.safe_load(meta.read_text())
+    topics = data['rosbag2_bagfile_information']['topics_with_message_count']
+    topics.append(next(t for t in topics if t['topic_metadata']['name'] == '/strain'))
+    meta.write_text(yaml.safe_dump(data))
+    done = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'reprocess', str(bag),
+                           '--calibration', '', '--param', 'insertion_source=fixed',
+                           '--param', 'fixed_insertion_m=0.045', '-o', str(tmp_path / 'out')],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert '/strain: 5 frames' in done.stdout, done.stdout
