@@ -22,3 +22,5 @@ drive_node:
     drill_speed_rad_s: 33.510321638291124     # 320 rpm (paper)
     max_drill_speed_rad_s: 41.88790204786391  # 400 rpm
     drill_accel_rad_s2: 67.02064327658225     # 640 rpm/s: 0 -> 320 rpm in 0.5 s
+    require_supervisor: true      # no supervisor on the graph: insertion with the drill on refused
+    supervisor_state_topic: /supervisor/state

@@ -42,6 +42,32 @@ RATE_WINDOW_S = 1.0
 """joint_states rate and latency are measured over this sliding window."""
 
 
+SUPERVISOR_SPIN_RPM = 1
+"""A drill reported at or above this many rpm (or targeted there) counts as on."""
+
+
+def supervisor_refusal(*, require: bool, supervisor_present: bool, drill_on: bool,
+                       stage_moving: bool, starts_insertion: bool, starts_drill: bool,
+                       topic: str) -> str | None:
+    """Why a command must be refused for want of a supervisor, or None (ROS-free, tested).
+
+    Insertion with the drill spinning is what the supervisor's interlocks protect (shape
+    lost, tip off the plan); without one on the graph that protection is silently gone, so
+    the drive refuses to *start* the combination: an insertion move while the drill is on
+    (or commanded on in the same joint_command), and the drill on while the stage moves.
+    Stopping, the drill alone and moves with the drill off stay allowed.
+    """
+    if not require or supervisor_present:
+        return None
+    if starts_insertion and (drill_on or starts_drill):
+        return (f'insertion with the drill on refused: no supervisor on the graph (nothing '
+                f'publishes {topic}); start the supervisor or stop the drill')
+    if starts_drill and (stage_moving or starts_insertion):
+        return (f'drill on while the stage moves refused: no supervisor on the graph (nothing '
+                f'publishes {topic}); start the supervisor or stop the stage')
+    return None
+
+
 class DriveNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('drive_node', **kwargs)
@@ -58,6 +84,11 @@ class DriveNode(Node):
                                          stale_timeout_s=None)
         # /diagnostics goes out from the timer, the supervisor and the link reader threads.
         self._diag_lock = threading.Lock()
+        self._require_supervisor = bool(gp('require_supervisor').value)
+        self._supervisor_topic = str(gp('supervisor_state_topic').value)
+        # (monotonic time, rad/s) of the last accepted drill command: it counts as the drill's
+        # state until a device status newer than it reports the drill itself
+        self._drill_cmd: tuple[float, float] = (-math.inf, 0.0)
         self.controller = DriveController(
             LinkSettings(port=self.port, baud=gp('baud').value, reply_timeout_s=self._p('reply_timeout_s'),
                          retries=gp('retries').value, heartbeat_period_s=self._p('heartbeat_period_s'),
@@ -80,10 +111,12 @@ class DriveNode(Node):
                 ('~/stop', Trigger, c.stop, 'stage and drill stopped'),
                 ('~/estop', Trigger, c.estop, 'e-stop latched'),
                 ('~/reset', Trigger, c.reset, 'alarm reset'),
-                ('~/home', Trigger, c.home, 'homing started'),
+                ('~/home', Trigger, self._guarded(c.home), 'homing started'),
                 ('~/zero', Trigger, c.zero, 'present position is now 0 m'),
-                ('~/step_forward', Trigger, lambda: c.step(True), 'step forward started'),
-                ('~/step_backward', Trigger, lambda: c.step(False), 'step backward started')):
+                ('~/step_forward', Trigger, self._guarded(lambda: c.step(True)),
+                 'step forward started'),
+                ('~/step_backward', Trigger, self._guarded(lambda: c.step(False)),
+                 'step backward started')):
             self.create_service(srv_type, name, self._trigger_service(action, what, name))
         self.create_service(SetBool, '~/drill', self._srv_drill)
         self.create_service(SetBool, '~/hold', self._srv_hold)
@@ -112,6 +145,11 @@ class DriveNode(Node):
         ro('insertion_joint', 'ctsdr_insertion', 'joint name of the insertion stage (m)')
         ro('drill_joint', 'ctsdr_drill', 'joint name of the drill (rad, rad/s)')
         ro('lock_joystick', True, 'lock the joystick out while the node drives')
+        ro('require_supervisor', False, 'refuse insertion with the drill on (and the drill on '
+           'while inserting) when nothing publishes supervisor_state_topic; '
+           'config/drive_node.yaml sets true')
+        ro('supervisor_state_topic', '/supervisor/state',
+           "the supervisor's latched state topic whose publisher proves it runs")
         d('soft_limit_min_m', m.soft_limit_min_m, 'lowest insertion the node accepts, m',
           float_range=(0.0, 0.08))
         d('soft_limit_max_m', m.soft_limit_max_m, 'highest insertion the node accepts, m',
@@ -230,6 +268,33 @@ class DriveNode(Node):
     def _reject(self, what: str, exc: Exception) -> None:
         self.get_logger().warning(self.controller.record_rejection(what, exc), throttle_duration_sec=1.0)
 
+    def _drill_on(self) -> bool:
+        status = self.controller.device_status
+        if status is not None and (abs(status.rpm) >= SUPERVISOR_SPIN_RPM
+                                   or abs(status.rpm_target) >= SUPERVISOR_SPIN_RPM):
+            return True
+        t_cmd, target = self._drill_cmd
+        return target != 0.0 and not self.controller.last_status_t > t_cmd    # nan: none yet
+
+    def _stage_moving(self) -> bool:
+        status = self.controller.device_status
+        return status is not None and (status.speed_sps != 0 or status.state in (
+            P.State.MOVING, P.State.JOG, P.State.HOMING))
+
+    def _check_supervisor(self, *, starts_insertion: bool, starts_drill: bool) -> None:
+        if not self._require_supervisor:
+            return
+        reason = supervisor_refusal(
+            require=True, supervisor_present=self.count_publishers(self._supervisor_topic) > 0,
+            drill_on=self._drill_on(), stage_moving=self._stage_moving(),
+            starts_insertion=starts_insertion, starts_drill=starts_drill,
+            topic=self._supervisor_topic)
+        if reason is not None:
+            raise DriveError(reason)
+
+    def _drill_commanded(self, speed_rad_s: float) -> None:
+        self._drill_cmd = (time.monotonic(), float(speed_rad_s))
+
     def _on_joint_command(self, msg: JointState) -> None:
         try:
             actions = self._joint_command_actions(msg)
@@ -260,6 +325,7 @@ class DriveNode(Node):
         c = self.controller
         motion, spm = c.motion, c.steps_per_m
         actions: list[Callable[[], None]] = []
+        moves = drills = False
         for i, name in enumerate(names):
             pos = msg.position[i] if msg.position else math.nan
             vel = msg.velocity[i] if msg.velocity else 0.0
@@ -270,16 +336,21 @@ class DriveNode(Node):
                 target_steps(pos, motion, spm)          # raises before anything is sent
                 speed_args(speed, motion, spm)
                 actions.append(functools.partial(c.move_to, pos, speed))
+                moves = True
             elif name == self._joint_names[1]:
                 drill_speed = msg.velocity[i] if msg.velocity else math.nan
                 drill_args(drill_speed, motion)
                 actions.append(functools.partial(c.set_drill, drill_speed))
+                actions.append(functools.partial(self._drill_commanded, drill_speed))
+                drills = drills or drill_speed != 0.0
             else:
                 raise DriveError(f'unknown joint {name!r}; expected {self._joint_names}')
+        self._check_supervisor(starts_insertion=moves, starts_drill=drills)
         return actions
 
     def _on_position_cmd(self, msg: Float64) -> None:
         try:
+            self._check_supervisor(starts_insertion=True, starts_drill=False)
             self.controller.move_to(msg.data)
         except DriveError as exc:
             self._reject('insertion_position_cmd', exc)
@@ -302,10 +373,22 @@ class DriveNode(Node):
                          ) -> Callable[[Trigger.Request, Trigger.Response], Trigger.Response]:
         return lambda _req, res: self._trigger(res, action, what, service)
 
+    def _guarded(self, move: Callable[[], object]) -> Callable[[], object]:
+        """`move` (a stage motion) behind the no-supervisor interlock."""
+        def guarded() -> object:
+            self._check_supervisor(starts_insertion=True, starts_drill=False)
+            return move()
+        return guarded
+
     def _srv_drill(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         speed = self.controller.motion.drill_speed_rad_s if req.data else 0.0
-        return self._trigger(res, lambda: self.controller.drill(req.data),
-                             f'drill ramping to {speed:.2f} rad/s', '~/drill')
+
+        def drill() -> None:
+            if req.data:
+                self._check_supervisor(starts_insertion=False, starts_drill=speed != 0.0)
+            self.controller.drill(req.data)
+            self._drill_commanded(speed)
+        return self._trigger(res, drill, f'drill ramping to {speed:.2f} rad/s', '~/drill')
 
     def _srv_hold(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
         return self._trigger(res, lambda: self.controller.hold(req.data), 'held' if req.data else 'resumed',

@@ -671,3 +671,88 @@ def test_default_link_timing_survives_one_lost_frame(rclpy_context) -> None:
         assert gap_s < node.get_parameter('watchdog_ms').value / 1000.0
     finally:
         node.destroy_node()
+
+
+# --- the no-supervisor interlock (require_supervisor) ---------------------------------------------
+
+def test_supervisor_refusal_rules() -> None:
+    from ctsdr_drive.drive_node import supervisor_refusal
+    base = dict(require=True, supervisor_present=False, drill_on=False, stage_moving=False,
+                starts_insertion=False, starts_drill=False, topic='/supervisor/state')
+    assert supervisor_refusal(**base) is None
+    assert supervisor_refusal(**{**base, 'starts_insertion': True}) is None      # drill off
+    assert supervisor_refusal(**{**base, 'starts_drill': True}) is None          # stage still
+    assert 'insertion with the drill on' in supervisor_refusal(
+        **{**base, 'starts_insertion': True, 'drill_on': True})
+    assert 'insertion with the drill on' in supervisor_refusal(
+        **{**base, 'starts_insertion': True, 'starts_drill': True})
+    assert 'drill on while the stage moves' in supervisor_refusal(
+        **{**base, 'starts_drill': True, 'stage_moving': True})
+    assert supervisor_refusal(**{**base, 'starts_insertion': True, 'drill_on': True,
+                                 'supervisor_present': True}) is None
+    assert supervisor_refusal(**{**base, 'starts_insertion': True, 'drill_on': True,
+                                 'require': False}) is None
+
+
+@pytest.fixture
+def guarded_node(rclpy_context, sim_backend) -> Iterator[tuple[object, Client, object]]:
+    """drive_node with require_supervisor true (as config/drive_node.yaml sets it)."""
+    from ctsdr_drive.drive_node import DriveNode
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    node = DriveNode(context=rclpy_context, parameter_overrides=[
+        Parameter('port', value=sim_backend.port), Parameter('reconnect_period_s', value=0.2),
+        Parameter('watchdog_ms', value=1000), Parameter('require_supervisor', value=True)])
+    executor.add_node(node)
+    client = Client(rclpy_context, executor)
+    try:
+        yield node, client, sim_backend
+    finally:
+        node.safe_stop()
+        node.close()
+        executor.remove_node(node)
+        node.destroy_node()
+        client.node.destroy_node()
+        executor.shutdown()
+
+
+def test_without_a_supervisor_insertion_with_the_drill_on_is_refused(guarded_node) -> None:
+    """No publisher of /supervisor/state: drill alone and insertion alone are allowed, the two
+    together are refused with the reason; once a supervisor's state publisher is on the graph
+    the same commands are accepted."""
+    from std_msgs.msg import String
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    node, c, backend = guarded_node
+    assert c.spin(lambda: c.latest() is not None, 10.0)
+    assert c.call('zero').success
+    # insertion with the drill off: allowed
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.002], velocity=[0.005]))
+    assert c.spin(lambda: backend.probe().steps > 50, 5.0)
+    # the drill on while the stage moves: refused, the drill stays off
+    res = c.call('drill', True)
+    assert not res.success and 'no supervisor' in res.message and '/supervisor/state' in res.message
+    assert not backend.probe().drill_on
+    assert c.spin(lambda: abs(node.controller.device_status.speed_sps) == 0
+                  and node.controller.device_status.state is P.State.IDLE, 10.0)
+    # the drill alone at rest: allowed; then any insertion move is refused, nothing moves
+    assert c.call('drill', True).success
+    assert c.spin(lambda: backend.probe().drill_on, 5.0)
+    steps = backend.probe().steps
+    res = c.call('step_forward')
+    assert not res.success and 'insertion with the drill on refused' in res.message
+    rejected = node.controller.rejected
+    c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.01], velocity=[0.005]))
+    assert c.spin(lambda: node.controller.rejected > rejected, 5.0)
+    assert 'no supervisor' in node.controller.last_rejection
+    assert c.caught_up(node) and backend.probe().steps == steps
+    # a supervisor on the graph (its latched state publisher): the insertion is accepted
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    import rclpy
+    supervisor = rclpy.create_node('supervisor', context=c.node.context)
+    try:
+        pub = supervisor.create_publisher(String, '/supervisor/state', latched)
+        pub.publish(String(data='ok'))
+        assert c.spin(lambda: node.count_publishers('/supervisor/state') > 0, 10.0)
+        assert c.call('step_forward').success
+        assert c.spin(lambda: backend.probe().steps > steps + 50, 5.0)
+    finally:
+        supervisor.destroy_node()
