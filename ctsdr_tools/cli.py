@@ -30,6 +30,9 @@ class Subcommand(NamedTuple):
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('demo', 'ctsdr_tools.demo',
                'run the simulated rig end to end and print Table-I style errors'),
+    Subcommand('bringup', 'ctsdr_tools.bringup',
+               'start the sim or lab profile (nodes from config/*.yaml), restart by policy, '
+               'Ctrl-C: drill and stage stopped first'),
     Subcommand('calibrate', 'ctsdr_shape.calibration_cli',
                'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG; '
                '--in-situ BAG...: correct it from free-bending trial bags'),

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import subprocess
 import tempfile
 import threading
@@ -22,12 +21,11 @@ import serial
 from ctsdr_drive import protocol as P
 from ctsdr_drive.protocol import DriveError
 
+from ctsdr_tools.firmware_sim import (ARDUINO_CORE, ARDUINO_MK, FIRMWARE_DIR,  # noqa: F401
+                                      HARNESS_SRC, SIMAVR_INCLUDE, FirmwareBuild,
+                                      build_firmware, firmware_missing)
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FIRMWARE_DIR = REPO_ROOT / 'firmware' / 'ctsdr_drive'
-HARNESS_SRC = REPO_ROOT / 'firmware' / 'sim' / 'ctsdr_fil.c'
-SIMAVR_INCLUDE = Path('/usr/include/simavr')
-ARDUINO_MK = Path('/usr/share/arduino/Arduino.mk')
-ARDUINO_CORE = Path('/usr/share/arduino/hardware/arduino/avr/cores/arduino')
 
 
 @dataclass(frozen=True)
@@ -48,48 +46,6 @@ class Probe:
     estop_press_t: float = math.nan         # last press of the e-stop button
     steps_at_hold: int = -1                 # STEP pulses counted when that '!' arrived
     last_tx_t: float = math.nan             # last byte the device sent (firmware only)
-
-
-def firmware_missing() -> str | None:
-    """Why the firmware-in-the-loop tests cannot run here, or None."""
-    missing = []
-    for tool in ('avr-gcc', 'avr-g++', 'make', 'gcc'):
-        if shutil.which(tool) is None:
-            missing.append(tool)
-    for path, pkg in ((ARDUINO_MK, 'arduino-mk'), (ARDUINO_CORE, 'arduino-core-avr'),
-                      (SIMAVR_INCLUDE / 'sim_avr.h', 'libsimavr-dev')):
-        if not path.exists():
-            missing.append(f'{path} ({pkg})')
-    if missing:
-        return ('firmware-in-the-loop needs ' + ', '.join(missing) +
-                ': run scripts/bootstrap.sh --test as root, or apt-get install the packages in '
-                'scripts/apt-packages.txt')
-    return None
-
-
-@dataclass(frozen=True)
-class FirmwareBuild:
-    elf: Path
-    harness: Path
-
-
-def build_firmware(out_dir: Path) -> FirmwareBuild:
-    """Compile the sketch with arduino-mk and the simavr harness with gcc into `out_dir`."""
-    obj = out_dir / 'fw'
-    result = subprocess.run(['make', '-s', '-C', str(FIRMWARE_DIR), f'OBJDIR={obj}'],
-                            capture_output=True, text=True, timeout=300)
-    if result.returncode != 0:
-        raise RuntimeError(f'firmware build failed:\n{result.stdout}\n{result.stderr}')
-    elves = sorted(obj.glob('*.elf'))
-    if not elves:
-        raise RuntimeError(f'firmware build left no ELF in {obj}')
-    harness = out_dir / 'ctsdr_fil'
-    result = subprocess.run(['gcc', '-O2', '-Wall', f'-I{SIMAVR_INCLUDE}', '-o', str(harness),
-                             str(HARNESS_SRC), '-lsimavr', '-lutil', '-lpthread'],
-                            capture_output=True, text=True, timeout=120)
-    if result.returncode != 0:
-        raise RuntimeError(f'harness build failed:\n{result.stderr}')
-    return FirmwareBuild(elves[0], harness)
 
 
 def _nan(x: float) -> float:
