@@ -536,6 +536,23 @@ class Rig:
             run.restart_at = math.inf
             self._log(f'{run.spec.name} restarted (log {run.process.log_path})')
 
+    def reconfigure(self, name: str, parameters: Mapping[str, str]) -> None:
+        """Restart node `name` with these parameters on top of its command line (a tube
+        change: mock_odisi's simulated tube, shape_node's planned trajectory). Not a crash:
+        the restart budget is untouched. mock_odisi keeps its port."""
+        run = self.running[name]
+        self.group.stop(run.process)
+        argv = list(run.argv)
+        for key, value in parameters.items():
+            argv += ['-p', f'{key}:={value}']
+        if run.spec is MOCK_ODISI:
+            argv += ['-p', f'port:={self.mock_port}']
+            run.process, _port = start_mock_odisi(self.group, argv=argv, echo=self.echo)
+        else:
+            run.process = self.group.start(name, argv, echo=self.echo, own_session=True)
+        run.argv = argv
+        self._log(f'{name} restarted with {dict(parameters)}')
+
     def restarts(self, name: str) -> int:
         return len(self.running[name].crashes) if name in self.running else 0
 

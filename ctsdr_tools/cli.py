@@ -33,6 +33,9 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('bringup', 'ctsdr_tools.bringup',
                'start the sim or lab profile (nodes from config/*.yaml), restart by policy, '
                'Ctrl-C: drill and stage stopped first'),
+    Subcommand('trial', 'ctsdr_tools.trial_ros',
+               "run a protocol's trials (config/protocols/*.yaml) on the sim or lab rig, one "
+               'bag per trial, then the evaluation table'),
     Subcommand('calibrate', 'ctsdr_shape.calibration_cli',
                'fit strain-to-curvature calibration from jig data (CSV) to YAML + PNG; '
                '--in-situ BAG...: correct it from free-bending trial bags'),
