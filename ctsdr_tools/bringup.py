@@ -68,6 +68,16 @@ class ManagedProcess:
             time.sleep(0.02)
 
 
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when the bringup process dies (its own session no longer
+    gets the terminal's signals, so nothing else would end it after a kill -9 of bringup)."""
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _copy_output(stream: IO[bytes], log_file: IO[bytes], echo: TextIO, name: str) -> None:
     for line in iter(stream.readline, b''):
         try:
@@ -131,7 +141,8 @@ class ProcessGroup:
                 argv, env=self.env, stdout=subprocess.PIPE if echo is not None else log_file,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.PIPE if stdin_pipe else subprocess.DEVNULL,
-                start_new_session=own_session)
+                start_new_session=own_session,
+                preexec_fn=_die_with_parent if own_session else None)
         except OSError as exc:
             log_file.close()
             raise BringupError(f'cannot start {name} ({argv[0]}): {exc}') from None
@@ -432,7 +443,8 @@ class Rig:
         elif spec is MOCK_ODISI:
             port = int(over.pop('port', 0))
             argv = node_argv(spec, self._params_path(spec), over, {'port': port})
-            process, self.mock_port = start_mock_odisi(self.group, argv=argv, echo=self.echo)
+            process, self.mock_port = start_mock_odisi(self.group, argv=argv, echo=self.echo,
+                                                       timeout_s=self.ready_timeout_s)
             # a restart binds the same port, so odisi_node finds the instrument again
             argv = node_argv(spec, self._params_path(spec), over, {'port': self.mock_port})
             self.running[spec.name] = _Running(spec, argv, process)
@@ -547,7 +559,8 @@ class Rig:
             argv += ['-p', f'{key}:={value}']
         if run.spec is MOCK_ODISI:
             argv += ['-p', f'port:={self.mock_port}']
-            run.process, _port = start_mock_odisi(self.group, argv=argv, echo=self.echo)
+            run.process, _port = start_mock_odisi(self.group, argv=argv, echo=self.echo,
+                                                  timeout_s=self.ready_timeout_s)
         else:
             run.process = self.group.start(name, argv, echo=self.echo, own_session=True)
         run.argv = argv
@@ -606,8 +619,11 @@ class Rig:
         self.stop_order = order
         for name in order:
             run = self.running.pop(name)
-            self.group.stop(run.process)
-            self._log(f'{name} stopped')
+            try:
+                self.group.stop(run.process)
+                self._log(f'{name} stopped')
+            except Exception as exc:   # noqa: BLE001 - every other node must still stop
+                self._log(f'{name}: stop failed: {exc!r}')
         self.group.stop_all()
         if self._ros is not None:
             self._executor.shutdown()

@@ -20,8 +20,14 @@ from typing import Any
 
 from ctsdr_tools.bringup import BringupError, Rig, RigFailure
 from ctsdr_tools.demo_rig import RigError
-from ctsdr_tools.trial import (Protocol, TrialAborted, TrialError, TrialRunner, Tube,
-                               load_protocol)
+from ctsdr_tools.trial import (
+    Protocol,
+    TrialAborted,
+    TrialError,
+    TrialRunner,
+    Tube,
+    load_protocol,
+)
 
 SIM_MAX_SPEED_MPS = 0.01        # drive_node's and sim_arm's ceiling for a sped-up sim
 

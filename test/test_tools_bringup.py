@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO_ROOT
+
 from ctsdr_tools import bringup as B
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

@@ -7,8 +7,8 @@ import importlib.util
 
 import pytest
 import yaml
-
 from conftest import REPO_ROOT
+
 from ctsdr_tools.bringup import profile_nodes
 
 LAUNCH = REPO_ROOT / 'launch' / 'rig.launch.py'
