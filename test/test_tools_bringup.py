@@ -128,3 +128,25 @@ def test_a_bad_parameter_file_is_a_clear_error_and_a_nonzero_exit(ros_env, tmp_p
     assert result.returncode == B.EXIT_STARTUP, result.stderr
     assert 'shape_node exited with 1 while starting' in result.stderr
     assert 'length_m' in result.stderr
+
+
+@pytest.mark.firmware
+def test_bringup_sim_firmware_runs_the_sketch_under_simavr(ros_env, tmp_path) -> None:
+    from ctsdr_tools.firmware_sim import firmware_missing
+    reason = firmware_missing()
+    if reason is not None:
+        pytest.skip(reason)
+    messages: list[str] = []
+    rig = B.Rig('sim', firmware=True, log_dir=tmp_path / 'logs', env=ros_env,
+                log=messages.append)
+    with rig:
+        assert rig.stage_port == str(tmp_path / 'logs' / 'ttyFIL')
+        assert rig.running['firmware'].process.popen.poll() is None
+        deadline = time.monotonic() + 30.0
+        while 'CONNECTED' not in (tmp_path / 'logs' / 'drive_node.log').read_text():
+            rig.poll()
+            assert time.monotonic() < deadline, rig.running['drive_node'].process.log_tail()
+            time.sleep(0.1)
+    assert rig.stop_order[0] == 'drive_node' and rig.stop_order[-1] == 'bag_recorder'
+    assert any(m.startswith('/drive_node/stop: ') or m.startswith('/drive_node/estop: ')
+               for m in messages), messages
