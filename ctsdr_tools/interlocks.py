@@ -204,11 +204,18 @@ class Interlocks:
         self.track.interrogator_publishers = count
 
     def on_joint_state(self, now_s: float, insertion_speed_mps: float,
-                       drill_speed_rad_s: float) -> None:
+                       drill_speed_rad_s: float, *, stage_not_homed: bool = False) -> None:
+        """One joint_states sample. NaN (a joint missing from the message) counts as moving:
+        unknown is not safe. Except `stage_not_homed`: drive_node leaves the insertion joint
+        out (and reports the drill) until the stage is homed or zeroed. Its position is then
+        unknown, so no deployed shape can exist and the stage can only home or be zeroed;
+        counting that as motion tripped the shape timeout at every start-up and e-stopped
+        the homing. The drill still arms the interlocks."""
         t, c = self.track, self.config
+        if stage_not_homed and math.isnan(insertion_speed_mps):
+            insertion_speed_mps = 0.0
         t.insertion_speed_mps, t.drill_speed_rad_s = insertion_speed_mps, drill_speed_rad_s
         was_active = t.active
-        # NaN (a joint missing from the message) counts as moving: unknown is not safe
         t.active = not (abs(insertion_speed_mps) <= c.arm_insertion_speed_mps
                         and abs(drill_speed_rad_s) <= c.arm_drill_speed_rad_s)
         if t.active or was_active:      # the disarm delay runs from the first still sample

@@ -167,9 +167,12 @@ class SupervisorNode(Node):
         self.interlocks.on_interrogator_state(time.monotonic(), msg.data)
 
     def _on_joint_state(self, msg: JointState) -> None:
+        # drive_node's way of saying "not homed": the drill joint without the insertion joint
+        not_homed = self._insertion_joint not in msg.name and self._drill_joint in msg.name
         self.interlocks.on_joint_state(time.monotonic(),
                                        _joint_velocity(msg, self._insertion_joint),
-                                       _joint_velocity(msg, self._drill_joint))
+                                       _joint_velocity(msg, self._drill_joint),
+                                       stage_not_homed=not_homed)
 
     # -- checking and stopping ----------------------------------------------------------------
     def _check(self) -> None:

@@ -81,6 +81,19 @@ def test_unknown_joint_velocity_arms() -> None:
     assert il.track.active
 
 
+def test_a_not_homed_stage_does_not_arm_but_its_drill_does() -> None:
+    # Before homing drive_node publishes the drill joint only. Counting the missing
+    # insertion as motion tripped the shape timeout at start-up and e-stopped the homing
+    # (no shape can exist before the position is known).
+    il = make()
+    il.on_joint_state(0.0, math.nan, 0.0, stage_not_homed=True)
+    assert not il.track.active
+    il.check(0.0)
+    assert il.check(0.05) is None
+    il.on_joint_state(0.1, math.nan, 33.5, stage_not_homed=True)
+    assert il.track.active                       # the drill spinning arms it all the same
+
+
 def test_always_armed_trips_before_any_shape() -> None:
     il = make(arming=Arming.ALWAYS)
     il.check(0.0)
