@@ -67,12 +67,12 @@ def _summary(times_ms: list[float]) -> tuple[float, float]:
     return summary.median_ms, summary.p95_ms
 
 
-def bench(gauges: int, repeat: int) -> None:
-    meta, frames = make_stream(gauges, 20)
+def measure(gauges: int, repeat: int, messages: int = 20) -> dict:
+    """Parse and receive-path median / p95 [ms] per parser, for `main` and `ctsdr bench`."""
+    meta, frames = make_stream(gauges, messages)
     texts = [f[:f.rindex(b'\r\n')] for f in frames]
-    print(f'\n{gauges} gauges: {len(frames[0]) / 1024:.0f} KiB per message, '
-          f'{len(frames) * repeat} messages per figure')
-    results = {}
+    result: dict = {'gauges': gauges, 'message_bytes': len(frames[0]),
+                    'samples': len(frames) * repeat}
     for name, loads in PARSERS.items():
         parse = _summary(_time_ms(loads, texts, repeat))
         session = OdisiSession(SessionConfig(loads=loads))
@@ -86,13 +86,24 @@ def bench(gauges: int, repeat: int) -> None:
 
         full = _summary(_time_ms(receive, frames, repeat))
         assert session.stats.dropped == 0
-        results[name] = (parse, full)
-        print(f'  {name:14s} parse {parse[0]:7.3f} ms (p95 {parse[1]:7.3f})   '
-              f'receive path {full[0]:7.3f} ms (p95 {full[1]:7.3f})   '
-              f'= {100 * full[0] / FRAME_BUDGET_MS:4.1f} % of a 32 ms frame')
-    std, fast = results['json (stdlib)'], results['orjson']
-    print(f'  orjson speed-up: parse x{std[0][0] / fast[0][0]:.1f}, '
-          f'receive path x{std[1][0] / fast[1][0]:.1f}')
+        result[name] = {'parse_median_ms': parse[0], 'parse_p95_ms': parse[1],
+                        'receive_median_ms': full[0], 'receive_p95_ms': full[1]}
+    return result
+
+
+def bench(gauges: int, repeat: int) -> None:
+    r = measure(gauges, repeat)
+    print(f'\n{gauges} gauges: {r["message_bytes"] / 1024:.0f} KiB per message, '
+          f'{r["samples"]} messages per figure')
+    for name in PARSERS:
+        m = r[name]
+        print(f'  {name:14s} parse {m["parse_median_ms"]:7.3f} ms (p95 {m["parse_p95_ms"]:7.3f})'
+              f'   receive path {m["receive_median_ms"]:7.3f} ms '
+              f'(p95 {m["receive_p95_ms"]:7.3f})   '
+              f'= {100 * m["receive_median_ms"] / FRAME_BUDGET_MS:4.1f} % of a 32 ms frame')
+    std, fast = r['json (stdlib)'], r['orjson']
+    print(f'  orjson speed-up: parse x{std["parse_median_ms"] / fast["parse_median_ms"]:.1f}, '
+          f'receive path x{std["receive_median_ms"] / fast["receive_median_ms"]:.1f}')
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,11 +37,11 @@ def timed(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
     return summary.median_ms, summary.p95_ms
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    parser.add_argument('--repeat', type=int, default=50)
-    args = parser.parse_args(argv)
+def measure(repeat: int = 50, sizes: tuple[int, ...] = SIZES) -> list[dict]:
+    """One row per (gauges, stage): ours and the in-run baseline, median / p95 [ms].
 
+    Used by `ctsdr bench` (ctsdr_tools/bench.py) and by `main` below.
+    """
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Path
@@ -52,10 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(context=context)
     node = rclpy.create_node('ctsdr_shape_bench', context=context)
     publisher = node.create_publisher(Path, 'bench_shape', 10)
-    print(f'{"gauges":>7}  {"what":<16} {"ours median/p95 ms":>20}  '
-          f'{"baseline median/p95 ms":>24}  {"ratio":>7}')
+    rows: list[dict] = []
     try:
-        for n in SIZES:
+        for n in sizes:
             s = np.arange(n) * PITCH_M
             strain = calibration.strain_ue(np.full(n, 1 / 0.039)) + np.random.default_rng(0) \
                 .normal(0, 3, n)
@@ -69,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                 return integrate_forward_euler(kappa, np.full(n, PITCH_M))
 
             shape = ours_reconstruct()
-            repeat = args.repeat if n < 10_000 else max(5, args.repeat // 10)
+            count = repeat if n < 10_000 else max(5, repeat // 10)
 
             def ours_publish() -> None:
                 publisher.publish(serialize_planar_path(
@@ -88,16 +87,34 @@ def main(argv: list[str] | None = None) -> int:
                     path.poses.append(pose)
                 publisher.publish(path)
 
-            for what, ours, baseline in (('reconstruction', ours_reconstruct, euler_reconstruct),
-                                         ('Path publish', ours_publish, naive_publish)):
-                mine = timed(ours, repeat)
-                base = timed(baseline, repeat)
-                print(f'{n:>7}  {what:<16} {mine[0]:>9.3f} / {mine[1]:>8.3f}  '
-                      f'{base[0]:>11.3f} / {base[1]:>10.3f}  {base[0] / mine[0]:>6.1f}x',
-                      flush=True)
+            for what, ours, baseline, ours_name, base_name in (
+                    ('reconstruction', ours_reconstruct, euler_reconstruct,
+                     'exact arcs (numpy)', "paper's forward-Euler loop"),
+                    ('Path publish', ours_publish, naive_publish,
+                     'numpy CDR bytes', 'PoseStamped per pose')):
+                mine = timed(ours, count)
+                base = timed(baseline, count)
+                rows.append({'gauges': n, 'stage': what, 'ours': ours_name,
+                             'baseline': base_name, 'ours_median_ms': mine[0],
+                             'ours_p95_ms': mine[1], 'baseline_median_ms': base[0],
+                             'baseline_p95_ms': base[1], 'samples': count})
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--repeat', type=int, default=50)
+    args = parser.parse_args(argv)
+    print(f'{"gauges":>7}  {"what":<16} {"ours median/p95 ms":>20}  '
+          f'{"baseline median/p95 ms":>24}  {"ratio":>7}')
+    for r in measure(args.repeat):
+        print(f'{r["gauges"]:>7}  {r["stage"]:<16} {r["ours_median_ms"]:>9.3f} / '
+              f'{r["ours_p95_ms"]:>8.3f}  {r["baseline_median_ms"]:>11.3f} / '
+              f'{r["baseline_p95_ms"]:>10.3f}  '
+              f'{r["baseline_median_ms"] / r["ours_median_ms"]:>6.1f}x', flush=True)
     print('frame period at 31.25 Hz: 32.000 ms')
     return 0
 

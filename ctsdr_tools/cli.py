@@ -35,6 +35,9 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
                '--in-situ BAG...: correct it from free-bending trial bags'),
     Subcommand('import-odisi', 'ctsdr_tools.import_odisi',
                'convert an ODiSI export (.tsv) into a rosbag2 bag of strain messages'),
+    Subcommand('bench', 'ctsdr_tools.bench',
+               'measure per-stage, end-to-end (against the chain floor), rate, CPU and serial '
+               'figures; Markdown table, --json FILE'),
     # ctsdr_bag verbs (README "Recorder, player and bag tools")
     Subcommand('bag', 'ctsdr_bag.verbs.bag', 'bag info (topics, rates, gaps, trial data) and '
                'bag recover (after a killed recorder)'),

@@ -1,0 +1,396 @@
+"""`ctsdr bench`: the suite's speed in one run, as a Markdown table (and JSON).
+
+    ctsdr bench [--quick] [--json FILE] [--soak MINUTES]
+
+Measures, on this machine, each figure next to a baseline measured in the same run
+(absolute times on a shared machine are not stable; ratios are):
+
+- per-stage costs at 70, 460 and 25,800 gauges (ctsdr_shape.bench, ctsdr_interrogator.bench):
+  reconstruction (exact arcs vs the paper's forward-Euler loop), Path publishing (numpy CDR
+  bytes vs one PoseStamped per pose), JSON parse and the whole receive path (orjson vs the
+  stdlib json);
+- end to end (ctsdr_tools.bench_chain): an independent ODiSI peer -> odisi_node -> shape_node
+  -> a subscriber in another process, p50 / p99 / max, against the chain floor (the same
+  processes and transports doing no processing), at 460 and 25,800 gauges, 31.25 Hz;
+- the highest rate at 460 gauges with no frame lost (250, 500, 1000 Hz);
+- CPU per node (share of one core, /proc/<pid>/stat) at 31.25 Hz;
+- the serial round trip of one framed command against sim_stage, and against the firmware
+  under simavr when the AVR toolchain and simavr are installed;
+- `--soak MINUTES`: 25,800 gauges at 31.25 Hz for that long: drops, memory growth per node,
+  p99 of the first and the last minute.
+
+`--quick` (under a minute, small samples: the figures are rough) is the test suite's smoke
+test; the full run takes about five minutes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ctsdr_tools.bench_chain import OdisiPeer, cpu_s, rss_bytes
+
+POSES = 70                       # 45 mm deployed at 0.65 mm pitch, as in the issue
+INSERTION_M = 0.045
+CHAIN_GOALS = {460: 1.5, 25_800: 2.0}   # p99 end-to-end / p99 floor
+
+
+@dataclass
+class Phase:
+    rate_hz: float
+    seconds: float
+    sent: int = 0
+    achieved_hz: float = 0.0
+    latencies_ms: list[float] = field(default_factory=list)
+    stamps_ns: list[int] = field(default_factory=list)
+    cpu_share: dict[str, float] = field(default_factory=dict)
+    rss_start: dict[str, int] = field(default_factory=dict)
+    rss_end: dict[str, int] = field(default_factory=dict)
+    window_ns: tuple[int, int] = (0, 0)
+
+    @property
+    def received(self) -> int:
+        return len(self.latencies_ms)
+
+    @property
+    def lost(self) -> int:
+        return self.sent - self.received
+
+    def percentiles(self) -> dict[str, float]:
+        if not self.latencies_ms:
+            return {'p50_ms': math.nan, 'p99_ms': math.nan, 'max_ms': math.nan}
+        a = np.asarray(self.latencies_ms)
+        return {'p50_ms': float(np.percentile(a, 50)), 'p99_ms': float(np.percentile(a, 99)),
+                'max_ms': float(a.max())}
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                ROS_DOMAIN_ID=str(random.randint(1, 100)))
+
+
+def _commands(kind: str, port: int, gauges: int) -> dict[str, list[str]]:
+    py = [sys.executable, '-m']
+    if kind == 'chain':
+        return {
+            'odisi_node': py + ['ctsdr_interrogator.odisi_node', '--ros-args',
+                                '-p', f'port:={port}', '--log-level', 'warn'],
+            'shape_node': py + ['ctsdr_shape.shape_node', '--ros-args',
+                                '-p', 'insertion_source:=fixed',
+                                '-p', f'fixed_insertion_m:={INSERTION_M}',
+                                '--log-level', 'warn']}
+    return {'floor_odisi': py + ['ctsdr_tools.bench_chain', 'floor-odisi', '--port', str(port),
+                                 '--gauges', str(gauges)],
+            'floor_shape': py + ['ctsdr_tools.bench_chain', 'floor-shape',
+                                 '--poses', str(POSES)]}
+
+
+def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float) -> list[Phase]:
+    """One set of processes (`chain` or `floor`), then each phase streamed in turn.
+
+    Latencies come from the subscriber's (stamp, receive time) pairs; a phase owns the
+    frames whose send time falls inside it, so phases share processes without mixing.
+    """
+    env = _env()
+    peer = OdisiPeer(gauges)
+    procs: dict[str, subprocess.Popen] = {}
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-') as tmp:
+        out = Path(tmp) / 'sub.json'
+        try:
+            procs['subscriber'] = subprocess.Popen(
+                [sys.executable, '-m', 'ctsdr_tools.bench_chain', 'sub', '--topic', 'shape',
+                 '--out', str(out)], env=env, stdout=subprocess.DEVNULL)
+            for name, cmd in _commands(kind, peer.port, gauges).items():
+                procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
+            if not peer.wait_connected(60.0):
+                raise RuntimeError(f'{kind}: the relay never connected to the ODiSI peer')
+            # stream until the first shape arrives (discovery, imports), then warm up
+            deadline = time.monotonic() + 60.0
+            while not out.with_suffix('.ready').exists():
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f'{kind}: no shape reached the subscriber in 60 s')
+                peer.stream(phases[0].rate_hz, 0.5)
+            peer.stream(phases[0].rate_hz, warmup_s)
+            nodes = [n for n in procs if n != 'subscriber']
+            for phase in phases:
+                time.sleep(0.3)
+                cpu0 = {n: cpu_s(procs[n].pid) for n in nodes}
+                phase.rss_start = {n: rss_bytes(procs[n].pid) for n in nodes}
+                first = len(peer.sent_ns)
+                t0 = time.monotonic()
+                phase.sent, phase.achieved_hz = peer.stream(phase.rate_hz, phase.seconds)
+                elapsed = time.monotonic() - t0
+                phase.cpu_share = {n: (cpu_s(procs[n].pid) - cpu0[n]) / elapsed for n in nodes}
+                phase.rss_end = {n: rss_bytes(procs[n].pid) for n in nodes}
+                stamps = peer.sent_ns[first:]
+                phase.window_ns = (stamps[0], stamps[-1])
+            time.sleep(1.0)          # in flight
+            procs['subscriber'].send_signal(signal.SIGINT)
+            procs['subscriber'].wait(30)
+            rows = json.loads(out.read_text()) if out.exists() else []
+        finally:
+            for proc in procs.values():
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+            for proc in procs.values():
+                try:
+                    proc.wait(15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            peer.close()
+    sent = peer.sent_ns
+    for stamp, received_ns in rows:
+        if kind == 'floor':            # the relay stamped its n-th frame n
+            stamp = sent[stamp] if stamp < len(sent) else None
+            if stamp is None:
+                continue               # a metadata frame relayed
+        for phase in phases:
+            if phase.window_ns[0] <= stamp <= phase.window_ns[1]:
+                phase.latencies_ms.append((received_ns - stamp) * 1e-6)
+                phase.stamps_ns.append(stamp)
+                break
+    return phases
+
+
+def serial_round_trip(count: int) -> list[dict]:
+    """HB frame -> ok against sim_stage, and the firmware under simavr if it can run here."""
+    from ctsdr_drive.device_model import Physical
+    from ctsdr_drive.link import DriveLink
+    from ctsdr_drive.sim_stage import SimStage
+
+    def measure(port: str) -> list[float]:
+        link = DriveLink(port, on_event=lambda e: None)
+        link.open()
+        try:
+            link.handshake()
+            out = []
+            for _ in range(count):
+                t0 = time.perf_counter()
+                link.command('HB')
+                out.append((time.perf_counter() - t0) * 1e3)
+            return out
+        finally:
+            link.close()
+
+    def row(name: str, times: list[float] | None, note: str = '') -> dict:
+        if not times:
+            return {'backend': name, 'median_ms': math.nan, 'p95_ms': math.nan,
+                    'max_ms': math.nan, 'samples': 0, 'note': note}
+        a = np.asarray(times)
+        return {'backend': name, 'median_ms': float(np.median(a)),
+                'p95_ms': float(np.percentile(a, 95)), 'max_ms': float(a.max()),
+                'samples': len(times), 'note': note}
+
+    sim = SimStage(physical=Physical(start_steps=2000))
+    try:
+        rows = [row('sim_stage (pty)', measure(sim.port))]
+    finally:
+        sim.close()
+    test_dir = Path(__file__).resolve().parents[1] / 'test'
+    try:
+        sys.path.insert(0, str(test_dir))
+        from drive_backends import FirmwareBackend, cached_firmware_build, firmware_missing
+    except ImportError:
+        rows.append(row('firmware under simavr', None, 'skipped: test/drive_backends.py absent '
+                        '(run from a source checkout)'))
+        return rows
+    reason = firmware_missing()
+    if reason:
+        rows.append(row('firmware under simavr', None, f'skipped: {reason}'))
+        return rows
+    backend = FirmwareBackend(cached_firmware_build())
+    try:
+        rows.append(row('firmware under simavr', measure(backend.port),
+                        'wall clock; simavr runs slower than real time'))
+    finally:
+        backend.close()
+    return rows
+
+
+# -- the run ---------------------------------------------------------------------------------
+
+def measure_all(quick: bool, soak_minutes: float, log) -> dict:
+    from ctsdr_interrogator import bench as ibench
+    from ctsdr_shape import bench as sbench
+    result: dict = {'date_utc': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
+                    'machine': _machine(), 'quick': quick}
+    log('per-stage costs ...')
+    result['stages'] = sbench.measure(repeat=5 if quick else 50)
+    result['receive'] = [ibench.measure(g, 1 if quick else 5, 5 if quick else 20)
+                         for g in (70, 460, 25_800)]
+    seconds = 3.0 if quick else 30.0
+    rate_s = 2.0 if quick else 10.0
+    rates = (250.0, 1000.0) if quick else (250.0, 500.0, 1000.0)
+    chain: dict = {}
+    for gauges in (460, 25_800):
+        for kind in ('floor', 'chain'):
+            log(f'end to end: {kind}, {gauges} gauges ...')
+            phases = [Phase(31.25, seconds)]
+            if gauges == 460 and kind == 'chain':
+                phases += [Phase(r, rate_s) for r in rates]
+            run_chain(kind, gauges, phases, warmup_s=2.0 if quick else 3.0)
+            chain[(kind, gauges)] = phases
+    result['end_to_end'] = []
+    for gauges in (460, 25_800):
+        floor, mine = chain[('floor', gauges)][0], chain[('chain', gauges)][0]
+        result['end_to_end'].append({
+            'gauges': gauges, 'rate_hz': 31.25, 'chain': mine.percentiles(),
+            'floor': floor.percentiles(), 'chain_lost': mine.lost, 'floor_lost': floor.lost,
+            'sent': mine.sent, 'goal_ratio': CHAIN_GOALS[gauges],
+            'cpu_share': {**mine.cpu_share, **floor.cpu_share}})
+    result['rates'] = [{'gauges': 460, 'rate_hz': p.rate_hz, 'seconds': p.seconds,
+                        'achieved_hz': p.achieved_hz, 'sent': p.sent, 'received': p.received,
+                        'lost': p.lost, **p.percentiles(), 'cpu_share': p.cpu_share}
+                       for p in chain[('chain', 460)][1:]]
+    log('serial round trip ...')
+    result['serial'] = serial_round_trip(50 if quick else 300)
+    if soak_minutes > 0:
+        log(f'soak: {soak_minutes} min at 25,800 gauges, 31.25 Hz ...')
+        result['soak'] = soak(soak_minutes)
+    return result
+
+
+def soak(minutes: float) -> dict:
+    phase = run_chain('chain', 25_800, [Phase(31.25, minutes * 60.0)], warmup_s=3.0)[0]
+    stamps = np.asarray(phase.stamps_ns)
+    lat = np.asarray(phase.latencies_ms)
+    start = phase.window_ns[0]
+    minute = ((stamps - start) // 60_000_000_000).astype(int) if len(stamps) else stamps
+    per_minute = [float(np.percentile(lat[minute == m], 99))
+                  for m in range(int(minute.max()) + 1 if len(minute) else 0)
+                  if np.any(minute == m)]
+    return {'minutes': minutes, 'sent': phase.sent, 'lost': phase.lost,
+            'p99_per_minute_ms': per_minute,
+            'last_over_first_p99': per_minute[-1] / per_minute[0] if per_minute else math.nan,
+            'rss_growth_mb': {n: (phase.rss_end[n] - phase.rss_start[n]) / 1e6
+                              for n in phase.rss_end},
+            'cpu_share': phase.cpu_share, **phase.percentiles()}
+
+
+def _machine() -> str:
+    model = ''
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                model = line.split(':', 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f'{model or "unknown CPU"}, {os.cpu_count()} cores visible, Python ' \
+           f'{sys.version.split()[0]}'
+
+
+# -- the table -------------------------------------------------------------------------------
+
+def _f(x: float, digits: int = 2) -> str:
+    return 'n/a' if x is None or (isinstance(x, float) and math.isnan(x)) else f'{x:.{digits}f}'
+
+
+def markdown(r: dict) -> str:
+    out = [f'ctsdr bench{" --quick (rough figures)" if r["quick"] else ""}: {r["date_utc"]}, '
+           f'{r["machine"]}', '', '### Per-stage costs (median / p95 ms, baseline in the same run)',
+           '', '| gauges | stage | ours | ours ms | baseline | baseline ms | speed-up |',
+           '|---|---|---|---|---|---|---|']
+    rows = [(s['gauges'], s['stage'], s['ours'], s['ours_median_ms'], s['ours_p95_ms'],
+             s['baseline'], s['baseline_median_ms'], s['baseline_p95_ms'])
+            for s in r['stages']]
+    for m in r['receive']:
+        std, fast = m['json (stdlib)'], m['orjson']
+        rows.append((m['gauges'], f'JSON parse ({m["message_bytes"] / 1024:.0f} KiB)', 'orjson',
+                     fast['parse_median_ms'], fast['parse_p95_ms'], 'json (stdlib)',
+                     std['parse_median_ms'], std['parse_p95_ms']))
+        rows.append((m['gauges'], 'receive path (frame, CRC, parse, PointCloud2)', 'orjson',
+                     fast['receive_median_ms'], fast['receive_p95_ms'], 'json (stdlib)',
+                     std['receive_median_ms'], std['receive_p95_ms']))
+    for g, stage, ours, om, op, base, bm, bp in sorted(rows, key=lambda x: x[0]):
+        out.append(f'| {g:,} | {stage} | {ours} | {_f(om, 3)} / {_f(op, 3)} | {base} | '
+                   f'{_f(bm, 3)} / {_f(bp, 3)} | {_f(bm / om, 1)}x |')
+    out += ['', '### End to end at 31.25 Hz: ODiSI peer -> odisi_node -> shape_node -> '
+            'subscriber (ms)', '',
+            '| gauges | chain p50 / p99 / max | chain floor p50 / p99 / max | p99 ratio | goal | '
+            'frames sent / lost (chain, floor) |', '|---|---|---|---|---|---|']
+    for e in r['end_to_end']:
+        c, f = e['chain'], e['floor']
+        ratio = c['p99_ms'] / f['p99_ms']
+        verdict = 'met' if ratio <= e['goal_ratio'] else 'missed'
+        out.append(f'| {e["gauges"]:,} | {_f(c["p50_ms"])} / {_f(c["p99_ms"])} / '
+                   f'{_f(c["max_ms"])} | {_f(f["p50_ms"])} / {_f(f["p99_ms"])} / '
+                   f'{_f(f["max_ms"])} | {_f(ratio)}x | <= {e["goal_ratio"]}x ({verdict}) | '
+                   f'{e["sent"]} / {e["chain_lost"]}, {e["floor_lost"]} |')
+    out += ['', '### CPU per node at 31.25 Hz (share of one core)', '',
+            '| gauges | odisi_node | shape_node | floor: odisi relay | floor: shape relay | '
+            'goal |', '|---|---|---|---|---|---|']
+    for e in r['end_to_end']:
+        cpu = e['cpu_share']
+        goal = ('odisi_node < 25 %, shape_node < 10 %' if e['gauges'] == 25_800 else '')
+        out.append(f'| {e["gauges"]:,} | {_f(100 * cpu["odisi_node"], 1)} % | '
+                   f'{_f(100 * cpu["shape_node"], 1)} % | {_f(100 * cpu["floor_odisi"], 1)} % | '
+                   f'{_f(100 * cpu["floor_shape"], 1)} % | {goal} |')
+    out += ['', '### Sustained rate at 460 gauges (end to end, no frame may be lost)', '',
+            '| rate asked | achieved | seconds | sent | received | lost | p50 / p99 ms | '
+            'CPU odisi_node / shape_node |', '|---|---|---|---|---|---|---|---|']
+    for p in r['rates']:
+        out.append(f'| {p["rate_hz"]:.0f} Hz | {p["achieved_hz"]:.0f} Hz | {p["seconds"]:.0f} | '
+                   f'{p["sent"]} | {p["received"]} | {p["lost"]} | {_f(p["p50_ms"])} / '
+                   f'{_f(p["p99_ms"])} | {_f(100 * p["cpu_share"]["odisi_node"], 0)} % / '
+                   f'{_f(100 * p["cpu_share"]["shape_node"], 0)} % |')
+    out += ['', '### Serial round trip (one HB frame -> ok, ms)', '',
+            '| back end | median | p95 | max | samples | note |', '|---|---|---|---|---|---|']
+    for s in r['serial']:
+        out.append(f'| {s["backend"]} | {_f(s["median_ms"])} | {_f(s["p95_ms"])} | '
+                   f'{_f(s["max_ms"])} | {s["samples"]} | {s["note"]} |')
+    if 'soak' in r:
+        s = r['soak']
+        out += ['', f'### Soak: 25,800 gauges at 31.25 Hz for {s["minutes"]:g} min', '',
+                '| sent | lost | p50 / p99 / max ms | p99 last / first minute | '
+                'RSS growth odisi_node / shape_node | CPU odisi_node / shape_node |',
+                '|---|---|---|---|---|---|',
+                f'| {s["sent"]} | {s["lost"]} | {_f(s["p50_ms"])} / {_f(s["p99_ms"])} / '
+                f'{_f(s["max_ms"])} | {_f(s["last_over_first_p99"])}x | '
+                f'{_f(s["rss_growth_mb"]["odisi_node"], 1)} / '
+                f'{_f(s["rss_growth_mb"]["shape_node"], 1)} MB | '
+                f'{_f(100 * s["cpu_share"]["odisi_node"], 1)} % / '
+                f'{_f(100 * s["cpu_share"]["shape_node"], 1)} % |']
+    return '\n'.join(out) + '\n'
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--quick', action='store_true',
+                        help='under a minute, small samples (the smoke test; rough figures)')
+    parser.add_argument('--json', type=Path, metavar='FILE', help='also write the figures as JSON')
+    parser.add_argument('--soak', type=float, default=0.0, metavar='MINUTES',
+                        help='also run 25,800 gauges at 31.25 Hz for this long')
+
+
+def run(args: argparse.Namespace) -> int:
+    def log(text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    result = measure_all(args.quick, args.soak, log)
+    print(markdown(result), end='')
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=1, allow_nan=False
+                                        if _finite(result) else True))
+    return 0
+
+
+def _finite(obj) -> bool:
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return all(_finite(v) for v in obj)
+    return True

@@ -1,0 +1,69 @@
+"""`ctsdr bench --quick` as a smoke test: every row is there and every figure is a number.
+
+No timing thresholds (a loaded 2-core CI box): the figures themselves belong to the
+benchmark's output, not to pass/fail. What can fail here: a stage, the chain, the floor,
+a rate phase or the serial link that measures nothing (NaN, zero, a missing row).
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope='module')
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp('bench') / 'bench.json'
+    proc = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'bench', '--quick',
+                           '--json', str(out)], capture_output=True, text=True, timeout=230)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout, json.loads(out.read_text())
+
+
+def test_table_has_every_section_and_row(quick):
+    table, _ = quick
+    for heading in ('### Per-stage costs', '### End to end at 31.25 Hz', '### CPU per node',
+                    '### Sustained rate at 460 gauges', '### Serial round trip'):
+        assert heading in table
+    for gauges in ('| 70 |', '| 460 |', '| 25,800 |'):
+        rows = [line for line in table.splitlines() if line.startswith(gauges)]
+        stages = {line.split('|')[2].strip().split(' (')[0] for line in rows}
+        assert {'reconstruction', 'Path publish', 'JSON parse', 'receive path'} <= stages
+    assert '| 250 Hz |' in table and '| 1000 Hz |' in table
+    assert '| sim_stage (pty) |' in table and '| firmware under simavr |' in table
+
+
+def test_figures_are_finite_and_positive(quick):
+    _, r = quick
+    assert len(r['stages']) == 6   # 3 sizes x (reconstruction, Path publish)
+    for s in r['stages']:
+        for key in ('ours_median_ms', 'ours_p95_ms', 'baseline_median_ms', 'baseline_p95_ms'):
+            assert _positive(s[key]), (s, key)
+    for m in r['receive']:
+        for parser in ('json (stdlib)', 'orjson'):
+            assert all(_positive(v) for v in m[parser].values()), m
+    assert [e['gauges'] for e in r['end_to_end']] == [460, 25_800]
+    for e in r['end_to_end']:
+        for side in ('chain', 'floor'):
+            assert all(_positive(v) for v in e[side].values()), e
+        assert e['sent'] > 0
+        assert set(e['cpu_share']) == {'odisi_node', 'shape_node', 'floor_odisi',
+                                       'floor_shape'}
+        assert all(_positive(v) for v in e['cpu_share'].values()), e
+    for p in r['rates']:
+        assert p['sent'] > 0 and p['received'] > 0 and _positive(p['achieved_hz']), p
+        assert _positive(p['p99_ms']), p
+    sim = r['serial'][0]
+    assert sim['backend'].startswith('sim_stage') and _positive(sim['median_ms'])
+    firmware = r['serial'][1]
+    if not firmware['note'].startswith('skipped'):
+        assert _positive(firmware['median_ms']), firmware
