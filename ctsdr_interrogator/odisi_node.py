@@ -215,9 +215,10 @@ class OdisiNode(Node):
                 detail = last_drop.partition(': ')[2] if last_drop.startswith(reason) else ''
                 for _ in range(count):
                     self.health.refused(reason, detail)
+            now_ns = time.time_ns()   # age: wall clock at publish minus the instrument's stamp
             for event in events:
                 if isinstance(event, StrainEvent):
-                    self.health.accepted(latency_s)
+                    self.health.accepted(latency_s, age_s=(now_ns - event.frame.stamp_ns) * 1e-9)
         except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
             if not self.context.ok():
                 return  # shutting down: the context went away under a publish

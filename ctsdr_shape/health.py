@@ -27,6 +27,15 @@ The keys this task writes:
 | `accepted total`, `refused total` | since start |
 | `last refusal` | reason and detail of the latest refusal, or `none` |
 | `latency mean [ms]`, `latency p95 [ms]`, `latency max [ms]` | accepted frames of the window |
+| `age mean [ms]`, `age p95 [ms]`, `age max [ms]` | accepted frames of the window that said their age |
+| `age clock` | `agrees`, or `disagrees` when an age is below -`AGE_FUTURE_S` or above `AGE_PLAUSIBLE_S` |
+
+Latency is the node's own processing time (input to output). Age is how old the data is
+when the node publishes it: the node's wall clock at publish minus the header stamp, which
+is the instrument's acquisition time. That needs the instrument's clock and the node's
+to agree (NTP/PTP on the lab network); when an age is negative (data from the future) or
+older than any live chain could make it (a replayed bag, an unsynchronised instrument),
+`age clock` says `disagrees` and the age figures measure the clock offset, not the chain.
 """
 from __future__ import annotations
 
@@ -91,10 +100,15 @@ def worst(*levels: Level) -> Level:
     return Level(max(levels))
 
 
+AGE_FUTURE_S = 0.002      # a stamp this far ahead of the node's clock: the clocks disagree
+AGE_PLAUSIBLE_S = 10.0    # older than this at publish: replayed or unsynchronised, not live
+
+
 class _Event(NamedTuple):
     t_s: float
     refused: bool
     latency_s: float
+    age_s: float = math.nan
 
 
 class FrameHealth:
@@ -121,11 +135,14 @@ class FrameHealth:
         self.refused_total = 0
         self._last_refusal = ''
 
-    def accepted(self, latency_s: float | None = None, *, now: float | None = None) -> None:
-        """One frame went through; `latency_s` is how long it took (input to output)."""
+    def accepted(self, latency_s: float | None = None, *, age_s: float | None = None,
+                 now: float | None = None) -> None:
+        """One frame went through; `latency_s` is how long it took (input to output),
+        `age_s` how old its data was at publish (wall clock minus header stamp)."""
         t = self._clock() if now is None else now
         with self._lock:
-            self._events.append(_Event(t, False, math.nan if latency_s is None else latency_s))
+            self._events.append(_Event(t, False, math.nan if latency_s is None else latency_s,
+                                       math.nan if age_s is None else float(age_s)))
             self._last_s = t
             self.accepted_total += 1
 
@@ -181,4 +198,13 @@ class FrameHealth:
             values['latency mean [ms]'] = f'{latency.mean_ms:.3f}'
             values['latency p95 [ms]'] = f'{latency.p95_ms:.3f}'
             values['latency max [ms]'] = f'{latency.max_ms:.3f}'
+        ages = [e.age_s for e in events if not e.refused and not math.isnan(e.age_s)]
+        if ages:
+            # summarize_ms sorts, so negative ages (clock disagreement) summarise too
+            age = summarize_ms(ages)
+            values['age mean [ms]'] = f'{age.mean_ms:.3f}'
+            values['age p95 [ms]'] = f'{age.p95_ms:.3f}'
+            values['age max [ms]'] = f'{age.max_ms:.3f}'
+            agrees = min(ages) >= -AGE_FUTURE_S and max(ages) <= AGE_PLAUSIBLE_S
+            values['age clock'] = 'agrees' if agrees else 'disagrees'
         return HealthReport(level, message, values)

@@ -210,7 +210,9 @@ class ShapeNode(Node):
         refusal = output.refusal   # the strain's own problem first
         if refusal is None:
             # Whole callback, publishing included: this is what must fit in a frame period.
-            self.health.accepted(time.perf_counter() - started)
+            # age: wall clock at publish minus the acquisition stamp (the instrument's clock)
+            self.health.accepted(time.perf_counter() - started,
+                                 age_s=(time.time_ns() - frame.stamp_ns) * 1e-9)
         else:
             self.health.refused(*refusal)
 

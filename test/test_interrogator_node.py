@@ -139,6 +139,8 @@ def test_node_publishes_what_the_mock_sent(ros):
         assert diag['_level'] == 0 and diag['dropped'] == '0'
         assert diag['checksum mismatches'] == '0' and int(diag['checksum checked']) > 10
         assert 'parse time p95 [ms]' in diag and 'latency p95 [ms]' in diag
+        # the mock stamps in this host's wall clock: the age of published strain is live
+        assert diag['age clock'] == 'agrees' and 0.0 <= float(diag['age p95 [ms]']) < 10_000
         from ctsdr_shape.health import KEY_PATTERN
         assert [k for k in diag if not k.startswith('_') and not KEY_PATTERN.match(k)] == []
     finally:

@@ -79,6 +79,28 @@ def test_rate_and_latency_over_the_window():
     assert v['window [s]'] == '2'
 
 
+def test_age_of_published_data_and_whether_the_clocks_agree():
+    h, clock = health(window_s=2.0)
+    h.accepted(0.001)                     # a node that does not know the age: no age keys
+    assert 'age p95 [ms]' not in h.report().values
+    for i in range(20):
+        clock.t += 0.03
+        h.accepted(0.001, age_s=0.002 + 0.001 * (i % 5))
+    v = h.report().values
+    assert float(v['age max [ms]']) == pytest.approx(6.0)
+    assert float(v['age mean [ms]']) == pytest.approx(4.0)
+    assert v['age clock'] == 'agrees'
+    for key in v:
+        assert KEY_PATTERN.match(key), key
+    h.accepted(0.001, age_s=-0.5)         # a stamp from the future: clocks disagree
+    assert h.report().values['age clock'] == 'disagrees'
+    clock.t += 5.0                        # aged out; a replayed bag's hour-old stamp
+    h.accepted(0.001, age_s=3600.0)
+    v = h.report().values
+    assert v['age clock'] == 'disagrees'
+    assert float(v['age max [ms]']) == pytest.approx(3.6e6)
+
+
 def test_the_rate_counts_from_start_until_a_full_window_passed():
     h, clock = health(window_s=5.0)
     for _ in range(10):

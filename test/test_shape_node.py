@@ -231,4 +231,7 @@ def test_diagnostics_say_error_when_every_frame_is_refused_and_warn_when_some_ar
     assert peer.wait(lambda: peer.level() == 1 and peer.diagnostic_value('shapes published')
                      == '1'), 'some refused did not become WARN'
     assert '10 of 11 strain frames' in peer.last_status().message
+    # its data is a year old at publish (a 2025 stamp): the age is shown and flagged
+    assert peer.diagnostic_value('age clock') == 'disagrees'
+    assert float(peer.diagnostic_value('age p95 [ms]')) > 1e9
     peer.node.destroy_node()
