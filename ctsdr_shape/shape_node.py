@@ -205,7 +205,9 @@ class ShapeNode(Node):
             self._last_deployed = (result.insertion_m, result.deployed_m)
             if result.errors is not None:
                 self._last_errors = (result.errors.tip_error_m, result.errors.shape_error_m)
-            self._marker_pub.publish(self._markers(frame.stamp_ns, result.shape))
+            # ~20 % of the callback at 460 gauges (rclpy Point objects): only when watched
+            if self._marker_pub.get_subscription_count():
+                self._marker_pub.publish(self._markers(frame.stamp_ns, result.shape))
         self._log_refusals(output)
         refusal = output.refusal   # the strain's own problem first
         if refusal is None:

@@ -80,8 +80,9 @@ def _env() -> dict[str, str]:
                 ROS_DOMAIN_ID=str(random.randint(1, 100)))
 
 
-def _commands(kind: str, port: int, gauges: int) -> dict[str, list[str]]:
-    py = [sys.executable, '-m']
+def _commands(kind: str, port: int, gauges: int, rt_priority: int = 0) -> dict[str, list[str]]:
+    # chrt -f: SCHED_FIFO for every thread of the node (rclpy executor, TCP reader, DDS)
+    py = (['chrt', '-f', str(rt_priority)] if rt_priority else []) + [sys.executable, '-m']
     if kind == 'chain':
         return {
             'odisi_node': py + ['ctsdr_interrogator.odisi_node', '--ros-args',
@@ -96,7 +97,8 @@ def _commands(kind: str, port: int, gauges: int) -> dict[str, list[str]]:
                                  '--poses', str(POSES)]}
 
 
-def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float) -> list[Phase]:
+def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
+              rt_priority: int = 0, load: int = 0) -> list[Phase]:
     """One set of processes (`chain` or `floor`), then each phase streamed in turn.
 
     Latencies come from the subscriber's (stamp, receive time) pairs; a phase owns the
@@ -111,8 +113,11 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float) -
             procs['subscriber'] = subprocess.Popen(
                 [sys.executable, '-m', 'ctsdr_tools.bench_chain', 'sub', '--topic', 'shape',
                  '--out', str(out)], env=env, stdout=subprocess.DEVNULL)
-            for name, cmd in _commands(kind, peer.port, gauges).items():
+            for name, cmd in _commands(kind, peer.port, gauges, rt_priority).items():
                 procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
+            for i in range(load):       # busy loops competing for the cores
+                procs[f'load{i}'] = subprocess.Popen(
+                    [sys.executable, '-c', 'while True: pass'], stdout=subprocess.DEVNULL)
             if not peer.wait_connected(60.0):
                 raise RuntimeError(f'{kind}: the relay never connected to the ODiSI peer')
             # stream until the first shape arrives (discovery, imports), then warm up
@@ -122,7 +127,7 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float) -
                     raise RuntimeError(f'{kind}: no shape reached the subscriber in 60 s')
                 peer.stream(phases[0].rate_hz, 0.5)
             peer.stream(phases[0].rate_hz, warmup_s)
-            nodes = [n for n in procs if n != 'subscriber']
+            nodes = [n for n in procs if n != 'subscriber' and not n.startswith('load')]
             for phase in phases:
                 time.sleep(0.3)
                 cpu0 = {n: cpu_s(procs[n].pid) for n in nodes}
@@ -135,6 +140,8 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float) -
                 phase.rss_end = {n: rss_bytes(procs[n].pid) for n in nodes}
                 stamps = peer.sent_ns[first:]
                 phase.window_ns = (stamps[0], stamps[-1])
+            for i in range(load):
+                procs[f'load{i}'].kill()
             time.sleep(1.0)          # in flight
             procs['subscriber'].send_signal(signal.SIGINT)
             procs['subscriber'].wait(30)
@@ -221,7 +228,8 @@ def serial_round_trip(count: int) -> list[dict]:
 
 # -- the run ---------------------------------------------------------------------------------
 
-def measure_all(quick: bool, soak_minutes: float, log) -> dict:
+def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
+                rt_load: int = 2) -> dict:
     from ctsdr_interrogator import bench as ibench
     from ctsdr_shape import bench as sbench
     result: dict = {'date_utc': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
@@ -256,6 +264,9 @@ def measure_all(quick: bool, soak_minutes: float, log) -> dict:
                        for p in chain[('chain', 460)][1:]]
     log('serial round trip ...')
     result['serial'] = serial_round_trip(50 if quick else 300)
+    if rt_priority:
+        log(f'real-time priority under load: {rt_load} busy loops ...')
+        result['rt_effect'] = rt_effect(rt_priority, rt_load, 5.0 if quick else 20.0)
     if soak_minutes > 0:
         log(f'soak: {soak_minutes} min at 25,800 gauges, 31.25 Hz ...')
         result['soak'] = soak(soak_minutes)
@@ -277,6 +288,18 @@ def soak(minutes: float) -> dict:
             'rss_growth_mb': {n: (phase.rss_end[n] - phase.rss_start[n]) / 1e6
                               for n in phase.rss_end},
             'cpu_share': phase.cpu_share, **phase.percentiles()}
+
+
+def rt_effect(priority: int, load: int, seconds: float) -> list[dict]:
+    """460 gauges at 31.25 Hz with `load` busy loops: nodes at normal priority vs SCHED_FIFO."""
+    rows = []
+    for label, prio in (('SCHED_OTHER (default)', 0), (f'SCHED_FIFO {priority} (chrt -f)',
+                                                       priority)):
+        phase = run_chain('chain', 460, [Phase(31.25, seconds)], warmup_s=2.0,
+                          rt_priority=prio, load=load)[0]
+        rows.append({'policy': label, 'load': load, 'sent': phase.sent, 'lost': phase.lost,
+                     **phase.percentiles()})
+    return rows
 
 
 def _machine() -> str:
@@ -351,6 +374,13 @@ def markdown(r: dict) -> str:
     for s in r['serial']:
         out.append(f'| {s["backend"]} | {_f(s["median_ms"])} | {_f(s["p95_ms"])} | '
                    f'{_f(s["max_ms"])} | {s["samples"]} | {s["note"]} |')
+    if 'rt_effect' in r:
+        out += ['', f'### Real-time priority under load (460 gauges, 31.25 Hz, '
+                f'{r["rt_effect"][0]["load"]} busy loops; ms)', '',
+                '| node scheduling | p50 / p99 / max | sent / lost |', '|---|---|---|']
+        for e in r['rt_effect']:
+            out.append(f'| {e["policy"]} | {_f(e["p50_ms"])} / {_f(e["p99_ms"])} / '
+                       f'{_f(e["max_ms"])} | {e["sent"]} / {e["lost"]} |')
     if 'soak' in r:
         s = r['soak']
         out += ['', f'### Soak: 25,800 gauges at 31.25 Hz for {s["minutes"]:g} min', '',
@@ -372,13 +402,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--json', type=Path, metavar='FILE', help='also write the figures as JSON')
     parser.add_argument('--soak', type=float, default=0.0, metavar='MINUTES',
                         help='also run 25,800 gauges at 31.25 Hz for this long')
+    parser.add_argument('--rt-priority', type=int, default=0, metavar='PRIO',
+                        help='also run 460 gauges under load with the nodes at SCHED_FIFO PRIO '
+                             '(chrt -f; needs root or an rtprio limit) against the default')
+    parser.add_argument('--rt-load', type=int, default=2, metavar='N',
+                        help='busy loops competing with the nodes in the --rt-priority run')
 
 
 def run(args: argparse.Namespace) -> int:
     def log(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    result = measure_all(args.quick, args.soak, log)
+    result = measure_all(args.quick, args.soak, log, args.rt_priority, args.rt_load)
     print(markdown(result), end='')
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1, allow_nan=False

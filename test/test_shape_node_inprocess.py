@@ -78,3 +78,30 @@ def test_the_config_file_matches_the_declared_parameters(rclpy_context):
             assert shape.get_parameter(key).value == value, key
     finally:
         shape.destroy_node()
+
+
+def test_markers_are_built_only_while_someone_subscribes(rclpy_context):
+    """Markers cost ~20 % of the callback (rclpy objects): skipped when nobody watches."""
+    from rclpy.executors import SingleThreadedExecutor
+    from visualization_msgs.msg import MarkerArray
+
+    from ctsdr_shape.shape_node import ShapeNode
+
+    shape = ShapeNode(context=rclpy_context, parameter_overrides=[
+        Parameter('insertion_source', value='fixed'), Parameter('fixed_insertion_m', value=0.045)])
+    built: list[int] = []
+    markers = shape._markers
+    shape._markers = lambda *a: built.append(1) or markers(*a)
+    viewer = shape.create_subscription(MarkerArray, 'shape_markers', lambda m: None, 10)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(shape)
+    try:
+        shape._on_strain(raw_frame())
+        assert built == [1]
+        assert shape.pipeline.counters.frames_out == 1
+        shape.destroy_subscription(viewer)
+        shape._on_strain(raw_frame())
+        assert built == [1] and shape.pipeline.counters.frames_out == 2
+    finally:
+        executor.shutdown()
+        shape.destroy_node()
