@@ -53,6 +53,7 @@ from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value, 
 from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
 
 MAX_MARKER_POINTS = 256
+STRAIN_QOS_DEPTH = 100
 MALFORMED = 'malformed_message'
 
 
@@ -98,7 +99,11 @@ class ShapeNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
-        self.create_subscription(PointCloud2, 'strain', self._on_strain, reliable, raw=True)
+        # Depth from `ctsdr bench` (README "Benchmarks"): with keep-last 10 (40 ms at 250 Hz)
+        # a loaded 2-core PC lost frames to callback stalls of up to ~200 ms; 100 matches
+        # odisi_node's writer history (0.1 s at 1000 Hz, 0.4 s at 250 Hz, 3.2 s at 31.25 Hz).
+        strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(PointCloud2, 'strain', self._on_strain, strain_qos, raw=True)
         # best effort matches reliable and best-effort joint_states publishers alike; a lost
         # sample only ages the last one, and staleness is checked per frame
         self.create_subscription(JointState, 'joint_states', self._on_joint_states,
