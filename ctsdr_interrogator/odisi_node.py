@@ -47,7 +47,7 @@ from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, Metadat
                                         SessionConfig, StateEvent, StrainEvent, TareEvent)
 from ctsdr_interrogator.topics import channel_frame_id, channel_topic
 from ctsdr_interrogator.transport import TcpClient, TcpClientConfig
-from ctsdr_shape.strain_msg import frame_to_msg
+from ctsdr_shape.strain_msg import frame_to_msg, serialize_frame
 
 # A policy, not a fault: View-mode data is reported through the link state instead.
 _NOT_REFUSALS = {'not_measuring'}
@@ -233,7 +233,8 @@ class OdisiNode(Node):
         for event in events:
             if isinstance(event, StrainEvent):
                 started = time.perf_counter()
-                self._strain_pubs[event.channel].publish(frame_to_msg(event.frame))
+                # CDR bytes, no rclpy message object on the hot path (ctsdr bench)
+                self._strain_pubs[event.channel].publish(serialize_frame(event.frame))
                 with self._lock:
                     self._publish_times_s.append(time.perf_counter() - started)
             elif isinstance(event, RawFrameEvent) and self._raw_pub is not None:

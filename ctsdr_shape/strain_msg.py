@@ -11,6 +11,7 @@ No rclpy import here: only message types, so offline tools can use it too.
 from __future__ import annotations
 
 import array
+import struct
 
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
@@ -94,3 +95,45 @@ def msg_to_frame(msg: PointCloud2) -> StrainFrame:
     return StrainFrame.create(stamp_ns=stamp_to_ns(msg.header.stamp),
                               frame_id=msg.header.frame_id, s_m=points['s'],
                               strain_ue=points['strain'], quality=quality)
+
+
+def _fields_cdr() -> bytes:
+    """The fields sequence (after a 4-aligned start): the same for every strain message."""
+    out = bytearray(struct.pack('<I', len(FIELD_NAMES)))
+    for i, name in enumerate(FIELD_NAMES):
+        raw = name.encode() + b'\x00'
+        out += struct.pack('<I', len(raw)) + raw
+        out += b'\x00' * ((-len(out)) % 4)
+        out += struct.pack('<IB', 4 * i, PointField.FLOAT32)
+        out += b'\x00' * ((-len(out)) % 4)
+        out += struct.pack('<I', 1)
+    return bytes(out)
+
+
+_FIELDS_CDR = _fields_cdr()
+
+
+def serialize_frame(frame: StrainFrame) -> bytes:
+    """StrainFrame -> the CDR bytes of `frame_to_msg(frame)`, without rclpy objects.
+
+    odisi_node publishes these (rclpy publishes bytes as they are): building the
+    PointCloud2 object and letting rclpy convert its `data` cost a copy and Python work per
+    frame on the hot path (25,800 gauges: 310 KB). Deserializes to the same message as
+    `frame_to_msg(frame)`; the bytes differ only in CDR padding, which rclpy leaves
+    uninitialised and this writes as zeros (test_shape_messages.py).
+    """
+    points = np.empty(frame.size, dtype=_POINT_DTYPE)
+    points['s'] = frame.s_m
+    points['strain'] = frame.strain_ue
+    points['quality'] = frame.quality
+    sec, nanosec = split_stamp_ns(frame.stamp_ns)
+    frame_id = frame.frame_id.encode() + b'\x00'
+    body = bytearray(struct.pack('<iII', sec, nanosec, len(frame_id)) + frame_id)
+    body += b'\x00' * ((-len(body)) % 4)
+    body += struct.pack('<II', 1, frame.size) + _FIELDS_CDR
+    body += struct.pack('<B', 0)                       # is_bigendian
+    body += b'\x00' * ((-len(body)) % 4)
+    step = _POINT_DTYPE.itemsize
+    body += struct.pack('<III', step, step * frame.size, step * frame.size)
+    return b''.join((b'\x00\x01\x00\x00', body, points.tobytes(),
+                     b'\x01' if np.isfinite(frame.strain_ue).all() else b'\x00'))

@@ -143,3 +143,27 @@ def test_numpy_tip_and_error_equal_rclpy_serialization(frame_id: str, stamp_ns: 
     assert len(ours) == len(serialize_message(reference))
     assert deserialize_message(ours, PoseStamped) == reference
     assert serialize_float64(x) == serialize_message(Float64(data=x))
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 300), frame_id=st.text(
+    st.characters(min_codepoint=33, max_codepoint=126), min_size=0, max_size=17),
+    stamp_ns=st.integers(0, 2**31 * 10**9 - 1), with_nan=st.booleans())
+def test_strain_bytes_equal_the_rclpy_message(n: int, frame_id: str, stamp_ns: int,
+                                              with_nan: bool) -> None:
+    """odisi_node publishes serialize_frame's bytes: they must be frame_to_msg's message."""
+    from ctsdr_shape.strain_msg import serialize_frame
+    strain = np.random.default_rng(n).normal(0.0, 300.0, n)
+    if with_nan:
+        strain[n // 2] = np.nan
+    frame = StrainFrame.create(stamp_ns=stamp_ns, frame_id=frame_id,
+                               s_m=np.arange(n) * 0.00065, strain_ue=strain)
+    data = serialize_frame(frame)
+    expected = frame_to_msg(frame)
+    assert len(data) == len(serialize_message(expected))
+    got = deserialize_message(data, PointCloud2)
+    assert got.header == expected.header and got.fields == expected.fields
+    assert (got.height, got.width, got.is_bigendian, got.point_step, got.row_step,
+            got.is_dense) == (expected.height, expected.width, expected.is_bigendian,
+                              expected.point_step, expected.row_step, expected.is_dense)
+    assert bytes(got.data) == bytes(expected.data)
