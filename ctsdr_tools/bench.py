@@ -205,14 +205,21 @@ def serial_round_trip(count: int) -> list[dict]:
         rows = [row('sim_stage (pty)', measure(sim.port))]
     finally:
         sim.close()
-    test_dir = Path(__file__).resolve().parents[1] / 'test'
-    try:
-        sys.path.insert(0, str(test_dir))
-        from drive_backends import FirmwareBackend, cached_firmware_build, firmware_missing
-    except ImportError:
+    # The firmware harness lives with the tests (test/drive_backends.py), not in the
+    # installed package: loaded by path from a source checkout, skipped elsewhere.
+    helper = Path(__file__).resolve().parents[1] / 'test' / 'drive_backends.py'
+    if not helper.exists():
         rows.append(row('firmware under simavr', None, 'skipped: test/drive_backends.py absent '
                         '(run from a source checkout)'))
         return rows
+    import importlib.util
+    sys.path.insert(0, str(helper.parent))
+    spec = importlib.util.spec_from_file_location('drive_backends', helper)
+    backends = importlib.util.module_from_spec(spec)
+    sys.modules['drive_backends'] = backends     # dataclasses look their module up there
+    spec.loader.exec_module(backends)
+    FirmwareBackend, cached_firmware_build, firmware_missing = (
+        backends.FirmwareBackend, backends.cached_firmware_build, backends.firmware_missing)
     reason = firmware_missing()
     if reason:
         rows.append(row('firmware under simavr', None, f'skipped: {reason}'))
