@@ -138,8 +138,8 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
                 elapsed = time.monotonic() - t0
                 phase.cpu_share = {n: (cpu_s(procs[n].pid) - cpu0[n]) / elapsed for n in nodes}
                 phase.rss_end = {n: rss_bytes(procs[n].pid) for n in nodes}
-                stamps = peer.sent_ns[first:]
-                phase.window_ns = (stamps[0], stamps[-1])
+                stamps = [t for t in peer.sent_ns[first:] if t is not None]   # None: metadata
+                phase.window_ns = (stamps[0], stamps[-1]) if stamps else (0, 0)
             for i in range(load):
                 procs[f'load{i}'].kill()
             time.sleep(1.0)          # in flight
@@ -215,6 +215,9 @@ def serial_round_trip(count: int) -> list[dict]:
     import importlib.util
     sys.path.insert(0, str(helper.parent))
     spec = importlib.util.spec_from_file_location('drive_backends', helper)
+    if spec is None or spec.loader is None:
+        rows.append(row('firmware under simavr', None, f'skipped: cannot load {helper}'))
+        return rows
     backends = importlib.util.module_from_spec(spec)
     sys.modules['drive_backends'] = backends     # dataclasses look their module up there
     spec.loader.exec_module(backends)

@@ -18,7 +18,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Callable, Mapping, TextIO
+from typing import IO, Callable, Mapping, Sequence, TextIO
 
 
 class BringupError(RuntimeError):
@@ -368,7 +368,7 @@ class Rig:
         rig.poll()                          # raises RigFailure when the policy says stop
     """
 
-    def __init__(self, profile: str, *, log_dir: Path, overrides: list[str] = (),
+    def __init__(self, profile: str, *, log_dir: Path, overrides: Sequence[str] = (),
                  firmware: bool = False, echo: TextIO | None = None,
                  env: Mapping[str, str] | None = None, config: Path | None = None,
                  ready_timeout_s: float = 60.0, firmware_build_dir: Path | None = None,

@@ -62,11 +62,13 @@ class RosTrialRig:
         self.arm_state: dict[str, Any] = {}
         node.create_subscription(JointState, '/sim_arm/tool_state', self._on_tool, reliable)
         node.create_subscription(String, '/sim_arm/state',
-                                 lambda m: setattr(self, 'arm_state', json.loads(m.data)), latched)
+                                 lambda m: setattr(self, 'arm_state', json.loads(m.data)),  # type: ignore[attr-defined]
+                                 latched)
         self.tripped = False
         self.trip_cause = ''
         node.create_subscription(Bool, '/supervisor/tripped',
-                                 lambda m: setattr(self, 'tripped', bool(m.data)), latched)
+                                 lambda m: setattr(self, 'tripped', bool(m.data)),  # type: ignore[attr-defined]
+                                 latched)
         node.create_subscription(String, '/supervisor/events', self._on_supervisor_event, events)
         self._bag_start = node.create_client(Trigger, '/bag_recorder/start')
         self._bag_stop = node.create_client(Trigger, '/bag_recorder/stop')
@@ -199,7 +201,8 @@ class RosTrialRig:
             self._check()
             c.spin_for(min(0.05, max(0.0, end - time.monotonic())))
         tips, shapes = c.tip_errors[t0:], c.shape_errors[e0:]
-        mean = (lambda v: float(sum(v) / len(v)) if v else None)
+        def mean(values: list[float]) -> float | None:
+            return float(sum(values) / len(values)) if values else None
         return {'tip_error_m': mean(tips), 'shape_error_m': mean(shapes), 'frames': len(tips)}
 
     def emit(self, event: dict[str, Any]) -> None:
