@@ -97,11 +97,14 @@ class RosTrialRig:
         if self.tripped:
             raise TrialAborted(f'supervisor tripped ({self.trip_cause or "see /diagnostics"})')
 
-    def _call(self, client, what: str, timeout_s: float = 10.0):
+    def _call(self, client, what: str, timeout_s: float = 10.0, *,
+              expected_alarm: str | None = None):
         c = self.client
-        c.spin_until(client.service_is_ready, 30.0, client.srv_name, self.rig.poll)
+        c.spin_until(client.service_is_ready, 30.0, client.srv_name, self.rig.poll,
+                     expected_alarm=expected_alarm)
         future = client.call_async(self._Trigger.Request())
-        c.spin_until(future.done, timeout_s, f'{what} to answer', self.rig.poll)
+        c.spin_until(future.done, timeout_s, f'{what} to answer', self.rig.poll,
+                     expected_alarm=expected_alarm)
         response = future.result()
         if not response.success:
             raise TrialError(f'{what} refused: {response.message}')
@@ -119,18 +122,17 @@ class RosTrialRig:
 
     def home(self) -> None:
         if self.rig.profile == 'sim':
-            # sim_stage's carriage position is known (start_mm): zero there. Homing under
-            # the supervisor is stopped by it: an unhomed drive publishes no insertion, which
-            # the supervisor counts as moving, with no shape possible (README, known issue)
-            # The supervisor trips at start-up (no shape can exist before the insertion is
-            # known) and may have e-stopped the drive: clear the latch, then zero.
+            # sim_stage's carriage position is known (start_mm): zero there. The drive boots
+            # in ALARM NOT_HOMED, which the zero clears; a latched e-stop (an earlier trip)
+            # is cleared by the reset first.
             for attempt in range(5):
                 try:
                     try:
-                        self._call(self._drive_reset, 'drive_node/reset')
+                        self._call(self._drive_reset, 'drive_node/reset',
+                                   expected_alarm='NOT_HOMED')
                     except TrialError:
                         pass            # nothing latched
-                    self._call(self._zero, 'drive_node/zero')
+                    self._call(self._zero, 'drive_node/zero', expected_alarm='NOT_HOMED')
                     break
                 except TrialError:
                     if attempt == 4:
@@ -165,6 +167,10 @@ class RosTrialRig:
         return message
 
     def stop_bag(self) -> str:
+        from rclpy.duration import Duration as _Duration
+        # The last events (trial_end) must be in the bag: the events topic is reliable, so
+        # wait until every subscriber (the recorder) acknowledged them before closing it.
+        self._events_pub.wait_for_all_acked(_Duration(seconds=2.0))
         message = self._call(self._bag_stop, 'bag_recorder/stop')
         if message.startswith('closed '):
             self.bags.append(Path(message[len('closed '):]))

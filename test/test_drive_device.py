@@ -540,10 +540,10 @@ def test_garbage_on_the_line_never_moves_anything(backend, link, garbage: list[b
 
 def test_missing_firmware_tools_are_named(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
     """On a developer machine without the Debian packages the skip says what to install."""
-    import drive_backends
-    monkeypatch.setattr(drive_backends, 'ARDUINO_MK', tmp_path / 'Arduino.mk')
-    monkeypatch.setattr(drive_backends, 'SIMAVR_INCLUDE', tmp_path / 'simavr')
-    reason = drive_backends.firmware_missing()
+    from ctsdr_tools import firmware_sim    # the build lives there; drive_backends re-exports it
+    monkeypatch.setattr(firmware_sim, 'ARDUINO_MK', tmp_path / 'Arduino.mk')
+    monkeypatch.setattr(firmware_sim, 'SIMAVR_INCLUDE', tmp_path / 'simavr')
+    reason = firmware_sim.firmware_missing()
     assert reason is not None
     assert 'arduino-mk' in reason and 'libsimavr-dev' in reason and 'scripts/apt-packages.txt' in reason
 

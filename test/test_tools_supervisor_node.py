@@ -48,8 +48,8 @@ class FakeDrive:
 
     def _stop(self, _req, res):
         self.stop_calls.append(time.monotonic())
-        if self.stop_answer == 'late':
-            time.sleep(1.0)           # a drive whose executor is stuck (MultiThreadedExecutor)
+        if self.stop_answer == 'late' and self.drill_rad_s > 0.0:   # late once armed only
+            time.sleep(3.0)           # a drive whose executor is stuck (MultiThreadedExecutor)
         res.success = self.stop_answer != 'refuse'
         res.message = 'refused by the test' if self.stop_answer == 'refuse' else 'stopped'
         return res
@@ -91,7 +91,10 @@ def kinds(events: list[dict]) -> list[str]:
 @pytest.mark.parametrize('answer', ['refuse', 'late'])
 def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) -> None:
     drive = FakeDrive(rclpy_context, stop_answer=answer, drill_rad_s=0.0)   # not armed yet
-    node = supervisor(rclpy_context, restop_after_s=30.0)     # restops are tested below
+    # 'refuse': a stop timeout no loaded CI box reaches, so the refusal itself escalates;
+    # 'late': the 0.3 s default against a drive that answers after 3 s
+    node = supervisor(rclpy_context, restop_after_s=30.0,     # restops are tested below
+                      stop_timeout_s=5.0 if answer == 'refuse' else 0.3)
     executor = MultiThreadedExecutor(num_threads=3, context=rclpy_context)
     executor.add_node(drive.node)
     executor.add_node(node)
@@ -114,7 +117,7 @@ def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) 
         assert ('refused by the test' if answer == 'refuse' else 'within 0.3 s') in \
             stopped['reason']
         if answer == 'late':       # asked for the e-stop without waiting for the stop
-            assert 0.3 <= stopped['escalated_after_s'] < 0.9
+            assert 0.3 <= stopped['escalated_after_s'] < 2.5
     finally:
         executor.shutdown()
         node.destroy_node()
