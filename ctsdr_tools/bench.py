@@ -16,7 +16,8 @@ Measures, on this machine, each figure next to a baseline measured in the same r
 - CPU per node (share of one core, /proc/<pid>/stat) at 31.25 Hz;
 - the serial round trip of one framed command against sim_stage, and against the firmware
   under simavr when the AVR toolchain and simavr are installed;
-- `--soak MINUTES`: 25,800 gauges at 31.25 Hz for that long: drops, memory growth per node,
+- `--soak MINUTES`: 25,800 gauges at 31.25 Hz for that long with bag_recorder recording the
+  run (its bag in a temporary folder, deleted after): drops, memory growth per node,
   p99 of the first and the last minute.
 
 `--quick` (under a minute, small samples: the figures are rough) is the test suite's smoke
@@ -58,6 +59,7 @@ class Phase:
     rss_start: dict[str, int] = field(default_factory=dict)
     rss_end: dict[str, int] = field(default_factory=dict)
     window_ns: tuple[int, int] = (0, 0)
+    measurements_total: int = 0          # every measurement the peer sent in the run
 
     @property
     def received(self) -> int:
@@ -98,8 +100,11 @@ def _commands(kind: str, port: int, gauges: int, rt_priority: int = 0) -> dict[s
 
 
 def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
-              rt_priority: int = 0, load: int = 0) -> list[Phase]:
+              rt_priority: int = 0, load: int = 0, record_dir: Path | None = None) -> list[Phase]:
     """One set of processes (`chain` or `floor`), then each phase streamed in turn.
+
+    With `record_dir`, bag_recorder runs alongside with its default topics and writes its
+    bag there (the soak: a trial is recorded while it runs).
 
     Latencies come from the subscriber's (stamp, receive time) pairs; a phase owns the
     frames whose send time falls inside it, so phases share processes without mixing.
@@ -113,7 +118,13 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
             procs['subscriber'] = subprocess.Popen(
                 [sys.executable, '-m', 'ctsdr_tools.bench_chain', 'sub', '--topic', 'shape',
                  '--out', str(out)], env=env, stdout=subprocess.DEVNULL)
-            for name, cmd in _commands(kind, peer.port, gauges, rt_priority).items():
+            commands = _commands(kind, peer.port, gauges, rt_priority)
+            if record_dir is not None:
+                commands['bag_recorder'] = [sys.executable, '-m', 'ctsdr_bag.recorder_node',
+                                            '--ros-args', '-p', f'output_folder:={record_dir}',
+                                            '-p', 'trial_id:=bench-soak',
+                                            '--log-level', 'warn']
+            for name, cmd in commands.items():
                 procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
             for i in range(load):       # busy loops competing for the cores
                 procs[f'load{i}'] = subprocess.Popen(
@@ -158,6 +169,8 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
                     proc.wait()
             peer.close()
     sent = peer.sent_ns
+    for phase in phases:
+        phase.measurements_total = sum(t is not None for t in sent)
     for stamp, received_ns in rows:
         if kind == 'floor':            # the relay stamped its n-th frame n
             stamp = sent[stamp] if stamp < len(sent) else None
@@ -205,34 +218,44 @@ def serial_round_trip(count: int) -> list[dict]:
         rows = [row('sim_stage (pty)', measure(sim.port))]
     finally:
         sim.close()
-    # The firmware harness lives with the tests (test/drive_backends.py), not in the
-    # installed package: loaded by path from a source checkout, skipped elsewhere.
-    helper = Path(__file__).resolve().parents[1] / 'test' / 'drive_backends.py'
-    if not helper.exists():
-        rows.append(row('firmware under simavr', None, 'skipped: test/drive_backends.py absent '
-                        '(run from a source checkout)'))
-        return rows
-    import importlib.util
-    sys.path.insert(0, str(helper.parent))
-    spec = importlib.util.spec_from_file_location('drive_backends', helper)
-    if spec is None or spec.loader is None:
-        rows.append(row('firmware under simavr', None, f'skipped: cannot load {helper}'))
-        return rows
-    backends = importlib.util.module_from_spec(spec)
-    sys.modules['drive_backends'] = backends     # dataclasses look their module up there
-    spec.loader.exec_module(backends)
-    FirmwareBackend, cached_firmware_build, firmware_missing = (
-        backends.FirmwareBackend, backends.cached_firmware_build, backends.firmware_missing)
+    # The sketch and its simavr harness, built as `ctsdr bringup sim --firmware` builds them
+    # (ctsdr_tools.firmware_sim); skipped when the AVR toolchain or simavr is absent.
+    from ctsdr_tools.firmware_sim import FirmwareBuildError, build_firmware, firmware_missing
     reason = firmware_missing()
     if reason:
         rows.append(row('firmware under simavr', None, f'skipped: {reason}'))
         return rows
-    backend = FirmwareBackend(cached_firmware_build())
-    try:
-        rows.append(row('firmware under simavr', measure(backend.port),
-                        'wall clock; simavr runs slower than real time'))
-    finally:
-        backend.close()
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-fw-') as tmp:
+        try:
+            build = build_firmware(Path(tmp))
+        except FirmwareBuildError as exc:
+            rows.append(row('firmware under simavr', None,
+                            f'skipped: {str(exc).splitlines()[0]}'))
+            return rows
+        port = str(Path(tmp) / 'ttyFIL')
+        # the harness links the sketch's UART at `port`, prints 'pty NAME' and exits when
+        # its stdin closes, so it never outlives the bench
+        harness = subprocess.Popen(build.argv(port), stdin=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert harness.stdout is not None
+            line = harness.stdout.readline()
+            while line and not line.startswith('pty '):   # simavr's own lines first
+                line = harness.stdout.readline()
+            if not line:
+                rows.append(row('firmware under simavr', None,
+                                'skipped: the simavr harness did not start'))
+                return rows
+            rows.append(row('firmware under simavr', measure(port),
+                            'wall clock; simavr runs slower than real time'))
+        finally:
+            assert harness.stdin is not None
+            harness.stdin.close()
+            try:
+                harness.wait(5)
+            except subprocess.TimeoutExpired:
+                harness.kill()
+                harness.wait()
     return rows
 
 
@@ -284,7 +307,18 @@ def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
 
 
 def soak(minutes: float) -> dict:
-    phase = run_chain('chain', 25_800, [Phase(31.25, minutes * 60.0)], warmup_s=3.0)[0]
+    """25,800 gauges at 31.25 Hz for `minutes` with bag_recorder recording the run."""
+    from ctsdr_bag.info import bag_info
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-soak-') as tmp:
+        phase = run_chain('chain', 25_800, [Phase(31.25, minutes * 60.0)], warmup_s=3.0,
+                          record_dir=Path(tmp))[0]
+        bags = sorted(p for p in Path(tmp).iterdir() if p.is_dir())
+        recorded: dict[str, int] = {}
+        bag_mb = math.nan
+        if bags:
+            info = bag_info(bags[-1])
+            recorded = {t.name: t.count for t in info.topics}
+            bag_mb = sum(f.stat().st_size for f in bags[-1].rglob('*') if f.is_file()) / 1e6
     stamps = np.asarray(phase.stamps_ns)
     lat = np.asarray(phase.latencies_ms)
     start = phase.window_ns[0]
@@ -297,6 +331,10 @@ def soak(minutes: float) -> dict:
             'last_over_first_p99': per_minute[-1] / per_minute[0] if per_minute else math.nan,
             'rss_growth_mb': {n: (phase.rss_end[n] - phase.rss_start[n]) / 1e6
                               for n in phase.rss_end},
+            # the recorder's bag: every strain measurement the peer sent (warm-up included)
+            # should be in it once
+            'measurements_sent_total': phase.measurements_total,
+            'recorded': recorded, 'bag_mb': bag_mb,
             'cpu_share': phase.cpu_share, **phase.percentiles()}
 
 
@@ -393,16 +431,21 @@ def markdown(r: dict) -> str:
                        f'{_f(e["max_ms"])} | {e["sent"]} / {e["lost"]} |')
     if 'soak' in r:
         s = r['soak']
-        out += ['', f'### Soak: 25,800 gauges at 31.25 Hz for {s["minutes"]:g} min', '',
-                '| sent | lost | p50 / p99 / max ms | p99 last / first minute | '
-                'RSS growth odisi_node / shape_node | CPU odisi_node / shape_node |',
-                '|---|---|---|---|---|---|',
+        rss, cpu = s['rss_growth_mb'], s['cpu_share']
+        nodes = [n for n in ('odisi_node', 'shape_node', 'bag_recorder') if n in rss]
+        out += ['', f'### Soak: 25,800 gauges at 31.25 Hz for {s["minutes"]:g} min, '
+                'bag_recorder on', '',
+                '| sent | lost | p50 / p99 / max ms | p99 per minute ms | p99 last / first | '
+                f'RSS growth MB ({" / ".join(nodes)}) | CPU ({" / ".join(nodes)}) | '
+                'recorded strain / shape (of measurements sent) | bag MB |',
+                '|---|---|---|---|---|---|---|---|---|',
                 f'| {s["sent"]} | {s["lost"]} | {_f(s["p50_ms"])} / {_f(s["p99_ms"])} / '
-                f'{_f(s["max_ms"])} | {_f(s["last_over_first_p99"])}x | '
-                f'{_f(s["rss_growth_mb"]["odisi_node"], 1)} / '
-                f'{_f(s["rss_growth_mb"]["shape_node"], 1)} MB | '
-                f'{_f(100 * s["cpu_share"]["odisi_node"], 1)} % / '
-                f'{_f(100 * s["cpu_share"]["shape_node"], 1)} % |']
+                f'{_f(s["max_ms"])} | {", ".join(_f(x, 1) for x in s["p99_per_minute_ms"])} | '
+                f'{_f(s["last_over_first_p99"])}x | '
+                f'{" / ".join(_f(rss[n], 1) for n in nodes)} | '
+                f'{" / ".join(_f(100 * cpu[n], 1) + " %" for n in nodes)} | '
+                f'{s["recorded"].get("/strain", 0)} / {s["recorded"].get("/shape", 0)} '
+                f'({s["measurements_sent_total"]}) | {_f(s["bag_mb"], 0)} |']
     return '\n'.join(out) + '\n'
 
 

@@ -67,3 +67,20 @@ def test_figures_are_finite_and_positive(quick):
     firmware = r['serial'][1]
     if not firmware['note'].startswith('skipped'):
         assert _positive(firmware['median_ms']), firmware
+
+
+def test_serial_round_trip_uses_the_product_firmware_harness():
+    """The bench builds the firmware through ctsdr_tools.firmware_sim, never test/ code."""
+    code = ('import sys, json; from ctsdr_tools import bench; rows = bench.serial_round_trip(5); '
+            'print(json.dumps([rows, "drive_backends" in sys.modules]))')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows, imported_test_code = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert not imported_test_code
+    from ctsdr_tools.firmware_sim import firmware_missing
+    firmware = rows[1]
+    if firmware_missing() is None:
+        assert _positive(firmware['median_ms']), firmware
+    else:
+        assert firmware['note'].startswith('skipped'), firmware
