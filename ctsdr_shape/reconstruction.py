@@ -219,6 +219,15 @@ COVERAGE_SPACINGS = 1.5
 """A region end may lie this many (median) gauge spacings from the nearest gauge."""
 
 
+def _median(values: np.ndarray) -> float:
+    """np.median of a 1-D array without its generic machinery (a tenth of a frame's time)."""
+    k = values.size // 2
+    if values.size % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return float(0.5 * (part[k - 1] + part[k]))
+
+
 def _check_coverage(s_window: np.ndarray, arc: np.ndarray, region: RegionOfInterest) -> None:
     """The end cells reach the region's ends, so the gauges must reach them too.
 
@@ -226,7 +235,7 @@ def _check_coverage(s_window: np.ndarray, arc: np.ndarray, region: RegionOfInter
     gauge (a fiber shorter than the region, or a misplaced tip or exit) would stretch
     one gauge's curvature over the uncovered length and publish an absurd shape.
     """
-    spacing = float(np.median(np.diff(s_window))) if s_window.size > 1 else 0.0
+    spacing = _median(np.diff(s_window)) if s_window.size > 1 else 0.0
     allowed = COVERAGE_SPACINGS * spacing + 1e-9
     before, after = float(arc[0]), float(region.length_m - arc[-1])
     if before > allowed or after > allowed:

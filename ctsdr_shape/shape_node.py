@@ -50,10 +50,11 @@ from ctsdr_shape.ros_node import describe, diagnostic_status, run
 # the table and the value conversions are ROS-free, shared with the offline tools
 from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
-from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
+from ctsdr_shape.strain_msg import cdr_to_frame, msg_to_frame, set_stamp_ns
 
 MAX_MARKER_POINTS = 256
 STRAIN_QOS_DEPTH = 100
+DRAIN_MAX = 20          # frames taken per executor callback: 20 ms of strain at 1000 Hz
 MALFORMED = 'malformed_message'
 
 
@@ -103,7 +104,8 @@ class ShapeNode(Node):
         # a loaded 2-core PC lost frames to callback stalls of up to ~200 ms; 100 matches
         # odisi_node's writer history (0.1 s at 1000 Hz, 0.4 s at 250 Hz, 3.2 s at 31.25 Hz).
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        self.create_subscription(PointCloud2, 'strain', self._on_strain, strain_qos, raw=True)
+        self._strain_sub = self.create_subscription(PointCloud2, 'strain', self._on_strain,
+                                                    strain_qos, raw=True)
         # best effort matches reliable and best-effort joint_states publishers alike; a lost
         # sample only ages the last one, and staleness is checked per frame
         self.create_subscription(JointState, 'joint_states', self._on_joint_states,
@@ -188,11 +190,33 @@ class ShapeNode(Node):
 
     # -- per frame --------------------------------------------------------------------------
     def _on_strain(self, raw: bytes) -> None:
+        """One frame from the executor, then the frames that queued meanwhile, taken directly.
+
+        rclpy's executor costs ~0.3 ms of Python per callback (it rebuilds its wait set
+        over every entity of the node), as much as the frame's own work at 460 gauges; at
+        1000 Hz that overhead alone lost frames. Taking the backlog straight from the
+        subscription skips it for every frame but the first. At most DRAIN_MAX frames per
+        call, so joint states, timers and services still get their turn.
+        """
+        self._on_strain_frame(raw)
+        handle = self._strain_sub.handle
+        for _ in range(DRAIN_MAX):
+            with handle:
+                taken = handle.take_message(PointCloud2, True)
+            if taken is None:
+                return
+            self._on_strain_frame(taken[0])
+
+    def _on_strain_frame(self, raw: bytes) -> None:
         started = time.perf_counter()
         try:
             # RMWError (a RuntimeError): bytes that are no PointCloud2, e.g. a truncated
             # sample from any participant on the domain. It must not end the node.
-            frame = msg_to_frame(deserialize_message(raw, PointCloud2))
+            # our own layout read straight from the bytes; anything else the contract
+            # allows goes through rclpy
+            frame = cdr_to_frame(raw)
+            if frame is None:
+                frame = msg_to_frame(deserialize_message(raw, PointCloud2))
         except (ShapeError, ValueError, TypeError, RuntimeError) as exc:
             self.pipeline.count_refusal(MALFORMED)
             self.health.refused(MALFORMED, str(exc))

@@ -137,3 +137,53 @@ def serialize_frame(frame: StrainFrame) -> bytes:
     body += struct.pack('<III', step, step * frame.size, step * frame.size)
     return b''.join((b'\x00\x01\x00\x00', body, points.tobytes(),
                      b'\x01' if np.isfinite(frame.strain_ue).all() else b'\x00'))
+
+
+_CDR_LE = b'\x00\x01\x00\x00'
+_U32 = struct.Struct('<I')
+_STAMP_LEN = struct.Struct('<iII')
+
+
+def cdr_to_frame(raw: bytes) -> StrainFrame | None:
+    """CDR bytes of a strain message in the layout `serialize_frame` writes -> StrainFrame.
+
+    The hot path of shape_node: reading the bytes with numpy skips rclpy's deserialization
+    into a PointCloud2 object (a fifth of the callback at 460 gauges). Returns None for any
+    other layout (big-endian CDR, other fields, field order or point step, e.g. from another
+    producer); the caller then deserializes and reads it with `msg_to_frame`, which accepts
+    everything the contract allows. Gives the same frame as `msg_to_frame` on the
+    deserialized message (test_shape_messages.py). Raises ShapeError for bytes that end
+    before the points they announce.
+    """
+    view = memoryview(raw)
+    if len(view) < 16 or view[:4] != _CDR_LE:
+        return None
+    sec, nanosec, id_len = _STAMP_LEN.unpack_from(view, 4)
+    pos = 16 + id_len                      # body offsets are 4 bytes after the buffer's
+    if id_len == 0 or pos > len(view) or view[pos - 1] != 0:
+        return None
+    try:
+        frame_id = bytes(view[16:pos - 1]).decode('utf-8')
+    except UnicodeDecodeError:
+        return None
+    pos += (-(pos - 4)) % 4
+    end_fields = pos + 8 + len(_FIELDS_CDR)
+    if end_fields + 17 > len(view) or view[pos + 8:end_fields] != _FIELDS_CDR:
+        return None
+    height, width = struct.unpack_from('<II', view, pos)
+    if view[end_fields] != 0:              # is_bigendian
+        return None
+    pos = end_fields + 1
+    pos += (-(pos - 4)) % 4
+    step, _row_step, size = struct.unpack_from('<III', view, pos)
+    pos += 12
+    n = height * width
+    if step != _POINT_DTYPE.itemsize:
+        return None
+    if size < n * step or pos + size > len(view):
+        raise ShapeError(f'strain message data holds {min(size, len(view) - pos)} bytes; '
+                         f'{n} points of {step} bytes need {n * step}')
+    points = np.frombuffer(view, dtype=_POINT_DTYPE, count=n, offset=pos)
+    return StrainFrame.create(stamp_ns=sec * NS_PER_S + nanosec, frame_id=frame_id,
+                              s_m=points['s'], strain_ue=points['strain'],
+                              quality=points['quality'])

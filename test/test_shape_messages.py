@@ -167,3 +167,53 @@ def test_strain_bytes_equal_the_rclpy_message(n: int, frame_id: str, stamp_ns: i
             got.is_dense) == (expected.height, expected.width, expected.is_bigendian,
                               expected.point_step, expected.row_step, expected.is_dense)
     assert bytes(got.data) == bytes(expected.data)
+
+
+def _same_frame(a: StrainFrame, b: StrainFrame) -> None:
+    assert (a.stamp_ns, a.frame_id) == (b.stamp_ns, b.frame_id)
+    for name in ('s_m', 'strain_ue', 'quality'):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(_F32, _F32), min_size=0, max_size=60),
+       st.integers(0, (2 ** 31 - 1) * 1_000_000_000),
+       st.text(alphabet=st.characters(min_codepoint=32, max_codepoint=0x2FF), min_size=1,
+               max_size=9))
+def test_cdr_fast_path_reads_what_rclpy_reads(values, stamp_ns: int, frame_id: str) -> None:
+    """shape_node's numpy read of serialize_frame's bytes == rclpy + msg_to_frame."""
+    from ctsdr_shape.strain_msg import cdr_to_frame, serialize_frame
+    n = len(values)
+    frame = StrainFrame.create(stamp_ns=stamp_ns, frame_id=frame_id,
+                               s_m=np.arange(n) * 0.00065,
+                               strain_ue=np.array([v[0] for v in values], dtype=np.float64),
+                               quality=np.array([v[1] for v in values], dtype=np.float64))
+    raw = serialize_frame(frame)
+    fast = cdr_to_frame(raw)
+    assert fast is not None
+    _same_frame(fast, msg_to_frame(deserialize_message(raw, PointCloud2)))
+
+
+def test_cdr_fast_path_leaves_other_layouts_to_rclpy() -> None:
+    """Another field order, FLOAT64 fields or big-endian data: None, and the fallback reads
+    them; bytes cut short of their points are a ShapeError, not a crash."""
+    from ctsdr_shape.strain_msg import cdr_to_frame, serialize_frame
+    frame = _frame(20)
+    msg = frame_to_msg(frame)
+    msg.fields = list(reversed(msg.fields))
+    assert cdr_to_frame(serialize_message(msg)) is None
+    doubles = frame_to_msg(frame)
+    doubles.fields = [PointField(name=f.name, offset=8 * i, datatype=PointField.FLOAT64,
+                                 count=1) for i, f in enumerate(doubles.fields)]
+    doubles.point_step, doubles.row_step = 24, 24 * 20
+    points = np.empty(20, dtype=[('s', '<f8'), ('strain', '<f8'), ('quality', '<f8')])
+    points['s'], points['strain'], points['quality'] = frame.s_m, frame.strain_ue, frame.quality
+    doubles.data = points.tobytes()
+    raw = serialize_message(doubles)
+    assert cdr_to_frame(raw) is None
+    np.testing.assert_array_equal(msg_to_frame(deserialize_message(raw, PointCloud2)).s_m,
+                                  frame.s_m)
+    assert cdr_to_frame(b'\x00\x00\x00\x00' + serialize_frame(frame)[4:]) is None  # CDR_BE
+    assert cdr_to_frame(b'') is None
+    with pytest.raises(ShapeError):
+        cdr_to_frame(serialize_frame(frame)[:-40])

@@ -113,3 +113,42 @@ def test_the_strain_queue_is_deep_enough_for_measured_stalls(node):
 
     strain = [s for s in node.subscriptions if s.topic_name == '/strain']
     assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 100
+
+
+def test_frames_queued_during_a_callback_are_taken_in_it(rclpy_context, node):
+    """One executor callback drains the strain backlog (up to DRAIN_MAX frames), so the
+    executor's per-callback cost is paid once per backlog, not once per frame."""
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from ctsdr_shape.shape_node import DRAIN_MAX, ShapeNode
+    from ctsdr_shape.strain_msg import serialize_frame
+    publisher_node = ShapeNode.__mro__[1]('drain_test_pub', context=rclpy_context)
+    pub = publisher_node.create_publisher(
+        PointCloud2, 'strain', QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 10.0
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        strain = paper_calibration().strain_ue(np.full(S_M.size, 1 / 0.05))
+        raw = serialize_frame(StrainFrame.create(stamp_ns=1, frame_id='f', s_m=S_M,
+                                                 strain_ue=strain))
+        count = DRAIN_MAX + 5
+        for _ in range(count):
+            pub.publish(raw)
+        time.sleep(0.5)        # all delivered into the subscription's queue
+        callbacks = 0
+        deadline = time.monotonic() + 10.0
+        while node.pipeline.counters.frames_in < count and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.2)
+            callbacks += 1
+        assert node.pipeline.counters.frames_in == count
+        assert callbacks < count / 2, callbacks
+    finally:
+        executor.remove_node(node)
+        publisher_node.destroy_node()
