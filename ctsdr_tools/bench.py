@@ -60,6 +60,23 @@ class Phase:
     rss_end: dict[str, int] = field(default_factory=dict)
     window_ns: tuple[int, int] = (0, 0)
     measurements_total: int = 0          # every measurement the peer sent in the run
+    peer_late_ms: list[float] = field(default_factory=list)   # send time - scheduled time
+    received_ns: list[int] = field(default_factory=list)
+
+    def peer_late_p99_ms(self) -> float:
+        """How late the bench's own peer sent: a chain cannot be faster than its input."""
+        return float(np.percentile(self.peer_late_ms, 99)) if self.peer_late_ms else math.nan
+
+    def longest_gap_ms(self) -> float:
+        """The longest time between two shapes arriving: the chain's longest stall."""
+        if len(self.received_ns) < 2:
+            return math.nan
+        return float(np.diff(np.sort(np.asarray(self.received_ns))).max() * 1e-6)
+
+    def depth_needed(self) -> int:
+        """Frames that arrive during the longest stall: the keep-last depth that rides it out."""
+        gap = self.longest_gap_ms()
+        return 0 if math.isnan(gap) else math.ceil(gap * 1e-3 * self.rate_hz)
 
     @property
     def received(self) -> int:
@@ -144,8 +161,10 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
                 cpu0 = {n: cpu_s(procs[n].pid) for n in nodes}
                 phase.rss_start = {n: rss_bytes(procs[n].pid) for n in nodes}
                 first = len(peer.sent_ns)
+                first_late = len(peer.late_ns)
                 t0 = time.monotonic()
                 phase.sent, phase.achieved_hz = peer.stream(phase.rate_hz, phase.seconds)
+                phase.peer_late_ms = [t * 1e-6 for t in peer.late_ns[first_late:]]
                 elapsed = time.monotonic() - t0
                 phase.cpu_share = {n: (cpu_s(procs[n].pid) - cpu0[n]) / elapsed for n in nodes}
                 phase.rss_end = {n: rss_bytes(procs[n].pid) for n in nodes}
@@ -180,6 +199,7 @@ def run_chain(kind: str, gauges: int, phases: list[Phase], *, warmup_s: float,
             if phase.window_ns[0] <= stamp <= phase.window_ns[1]:
                 phase.latencies_ms.append((received_ns - stamp) * 1e-6)
                 phase.stamps_ns.append(stamp)
+                phase.received_ns.append(received_ns)
                 break
     return phases
 
@@ -290,10 +310,14 @@ def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
             'gauges': gauges, 'rate_hz': 31.25, 'chain': mine.percentiles(),
             'floor': floor.percentiles(), 'chain_lost': mine.lost, 'floor_lost': floor.lost,
             'sent': mine.sent, 'goal_ratio': CHAIN_GOALS[gauges],
+            'peer_late_p99_ms': {'chain': mine.peer_late_p99_ms(),
+                                 'floor': floor.peer_late_p99_ms()},
             'cpu_share': {**mine.cpu_share, **floor.cpu_share}})
     result['rates'] = [{'gauges': 460, 'rate_hz': p.rate_hz, 'seconds': p.seconds,
                         'achieved_hz': p.achieved_hz, 'sent': p.sent, 'received': p.received,
-                        'lost': p.lost, **p.percentiles(), 'cpu_share': p.cpu_share}
+                        'lost': p.lost, **p.percentiles(), 'cpu_share': p.cpu_share,
+                        'peer_late_p99_ms': p.peer_late_p99_ms(),
+                        'longest_gap_ms': p.longest_gap_ms(), 'depth_needed': p.depth_needed()}
                        for p in chain[('chain', 460)][1:]]
     log('serial round trip ...')
     result['serial'] = serial_round_trip(50 if quick else 300)
@@ -335,6 +359,7 @@ def soak(minutes: float) -> dict:
             # should be in it once
             'measurements_sent_total': phase.measurements_total,
             'recorded': recorded, 'bag_mb': bag_mb,
+            'peer_late_p99_ms': phase.peer_late_p99_ms(),
             'cpu_share': phase.cpu_share, **phase.percentiles()}
 
 
@@ -391,7 +416,8 @@ def markdown(r: dict) -> str:
     out += ['', '### End to end at 31.25 Hz: ODiSI peer -> odisi_node -> shape_node -> '
             'subscriber (ms)', '',
             '| gauges | chain p50 / p99 / max | chain floor p50 / p99 / max | p99 ratio | goal | '
-            'frames sent / lost (chain, floor) |', '|---|---|---|---|---|---|']
+            'frames sent / lost (chain, floor) | peer late p99 ms (chain, floor) |',
+            '|---|---|---|---|---|---|---|']
     for e in r['end_to_end']:
         c, f = e['chain'], e['floor']
         ratio = c['p99_ms'] / f['p99_ms']
@@ -399,7 +425,9 @@ def markdown(r: dict) -> str:
         out.append(f'| {e["gauges"]:,} | {_f(c["p50_ms"])} / {_f(c["p99_ms"])} / '
                    f'{_f(c["max_ms"])} | {_f(f["p50_ms"])} / {_f(f["p99_ms"])} / '
                    f'{_f(f["max_ms"])} | {_f(ratio)}x | <= {e["goal_ratio"]}x ({verdict}) | '
-                   f'{e["sent"]} / {e["chain_lost"]}, {e["floor_lost"]} |')
+                   f'{e["sent"]} / {e["chain_lost"]}, {e["floor_lost"]} | '
+                   f'{_f(e["peer_late_p99_ms"]["chain"])}, '
+                   f'{_f(e["peer_late_p99_ms"]["floor"])} |')
     out += ['', '### CPU per node at 31.25 Hz (share of one core)', '',
             '| gauges | odisi_node | shape_node | floor: odisi relay | floor: shape relay | '
             'goal |', '|---|---|---|---|---|---|']
@@ -411,12 +439,15 @@ def markdown(r: dict) -> str:
                    f'{_f(100 * cpu["floor_shape"], 1)} % | {goal} |')
     out += ['', '### Sustained rate at 460 gauges (end to end, no frame may be lost)', '',
             '| rate asked | achieved | seconds | sent | received | lost | p50 / p99 ms | '
-            'CPU odisi_node / shape_node |', '|---|---|---|---|---|---|---|---|']
+            'CPU odisi_node / shape_node | longest stall ms (depth it needs) | '
+            'peer late p99 ms |', '|---|---|---|---|---|---|---|---|---|---|']
     for p in r['rates']:
         out.append(f'| {p["rate_hz"]:.0f} Hz | {p["achieved_hz"]:.0f} Hz | {p["seconds"]:.0f} | '
                    f'{p["sent"]} | {p["received"]} | {p["lost"]} | {_f(p["p50_ms"])} / '
                    f'{_f(p["p99_ms"])} | {_f(100 * p["cpu_share"]["odisi_node"], 0)} % / '
-                   f'{_f(100 * p["cpu_share"]["shape_node"], 0)} % |')
+                   f'{_f(100 * p["cpu_share"]["shape_node"], 0)} % | '
+                   f'{_f(p["longest_gap_ms"], 1)} ({p["depth_needed"]}) | '
+                   f'{_f(p["peer_late_p99_ms"])} |')
     out += ['', '### Serial round trip (one HB frame -> ok, ms)', '',
             '| back end | median | p95 | max | samples | note |', '|---|---|---|---|---|---|']
     for s in r['serial']:
@@ -437,15 +468,16 @@ def markdown(r: dict) -> str:
                 'bag_recorder on', '',
                 '| sent | lost | p50 / p99 / max ms | p99 per minute ms | p99 last / first | '
                 f'RSS growth MB ({" / ".join(nodes)}) | CPU ({" / ".join(nodes)}) | '
-                'recorded strain / shape (of measurements sent) | bag MB |',
-                '|---|---|---|---|---|---|---|---|---|',
+                'recorded strain / shape (of measurements sent) | bag MB | peer late p99 ms |',
+                '|---|---|---|---|---|---|---|---|---|---|',
                 f'| {s["sent"]} | {s["lost"]} | {_f(s["p50_ms"])} / {_f(s["p99_ms"])} / '
                 f'{_f(s["max_ms"])} | {", ".join(_f(x, 1) for x in s["p99_per_minute_ms"])} | '
                 f'{_f(s["last_over_first_p99"])}x | '
                 f'{" / ".join(_f(rss[n], 1) for n in nodes)} | '
                 f'{" / ".join(_f(100 * cpu[n], 1) + " %" for n in nodes)} | '
                 f'{s["recorded"].get("/strain", 0)} / {s["recorded"].get("/shape", 0)} '
-                f'({s["measurements_sent_total"]}) | {_f(s["bag_mb"], 0)} |']
+                f'({s["measurements_sent_total"]}) | {_f(s["bag_mb"], 0)} | '
+                f'{_f(s["peer_late_p99_ms"])} |']
     return '\n'.join(out) + '\n'
 
 
