@@ -53,7 +53,7 @@ from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
 from ctsdr_shape.strain_msg import cdr_to_frame, msg_to_frame, set_stamp_ns
 
 MAX_MARKER_POINTS = 256
-STRAIN_QOS_DEPTH = 100
+STRAIN_QOS_DEPTH = 250
 DRAIN_MAX = 20          # frames taken per executor callback: 20 ms of strain at 1000 Hz
 MALFORMED = 'malformed_message'
 
@@ -100,9 +100,12 @@ class ShapeNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
-        # Depth from `ctsdr bench` (README "Benchmarks"): with keep-last 10 (40 ms at 250 Hz)
-        # a loaded 2-core PC lost frames to callback stalls of up to ~200 ms; 100 matches
-        # odisi_node's writer history (0.1 s at 1000 Hz, 0.4 s at 250 Hz, 3.2 s at 31.25 Hz).
+        # Depth from `ctsdr bench` (README "Benchmarks"): the longest stall of the chain on
+        # a loaded 2-core PC was 190-205 ms at 1000 Hz (its "longest stall" column), so
+        # keep-last 250 rides out 1.2x that at 1000 Hz (1 s at 250 Hz, 8 s at 31.25 Hz);
+        # odisi_node's writer history is the same, since a reliable keep-last writer drops
+        # what a slower reader has not taken once its own history is full. Memory bound at
+        # 25,800 gauges: 250 x 310 KB = 78 MB, only while shape_node is that far behind.
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         self._strain_sub = self.create_subscription(PointCloud2, 'strain', self._on_strain,
                                                     strain_qos, raw=True)

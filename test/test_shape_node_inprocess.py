@@ -108,11 +108,11 @@ def test_markers_are_built_only_while_someone_subscribes(rclpy_context):
 
 
 def test_the_strain_queue_is_deep_enough_for_measured_stalls(node):
-    """keep-last 10 lost frames at 250 Hz to ~200 ms stalls (ctsdr bench); 100 did not."""
+    """The longest stall ctsdr bench measured at 1000 Hz was ~200 ms: 250 frames ride it out."""
     from ctsdr_shape.shape_node import STRAIN_QOS_DEPTH
 
     strain = [s for s in node.subscriptions if s.topic_name == '/strain']
-    assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 100
+    assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 250
 
 
 def test_frames_queued_during_a_callback_are_taken_in_it(rclpy_context, node):
