@@ -1,4 +1,4 @@
-# bag_recorder: one rosbag2 (MCAP) bag per trial (README, "Recorder, player and bag tools").
+# bag_recorder: one rosbag2 (MCAP) bag per trial (docs/bags.md).
 # `ctsdr bringup` starts it idle; the trial runner (or `ros2 service call
 # /bag_recorder/start std_srvs/srv/Trigger`) opens a bag per trial.
 bag_recorder:

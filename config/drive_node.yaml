@@ -1,4 +1,4 @@
-# drive_node: insertion stage and drill (README, section Drive). SI units throughout.
+# drive_node: insertion stage and drill (docs/drive.md). SI units throughout.
 drive_node:
   ros__parameters:
     port: /dev/ttyUSB0            # read-only; sim_stage prints its own port path

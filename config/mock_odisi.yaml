@@ -23,7 +23,7 @@ mock_odisi:
     noise_ue: 3.0
     null_probability: 0.001
     seed: 0
-    # drilling mode (README, mock_odisi: which values are the paper's and which are ours)
+    # drilling mode (docs/interrogator.md, mock_odisi: which values are the paper's and which are ours)
     drilling: false              # true: Sawbones drilling; can be switched at run time
     phantom_entry_m: 0.0         # stage insertion where the tip enters bone; 0 = the paper
     drilled_radius_m: -1.0       # < 0: the paper's (R117->R121, R50->R53, R39->R46); 0 = straight

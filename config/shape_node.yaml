@@ -1,4 +1,4 @@
-# shape_node parameters (SI units). See README "Shape reconstruction".
+# shape_node parameters (SI units). See docs/shape.md.
 shape_node:
   ros__parameters:
     calibration_file: ''          # '' = the paper's calibration shipped with ctsdr

@@ -1,5 +1,5 @@
-# shape_world: shape and tip in the arm's world frame (README, "Safety interlocks and
-# frames"). SI units; quaternions (x, y, z, w). The mounting values are placeholders until
+# shape_world: shape and tip in the arm's world frame (docs/safety.md).
+# SI units; quaternions (x, y, z, w). The mounting values are placeholders until
 # measured (CAD or hand-eye calibration): identity mount on the flange, ctsdr_base at the
 # mount origin with its +x (insertion) along the flange's +z (the tool axis).
 shape_world:

@@ -1,5 +1,5 @@
-# supervisor: safety interlocks that stop the drill and the stage (README, "Safety interlocks
-# and frames"). SI units. Every parameter is read-only (set at start).
+# supervisor: safety interlocks that stop the drill and the stage (docs/safety.md).
+# SI units. Every parameter is read-only (set at start).
 supervisor:
   ros__parameters:
     shape_timeout_s: 0.100        # no new shape for this long -> trip 'shape_timeout'

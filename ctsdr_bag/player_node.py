@@ -1,6 +1,6 @@
 """bag_player: publish a bag's stored bytes with the original timing (like `ros2 bag play`).
 
-Thin node around `ctsdr_bag.player.Playback` (README "Recorder, player and bag tools").
+Thin node around `ctsdr_bag.player.Playback` (docs/bags.md).
   out  every selected topic of the bag (remappable), with the QoS its publishers offered
        (from metadata.yaml, or an override file); the bytes as stored, never re-encoded
   out  /clock  rosgraph_msgs/Clock at `clock_hz` when > 0 (bag time; use_sim_time nodes)

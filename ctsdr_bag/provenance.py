@@ -45,7 +45,7 @@ def code_version() -> str:
 
 def trial_custom_data(*, trial_id: str, tube: str, protocol: str, calibration_file: str,
                       notes: str = '', extra: Mapping[str, str] = {}) -> dict[str, str]:
-    """The custom_data keys every ctsdr bag carries (README "Trial metadata")."""
+    """The custom_data keys every ctsdr bag carries (docs/bags.md, the trial metadata table)."""
     shipped = PAPER_CALIBRATION_FILE
     data = {
         'ctsdr.trial_id': trial_id,

@@ -1,6 +1,6 @@
 """bag_recorder: record the suite's topics as stored bytes into crash-safe rosbag2 MCAP bags.
 
-Thin node around `ctsdr_bag.recorder.Recorder` (README "Recorder, player and bag tools").
+Thin node around `ctsdr_bag.recorder.Recorder` (docs/bags.md).
   in   every topic in `topics` that has a publisher (raw=True: bytes, never deserialized),
        subscribed with QoS adapted to what the publishers offer
   out  /diagnostics  diagnostic_msgs/DiagnosticArray: state, bag, error, counters
@@ -26,7 +26,7 @@ from ctsdr_bag.ros_types import message_class, qos_from_rclpy, subscription_qos
 from ctsdr_bag.writer import WriterOptions
 from ctsdr_shape.ros_node import run
 
-#: Everything the suite publishes (README); topics without a publisher are simply waited for.
+#: Everything the suite publishes (docs/bags.md); topics without a publisher are simply waited for.
 SUITE_TOPICS = [
     'strain', 'tare', 'odisi_node/metadata', 'odisi_node/state', 'odisi_node/raw',
     'joint_states', 'drive_node/state', 'drive_node/raw_rx', 'shape', 'shape_fiber', 'tip',

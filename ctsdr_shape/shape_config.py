@@ -34,7 +34,7 @@ def info(description: str, *, read_only: bool = False,
 
 SHAPE_PARAMETERS: tuple[tuple[str, object, ParameterInfo], ...] = (
     ('calibration_file', '', info(
-        "calibration YAML (see README); '' = the paper's calibration shipped with ctsdr")),
+        "calibration YAML (see docs/shape.md); '' = the paper's calibration shipped with ctsdr")),
     ('base_s_m', 0.400, info(
         'fiber position of the instrument base (origin of the shape frame) [m]')),
     ('length_m', 0.045, info('instrument length reconstructed from the base [m]',

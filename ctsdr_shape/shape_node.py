@@ -2,7 +2,7 @@
 
 Thin ROS wrapper around `ctsdr_shape.pipeline` and `ctsdr_shape.geometry`. Topics
 (relative, so namespaces and remapping work):
-  in   strain        sensor_msgs/PointCloud2  strain message contract (README)
+  in   strain        sensor_msgs/PointCloud2  strain message contract (docs/shape.md)
   in   joint_states  sensor_msgs/JointState   stage insertion (joint `insertion_joint`, m)
   out  shape         nav_msgs/Path            deployed shape in `frame_id` (ctsdr_base, at
                                               the guide's exit): exit + one pose per gauge
@@ -99,7 +99,7 @@ class ShapeNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
-        # Depth from `ctsdr bench` (README "Benchmarks"): with keep-last 10 (40 ms at 250 Hz)
+        # Depth from `ctsdr bench` (docs/benchmarks.md): with keep-last 10 (40 ms at 250 Hz)
         # a loaded 2-core PC lost frames to callback stalls of up to ~200 ms; 100 matches
         # odisi_node's writer history (0.1 s at 1000 Hz, 0.4 s at 250 Hz, 3.2 s at 31.25 Hz).
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)

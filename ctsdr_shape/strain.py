@@ -1,7 +1,7 @@
 """The strain frame: one interrogator measurement of one fiber, ROS-free.
 
 This is the in-process form of the strain message contract (see
-`ctsdr_shape.strain_msg` for the PointCloud2 form and README "Strain message"):
+`ctsdr_shape.strain_msg` for the PointCloud2 form and docs/shape.md "Strain message"):
 gauge positions `s_m` along the fiber in metres, strain in microstrain, the
 interrogator's quality factor (NaN where unknown), invalid gauges as NaN.
 """

@@ -1,6 +1,6 @@
 """The strain message contract as sensor_msgs/PointCloud2, built and read with numpy.
 
-Layout (README "Strain message"): height 1, width = number of gauges, FLOAT32
+Layout (docs/shape.md "Strain message"): height 1, width = number of gauges, FLOAT32
 fields `s` (m along the fiber), `strain` (microstrain), `quality` (quality
 factor, NaN = unknown). NaN strain marks an invalid gauge, so `is_dense` is
 false whenever one is present. Readers look fields up by name and accept

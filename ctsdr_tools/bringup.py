@@ -239,7 +239,7 @@ EXIT_STOP_UNCONFIRMED = 6   # at shutdown drive_node/stop failed (the e-stop was
 
 PROFILES = ('sim', 'lab')
 
-# Restart policies (README "Bringup and trial runner"):
+# Restart policies (docs/bringup.md):
 #   never   the drive and the device: a drive_node that died has stopped drill and stage
 #           itself (or, after kill -9, the device watchdog did within watchdog_ms); a
 #           silent restart would reopen the port and obey whoever was commanding it, hiding a

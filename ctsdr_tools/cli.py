@@ -44,7 +44,7 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('bench', 'ctsdr_tools.bench',
                'measure per-stage, end-to-end (against the chain floor), rate, CPU and serial '
                'figures; Markdown table, --json FILE'),
-    # ctsdr_bag verbs (README "Recorder, player and bag tools")
+    # ctsdr_bag verbs (docs/bags.md)
     Subcommand('bag', 'ctsdr_bag.verbs.bag', 'bag info (topics, rates, gaps, trial data) and '
                'bag recover (after a killed recorder)'),
     Subcommand('play', 'ctsdr_bag.verbs.play', 'publish a bag with its original timing and QoS'),

@@ -1,6 +1,6 @@
 """The KUKA frame chain as plain maths: rigid transforms, pose history, the shape in the world.
 
-Chain (README, "Safety interlocks and frames"): `lbr_link_ee` (the arm's flange) ->
+Chain (docs/safety.md): `lbr_link_ee` (the arm's flange) ->
 `ctsdr_mount` (the CT-SDR's mounting transform) -> `ctsdr_base` (the frame of `shape`).
 `T_a_b` below is the pose of frame b expressed in frame a (it maps b coordinates to a).
 Quaternions are (x, y, z, w), as geometry_msgs orders them; scipy's Rotation does the
