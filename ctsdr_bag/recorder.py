@@ -88,7 +88,7 @@ class Recorder:
         """Open a new bag (stopping one in progress first). Raises BagError."""
         self.stop()
         trial = custom_data.get('ctsdr.trial_id', '')
-        bag_dir = self.folder / (name or bag_name(trial, time.time()))
+        bag_dir = self.folder / (name or self._free_name(bag_name(trial, time.time())))
         with self._write_lock:
             try:
                 writer = BagWriter(bag_dir, custom_data=custom_data, options=self.options)
@@ -108,6 +108,15 @@ class Recorder:
             self.bags.append(bag_dir)
         self._log(f'recording to {bag_dir}')
         return bag_dir
+
+    def _free_name(self, base: str) -> str:
+        """`base`, or `base_1`, `base_2`, ... when a bag of that name exists: names are to the
+        second, and a second `~/start` of one trial within it must not fail the recorder."""
+        name, n = base, 0
+        while (self.folder / name).exists():
+            n += 1
+            name = f'{base}_{n}'
+        return name
 
     def stop(self) -> Path | None:
         """Write what is queued, close the bag (summary + metadata). Returns the bag or None."""
