@@ -119,7 +119,9 @@ class Recorder:
         return name
 
     def stop(self) -> Path | None:
-        """Write what is queued, close the bag (summary + metadata). Returns the bag or None."""
+        """Write what is queued, close the bag (summary + metadata). Returns the bag or None.
+
+        A failed close leaves the state FAILED with the reason in `error`."""
         with self._lock:
             if self.state is not RecorderState.RECORDING:
                 return None
@@ -132,7 +134,8 @@ class Recorder:
             try:
                 writer.close()
             except BagError as exc:
-                self._fail(str(exc))
+                # we hold _write_lock: _fail() would take it again and hang ~/stop forever
+                self._fail_locked(str(exc))
                 writer.abandon()
                 return writer.bag_dir
         self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')

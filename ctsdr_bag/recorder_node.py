@@ -171,8 +171,14 @@ class BagRecorderNode(Node):
 
     def _on_stop(self, request, response):
         bag = self.recorder.stop()
-        response.success = bag is not None
-        response.message = f'closed {bag}' if bag else 'not recording'
+        if bag is None:
+            response.success, response.message = False, 'not recording'
+        elif self.recorder.state is RecorderState.FAILED:
+            # summary or metadata.yaml not written: `ctsdr bag recover` completes the bag
+            response.success = False
+            response.message = f'closing {bag} failed: {self.recorder.error}'
+        else:
+            response.success, response.message = True, f'closed {bag}'
         return response
 
     def _on_split(self, request, response):
