@@ -2,8 +2,9 @@
 
 Clients and launch files are written from these tables alone; a parameter added, renamed
 or re-defaulted in code but not in its table is a silent lie. Checked: shape_node
-(docs/shape.md, against the ROS-free table `SHAPE_PARAMETERS` and config/shape_node.yaml)
-and bag_recorder (docs/bags.md, against the parameters the node declares).
+(docs/shape.md, against the ROS-free table `SHAPE_PARAMETERS` and config/shape_node.yaml),
+bag_recorder (docs/bags.md) and the supervisor (docs/safety.md, and its config), against
+the parameters the node declares.
 """
 from __future__ import annotations
 
@@ -39,7 +40,13 @@ def doc_table(doc: str, heading: str) -> dict[str, Any]:
 
 
 def as_value(text: str) -> Any:
-    return yaml.safe_load(text.strip('`'))
+    value = yaml.safe_load(text.strip('`'))
+    if isinstance(value, str):
+        try:
+            return float(value)         # YAML 1.1 reads '1e-5' (no dot) as a string
+        except ValueError:
+            pass
+    return value
 
 
 def test_shape_node_table_matches_the_code_and_config() -> None:
@@ -78,3 +85,25 @@ def test_bag_recorder_table_matches_the_node() -> None:
     declared['autostart'] = True        # overridden above so no bag is written
     assert {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in declared.items()} \
         == documented
+
+
+def test_supervisor_table_matches_the_node_and_config() -> None:
+    import rclpy
+
+    from ctsdr_tools.supervisor_node import SupervisorNode
+    documented = {name: as_value(v) for name, v in
+                  doc_table('safety.md', '## Supervisor').items()}
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = SupervisorNode(context=context)
+        try:
+            declared = {name: p.value for name, p in node._parameters.items()
+                        if name not in ROS_OWN}
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    assert declared == documented
+    config = yaml.safe_load((REPO_ROOT / 'config' / 'supervisor.yaml').read_text())
+    assert config['supervisor']['ros__parameters'] == declared
