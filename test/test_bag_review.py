@@ -110,8 +110,11 @@ def test_stopping_a_looping_player_is_a_clean_exit(tmp_path: Path, ros_env, rclp
     node.create_subscription(PointCloud2, '/strain', got.append,
                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE),
                              raw=True)
+    # only /strain has a subscriber here: waiting for one on every topic would take the
+    # whole 20 s
     proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_tools.cli', 'play', str(bag),
-                             '--loop', '--wait-for-subscribers', '20'], env=ros_env,
+                             '--loop', '--topics', '/strain', '--wait-for-subscribers', '20'],
+                            env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         assert wait_for(lambda: len(got) >= 25, 40.0,      # into the second pass
