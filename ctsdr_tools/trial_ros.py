@@ -132,7 +132,14 @@ class RosTrialRig:
                                    expected_alarm='NOT_HOMED')
                     except TrialError:
                         pass            # nothing latched
+                    zeroed = time.monotonic()
                     self._call(self._zero, 'drive_node/zero', expected_alarm='NOT_HOMED')
+                    # a status report sent before the zero may still arrive after it and
+                    # show the boot alarm: wait for one that shows the drive IDLE
+                    self.client.spin_until(
+                        lambda: self.client.device_state_since(zeroed) == 'IDLE', 10.0,  # noqa: B023
+                        'the drive IDLE after the zero', self.rig.poll,
+                        expected_alarm='NOT_HOMED')
                     break
                 except TrialError:
                     if attempt == 4:
@@ -182,11 +189,15 @@ class RosTrialRig:
 
     def move_arm(self, q_m: float, speed_mps: float, check=None) -> None:
         check = check or self._check
+        c = self.client
+        # a goal published before discovery matched the arm would be lost: wait for the
+        # arm's subscription and its latched state first
+        c.spin_until(lambda: self._arm_pub.get_subscription_count() > 0 and 'goal_id' in self.arm_state,
+                     30.0, 'the arm to subscribe to its tool_command', check)
         goal = self.arm_state.get('goal_id', 0)
         refusals = self.arm_state.get('refusals', 0)
-        self._arm_pub.publish(self._JointState(name=['tool_axis'], position=[q_m],
-                                               velocity=[speed_mps]))
-        c = self.client
+        command = self._JointState(name=['tool_axis'], position=[q_m], velocity=[speed_mps])
+        self._arm_pub.publish(command)
         distance = abs(q_m - self.arm_q) if math.isfinite(self.arm_q) else 0.05
         c.spin_until(lambda: self.arm_state.get('goal_id', 0) > goal or
                      self.arm_state.get('refusals', 0) > refusals, 10.0, 'sim_arm to take the goal',
