@@ -2,7 +2,7 @@
 
 Thin ROS wrapper around `ctsdr_shape.pipeline` and `ctsdr_shape.geometry`. Topics
 (relative, so namespaces and remapping work):
-  in   strain        sensor_msgs/PointCloud2  strain message contract (README)
+  in   strain        sensor_msgs/PointCloud2  strain message contract (docs/shape.md)
   in   joint_states  sensor_msgs/JointState   stage insertion (joint `insertion_joint`, m)
   out  shape         nav_msgs/Path            deployed shape in `frame_id` (ctsdr_base, at
                                               the guide's exit): exit + one pose per gauge
@@ -100,7 +100,7 @@ class ShapeNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
-        # Depth from `ctsdr bench` (README "Benchmarks"): the longest stall of the chain on
+        # Depth from `ctsdr bench` (docs/benchmarks.md): the longest stall of the chain on
         # a loaded 2-core PC was 190-205 ms at 1000 Hz (its "longest stall" column), so
         # keep-last 250 rides out 1.2x that at 1000 Hz (1 s at 250 Hz, 8 s at 31.25 Hz);
         # odisi_node's writer history is the same, since a reliable keep-last writer drops
