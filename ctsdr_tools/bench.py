@@ -21,7 +21,7 @@ Measures, on this machine, each figure next to a baseline measured in the same r
   p99 of the first and the last minute.
 
 `--quick` (under a minute, small samples: the figures are rough) is the test suite's smoke
-test; the full run takes about five minutes.
+test; the full run takes about seven minutes.
 """
 from __future__ import annotations
 
@@ -300,7 +300,9 @@ def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
             log(f'end to end: {kind}, {gauges} gauges ...')
             phases = [Phase(31.25, seconds)]
             if gauges == 460 and kind == 'chain':
-                phases += [Phase(r, rate_s) for r in rates]
+                # issue 11's goal: 1000 Hz sustained for 60 s with no frame lost
+                phases += [Phase(r, 60.0 if r == 1000.0 and not quick else rate_s)
+                           for r in rates]
             run_chain(kind, gauges, phases, warmup_s=2.0 if quick else 3.0)
             chain[(kind, gauges)] = phases
     result['end_to_end'] = []
