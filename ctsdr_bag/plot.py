@@ -22,6 +22,7 @@ from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import TrialEvaluation, Truth, summarize
 from ctsdr_shape.geometry import plan_points_in_base
 from ctsdr_shape.shape_config import config_from_values
+from ctsdr_shape.trajectory import JTrajectory
 
 FIGURES = ('strain_steps', 'shapes', 'errors')
 
@@ -85,9 +86,12 @@ def _truth_curve(trial: TrialEvaluation, truth: Truth, straight_m: float,
                  deepest_m: float) -> list[np.ndarray]:
     if truth.kind == 'centerline':
         return list(truth.centerlines.values())
-    plan = truth.trajectory(trial.plan_radius_m, straight_m)
-    if plan is None:
+    if not trial.values.get('planned_enabled'):
         return []
+    # the trajectory this trial was evaluated against (evaluate_trial put it in its
+    # values), so trials evaluated against different truths each draw their own
+    radius = float(trial.values['planned_radius_m'])
+    plan = JTrajectory(straight_m, math.inf if radius == 0.0 else radius)
     return [plan_points_in_base(plan, np.linspace(-straight_m, deepest_m, 300))]
 
 

@@ -3,8 +3,9 @@
 Where a subcommand module lives (one rule, checked by test/test_tools_cli.py): with the
 code it serves. A tool that uses one wing only sits in that wing (`ctsdr calibrate` is
 `ctsdr_shape/calibration_cli.py`); a tool that spans wings, or writes bags, sits in a
-package above them (`ctsdr demo` and `ctsdr import-odisi` in `ctsdr_tools`; bag tools in
-`ctsdr_bag/verbs/`, one module per verb, whose cores stay free of argparse and rclpy).
+package above them (`ctsdr demo`, `ctsdr trial` and `ctsdr import-odisi` in `ctsdr_tools`;
+bag tools in `ctsdr_bag/verbs/`, one module per verb, whose cores stay free of argparse and
+rclpy).
 This module only registers them: name, module, one-line summary. `ctsdr calibrate
 --in-situ` fits from trial bags, which the shape wing may not read: it is routed to
 `IN_SITU_MODULE` (the jig fit stays `ctsdr_shape.calibration_cli`).
@@ -29,7 +30,8 @@ class Subcommand(NamedTuple):
 
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand('demo', 'ctsdr_tools.demo',
-               'run the simulated rig end to end and print Table-I style errors'),
+               'the main job: a short simulated trial set (ctsdr trial with demo defaults), '
+               'the Table-I style table beside the paper and the figures'),
     Subcommand('bringup', 'ctsdr_tools.bringup',
                'start the sim or lab profile (nodes from config/*.yaml), restart by policy, '
                'Ctrl-C: drill and stage stopped first'),

@@ -75,6 +75,19 @@ class Protocol:
     def drill_rad_s(self) -> float:
         return self.drill_rpm / RPM_PER_RAD_S
 
+    def plan_radius_m(self, tube: Tube) -> float:
+        """The radius of the trial's planned J (0 = straight): what shape_node's live
+        tip_error, hence the supervisor's 2 mm margin, and the evaluation's truth use.
+
+        Free bending: the tube's own radius. Drilling (a phantom): the drilled radius,
+        because in bone the tube follows the path the drill cuts, not its own J (the
+        paper measured R121, R53, R46 for the R117, R50, R39 tubes): against the tube's
+        radius a correct R39 trial would leave the plan by more than 2 mm and trip. A
+        drilling protocol therefore names every tube's drilled radius (parse_protocol)."""
+        if self.phantom and tube.drilled_radius_m is not None:
+            return tube.drilled_radius_m
+        return tube.radius_m
+
 
 def _number(data: dict, key: str, default: float, path: str, *, lo: float, hi: float) -> float:
     value = data.get(key, default)
@@ -131,6 +144,13 @@ def parse_protocol(data: Any, path: str = '<protocol>') -> Protocol:
     prompts = data.get('prompts') or []
     if not isinstance(prompts, list) or not all(isinstance(p, str) for p in prompts):
         raise TrialError(f'{path}: prompts must be a list of strings')
+    phantom = str(data.get('phantom', ''))
+    if phantom:
+        missing = [t.name for t in tubes if t.drilled_radius_m is None]
+        if missing:
+            raise TrialError(f'{path}: phantom {phantom!r}: tubes {missing} need '
+                             'drilled_radius_m (the path drilled in the phantom is the plan '
+                             'and the truth; give the tube radius when it is not measured)')
     protocol = Protocol(
         name=str(data.get('protocol') or Path(path).stem), description=str(data.get('description', '')),
         tubes=tuple(tubes), repeats=repeats,
@@ -142,7 +162,7 @@ def parse_protocol(data: Any, path: str = '<protocol>') -> Protocol:
         drill_rpm=_number(data, 'drill_rpm', 320.0, path, lo=0.0, hi=400.0),
         record_s=_number(data, 'record_s', 2.0, path, lo=0.0, hi=600.0),
         reverse=bool(data.get('reverse', True)), on_trip=on_trip, prompts=tuple(prompts),
-        phantom=str(data.get('phantom', '')))
+        phantom=phantom)
     return protocol
 
 

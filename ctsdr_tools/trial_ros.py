@@ -1,39 +1,124 @@
-"""The trial runner on the ROS graph: `ctsdr trial PROTOCOL.yaml` and `RosTrialRig`.
+"""The trial runner on the ROS graph: `ctsdr trial PROTOCOL.yaml...`, `RosTrialRig` and
+`run_trial_set` (which `ctsdr demo` calls too: one code path for the lab and the demo).
 
 RosTrialRig is the thin ROS side of `ctsdr_tools.trial.TrialRunner`: it talks only to the
 public interfaces of the nodes a bringup profile starts (drive_node's ~/home, ~/drill,
-~/joint_command; the arm interface of docs/arm-interface.md; bag_recorder's parameters and
-~/start, ~/stop; supervisor's ~/tripped, ~/events, ~/reset) and publishes the trial's
-events on /trial_events. The rig itself comes from `ctsdr_tools.bringup.Rig` (the same
-profile code as `ctsdr bringup`): a tube change restarts mock_odisi (sim: the simulated
-tube) and shape_node (its planned trajectory) with the tube's parameters.
+~/joint_command; the arm interface of docs/arm-interface.md, under the names of
+config/arm_interface.yaml; bag_recorder's parameters and ~/start, ~/stop; supervisor's
+~/tripped, ~/events, ~/reset) and publishes the trial's events on /trial_events. The rig
+itself comes from `ctsdr_tools.bringup.Rig` (the same profile code as `ctsdr bringup`): a
+tube change restarts mock_odisi (sim: the simulated tube, and for a protocol with a
+phantom its drilling mode with the tube's drilled radius) and shape_node (its planned
+trajectory: `Protocol.plan_radius_m`, the drilled radius in a drilling trial) with the
+tube's parameters. After the trials, `evaluate_table` evaluates every bag against its own
+truth (drilling: the drilled radius; free bending: the plan), prints the Table-I style
+table beside the paper's figures and `write_figures` draws ctsdr_bag.plot's figures.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import re
 import sys
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ctsdr_tools.bringup import BringupError, Rig, RigFailure
-from ctsdr_tools.demo_rig import RigError
+from ctsdr_tools.bringup import BringupError, Rig, RigFailure, config_dir
 from ctsdr_tools.trial import (
     Protocol,
     TrialAborted,
     TrialError,
+    TrialResult,
     TrialRunner,
     Tube,
     load_protocol,
 )
 
 SIM_MAX_SPEED_MPS = 0.01        # drive_node's and sim_arm's ceiling for a sped-up sim
+SIM_MAX_ACCEL_MPS2 = 0.1        # drive_node's ceiling (accel_mps2)
+SIM_MAX_DRILL_ACCEL_RAD_S2 = 2000.0 * 2.0 * math.pi / 60.0   # the device's 2000 rpm/s
+DRIVE_ACCEL_MPS2 = 0.01         # config/drive_node.yaml: accel_mps2
+DRIVE_DRILL_ACCEL_RAD_S2 = 640.0 * 2.0 * math.pi / 60.0      # ... drill_accel_rad_s2
+
+
+@dataclass(frozen=True)
+class ArmInterface:
+    """The full names under which the arm serves docs/arm-interface.md.
+
+    Read from config/arm_interface.yaml (`ArmInterface.load`): `node` (default sim_arm)
+    gives /NODE/tool_command, /NODE/tool_state, /NODE/state and /NODE/stop; each can be
+    named outright instead, so a lab adapter serves the interface under its own names."""
+
+    tool_command: str = '/sim_arm/tool_command'
+    tool_state: str = '/sim_arm/tool_state'
+    state: str = '/sim_arm/state'
+    stop: str = '/sim_arm/stop'
+
+    @classmethod
+    def from_mapping(cls, data: Any, where: str = 'arm_interface') -> 'ArmInterface':
+        if not isinstance(data, dict):
+            raise TrialError(f'{where}: expected a mapping with node and optional names')
+        known = ('node', 'tool_command', 'tool_state', 'state', 'stop')
+        unknown = set(data) - set(known)
+        if unknown:
+            raise TrialError(f'{where}: unknown keys {sorted(unknown)} (known: {list(known)})')
+        for key in known:
+            if not isinstance(data.get(key, ''), str):
+                raise TrialError(f'{where}: {key} must be a string, got {data[key]!r}')
+        node = data.get('node') or 'sim_arm'
+        if not _ros_name(node.lstrip('/')):
+            raise TrialError(f'{where}: node {node!r} is not a valid ROS name')
+        names = {}
+        for key in known[1:]:
+            name = data.get(key) or f'/{node.strip("/")}/{key}'
+            if not name.startswith('/') or not _ros_name(name[1:]):
+                raise TrialError(f'{where}: {key} {name!r}: expected an absolute ROS name '
+                                 '(/adapter/tool_command)')
+            names[key] = name
+        return cls(**names)
+
+    @classmethod
+    def load(cls, path: Path) -> 'ArmInterface':
+        """The names in `path` (top-level key arm_interface); a missing file is an error."""
+        import yaml
+        try:
+            data = yaml.safe_load(path.read_text())
+        except OSError as exc:
+            raise TrialError(f'{path}: cannot read ({exc.strerror})') from None
+        except yaml.YAMLError as exc:
+            raise TrialError(f'{path}: not valid YAML: {" ".join(str(exc).split())}') from None
+        if not isinstance(data, dict) or 'arm_interface' not in data:
+            raise TrialError(f'{path}: expected a top-level key arm_interface')
+        return cls.from_mapping(data['arm_interface'], f'{path}: arm_interface')
+
+
+def _ros_name(name: str) -> bool:
+    return re.fullmatch(r'[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*', name) is not None
+
+
+def tube_parameters(protocol: Protocol, tube: Tube) -> tuple[dict[str, str], dict[str, str]]:
+    """(mock_odisi, shape_node) parameters for a tube change, as `-p` values.
+
+    shape_node's plan is `protocol.plan_radius_m(tube)` (drilling: the drilled radius), so
+    its live tip_error and the supervisor's margin watch the path the tube follows. The
+    mock (sim) bends along the tube and, with a phantom, drills: its drilling mode with
+    the tube's drilled radius. Every drilling parameter is given, so a free-bending tube
+    after a drilling one bends freely again (a restart keeps earlier `-p` values)."""
+    drilling = bool(protocol.phantom)
+    drilled = tube.drilled_radius_m if drilling and tube.drilled_radius_m is not None else -1.0
+    mock = {'tube_radius_m': repr(tube.radius_m), 'drilling': 'true' if drilling else 'false',
+            'drilled_radius_m': repr(drilled)}
+    shape = {'planned_enabled': 'true', 'planned_radius_m': repr(protocol.plan_radius_m(tube)),
+             'planned_straight_m': repr(protocol.arm_straight_m)}
+    return mock, shape
 
 
 class RosTrialRig:
-    def __init__(self, rig: Rig, *, out_dir: Path) -> None:
+    def __init__(self, rig: Rig, *, out_dir: Path, arm: ArmInterface = ArmInterface()) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -42,8 +127,8 @@ class RosTrialRig:
         from std_msgs.msg import Bool, String
         from std_srvs.srv import Trigger
 
-        from ctsdr_tools.demo_rig import RigClient
-        self.rig, self.out_dir = rig, out_dir
+        from ctsdr_tools.rig_client import RigClient
+        self.rig, self.out_dir, self.arm = rig, out_dir, arm
         self.context = Context()
         domain = rig.group.env.get('ROS_DOMAIN_ID')
         rclpy.init(context=self.context, args=[], domain_id=int(domain) if domain else None,
@@ -56,12 +141,12 @@ class RosTrialRig:
         events = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._events_pub = node.create_publisher(String, '/trial_events', events)
-        self._arm_pub = node.create_publisher(JointState, '/sim_arm/tool_command', reliable)
+        self._arm_pub = node.create_publisher(JointState, arm.tool_command, reliable)
         self._JointState = JointState
         self.arm_q = math.nan
         self.arm_state: dict[str, Any] = {}
-        node.create_subscription(JointState, '/sim_arm/tool_state', self._on_tool, reliable)
-        node.create_subscription(String, '/sim_arm/state',
+        node.create_subscription(JointState, arm.tool_state, self._on_tool, reliable)
+        node.create_subscription(String, arm.state,
                                  lambda m: setattr(self, 'arm_state', json.loads(m.data)),  # type: ignore[attr-defined]
                                  latched)
         self.tripped = False
@@ -70,10 +155,14 @@ class RosTrialRig:
                                  lambda m: setattr(self, 'tripped', bool(m.data)),  # type: ignore[attr-defined]
                                  latched)
         node.create_subscription(String, '/supervisor/events', self._on_supervisor_event, events)
+        from rcl_interfaces.srv import SetParameters
+        # made once, here: a client made per trial waits for DDS discovery every time
+        # (seconds on a loaded machine); this one is matched while the rig homes
+        self._bag_params = node.create_client(SetParameters, '/bag_recorder/set_parameters')
         self._bag_start = node.create_client(Trigger, '/bag_recorder/start')
         self._bag_stop = node.create_client(Trigger, '/bag_recorder/stop')
         self._sup_reset = node.create_client(Trigger, '/supervisor/reset')
-        self._arm_stop = node.create_client(Trigger, '/sim_arm/stop')
+        self._arm_stop = node.create_client(Trigger, arm.stop)
         self._zero = node.create_client(Trigger, '/drive_node/zero')
         self._drive_reset = node.create_client(Trigger, '/drive_node/reset')
         self._Trigger = Trigger
@@ -112,10 +201,9 @@ class RosTrialRig:
 
     # -- TrialRig -------------------------------------------------------------------------------
     def prepare_tube(self, protocol: Protocol, tube: Tube) -> None:
-        shape = {'planned_enabled': 'true', 'planned_radius_m': repr(tube.radius_m),
-                 'planned_straight_m': repr(protocol.arm_straight_m)}
+        mock, shape = tube_parameters(protocol, tube)
         if 'mock_odisi' in self.rig.running:
-            self.rig.reconfigure('mock_odisi', {'tube_radius_m': repr(tube.radius_m)})
+            self.rig.reconfigure('mock_odisi', mock)
         self.rig.reconfigure('shape_node', shape)
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
@@ -141,28 +229,25 @@ class RosTrialRig:
         else:
             self.client.home(self.rig.poll)
         if not math.isfinite(self.arm_q):
-            self.client.spin_until(lambda: math.isfinite(self.arm_q), 30.0, 'sim_arm/tool_state',
+            self.client.spin_until(lambda: math.isfinite(self.arm_q), 30.0, self.arm.tool_state,
                                    self.rig.poll)
         self.move_arm(0.0, 0.005, check=self.rig.poll)   # at rest, drill off: no trip check
 
     def start_bag(self, metadata: dict[str, str]) -> str:
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
         from rcl_interfaces.srv import SetParameters
-        client = self.node.create_client(SetParameters, '/bag_recorder/set_parameters')
-        try:
-            self.client.spin_until(client.service_is_ready, 30.0, 'bag_recorder parameters',
-                                   self.rig.poll)
-            request = SetParameters.Request(parameters=[
-                Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                       string_value=v))
-                for k, v in metadata.items()])
-            future = client.call_async(request)
-            self.client.spin_until(future.done, 10.0, 'bag_recorder parameters', self.rig.poll)
-            refused = [r.reason for r in future.result().results if not r.successful]
-            if refused:
-                raise TrialError(f'bag_recorder refused the trial metadata: {refused}')
-        finally:
-            self.node.destroy_client(client)
+        client = self._bag_params
+        self.client.spin_until(client.service_is_ready, 30.0, 'bag_recorder parameters',
+                               self.rig.poll)
+        request = SetParameters.Request(parameters=[
+            Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                                   string_value=v))
+            for k, v in metadata.items()])
+        future = client.call_async(request)
+        self.client.spin_until(future.done, 10.0, 'bag_recorder parameters', self.rig.poll)
+        refused = [r.reason for r in future.result().results if not r.successful]
+        if refused:
+            raise TrialError(f'bag_recorder refused the trial metadata: {refused}')
         message = self._call(self._bag_start, 'bag_recorder/start')
         return message
 
@@ -189,8 +274,8 @@ class RosTrialRig:
         c = self.client
         distance = abs(q_m - self.arm_q) if math.isfinite(self.arm_q) else 0.05
         c.spin_until(lambda: self.arm_state.get('goal_id', 0) > goal or
-                     self.arm_state.get('refusals', 0) > refusals, 10.0, 'sim_arm to take the goal',
-                     check)
+                     self.arm_state.get('refusals', 0) > refusals, 10.0,
+                     f'the arm ({self.arm.state}) to take the goal', check)
         if self.arm_state.get('refusals', 0) > refusals:
             raise TrialError(f"arm refused the goal: {self.arm_state.get('last_refusal')}")
         c.spin_until(lambda: self.arm_state.get('state') == 'arrived', 10.0 + 2 * distance / speed_mps,
@@ -249,88 +334,226 @@ class RosTrialRig:
         self.context.try_shutdown()
 
 
+# --- a trial set: protocols run on one rig, then the table and the figures ----------------------
+
+@dataclass(frozen=True)
+class TrialJob:
+    """One protocol of a trial set: which of its tubes (all when empty), how many repeats
+    (the protocol's when None)."""
+
+    protocol: Protocol
+    tubes: tuple[str, ...] = ()
+    repeats: int | None = None
+
+
+@dataclass(frozen=True)
+class TrialBag:
+    """A closed trial bag and what it is to be evaluated against."""
+
+    bag: Path
+    protocol: Protocol
+    tube: Tube
+
+    def truth(self):
+        """Drilling: the drilled radius (the paper's Table I, Sawbones rows); free
+        bending: the plan (the tube's J)."""
+        from ctsdr_bag.evaluate import Truth
+        if self.protocol.phantom:
+            radius = self.protocol.plan_radius_m(self.tube)
+            return Truth('radius', radius_m=math.inf if radius == 0.0 else radius)
+        return Truth('plan')
+
+
+def sim_time_scale_overrides(jobs: Sequence[TrialJob], time_scale: float,
+                             config: Path | None = None) -> list[str]:
+    """--time-scale K on the sim: speeds x K (capped at SIM_MAX_SPEED_MPS), the stage's
+    acceleration x K^2 and the drill's ramp x K (capped at what drive_node accepts), so
+    every duration of a cycle is divided by K. TrialError when a speed goes over the cap."""
+    for job in jobs:
+        speed = job.protocol.speed_mps * time_scale
+        if speed > SIM_MAX_SPEED_MPS:
+            raise TrialError(f'--time-scale {time_scale:g} gives {speed * 1e3:.1f} mm/s for '
+                             f'{job.protocol.name}, above {SIM_MAX_SPEED_MPS * 1e3:.0f} mm/s')
+    out = [f'drive_node.max_speed_mps={SIM_MAX_SPEED_MPS}',
+           f'sim_arm.max_speed_mps={SIM_MAX_SPEED_MPS}']
+    if time_scale != 1.0:
+        from ctsdr_tools.bringup import load_params_file
+        drive = load_params_file((config or config_dir()) / 'drive_node.yaml', 'drive_node')
+        accel = float(drive.get('accel_mps2', DRIVE_ACCEL_MPS2))                   # type: ignore[arg-type]
+        drill = float(drive.get('drill_accel_rad_s2', DRIVE_DRILL_ACCEL_RAD_S2))   # type: ignore[arg-type]
+        out += [f'drive_node.accel_mps2={min(SIM_MAX_ACCEL_MPS2, accel * time_scale ** 2)!r}',
+                f'drive_node.drill_accel_rad_s2='
+                f'{min(SIM_MAX_DRILL_ACCEL_RAD_S2, drill * time_scale)!r}']
+    return out
+
+
+def _bags_of(results: list[TrialResult], closed: list[Path], protocol: Protocol) -> list[TrialBag]:
+    """Each trial's bag among the closed ones (named <trial_id>_<UTC time> by the recorder)."""
+    out = []
+    for result in results:
+        mine = [bag for bag in closed if bag.name.startswith(result.trial_id + '_')]
+        if not mine:
+            raise TrialError(f'{result.trial_id}: the recorder closed no bag for it '
+                             f'(closed: {", ".join(b.name for b in closed) or "none"})')
+        out.append(TrialBag(mine[-1], protocol, result.tube))
+    return out
+
+
+def run_trial_set(jobs: Sequence[TrialJob], *, out: Path, profile: str = 'sim',
+                  firmware: bool = False, yes: bool = False, time_scale: float = 1.0,
+                  overrides: Sequence[str] = (), arm: ArmInterface | None = None,
+                  prog: str = 'ctsdr trial', figures: bool = True) -> int:
+    """Bring the rig up once, run every job's trials (one bag each), bring it down, then
+    evaluate every bag against its own truth: the table (printed, OUT/table.md,
+    OUT/table.csv, OUT/trials.csv) and the figures (OUT/figures). Exit code: 0; 1 rig,
+    protocol or evaluation error; 2 bad options; 3 a trial aborted (no table); or the
+    RigFailure's code (README "Bringup and trial runner")."""
+    from ctsdr_bag.errors import BagError
+    from ctsdr_tools.rig_client import RigError
+    if profile == 'lab' and time_scale != 1.0:
+        print(f'{prog}: --time-scale is for the sim profile only', file=sys.stderr)
+        return 2
+    for job in jobs:
+        names = [t.name for t in job.protocol.tubes]
+        if job.tubes and not set(job.tubes) & set(names):
+            print(f'{prog}: {job.protocol.name} has no tube {" or ".join(job.tubes)} '
+                  f'(its tubes: {", ".join(names)})', file=sys.stderr)
+            return 2
+    bags_dir = (out / 'bags').resolve()
+    rig_overrides = [f'bag_recorder.output_folder={bags_dir}']
+    try:
+        if arm is None:
+            arm = ArmInterface.load(config_dir() / 'arm_interface.yaml')
+        if profile == 'sim':
+            rig_overrides += sim_time_scale_overrides(jobs, time_scale)
+    except (TrialError, BringupError) as exc:
+        print(f'{prog}: {exc}', file=sys.stderr)
+        return 2
+    rig_overrides += list(overrides)
+
+    def confirm(text: str) -> bool:
+        if yes:
+            print(f'[trial] operator: {text} -- confirmed (--yes)', flush=True)
+            return True
+        answer = input(f'[trial] operator: {text}. Done? [y/N] ')
+        return answer.strip().lower() in ('y', 'yes')
+
+    started = time.monotonic()
+    trial_bags: list[TrialBag] = []
+    code = 0
+    try:
+        with Rig(profile, log_dir=out / 'logs', overrides=rig_overrides,
+                 firmware=firmware) as rig:
+            ros = RosTrialRig(rig, out_dir=out, arm=arm)
+            try:
+                for job in jobs:
+                    runner = TrialRunner(ros, job.protocol, time_scale=time_scale,
+                                         confirm=confirm, interactive=not yes)
+                    results = runner.run(tubes=job.tubes, repeats=job.repeats)
+                    trial_bags += _bags_of(results, ros.bags, job.protocol)
+            except TrialAborted as exc:
+                print(f'{prog}: aborted: {exc}', file=sys.stderr)
+                code = 3
+            finally:
+                ros.close()
+    except RigFailure as exc:
+        print(f'{prog}: {exc}', file=sys.stderr)
+        return exc.code
+    except (BringupError, TrialError, RigError) as exc:
+        print(f'{prog}: {exc}', file=sys.stderr)
+        return 1
+    bags = sorted(p for p in bags_dir.iterdir() if p.is_dir()) if bags_dir.is_dir() else []
+    print(f'[trial] {len(trial_bags)} trials in {time.monotonic() - started:.0f} s; '
+          f'bags in {bags_dir}: {len(bags)}', flush=True)
+    if code != 0 or not trial_bags:
+        return code
+    try:
+        trials = evaluate_table(trial_bags, out)
+        paths = write_figures(trials, trial_bags, out / 'figures') if figures else []
+    except (BagError, OSError) as exc:
+        print(f'{prog}: evaluation: {exc}', file=sys.stderr)
+        return 1
+    print(f'[trial] bags:    {bags_dir} ({len(trial_bags)}, one per trial)')
+    print(f'[trial] table:   {out / "table.md"} (summary CSV {out / "table.csv"}, per trial and '
+          f'step {out / "trials.csv"})')
+    if paths:
+        print(f'[trial] figures: {", ".join(str(p) for p in paths if p.suffix == ".png")} '
+              '(and .svg)')
+    print(f'[trial] logs:    {out / "logs"} (one per node)', flush=True)
+    return 0
+
+
+def evaluate_table(trial_bags: Sequence[TrialBag], out: Path, *,
+                   log: Callable[[str], None] = print) -> list:
+    """`ctsdr evaluate`'s evaluation of every bag against its own truth (TrialBag.truth),
+    the summary with the paper's Table I beside the last step of every tube and truth,
+    printed and written to OUT/table.md, OUT/table.csv and OUT/trials.csv."""
+    from ctsdr_bag.evaluate import (EvaluationOptions, markdown_table, summarize,
+                                    write_summary_csv, write_trials_csv)
+    from ctsdr_bag.errors import BagError
+    from ctsdr_bag.verbs.evaluate import evaluate_bags
+    trials = []
+    for item in trial_bags:
+        options = EvaluationOptions(truth=item.truth(), straight_m=item.protocol.arm_straight_m)
+        trials += evaluate_bags([item.bag], options)
+    rows = summarize(trials)
+    if not rows:
+        raise BagError('no insertion step with a deployed shape in the trial bags')
+    table = markdown_table(rows, with_paper=True)
+    log('\nTip and shape error per insertion step (mean over the step\'s frames and the '
+        'trials; [% of the deployed length d]); the paper\'s Table I beside the last step '
+        '(figures as printed, [% of its 45 mm])')
+    log(table)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'table.md').write_text(table + '\n')
+    write_summary_csv(rows, out / 'table.csv')
+    write_trials_csv(trials, out / 'trials.csv')
+    return trials
+
+
+def write_figures(trials: list, trial_bags: Sequence[TrialBag], folder: Path) -> list[Path]:
+    """ctsdr_bag.plot's figures; every trial's truth curve is its own (drilled or plan)."""
+    from ctsdr_bag.evaluate import Truth
+    from ctsdr_bag.plot import make_figures
+    straight = trial_bags[0].protocol.arm_straight_m if trial_bags else 0.015
+    return make_figures(trials, folder, Truth('plan'), straight)
+
+
 # --- the `ctsdr trial` verb -----------------------------------------------------------------------
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('protocol', type=Path, help='protocol YAML (config/protocols/)')
+    parser.add_argument('protocols', type=Path, nargs='+', metavar='PROTOCOL',
+                        help='protocol YAML (config/protocols/); several run in turn on one rig')
     parser.add_argument('--profile', choices=('sim', 'lab'), default='sim')
     parser.add_argument('--firmware', action='store_true', help='sim: the sketch under simavr')
     parser.add_argument('--yes', action='store_true',
                         help='non-interactive: every operator prompt is confirmed')
     parser.add_argument('--time-scale', type=float, default=1.0,
                         help='sim only: speeds x K, durations / K (speed capped at 10 mm/s)')
-    parser.add_argument('--tubes', nargs='*', default=[], help='only these tubes (names)')
-    parser.add_argument('--repeats', type=int, default=None, help='override the protocol')
+    parser.add_argument('--tubes', nargs='*', default=[],
+                        help='only these tubes (names) of every protocol')
+    parser.add_argument('--repeats', type=int, default=None, help='override the protocols')
     parser.add_argument('--set', dest='overrides', action='append', default=[],
                         metavar='NODE.PARAM=VALUE', help='as for ctsdr bringup')
+    parser.add_argument('--arm-config', type=Path, default=None,
+                        help='the arm interface names (default config/arm_interface.yaml)')
+    parser.add_argument('--no-figures', action='store_true', help='the table only')
     parser.add_argument('--out', type=Path, default=None,
-                        help='bags, logs and the table (default out/trial-TIME)')
+                        help='bags, logs, table and figures (default out/trial-TIME)')
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        protocol = load_protocol(args.protocol)
+        jobs = [TrialJob(load_protocol(path), tuple(args.tubes), args.repeats)
+                for path in args.protocols]
+        arm = ArmInterface.load(args.arm_config) if args.arm_config else None
     except TrialError as exc:
         print(f'ctsdr trial: {exc}', file=sys.stderr)
         return 2
-    if args.profile == 'lab' and args.time_scale != 1.0:
-        print('ctsdr trial: --time-scale is for the sim profile only', file=sys.stderr)
+    if args.repeats is not None and args.repeats < 1:
+        print(f'ctsdr trial: --repeats must be >= 1, got {args.repeats}', file=sys.stderr)
         return 2
     out = args.out or Path('out') / f'trial-{time.strftime("%Y%m%d-%H%M%S")}'
-    bags_dir = (out / 'bags').resolve()
-    overrides = [f'bag_recorder.output_folder={bags_dir}']
-    if args.profile == 'sim':
-        speed = protocol.speed_mps * args.time_scale
-        if speed > SIM_MAX_SPEED_MPS:
-            print(f'ctsdr trial: --time-scale {args.time_scale:g} gives {speed * 1e3:.1f} mm/s, '
-                  f'above {SIM_MAX_SPEED_MPS * 1e3:.0f} mm/s', file=sys.stderr)
-            return 2
-        overrides += [f'drive_node.max_speed_mps={SIM_MAX_SPEED_MPS}',
-                      f'sim_arm.max_speed_mps={SIM_MAX_SPEED_MPS}']
-    overrides += args.overrides
-
-    def confirm(text: str) -> bool:
-        if args.yes:
-            print(f'[trial] operator: {text} -- confirmed (--yes)', flush=True)
-            return True
-        answer = input(f'[trial] operator: {text}. Done? [y/N] ')
-        return answer.strip().lower() in ('y', 'yes')
-
-    code = 0
-    try:
-        with Rig(args.profile, log_dir=out / 'logs', overrides=overrides,
-                 firmware=args.firmware) as rig:
-            ros = RosTrialRig(rig, out_dir=out)
-            try:
-                runner = TrialRunner(ros, protocol, time_scale=args.time_scale, confirm=confirm,
-                                     interactive=not args.yes)
-                runner.run(tubes=args.tubes, repeats=args.repeats)
-            except TrialAborted as exc:
-                print(f'ctsdr trial: aborted: {exc}', file=sys.stderr)
-                code = 3
-            finally:
-                ros.close()
-    except RigFailure as exc:
-        print(f'ctsdr trial: {exc}', file=sys.stderr)
-        return exc.code
-    except (BringupError, TrialError, RigError) as exc:
-        print(f'ctsdr trial: {exc}', file=sys.stderr)
-        return 1
-    bags = sorted(p for p in bags_dir.iterdir() if p.is_dir()) if bags_dir.is_dir() else []
-    print(f'[trial] bags in {bags_dir}: {len(bags)}', flush=True)
-    if bags and code == 0:
-        return evaluate_table(protocol, bags, out)
-    return code
-
-
-def evaluate_table(protocol: Protocol, bags: list[Path], out: Path) -> int:
-    """`ctsdr evaluate` over the trial bags (drilled radius as truth where the protocol has it)."""
-    from ctsdr_bag.verbs import evaluate as verb
-    parser = argparse.ArgumentParser()
-    verb.add_arguments(parser)
-    drilled = {t.drilled_radius_m for t in protocol.tubes if t.drilled_radius_m}
-    truth = ['--truth', 'radius', repr(drilled.pop())] if len(drilled) == 1 else []
-    args = parser.parse_args([*map(str, bags), *truth, '--paper',
-                              '--markdown', str(out / 'table.md'),
-                              '--trials-csv', str(out / 'trials.csv')])
-    return verb.run(args)
+    return run_trial_set(jobs, out=out, profile=args.profile, firmware=args.firmware,
+                         yes=args.yes, time_scale=args.time_scale, overrides=args.overrides,
+                         arm=arm, figures=not args.no_figures)

@@ -102,7 +102,7 @@ def compare_sequence(live: list[bytes], other: list[bytes], topic: str) -> None:
 
 
 def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
-    from ctsdr_tools.demo_rig import RigClient
+    from ctsdr_tools.rig_client import RigClient
     with tempfile.TemporaryDirectory(prefix='ctsdr-bag-') as tmp, \
             ProcessGroup(tmp_path / 'logs', env=env) as group:
         link = Path(tmp) / 'ttyCTSDR'

@@ -1,6 +1,9 @@
-"""The README's main job: the whole simulated rig end to end, reporting what the paper reports."""
+"""The README's main job: a short simulated trial set through the trial runner, reporting
+what the paper reports (the table beside Table I, the figures, one bag per trial)."""
 from __future__ import annotations
 
+import json
+import os
 import re
 import subprocess
 import sys
@@ -9,37 +12,85 @@ from pathlib import Path
 import pytest
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
+TIP_TOLERANCE_MM = 1.0      # R117 and R39-in-R46 at <= 20 mm deployed: ~0.2 and ~0.5 mm
 
 
-def test_demo_runs_the_rig_and_reports_table_one(ros_env: dict[str, str],
-                                                  tmp_path: Path) -> None:
+def _bag_events(bag: Path) -> tuple[list[dict], list[str]]:
+    """The bag's /trial_events and the mock's drilling state on /diagnostics."""
+    from ctsdr_bag.reading import deserialize, iter_messages, open_bag
+    events, drilling = [], []
+    with open_bag(bag) as reader:
+        for m in iter_messages(reader, topics=['/trial_events', '/diagnostics']):
+            msg = deserialize(m.data, m.msgtype)
+            if m.topic == '/trial_events':
+                events.append(json.loads(msg.data))
+            else:
+                drilling += [kv.value for st in msg.status if st.name.startswith('mock_odisi')
+                             for kv in st.values if kv.key == 'drilling']
+    return events, drilling
+
+
+def test_the_main_job_runs_a_trial_set_through_the_trial_runner(ros_env: dict[str, str],
+                                                                 tmp_path: Path) -> None:
+    """`ctsdr demo`, reduced: one free-bending tube and the drilling tube, one repeat, 20 mm
+    of stage travel; the same code as `ctsdr trial` (bringup.Rig, TrialRunner, RosTrialRig)."""
+    out = tmp_path / 'demo'
     result = subprocess.run(
-        [sys.executable, '-m', 'ctsdr_tools.cli', 'demo', '--tubes', 'R39',
-         '--speed-mps', '0.005', '--steps-mm', '20,50', '--record-s', '0.5',
-         '--out', str(tmp_path)], env=ros_env, capture_output=True, text=True, timeout=110)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    # the stage really moved: the tip progression shows both insertion steps
-    steps = re.findall(r'\[demo\] R39: insertion\s+([\d.]+) mm, tip at \(\s*([-\d.]+),\s*([-\d.]+)\)',
-                       result.stdout)
-    assert [float(s[0]) for s in steps] == [20.0, 50.0]
-    # the tip advances with the insertion and bends further along the arc
-    assert float(steps[1][1]) > float(steps[0][1]) + 5.0
-    assert float(steps[1][2]) > float(steps[0][2]) + 5.0
-    rows = [(m.group(1), float(m.group(2)), int(m.group(3)), float(m.group(4)),
-             float(m.group(5)))
-            for m in re.finditer(r'^(R\S+)\s+([\d.]+)\s+(\d+)\s+([\d.]+) \[.*?\]\s+([\d.]+) \[',
-                                 result.stdout, re.MULTILINE)]
-    assert [(r[0], r[1]) for r in rows] == [('R39', 20.0), ('R39', 50.0)]
-    for _, _, frames, tip_mm, shape_mm in rows:
-        assert frames >= 5
-        # every step is meaningful: the mock's sensitivity loss makes the arc wider, so
-        # errors are of the paper's order (1.32 / 0.41 mm), neither zero nor wild
-        assert 0.05 < tip_mm < 5.0 and 0.01 < shape_mm < tip_mm
-    # deeper into the arc, the same sensitivity loss accumulates more error
-    assert rows[1][3] > rows[0][3]
-    assert (tmp_path / 'shapes.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
-    assert {p.name for p in (tmp_path / 'logs').iterdir()} >= {
-        'sim_stage.log', 'drive_node.log', 'mock_odisi.log', 'odisi_node.log', 'shape_node.log'}
+        [sys.executable, '-m', 'ctsdr_tools.cli', 'demo', '--tubes', 'R117', '--drill-tubes',
+         'R39', '--travel-mm', '20', '--out', str(out)],
+        env=dict(ros_env, PYTHONPATH=os.pathsep.join(sys.path)), capture_output=True,
+        text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    # one bag per trial, named by trial; the printed paths are where the files are
+    bags = sorted((out / 'bags').iterdir())
+    assert [b.name.rsplit('_', 2)[0] for b in bags] == ['free_bending_R117_r1',
+                                                        'sawbones_drilling_R39_r1']
+    printed = dict(re.findall(r'^\[trial\] (bags|table|figures|logs): +(\S+)', result.stdout,
+                              re.MULTILINE))
+    assert Path(printed['bags']) == (out / 'bags').resolve()
+    assert Path(printed['table']) == out / 'table.md'
+    assert Path(printed['figures'].rstrip(',')) == out / 'figures' / 'strain_steps.png'
+    assert Path(printed['logs']) == out / 'logs'
+    for name in ('strain_steps', 'shapes', 'errors'):
+        assert (out / 'figures' / f'{name}.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+        assert (out / 'figures' / f'{name}.svg').stat().st_size > 1000
+    # the table, printed and in table.md: free bending against the plan, drilling against
+    # the drilled radius, each with the paper's Table I row beside its last step
+    table = (out / 'table.md').read_text().strip()
+    assert table in result.stdout
+    rows = [[c.strip() for c in line.split('|')[1:-1]] for line in table.splitlines()[2:]]
+    assert [(r[0], r[1], r[2]) for r in rows] == [
+        ('R117', 'plan R117', '10.0'), ('R117', 'plan R117', '20.0'),
+        ('R39', 'measured R46', '10.0'), ('R39', 'measured R46', '20.0')]
+    assert rows[1][8:] == ['0.97 [2.14 %]', '0.59 [1.31 %]']
+    assert rows[3][8:] == ['1.73 [3.84 %]', '0.44 [0.98 %]']
+    for r in rows:
+        tip_mm, shape_mm = float(r[6].split()[0]), float(r[7].split()[0])
+        # the mock's 10 mm strain ramp: errors of the paper's order, neither zero nor wild
+        assert 0.05 < tip_mm < TIP_TOLERANCE_MM and 0.01 < shape_mm < tip_mm, r
+    # every trial is the paper's cycle, recorded as snapshots; drilling really drilled
+    for bag, phantom in zip(bags, ('', 'Sawbones')):
+        events, drilling = _bag_events(bag)
+        assert events[0]['event'] == 'trial_start' and events[0]['phantom'] == phantom
+        assert events[-1]['event'] == 'trial_end'
+        snapshots = [e for e in events if e['event'] == 'snapshot']
+        assert [(s['actuator'], round(s['stage_m'] * 1e3)) for s in snapshots] == [
+            ('arm', 0), ('arm', 0), ('stage', 10), ('stage', 20), ('stage', 10), ('stage', 0),
+            ('arm', 0), ('arm', 0)]
+        deployed = [s for s in snapshots if s['stage_m'] > 0]
+        # live (shape_node against its plan) agrees with the evaluation (against the
+        # truth): in the drilling trial shape_node's plan is the drilled R46, not R39
+        # (against R39 the live error at 20 mm would be 1.3 mm instead of 0.5 mm)
+        evaluated = {float(r[2]): float(r[6].split()[0]) for r in rows
+                     if r[0] == events[0]['tube']}
+        for s in deployed:
+            live_mm = s['live']['tip_error_m'] * 1e3
+            assert s['live']['frames'] > 0 and live_mm < TIP_TOLERANCE_MM, s
+            assert abs(live_mm - evaluated[round(s['stage_m'] * 1e3, 1)]) < 0.3, (s, evaluated)
+        if phantom:
+            assert drilling and all(d.startswith('on: drilled R46') for d in drilling), drilling
+        else:
+            assert drilling and all(d.startswith('off') for d in drilling), drilling
 
 
 def _fake_venv(tmp_path: Path, stamps: dict[str, str]) -> Path:
@@ -80,7 +131,7 @@ def test_readme_main_command_sets_itself_up(ros_env: dict[str, str], tmp_path: P
                             text=True, timeout=120, cwd=REPO_ROOT)
     elapsed_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
-    assert 'usage: ctsdr demo' in result.stdout and '--tubes' in result.stdout
+    assert 'usage: ctsdr demo' in result.stdout and '--drill-tubes' in result.stdout
     assert 'installing' not in result.stderr, result.stderr
     assert elapsed_s < 30.0, elapsed_s        # a pip run takes about 28 s on this machine
     assert sorted(p.name for p in venv.iterdir()) == ['.ctsdr-stamp-test', 'bin']

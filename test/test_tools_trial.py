@@ -1,20 +1,18 @@
-"""The trial runner: protocol parsing and planning (ROS-free), and one short simulated trial
-through `ctsdr trial` on the bringup sim rig (real processes, DDS, TCP, pty, rosbag2)."""
+"""The trial runner: protocol parsing and planning, tube changes, arm names and time scale
+(ROS-free); the trial set on the sim rig (real processes, DDS, TCP, pty, rosbag2) is
+test/test_demo.py, the README's main job."""
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 from conftest import REPO_ROOT
 
 from ctsdr_tools.trial import TrialError, load_protocol, parse_protocol, plan_steps
+from ctsdr_tools.trial_ros import (ArmInterface, TrialJob, sim_time_scale_overrides,
+                                   tube_parameters)
 
 PROTOCOLS = REPO_ROOT / 'config' / 'protocols'
-TIP_TOLERANCE_M = 0.001     # simulated R117, 20 mm deployed: the model's error is ~0.4 mm
 
 
 def test_the_paper_cycle_is_planned_arm_in_stage_out_then_reverse() -> None:
@@ -45,42 +43,72 @@ def test_a_bad_protocol_is_refused_with_the_key_named(data, message) -> None:
         parse_protocol(data, 'p.yaml')
 
 
-@pytest.mark.ros
-@pytest.mark.slow
-def test_a_short_simulated_trial_records_snapshots_and_stays_on_the_plan(ros_env,
-                                                                        tmp_path) -> None:
-    from ctsdr_bag.reading import deserialize, iter_messages, open_bag
-    env = {**ros_env, 'PYTHONPATH': os.pathsep.join(sys.path)}
-    out = tmp_path / 'trial'
-    result = subprocess.run(
-        [sys.executable, '-m', 'ctsdr_tools.cli', 'trial', str(PROTOCOLS / 'sim_short.yaml'),
-         '--yes', '--time-scale', '5', '--out', str(out),
-         # the shared 2-core CI box starves the shape chain for > 100 ms at times; the
-         # interlock itself is tested in test_tools_supervisor.py
-         '--set', 'supervisor.shape_timeout_s=0.5'],
-        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
-    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    bags = sorted((out / 'bags').iterdir())
-    assert len(bags) == 1 and bags[0].name.startswith('sim_short_R117_r1_')
-    with open_bag(bags[0]) as reader:
-        events = [json.loads(deserialize(m.data, m.msgtype).data)
-                  for m in iter_messages(reader, topics=['/trial_events'])]
-    kinds = [e['event'] for e in events]
-    assert kinds[0] == 'trial_start' and kinds[-1] == 'trial_end'
-    snapshots = [e for e in events if e['event'] == 'snapshot']
-    assert [(s['actuator'], round(s['stage_m'] * 1e3)) for s in snapshots] == [
-        ('arm', 0), ('arm', 0), ('stage', 10), ('stage', 20), ('stage', 10), ('stage', 0),
-        ('arm', 0), ('arm', 0)]
-    assert all(s['trial_id'] == 'sim_short_R117_r1' and s['tube'] == 'R117' for s in snapshots)
-    assert all(s['window_start_ns'] < s['window_end_ns'] for s in snapshots)
-    for s in snapshots:                         # live tip error at every deployed snapshot
-        if s['stage_m'] > 0:
-            assert s['live']['frames'] > 0, s
-            assert s['live']['tip_error_m'] < TIP_TOLERANCE_M, s
-    # the evaluation table (ctsdr evaluate over the bag): every step within the tolerance
-    table = (out / 'table.md').read_text().splitlines()
-    rows = [line.split('|') for line in table if line.startswith('| R117')]
-    assert [float(r[3]) for r in rows] == [10.0, 20.0]
-    for r in rows:
-        assert float(r[7].split()[0]) < TIP_TOLERANCE_M * 1e3, r
-    assert 'ctsdr trial' not in result.stderr       # no error line
+def test_a_drilling_trial_plans_and_drills_the_drilled_radius() -> None:
+    """Sawbones: shape_node's plan (so the supervisor's 2 mm margin) and the mock's drilled
+    path are the drilled radius; a free-bending tube after it bends freely again."""
+    drilling = load_protocol(PROTOCOLS / 'sawbones_drilling.yaml')
+    free = load_protocol(PROTOCOLS / 'free_bending.yaml')
+    r39 = next(t for t in drilling.tubes if t.name == 'R39')
+    assert drilling.plan_radius_m(r39) == 0.046 and free.plan_radius_m(free.tubes[2]) == 0.039
+    mock, shape = tube_parameters(drilling, r39)
+    assert mock == {'tube_radius_m': '0.039', 'drilling': 'true', 'drilled_radius_m': '0.046'}
+    assert shape == {'planned_enabled': 'true', 'planned_radius_m': '0.046',
+                     'planned_straight_m': '0.015'}
+    mock, shape = tube_parameters(free, free.tubes[2])
+    assert mock == {'tube_radius_m': '0.039', 'drilling': 'false', 'drilled_radius_m': '-1.0'}
+    assert shape['planned_radius_m'] == '0.039'
+    straight = next(t for t in drilling.tubes if t.name == 'R-inf')
+    assert tube_parameters(drilling, straight)[0]['drilled_radius_m'] == '0.0'   # straight
+    with pytest.raises(TrialError, match=r"tubes \['R50'\] need drilled_radius_m"):
+        parse_protocol({'phantom': 'Sawbones', 'tubes': [{'name': 'R50', 'radius_m': 0.05}]})
+
+
+def test_the_arm_interface_names_come_from_configuration(tmp_path) -> None:
+    shipped = ArmInterface.load(REPO_ROOT / 'config' / 'arm_interface.yaml')
+    assert shipped == ArmInterface() == ArmInterface(
+        '/sim_arm/tool_command', '/sim_arm/tool_state', '/sim_arm/state', '/sim_arm/stop')
+    adapter = ArmInterface.from_mapping({'node': 'lbr_ctsdr', 'stop': '/lbr/halt'})
+    assert adapter == ArmInterface('/lbr_ctsdr/tool_command', '/lbr_ctsdr/tool_state',
+                                   '/lbr_ctsdr/state', '/lbr/halt')
+    for bad, message in (({'node': 'a b'}, 'not a valid ROS name'),
+                         ({'stop': 'relative/stop'}, 'expected an absolute ROS name'),
+                         ({'nod': 'x'}, 'unknown keys'), ({'node': 3}, 'must be a string')):
+        with pytest.raises(TrialError, match=message):
+            ArmInterface.from_mapping(bad)
+    (tmp_path / 'arm.yaml').write_text('arm: {}\n')
+    with pytest.raises(TrialError, match='top-level key arm_interface'):
+        ArmInterface.load(tmp_path / 'arm.yaml')
+
+
+def test_the_time_scale_divides_the_drives_ramps_too() -> None:
+    jobs = [TrialJob(load_protocol(PROTOCOLS / 'free_bending.yaml'))]
+    caps = ['drive_node.max_speed_mps=0.01', 'sim_arm.max_speed_mps=0.01']
+    assert sim_time_scale_overrides(jobs, 1.0) == caps
+    over = dict(item.split('=') for item in sim_time_scale_overrides(jobs, 2.0)[2:])
+    assert math.isclose(float(over['drive_node.accel_mps2']), 0.04)         # 0.01 x 2^2
+    assert math.isclose(float(over['drive_node.drill_accel_rad_s2']), 1280 / 60 * 2 * math.pi)
+    over = dict(item.split('=') for item in sim_time_scale_overrides(jobs, 6.0)[2:])
+    assert float(over['drive_node.accel_mps2']) == 0.1                      # drive_node's cap
+    assert math.isclose(float(over['drive_node.drill_accel_rad_s2']), 2000 / 60 * 2 * math.pi)
+    with pytest.raises(TrialError, match='above 10 mm/s'):
+        sim_time_scale_overrides(jobs, 7.0)
+
+
+def test_the_trial_verb_refuses_bad_input_before_starting_anything(tmp_path, capsys) -> None:
+    """Exit 2 and one line, before any process starts (the whole trial set runs in
+    test/test_demo.py: `ctsdr demo` is `ctsdr trial` with demo defaults, one code path)."""
+    from ctsdr_tools import cli
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('tubes: []\n')
+    cases = [([str(bad)], 'at least one tube'),
+             ([str(PROTOCOLS / 'free_bending.yaml'), '--tubes', 'R-inf'],
+              'free_bending has no tube R-inf'),
+             ([str(PROTOCOLS / 'free_bending.yaml'), '--time-scale', '8'], 'above 10 mm/s'),
+             ([str(PROTOCOLS / 'free_bending.yaml'), '--profile', 'lab', '--time-scale', '2'],
+              'sim profile only'),
+             ([str(PROTOCOLS / 'free_bending.yaml'), '--arm-config', str(bad)],
+              'top-level key arm_interface')]
+    for argv, message in cases:
+        assert cli.main(['trial', *argv, '--out', str(tmp_path / 'out')]) == 2, argv
+        assert message in capsys.readouterr().err, argv
+    assert not (tmp_path / 'out').exists()

@@ -1,16 +1,18 @@
-"""The demo's own node: drives the simulated rig and collects what comes out of it.
+"""A client of the rig's drive and shape chain, for the trial runner and the tests.
 
-It talks to the other nodes only through their public interfaces (drive_node's
-`~/joint_command`, `~/home` and `~/drill`, `joint_states`, shape_node's `shape`,
-`tip_error`, `shape_error`), exactly as trial automation on the real rig would.
+`RigClient` is one rclpy node that talks to the other nodes only through their public
+interfaces (drive_node's `~/joint_command`, `~/home`, `~/drill`, `~/stop`,
+`joint_states` and its /diagnostics device state; shape_node's `shape`, `tip_error`,
+`shape_error`; mock_odisi's bound port on /diagnostics), exactly as trial automation on
+the real rig does. `ctsdr_tools.trial_ros.RosTrialRig` is built on it; the arm and the
+recorder are the trial rig's own business.
 """
 from __future__ import annotations
 
 import math
 import time
-from typing import Callable, NamedTuple
+from typing import Callable
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
@@ -27,25 +29,15 @@ DRILL_JOINT = 'ctsdr_drill'
 
 
 class RigError(RuntimeError):
-    """The simulated rig did not do what it was asked in time."""
-
-
-class Recording(NamedTuple):
-    """What the shape pipeline produced while the rig stood still."""
-
-    frames: int
-    tip_error_m: float
-    shape_error_m: float
-    tip_xy_m: np.ndarray
-    shape_xy_m: np.ndarray
+    """The rig did not do what it was asked in time (or its drive is in ALARM/ESTOP)."""
 
 
 class RigClient:
     def __init__(self, context, *, drive_node: str = '/drive_node') -> None:
-        self.node = rclpy.create_node('ctsdr_demo', context=context)
+        self.node = rclpy.create_node('ctsdr_trial', context=context)
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.joint: JointState | None = None
-        self.shapes: list[Path] = []
+        self.shape_count = 0      # shapes received (counted, not kept: a trial set is long)
         self.tip_errors: list[float] = []
         self.shape_errors: list[float] = []
         self.node.create_subscription(JointState, 'joint_states', self._on_joint, reliable)
@@ -55,7 +47,7 @@ class RigClient:
         self._mock: tuple[int, dict[str, str]] = (-1, {})
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                       reliable)
-        self.node.create_subscription(Path, 'shape', self.shapes.append, reliable)
+        self.node.create_subscription(Path, 'shape', self._on_shape, reliable)
         # rclpy types the callback's message by msg_type, and std_msgs has no stubs
         self.node.create_subscription(Float64, 'tip_error',
                                       lambda m: self.tip_errors.append(m.data),  # type: ignore[attr-defined]
@@ -75,6 +67,9 @@ class RigClient:
     def _on_joint(self, msg: JointState) -> None:
         self.joint = msg
         self._joint_monotonic = time.monotonic()
+
+    def _on_shape(self, _msg: Path) -> None:
+        self.shape_count += 1
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -188,24 +183,9 @@ class RigClient:
 
     # -- shape ------------------------------------------------------------------------------
     def wait_for_shapes(self, check=None) -> None:
-        count = len(self.shapes)
-        self.spin_until(lambda: len(self.shapes) > count + 3, 30.0, 'shapes from shape_node',
+        count = self.shape_count
+        self.spin_until(lambda: self.shape_count > count + 3, 30.0, 'shapes from shape_node',
                         check)
-
-    def record(self, duration_s: float) -> Recording:
-        shapes0, tips0, errs0 = len(self.shapes), len(self.tip_errors), len(self.shape_errors)
-        self.spin_for(duration_s)
-        shapes = self.shapes[shapes0:]
-        if not shapes:
-            raise RigError(f'no shape arrived in {duration_s} s of recording')
-        xy = np.array([[p.pose.position.x, p.pose.position.y] for p in shapes[-1].poses])
-        tips = np.array([[s.poses[-1].pose.position.x, s.poses[-1].pose.position.y]
-                         for s in shapes])
-        tip_errors, shape_errors = self.tip_errors[tips0:], self.shape_errors[errs0:]
-        return Recording(frames=len(shapes),
-                         tip_error_m=float(np.mean(tip_errors)) if tip_errors else math.nan,
-                         shape_error_m=float(np.mean(shape_errors)) if shape_errors else math.nan,
-                         tip_xy_m=tips.mean(axis=0), shape_xy_m=xy)
 
     def destroy(self) -> None:
         self.node.destroy_node()
