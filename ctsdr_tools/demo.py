@@ -12,9 +12,11 @@ faster than real time (`--time-scale`, default 6). Demo settings beside the prot
   with it the R50 and R39 tubes leave their plan by 3.5 and 4.4 mm at full insertion and
   the supervisor trips at its 2 mm margin, as it should; the paper's own errors, 0.78 and
   1.32 mm, are what its 10 mm strain ramp alone gives);
-- supervisor `shape_timeout_s` 0.5 (100 ms on the rig): nine Python processes on a
-  2-core machine can starve the shape chain for longer than that.
-Both can be set back with `--set`.
+- supervisor `shape_timeout_s` 0.5 (100 ms on the rig) and `max_refused_frames` 10 in
+  its 1 s window (3 on the rig): nine Python processes on a 2-core machine can starve
+  the shape chain for longer than that, and its strain queue then drops frames (each a
+  strain frame without a shape, which the supervisor counts as refused).
+All can be set back with `--set`.
 """
 from __future__ import annotations
 
@@ -23,7 +25,8 @@ import dataclasses
 import time
 from pathlib import Path
 
-DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0', 'supervisor.shape_timeout_s=0.5')
+DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0', 'supervisor.shape_timeout_s=0.5',
+                 'supervisor.max_refused_frames=10')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

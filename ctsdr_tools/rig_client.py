@@ -170,6 +170,9 @@ class RigClient:
                         f'drill at {target_rad_s:.1f} rad/s', check)
 
     def move_to(self, target_m: float, speed_mps: float, check=None) -> None:
+        # drive_node's subscription must be matched first, or the command is lost
+        self.spin_until(lambda: self._command_pub.get_subscription_count() > 0, 30.0,
+                        f'a subscriber on {self._command_pub.topic_name}', check)
         self._command_pub.publish(JointState(name=[INSERTION_JOINT], position=[target_m],
                                              velocity=[speed_mps]))
         distance = abs(target_m - self.insertion_m) if math.isfinite(self.insertion_m) else 0.08

@@ -202,9 +202,11 @@ class RosTrialRig:
     # -- TrialRig -------------------------------------------------------------------------------
     def prepare_tube(self, protocol: Protocol, tube: Tube) -> None:
         mock, shape = tube_parameters(protocol, tube)
+        # shape_node first: its start does not wait, so it boots while the mock does
+        # (which waits until it listens); shape_node meanwhile waits for strain
+        self.rig.reconfigure('shape_node', shape)
         if 'mock_odisi' in self.rig.running:
             self.rig.reconfigure('mock_odisi', mock)
-        self.rig.reconfigure('shape_node', shape)
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
 
@@ -244,11 +246,12 @@ class RosTrialRig:
                                                    string_value=v))
             for k, v in metadata.items()])
         future = client.call_async(request)
-        self.client.spin_until(future.done, 10.0, 'bag_recorder parameters', self.rig.poll)
+        self.client.spin_until(future.done, 30.0, 'bag_recorder parameters', self.rig.poll)
         refused = [r.reason for r in future.result().results if not r.successful]
         if refused:
             raise TrialError(f'bag_recorder refused the trial metadata: {refused}')
-        message = self._call(self._bag_start, 'bag_recorder/start')
+        # the recorder answers between its subscriptions' callbacks: slow on a loaded box
+        message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         return message
 
     def stop_bag(self) -> str:
@@ -256,7 +259,7 @@ class RosTrialRig:
         # The last events (trial_end) must be in the bag: the events topic is reliable, so
         # wait until every subscriber (the recorder) acknowledged them before closing it.
         self._events_pub.wait_for_all_acked(_Duration(seconds=2.0))
-        message = self._call(self._bag_stop, 'bag_recorder/stop')
+        message = self._call(self._bag_stop, 'bag_recorder/stop', timeout_s=30.0)
         if message.startswith('closed '):
             self.bags.append(Path(message[len('closed '):]))
         return message
@@ -266,16 +269,31 @@ class RosTrialRig:
         self.client.wait_drill(rad_s if rad_s else 0.0, self._check)
 
     def move_arm(self, q_m: float, speed_mps: float, check=None) -> None:
+        from ctsdr_tools.rig_client import RigError
         check = check or self._check
+        c = self.client
+        # the arm's subscription must be matched first: a goal published before discovery
+        # completes is lost (seen on a loaded machine, right after bringup)
+        c.spin_until(lambda: self._arm_pub.get_subscription_count() > 0, 30.0,
+                     f'a subscriber on {self.arm.tool_command}', check)
         goal = self.arm_state.get('goal_id', 0)
         refusals = self.arm_state.get('refusals', 0)
-        self._arm_pub.publish(self._JointState(name=['tool_axis'], position=[q_m],
-                                               velocity=[speed_mps]))
-        c = self.client
         distance = abs(q_m - self.arm_q) if math.isfinite(self.arm_q) else 0.05
-        c.spin_until(lambda: self.arm_state.get('goal_id', 0) > goal or
-                     self.arm_state.get('refusals', 0) > refusals, 10.0,
-                     f'the arm ({self.arm.state}) to take the goal', check)
+
+        def taken() -> bool:
+            return (self.arm_state.get('goal_id', 0) > goal
+                    or self.arm_state.get('refusals', 0) > refusals)
+        # a goal is an absolute position (docs/arm-interface.md), so sending it again is
+        # harmless: resent every 2 s until taken, 10 s in all
+        for attempt in range(5):
+            self._arm_pub.publish(self._JointState(name=['tool_axis'], position=[q_m],
+                                                   velocity=[speed_mps]))
+            try:
+                c.spin_until(taken, 2.0, f'the arm ({self.arm.state}) to take the goal', check)
+                break
+            except RigError:
+                if attempt == 4:
+                    raise
         if self.arm_state.get('refusals', 0) > refusals:
             raise TrialError(f"arm refused the goal: {self.arm_state.get('last_refusal')}")
         c.spin_until(lambda: self.arm_state.get('state') == 'arrived', 10.0 + 2 * distance / speed_mps,
@@ -463,10 +481,12 @@ def run_trial_set(jobs: Sequence[TrialJob], *, out: Path, profile: str = 'sim',
         print(f'{prog}: {exc}', file=sys.stderr)
         return 1
     bags = sorted(p for p in bags_dir.iterdir() if p.is_dir()) if bags_dir.is_dir() else []
-    print(f'[trial] {len(trial_bags)} trials in {time.monotonic() - started:.0f} s; '
-          f'bags in {bags_dir}: {len(bags)}', flush=True)
     if code != 0 or not trial_bags:
+        print(f'[trial] no table: bags in {bags_dir}: {len(bags)}; node logs in '
+              f'{out / "logs"}', flush=True)
         return code
+    print(f'[trial] {len(trial_bags)} trials in {time.monotonic() - started:.0f} s '
+          '(bringup to shutdown); evaluating', flush=True)
     try:
         trials = evaluate_table(trial_bags, out)
         paths = write_figures(trials, trial_bags, out / 'figures') if figures else []
