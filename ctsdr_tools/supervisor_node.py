@@ -106,7 +106,11 @@ class SupervisorNode(Node):
                 raise InterlockError(f'{name} = {value!r}: expected a finite number > 0')
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.create_subscription(Path, 'shape', self._on_shape, reliable, raw=True)
+        # Deep enough for shape_node's catch-up burst after a stall (3.2 s at 31.25 Hz):
+        # with depth 10 a starved supervisor lost shapes from its own queue and counted
+        # their strain frames as refused (strain_refused trips in the loaded demo).
+        shapes = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(Path, 'shape', self._on_shape, shapes, raw=True)
         if strain_topic:
             self.create_subscription(PointCloud2, strain_topic, self._on_strain,
                                      qos_profile_sensor_data, raw=True)
