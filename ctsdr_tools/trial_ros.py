@@ -222,7 +222,14 @@ class RosTrialRig:
                                    expected_alarm='NOT_HOMED')
                     except TrialError:
                         pass            # nothing latched
+                    zeroed = time.monotonic()
                     self._call(self._zero, 'drive_node/zero', expected_alarm='NOT_HOMED')
+                    # a status report sent before the zero may still arrive after it and
+                    # show the boot alarm: wait for one that shows the drive IDLE
+                    self.client.spin_until(
+                        lambda: self.client.device_state_since(zeroed) == 'IDLE', 10.0,  # noqa: B023
+                        'the drive IDLE after the zero', self.rig.poll,
+                        expected_alarm='NOT_HOMED')
                     break
                 except TrialError:
                     if attempt == 4:
@@ -272,10 +279,11 @@ class RosTrialRig:
         from ctsdr_tools.rig_client import RigError
         check = check or self._check
         c = self.client
-        # the arm's subscription must be matched first: a goal published before discovery
-        # completes is lost (seen on a loaded machine, right after bringup)
-        c.spin_until(lambda: self._arm_pub.get_subscription_count() > 0, 30.0,
-                     f'a subscriber on {self.arm.tool_command}', check)
+        # a goal published before discovery matched the arm would be lost: wait for the
+        # arm's subscription and its latched state first
+        c.spin_until(lambda: self._arm_pub.get_subscription_count() > 0
+                     and 'goal_id' in self.arm_state,
+                     30.0, f'the arm to subscribe to {self.arm.tool_command}', check)
         goal = self.arm_state.get('goal_id', 0)
         refusals = self.arm_state.get('refusals', 0)
         distance = abs(q_m - self.arm_q) if math.isfinite(self.arm_q) else 0.05
