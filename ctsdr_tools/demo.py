@@ -16,6 +16,9 @@ faster than real time (`--time-scale`, default 6). Demo settings beside the prot
   its 1 s window (3 on the rig): nine Python processes on a 2-core machine can starve
   the shape chain for longer than that, and its strain queue then drops frames (each a
   strain frame without a shape, which the supervisor counts as refused).
+- drive_node `watchdog_ms` 1000 (250 ms on the rig), as the earlier demo had: a
+  starved drive_node sends its heartbeats late and the simulated Arduino's watchdog
+  stops everything (ALARM COMM_WATCHDOG).
 All can be set back with `--set`.
 """
 from __future__ import annotations
@@ -26,7 +29,7 @@ import time
 from pathlib import Path
 
 DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0', 'supervisor.shape_timeout_s=0.5',
-                 'supervisor.max_refused_frames=10')
+                 'supervisor.max_refused_frames=10', 'drive_node.watchdog_ms=1000')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
