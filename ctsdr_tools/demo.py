@@ -8,14 +8,19 @@ and R39 tubes and its Sawbones drilling protocol (sawbones_drilling.yaml, mock_o
 its drilling mode) for one tube, R39 (drilled R46), one repeat each, non-interactive,
 faster than real time (`--time-scale`, default 6). Demo settings beside the protocols':
 
-- mock_odisi `sensitivity` 1.0 (the config's 0.9 is the mock's guess, not the paper's:
-  with it the R50 and R39 tubes leave their plan by 3.5 and 4.4 mm at full insertion and
-  the supervisor trips at its 2 mm margin, as it should; the paper's own errors, 0.78 and
-  1.32 mm, are what its 10 mm strain ramp alone gives);
+- mock_odisi `sensitivity` 1.0 (config/mock_odisi.yaml's 0.9 is the mock's guess, not a
+  figure of the paper: with it the R50 and R39 tubes leave their plan by 3.5 and 4.4 mm
+  at full insertion and the supervisor trips at its 2 mm margin, as it should). With 1.0
+  (the 10 mm strain ramp, noise and null gauges remain) the simulated errors at 50 mm are
+  of the paper's order: R117 0.52, R50 1.18, R39 1.48 mm against its 0.97, 0.78, 1.32;
 - supervisor `shape_timeout_s` 0.5 (100 ms on the rig) and `max_refused_frames` 10 in
   its 1 s window (3 on the rig): nine Python processes on a 2-core machine can starve
-  the shape chain for longer than that, and its strain queue then drops frames (each a
-  strain frame without a shape, which the supervisor counts as refused).
+  the shape chain for longer than that, and a starved shape_node or supervisor leaves
+  strain frames without a shape for a moment, which the supervisor counts as refused;
+- supervisor `tip_error_frames` 10 (3 on the rig): the 2 mm margin stays, but a
+  deviation must last ~0.3 s. The simulated fiber bends at the insertion mock_odisi last
+  heard on joint_states, so at 9 mm/s every 100 ms of delivery delay on a starved
+  machine puts the live shape ~1 mm of insertion off the stage for a moment;
 - drive_node `watchdog_ms` 1000 (250 ms on the rig), as the earlier demo had: a
   starved drive_node sends its heartbeats late and the simulated Arduino's watchdog
   stops everything (ALARM COMM_WATCHDOG).
@@ -29,7 +34,8 @@ import time
 from pathlib import Path
 
 DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0', 'supervisor.shape_timeout_s=0.5',
-                 'supervisor.max_refused_frames=10', 'drive_node.watchdog_ms=1000')
+                 'supervisor.max_refused_frames=10', 'supervisor.tip_error_frames=10',
+                 'drive_node.watchdog_ms=1000')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
