@@ -1,8 +1,9 @@
 # Drilling in Sawbones (paper, Section III): the phantom is fixed and the arm aligned first;
 # then the same cycle as free bending. The paper halved the drilled phantoms and measured
-# R121, R53 and R46 for the R117, R50 and R39 tubes: evaluate against those
-# (ctsdr evaluate --truth radius R121 ...; `ctsdr trial` does so per tube when one
-# drilled radius is given).
+# R121, R53 and R46 for the R117, R50 and R39 tubes. With a phantom, each tube's
+# drilled_radius_m (required) is the plan (shape_node, hence the supervisor's 2 mm margin)
+# and the truth `ctsdr trial` evaluates each bag against (ctsdr evaluate --truth radius
+# R46 by hand); in sim, mock_odisi drills along it (its drilling mode).
 protocol: sawbones_drilling
 description: drilling in Sawbones with the straight tube and the three curved tubes
 phantom: Sawbones
