@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from typing import Callable
 
 import rclpy
@@ -37,7 +38,10 @@ class RigClient:
         self.node = rclpy.create_node('ctsdr_trial', context=context)
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.joint: JointState | None = None
-        self.shape_count = 0      # shapes received (counted, not kept: a trial set is long)
+        # shapes received: counted, and only the last stamps kept (a Path is ~80 KB as
+        # Python objects; a trial set of four minutes would hold half a gigabyte)
+        self.shape_count = 0
+        self.shape_stamps_ns: deque[int] = deque(maxlen=16)
         self.tip_errors: list[float] = []
         self.shape_errors: list[float] = []
         self.node.create_subscription(JointState, 'joint_states', self._on_joint, reliable)
@@ -68,8 +72,9 @@ class RigClient:
         self.joint = msg
         self._joint_monotonic = time.monotonic()
 
-    def _on_shape(self, _msg: Path) -> None:
+    def _on_shape(self, msg: Path) -> None:
         self.shape_count += 1
+        self.shape_stamps_ns.append(stamp_to_ns(msg.header.stamp))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -186,9 +191,13 @@ class RigClient:
 
     # -- shape ------------------------------------------------------------------------------
     def wait_for_shapes(self, check=None) -> None:
-        count = self.shape_count
-        self.spin_until(lambda: self.shape_count > count + 3, 30.0, 'shapes from shape_node',
-                        check)
+        """Until 4 shapes of measurements taken after this call have arrived.
+
+        By stamp, not by count: shapes queued before a restart of the chain (the executor
+        not spun while the nodes restart) would otherwise pass for a working new chain."""
+        since_ns = time.time_ns()
+        self.spin_until(lambda: sum(1 for t in self.shape_stamps_ns if t > since_ns) > 3,
+                        30.0, 'shapes from shape_node', check)
 
     def destroy(self) -> None:
         self.node.destroy_node()
