@@ -5,11 +5,23 @@ shape_node runs (`ShapePipeline.process_deployed`, fed by an `InsertionTracker` 
 the recorded joint_states in receive order), so the per-frame errors equal the live
 `tip_error` / `shape_error` when the calibration and parameters are the same.
 
-Insertion steps are where the stage rests: runs of joint states whose insertion stays
-within `rest_tolerance_m` for at least `min_rest_s`; frames that arrived in the step's
-window (after `settle_s`) are averaged. Ground truth (`--truth`):
-- `plan`: the planned J-trajectory of the trial's tube (custom_data `ctsdr.tube` or
-  `--tube`), straight run `--straight-mm` behind the guide exit;
+Insertion steps, from one of two sources (the trial's `step_source` says which):
+- `trial events`: a bag recorded by the trial runner (`ctsdr trial`) holds its
+  `/trial_events`; every snapshot is one step, the frames whose header stamps (acquisition
+  time; `window_clock='log'`: the recorder's log times) fall inside the snapshot's
+  recording window, at the snapshot's commanded stage insertion (its arm position kept
+  alongside). The window starts after the move and the drill stop, so nothing settles.
+- `stage rests` (bags without snapshot events): runs of joint states whose insertion stays
+  within `rest_tolerance_m` for at least `min_rest_s`; frames that arrived in the step's
+  window (after `settle_s`) are averaged.
+How the trial ended (complete, aborted, tripped, no trial_end) is the trial's `status`.
+Ground truth (`--truth`; precedence: an explicit truth, then the bag's own trial_start, then
+the plan):
+- `auto` (no --truth): a drilling trial (trial_start with a `phantom` and a
+  `drilled_radius_m`) is compared with the drilled radius, anything else with the plan;
+- `plan`: the planned J-trajectory of the trial's tube (`--tube`, else custom_data
+  `ctsdr.tube`, else trial_start's tube and `radius_m`), straight run `--straight-mm`
+  behind the guide exit;
 - `radius R`: the same J with a measured radius (the paper halved its phantoms and
   measured R121, R53, R46 for the R117, R50, R39 tubes);
 - `centerline CSV`: digitized centerlines per step, columns `insertion_mm,x_mm,y_mm` in
@@ -32,6 +44,7 @@ import numpy as np
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.trial_data import InsertionReplay, TrialData
+from ctsdr_bag.trial_events import Snapshot, TrialEvents
 from ctsdr_interrogator.sensing_model import TUBE_RADII_M as MOCK_TUBE_RADII_M
 from ctsdr_shape.calibration import Calibration, paper_calibration
 from ctsdr_shape.errors import ShapeError
@@ -95,7 +108,7 @@ def radius_label(radius_m: float) -> str:
 class Truth:
     """What a step's deployed shape is compared with."""
 
-    kind: str                                       # plan | radius | centerline
+    kind: str                                       # auto | plan | radius | centerline
     radius_m: float = math.nan                      # radius: the measured one
     centerlines: dict[float, np.ndarray] = field(default_factory=dict)  # insertion m -> xy m
     source: str = ''
@@ -108,7 +121,7 @@ class Truth:
         return f'plan {radius_label(plan_radius_m)}'
 
     def trajectory(self, plan_radius_m: float, straight_m: float) -> JTrajectory | None:
-        if self.kind == 'centerline':
+        if self.kind in ('centerline', 'auto'):    # auto: resolve_truth per trial first
             return None
         radius = self.radius_m if self.kind == 'radius' else plan_radius_m
         return JTrajectory(straight_m, radius)
@@ -152,7 +165,23 @@ def resample_by_arc(polyline_m: np.ndarray, arc_m: np.ndarray) -> np.ndarray:
                      np.interp(a, cumulative, polyline_m[:, 1])], axis=-1)
 
 
+def resolve_truth(truth: Truth, events: TrialEvents | None) -> tuple[Truth, str]:
+    """The truth one trial is compared with, and where it came from.
+
+    Precedence: an explicit truth (anything but `auto`) wins; else a drilling trial's own
+    trial_start (a phantom and a drilled radius) gives `radius`; else the plan."""
+    if truth.kind != 'auto':
+        return truth, '--truth'
+    if events is not None and events.phantom and events.drilled_radius_m is not None:
+        return (Truth('radius', radius_m=events.drilled_radius_m),
+                f'trial_start: phantom {events.phantom}, drilled_radius_m '
+                f'{events.drilled_radius_m:g}')
+    return Truth('plan'), 'no --truth, no drilled radius in the bag'
+
+
 def parse_truth(values: Sequence[str] | None) -> Truth:
+    """--truth's words -> Truth; none at all is the plan (`Truth('auto')` is the CLI's
+    default when --truth is not given)."""
     if not values or values[0] == 'plan':
         if values and len(values) > 1:
             raise BagError(f"--truth plan takes no value; got {' '.join(values)}")
@@ -170,12 +199,20 @@ def parse_truth(values: Sequence[str] | None) -> Truth:
 # ------------------------------------------------------------------------------ steps
 
 class Step(NamedTuple):
-    """One rest of the stage: the insertion, from its first joint state at rest to the
-    first one that is not (exclusive)."""
+    """One insertion step: a rest of the stage (from its first joint state at rest to the
+    first one that is not, exclusive; log times) or a trial runner snapshot (its recording
+    window; `snapshot` set, times on the window's clock)."""
 
     insertion_m: float
     start_ns: int
     end_ns: int
+    snapshot: Snapshot | None = None
+
+
+def snapshot_steps(events: TrialEvents) -> list[Step]:
+    """One step per snapshot, at its commanded stage insertion, over its window."""
+    return [Step(s.stage_m, s.window_start_ns, s.window_end_ns + 1, s)
+            for s in events.snapshots]
 
 
 def find_rest_steps(log_ns: np.ndarray, insertion_m: np.ndarray, *,
@@ -293,6 +330,11 @@ class StepEvaluation(NamedTuple):
     s_m: np.ndarray
 
 
+STEP_SOURCE_EVENTS = 'trial events'
+STEP_SOURCE_RESTS = 'stage rests'
+STEP_SOURCE_FIXED = 'fixed insertion'
+
+
 @dataclass
 class TrialEvaluation:
     trial_id: str
@@ -303,11 +345,24 @@ class TrialEvaluation:
     steps: list[StepEvaluation]
     frames: FrameEvaluation
     values: dict[str, Any]
+    step_source: str = STEP_SOURCE_RESTS
+    status: str = 'no trial events'       # how the trial runner's trial ended
+    aborted: bool = False                 # aborted or incomplete: not a complete trial
+    truth_source: str = ''                # --truth, trial_start or the plan
+    truth_used: Truth = Truth('plan')     # resolved (never auto)
+    notes: list[str] = field(default_factory=list)
+
+    def describe(self) -> str:
+        """One line for the report: steps from where, how the trial ended, the truth."""
+        line = (f'{self.trial_id} ({self.bag.name}): {len(self.steps)} steps from '
+                f'{self.step_source}; {self.status}; truth {self.truth} '
+                f'({self.truth_source})')
+        return line + ''.join(f'; {n}' for n in self.notes)
 
 
 @dataclass(frozen=True)
 class EvaluationOptions:
-    truth: Truth = Truth('plan')
+    truth: Truth = Truth('auto')    # auto: trial_start's drilled radius, else the plan
     tube: str = ''                  # overrides custom_data ctsdr.tube
     straight_m: float = 0.015
     calibration: Calibration | None = None
@@ -318,6 +373,8 @@ class EvaluationOptions:
     min_deployed_m: float = 5e-4
     strain_topic: str | None = None
     require_truth: bool = True      # False: without a known tube, shapes but no errors
+    window_clock: str = 'stamp'     # snapshot windows against frame stamps | log times
+    use_events: bool = True         # False: stage rests even when the bag has snapshots
 
 
 def _centerline_errors(shape: Shape, curve: np.ndarray) -> tuple[float, float]:
@@ -326,16 +383,45 @@ def _centerline_errors(shape: Shape, curve: np.ndarray) -> tuple[float, float]:
     return errors.tip_error_m, errors.shape_error_m
 
 
+def _plan_radius(options: EvaluationOptions, trial: TrialData, tube: str) -> float:
+    """--tube's radius; else trial_start's radius_m; else the bag's tube label; else inf."""
+    if not options.tube and trial.events is not None and trial.events.radius_m is not None:
+        return trial.events.radius_m
+    return radius_from_label(tube) if tube else math.inf
+
+
+def _steps(trial: TrialData, options: EvaluationOptions, values: dict[str, Any],
+           notes: list[str]) -> tuple[list[Step], int, str]:
+    """(steps, settle ns, source): snapshots when the bag has them, else the stage's rests."""
+    events = trial.events
+    if options.use_events and events is not None and events.snapshots:
+        return snapshot_steps(events), 0, STEP_SOURCE_EVENTS
+    if events is not None and options.use_events:
+        notes.append('the bag has /trial_events but no snapshot: steps from the stage rests')
+    if str(values['insertion_source']) == 'fixed':
+        first, last = int(trial.strain_log_ns[0]), int(trial.strain_log_ns[-1])
+        # nothing moves: no settling to wait for; every frame is the one step
+        return [Step(float(values['fixed_insertion_m']), first, last + 1)], 0, \
+            STEP_SOURCE_FIXED
+    insertion = trial.joints.joint(str(values['insertion_joint']))
+    return (find_rest_steps(trial.joints.log_time_ns, insertion,
+                            rest_tolerance_m=options.rest_tolerance_m,
+                            min_rest_s=options.min_rest_s),
+            int(options.settle_s * 1e9), STEP_SOURCE_RESTS)
+
+
 def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluation:
+    if options.window_clock not in ('stamp', 'log'):
+        raise BagError(f"window clock {options.window_clock!r}: expected 'stamp' or 'log'")
+    truth, truth_source = resolve_truth(options.truth, trial.events)
     tube = options.tube or trial.tube
-    unknown_tube = options.truth.kind == 'plan' and not tube
+    unknown_tube = truth.kind == 'plan' and not tube
     if unknown_tube and options.require_truth:
         raise BagError(f'{trial.path}: which tube? the bag has no custom_data ctsdr.tube; '
                        'pass --tube R39 (or R50, R117, R-inf, a radius in m)')
-    plan_radius = radius_from_label(tube) if tube else math.inf
+    plan_radius = _plan_radius(options, trial, tube)
     values = shape_values(options.overrides)
-    trajectory = (None if unknown_tube
-                  else options.truth.trajectory(plan_radius, options.straight_m))
+    trajectory = None if unknown_tube else truth.trajectory(plan_radius, options.straight_m)
     values['planned_enabled'] = trajectory is not None
     if trajectory is not None:
         values['planned_straight_m'] = trajectory.straight_m
@@ -343,32 +429,33 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             else trajectory.radius_m
     pipeline, tracker = build_pipeline(values, options.calibration or paper_calibration())
     frames = evaluate_frames(trial, pipeline, tracker)
-    insertion = trial.joints.joint(str(values['insertion_joint']))
-    if str(values['insertion_source']) == 'fixed':
-        first, last = int(trial.strain_log_ns[0]), int(trial.strain_log_ns[-1])
-        steps = [Step(float(values['fixed_insertion_m']), first, last + 1)]   # all frames
-        settle_ns = 0                    # nothing moves: no settling to wait for
-    else:
-        steps = find_rest_steps(trial.joints.log_time_ns, insertion,
-                                rest_tolerance_m=options.rest_tolerance_m,
-                                min_rest_s=options.min_rest_s)
-        settle_ns = int(options.settle_s * 1e9)
+    notes: list[str] = []
+    steps, settle_ns, source = _steps(trial, options, values, notes)
     s_ref = trial.frames[0].s_m
     evaluations = []
+    empty_windows = skipped = 0
     for step in steps:
-        lo = step.start_ns + settle_ns
-        picked = [i for i in np.flatnonzero((frames.log_ns >= lo) & (frames.log_ns < step.end_ns))
-                  if frames.shapes[i] is not None]
+        if step.snapshot is not None:
+            clock = frames.stamp_ns if options.window_clock == 'stamp' else frames.log_ns
+            in_window = (clock >= step.start_ns) & (clock < step.end_ns)
+            if not in_window.any():
+                empty_windows += 1
+        else:
+            in_window = (frames.log_ns >= step.start_ns + settle_ns) & (frames.log_ns < step.end_ns)
+        picked = [i for i in np.flatnonzero(in_window) if frames.shapes[i] is not None]
         if not picked:
+            skipped += 1
             continue
         picked_shapes = [s for s in (frames.shapes[i] for i in picked) if s is not None]
         deployed = float(np.median(frames.deployed_m[picked]))
         if deployed < options.min_deployed_m:
+            skipped += 1
             continue
-        if options.truth.kind == 'centerline':
-            curves = options.truth.centerlines
+        if truth.kind == 'centerline':
+            curves = truth.centerlines
             nearest = min(curves, key=lambda q: abs(q - step.insertion_m))
             if abs(nearest - step.insertion_m) > 5e-4:
+                skipped += 1
                 continue                  # no centerline digitized at this step
             pairs = np.array([_centerline_errors(shape_i, curves[nearest])
                               for shape_i in picked_shapes])
@@ -384,10 +471,26 @@ def evaluate_trial(trial: TrialData, options: EvaluationOptions) -> TrialEvaluat
             shape_error_m=float(np.mean(shape)), shape_error_sd_m=float(np.std(shape)),
             tip_xy_m=np.mean(frames.tip_xy_m[picked], axis=0),
             shape_xy_m=picked_shapes[-1].xy_m, strain_mean_ue=strain, s_m=s_ref))
+    events = trial.events
+    if source == STEP_SOURCE_EVENTS:
+        if skipped:
+            notes.append(f'{skipped} of {len(steps)} snapshots left out (nothing deployed, '
+                         'or no frame with a deployed shape)')
+        if empty_windows:
+            notes.append(f'{empty_windows} snapshot windows hold no frame by '
+                         f'{options.window_clock} (interrogator clock off? try '
+                         '--window-clock log)' if options.window_clock == 'stamp' else
+                         f'{empty_windows} snapshot windows hold no frame by log time')
+    if events is not None and events.other_trials:
+        notes.append(f'{events.other_trials} events of another trial left out')
     return TrialEvaluation(trial_id=trial.trial_id, bag=trial.path, tube=tube or 'unknown',
-                           truth='none' if unknown_tube else options.truth.describe(plan_radius),
+                           truth='none' if unknown_tube else truth.describe(plan_radius),
                            plan_radius_m=plan_radius,
-                           steps=evaluations, frames=frames, values=values)
+                           steps=evaluations, frames=frames, values=values,
+                           step_source=source,
+                           status=events.status() if events is not None else 'no trial events',
+                           aborted=events is not None and not events.complete,
+                           truth_source=truth_source, truth_used=truth, notes=notes)
 
 
 # ------------------------------------------------------------------------------ tables
@@ -406,6 +509,7 @@ class SummaryRow(NamedTuple):
     shape_error_mm: float
     shape_error_sd_mm: float
     paper: PaperRow | None
+    aborted_trials: int = 0          # of `trials`: aborted or incomplete trial runner trials
 
     @property
     def tip_error_pct(self) -> float:
@@ -430,6 +534,7 @@ def paper_row(tube: str, truth: str) -> PaperRow | None:
 
 def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> list[SummaryRow]:
     groups: dict[tuple[str, str, float], list[StepEvaluation]] = defaultdict(list)
+    aborted: Counter = Counter()
     for trial in trials:
         seen: dict[tuple[str, str, float], list[StepEvaluation]] = defaultdict(list)
         for step in trial.steps:
@@ -437,6 +542,7 @@ def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> l
                    round(round(step.step.insertion_m * 1e3 / step_round_mm) * step_round_mm, 6))
             seen[key].append(step)
         for key, steps in seen.items():
+            aborted[key] += trial.aborted
             # forward and reverse passes at one insertion are one measurement of the trial
             groups[key].append(StepEvaluation(
                 steps[0].step, float(np.mean([s.deployed_m for s in steps])),
@@ -461,7 +567,8 @@ def summarize(trials: list[TrialEvaluation], *, step_round_mm: float = 0.1) -> l
             trials=len(steps), frames=sum(s.frames for s in steps),
             tip_error_mm=float(np.mean(tips)), tip_error_sd_mm=_sd(tips),
             shape_error_mm=float(np.mean(shapes)), shape_error_sd_mm=_sd(shapes),
-            paper=paper_row(tube, truth) if q == last_step[(tube, truth)] else None))
+            paper=paper_row(tube, truth) if q == last_step[(tube, truth)] else None,
+            aborted_trials=aborted[(tube, truth, q)]))
     return rows
 
 
@@ -477,7 +584,8 @@ def markdown_table(rows: list[SummaryRow], *, with_paper: bool) -> str:
         head += ["paper tip (mm) [% of 45 mm]", "paper shape (mm) [% of 45 mm]"]
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for r in rows:
-        cells = [r.tube, r.truth, f'{r.insertion_mm:.1f}', f'{r.deployed_mm:.1f}', str(r.trials),
+        trials = f'{r.trials} ({r.aborted_trials} aborted)' if r.aborted_trials else str(r.trials)
+        cells = [r.tube, r.truth, f'{r.insertion_mm:.1f}', f'{r.deployed_mm:.1f}', trials,
                  str(r.frames), _pm(r.tip_error_mm, r.tip_error_sd_mm, r.tip_error_pct),
                  _pm(r.shape_error_mm, r.shape_error_sd_mm, r.shape_error_pct)]
         if with_paper:
@@ -489,13 +597,26 @@ def markdown_table(rows: list[SummaryRow], *, with_paper: bool) -> str:
     return '\n'.join(lines)
 
 
+def trials_report(trials: list[TrialEvaluation]) -> str:
+    """Below the table: per trial, where its steps came from, how it ended, its truth."""
+    lines = ['Trials (steps from; status; truth):']
+    lines += [f'- {t.describe()}' for t in trials]
+    aborted = [t.trial_id for t in trials if t.aborted]
+    if aborted:
+        lines.append(f'NOT COMPLETE: {", ".join(aborted)} (their steps up to the stop are in '
+                     'the table; the trials column counts them as aborted)')
+    return '\n'.join(lines)
+
+
 SUMMARY_COLUMNS = ('tube', 'truth', 'insertion_mm', 'deployed_mm', 'trials', 'frames',
                    'tip_error_mean_mm', 'tip_error_sd_mm', 'tip_error_pct_of_deployed',
                    'shape_error_mean_mm', 'shape_error_sd_mm', 'shape_error_pct_of_deployed',
                    'paper_tip_error_mm', 'paper_shape_error_mm')
 TRIAL_COLUMNS = ('trial_id', 'bag', 'tube', 'truth', 'step', 'insertion_mm', 'deployed_mm',
                  'step_start_s', 'step_end_s', 'frames', 'tip_error_mm', 'tip_error_sd_mm',
-                 'shape_error_mm', 'shape_error_sd_mm', 'tip_x_mm', 'tip_y_mm')
+                 'shape_error_mm', 'shape_error_sd_mm', 'tip_x_mm', 'tip_y_mm',
+                 'step_source', 'trial_status', 'snapshot_step', 'phase', 'actuator', 'arm_mm',
+                 'stage_mm')
 
 
 def write_summary_csv(rows: list[SummaryRow], path: Path) -> None:
@@ -515,11 +636,15 @@ def trial_rows(trials: list[TrialEvaluation]) -> list[list[object]]:
     rows = []
     for trial in trials:
         for index, s in enumerate(trial.steps):
+            snap = s.step.snapshot
             rows.append([trial.trial_id, str(trial.bag), trial.tube, trial.truth, index,
                          round(s.step.insertion_m * 1e3, 4), round(s.deployed_m * 1e3, 4),
                          s.step.start_ns * 1e-9, s.step.end_ns * 1e-9, s.frames,
                          s.tip_error_m * 1e3, s.tip_error_sd_m * 1e3, s.shape_error_m * 1e3,
-                         s.shape_error_sd_m * 1e3, s.tip_xy_m[0] * 1e3, s.tip_xy_m[1] * 1e3])
+                         s.shape_error_sd_m * 1e3, s.tip_xy_m[0] * 1e3, s.tip_xy_m[1] * 1e3,
+                         trial.step_source, trial.status,
+                         *((snap.step, snap.phase, snap.actuator, round(snap.arm_m * 1e3, 4),
+                            round(snap.stage_m * 1e3, 4)) if snap else ('',) * 5)])
     return rows
 
 

@@ -83,6 +83,8 @@ def plot_strain_steps(trials: list[TrialEvaluation], folder: Path, plt) -> list[
 
 def _truth_curve(trial: TrialEvaluation, truth: Truth, straight_m: float,
                  deepest_m: float) -> list[np.ndarray]:
+    if truth.kind == 'auto':
+        truth = trial.truth_used         # resolved per trial (drilled radius or plan)
     if truth.kind == 'centerline':
         return list(truth.centerlines.values())
     plan = truth.trajectory(trial.plan_radius_m, straight_m)

@@ -18,6 +18,7 @@ import numpy as np
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.layout import read_metadata
 from ctsdr_bag.reading import TYPESTORE, deserialize, iter_messages, open_bag
+from ctsdr_bag.trial_events import EVENTS_TOPIC, STRING, TrialEvents, parse_trial_events
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.geometry import InsertionTracker
 from ctsdr_shape.strain import StrainFrame
@@ -109,6 +110,7 @@ class TrialData:
     paths: dict[str, PathSeries]
     scalars: dict[str, tuple[np.ndarray, np.ndarray]]   # topic -> (log ns, value)
     malformed_strain: int = 0
+    events: TrialEvents | None = None     # the trial runner's /trial_events, if recorded
 
     @property
     def trial_id(self) -> str:
@@ -116,7 +118,8 @@ class TrialData:
 
     @property
     def tube(self) -> str:
-        return self.custom_data.get('ctsdr.tube', '')
+        """custom_data ctsdr.tube, else the trial runner's trial_start tube, else ''."""
+        return self.custom_data.get('ctsdr.tube', '') or (self.events.tube if self.events else '')
 
     def strain_matrix(self) -> tuple[np.ndarray, np.ndarray]:
         """(s_m of the first frame, (N, G) strain [ue]) for frames with that layout."""
@@ -200,7 +203,12 @@ def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
                     if by_topic.get(t) == PATH}
     wanted_scalars = {t for name in scalar_topics for t in (name, '/' + name)
                       if by_topic.get(t) == FLOAT64}
-    keep = {t for t in (strain_name, joint_name) if t is not None} | wanted_paths | wanted_scalars
+    events_name = next((t for t in (EVENTS_TOPIC, '/' + EVENTS_TOPIC)
+                        if by_topic.get(t) == STRING), None)
+    keep = ({t for t in (strain_name, joint_name, events_name) if t is not None}
+            | wanted_paths | wanted_scalars)
+    event_texts: list[str] = []
+    bad_events = 0
 
     strain_log: list[int] = []
     frames: list[StrainFrame] = []
@@ -216,6 +224,8 @@ def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
         except Exception:  # noqa: BLE001 - a damaged record is counted, not fatal
             if topic == strain_name:
                 malformed += 1
+            elif topic == events_name:
+                bad_events += 1
             continue
         if topic == strain_name:
             try:
@@ -226,6 +236,8 @@ def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
             strain_log.append(int(log_ns))
         elif topic == joint_name:
             joints.append(joint_log, log_ns, msg)
+        elif topic == events_name:
+            event_texts.append(str(msg.data))
         elif topic in paths:
             log, stamp, frame_ids, xys = paths[topic]
             log.append(int(log_ns))
@@ -241,8 +253,13 @@ def _read(reader, path: Path, strain_topic: str | None, joint_topic: str,
         raise BagError(f'{path}: no readable strain messages on {strain_name}{detail}')
     order = np.argsort(np.asarray(strain_log, dtype=np.int64), kind='stable')
     joints.log_time_ns = np.asarray(joint_log, dtype=np.int64)
+    custom_data = dict(read_metadata(path).custom_data)
+    events = None
+    if events_name is not None:
+        events = parse_trial_events(event_texts, custom_data.get('ctsdr.trial_id', ''))
+        events.malformed += bad_events
     return TrialData(
-        path=path, custom_data=dict(read_metadata(path).custom_data), strain_topic=strain_name,
+        path=path, custom_data=custom_data, strain_topic=strain_name, events=events,
         strain_log_ns=np.asarray(strain_log, dtype=np.int64)[order],
         frames=[frames[i] for i in order], joints=joints,
         paths={t.lstrip('/'): PathSeries(np.asarray(v[0], np.int64), np.asarray(v[1], np.int64),

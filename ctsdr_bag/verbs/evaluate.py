@@ -1,5 +1,9 @@
 """`ctsdr evaluate BAG... [--truth plan|radius R|centerline CSV]`, and the options it shares
-with `ctsdr plot` and `ctsdr export` (the core is `ctsdr_bag.evaluate`)."""
+with `ctsdr plot` and `ctsdr export` (the core is `ctsdr_bag.evaluate`).
+
+Without --truth each bag's truth is resolved on its own (`evaluate.resolve_truth`): a
+drilling trial's recorded drilled radius, else the plan. Below the table: per trial where
+its steps came from (trial runner snapshots or stage rests), how it ended, and its truth."""
 from __future__ import annotations
 
 import argparse
@@ -9,8 +13,8 @@ from typing import Sequence
 
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.evaluate import (EvaluationOptions, TrialEvaluation, Truth, markdown_table,
-                                parse_truth, radius_from_label, summarize, write_summary_csv,
-                                write_trials_csv)
+                                parse_truth, radius_from_label, summarize, trials_report,
+                                write_summary_csv, write_trials_csv)
 from ctsdr_bag.shape_params import cli_values, params_file_values
 from ctsdr_bag.trial_data import load_trial
 from ctsdr_shape.calibration import load_calibration
@@ -45,14 +49,22 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--min-rest-s', type=float, default=0.3,
                         help='a step is a rest of the stage at least this long, s')
     parser.add_argument('--settle-s', type=float, default=0.1,
-                        help="frames this soon after a step's start are skipped, s")
+                        help="frames this soon after a step's start are skipped, s "
+                        '(stage rests only)')
+    parser.add_argument('--window-clock', choices=('stamp', 'log'), default='stamp',
+                        help='trial runner snapshot windows select frames by header stamp '
+                        "(default) or by the recorder's log time")
+    parser.add_argument('--steps', choices=('auto', 'rests'), default='auto',
+                        help="auto: the trial runner's snapshots when the bag has them, else "
+                        'the stage rests; rests: always the stage rests')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument('--truth', nargs='+', default=['plan'], metavar='KIND',
-                        help="'plan' (default), 'radius R' (e.g. radius R121) or "
-                        "'centerline CSV' (insertion_mm,x_mm,y_mm)")
+    parser.add_argument('--truth', nargs='+', default=None, metavar='KIND',
+                        help="'plan', 'radius R' (e.g. radius R121) or 'centerline CSV' "
+                        "(insertion_mm,x_mm,y_mm); default: per bag, a drilling trial's "
+                        "recorded drilled radius (trial_start), else 'plan'")
     parser.add_argument('--paper', action='store_true',
                         help="print the paper's Table I next to the last step")
     parser.add_argument('--csv', type=Path, default=None, help='write the summary table')
@@ -75,7 +87,9 @@ def options_from_args(args: argparse.Namespace, truth: Truth, *,
                              calibration=calibration,
                              overrides=parse_params(args.param, args.params_file),
                              min_rest_s=args.min_rest_s, settle_s=args.settle_s,
-                             strain_topic=args.strain_topic, require_truth=require_truth)
+                             strain_topic=args.strain_topic, require_truth=require_truth,
+                             window_clock=getattr(args, 'window_clock', 'stamp'),
+                             use_events=getattr(args, 'steps', 'auto') == 'auto')
 
 
 def evaluate_bags(bags: Sequence[Path], options: EvaluationOptions, *,
@@ -88,12 +102,16 @@ def evaluate_bags(bags: Sequence[Path], options: EvaluationOptions, *,
         out.append(evaluate_trial(trial, options))
         if progress:
             print(f'[{index}/{len(bags)}] {bag}: {len(trial.frames)} frames, '
-                  f'{len(out[-1].steps)} steps', file=sys.stderr, flush=True)
+                  f'{len(out[-1].steps)} steps from {out[-1].step_source}',
+                  file=sys.stderr, flush=True)
     return out
 
 
 def split_truth(args: argparse.Namespace) -> list[str]:
-    """`--truth radius R121 BAG2`: argparse gives --truth everything; the rest are bags."""
+    """`--truth radius R121 BAG2`: argparse gives --truth everything; the rest are bags.
+    No --truth: [] (resolved per bag)."""
+    if args.truth is None:
+        return []
     values = list(args.truth)
     take = 1 if values[:1] == ['plan'] else 2
     args.bags = list(args.bags) + [Path(v) for v in values[take:]]
@@ -102,14 +120,17 @@ def split_truth(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        truth = parse_truth(split_truth(args))
+        words = split_truth(args)
+        truth = parse_truth(words) if words else Truth('auto')
         trials = evaluate_bags(args.bags, options_from_args(args, truth))
         rows = summarize(trials)
         if not rows:
+            how = '; '.join(f'{t.trial_id}: {t.step_source}, {t.status}' for t in trials)
             raise BagError('no insertion step with a deployed shape in '
-                           f'{", ".join(map(str, args.bags))} (the stage never rested '
-                           f'>= {args.min_rest_s} s past the exit, or the insertion was unknown)')
-        table = markdown_table(rows, with_paper=args.paper)
+                           f'{", ".join(map(str, args.bags))} (no snapshot or stage rest of '
+                           f'>= {args.min_rest_s} s past the exit with frames, or the insertion '
+                           f'was unknown; {how})')
+        table = markdown_table(rows, with_paper=args.paper) + '\n\n' + trials_report(trials)
         print(table)
         if args.markdown:
             args.markdown.write_text(table + '\n')

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.evaluate import evaluate_trial, parse_truth
+from ctsdr_bag.evaluate import Truth, evaluate_trial
 from ctsdr_bag.export import ExportTables, write_csv, write_mat
 from ctsdr_bag.trial_data import load_trial
 from ctsdr_bag.verbs.evaluate import add_common_arguments, options_from_args
@@ -23,7 +23,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if len(args.bags) != 1:
             raise BagError(f'export takes one bag; got {len(args.bags)}')
-        options = options_from_args(args, parse_truth(['plan']), require_truth=False)
+        # the bag's own truth: a drilling trial's recorded drilled radius, else the plan
+        options = options_from_args(args, Truth('auto'), require_truth=False)
         trial = load_trial(args.bags[0], strain_topic=options.strain_topic)
         tables = ExportTables(trial, evaluate_trial(trial, options))
         if args.csv is not None:

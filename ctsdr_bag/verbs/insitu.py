@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.evaluate import EvaluationOptions, radius_from_label, shape_values
+from ctsdr_bag.evaluate import EvaluationOptions, Truth, radius_from_label, shape_values
 from ctsdr_bag.insitu import Trial, bags_digest, corrected, report, run_in_situ
 from ctsdr_bag.trial_data import TrialData, load_trial
 from ctsdr_bag.verbs.evaluate import parse_params
@@ -65,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
         trials = [Trial(d, t) for d, t in zip(datas, _tubes(args, datas))]
         overrides = parse_params(args.param, args.params_file)
         shape_values(overrides)
-        options = EvaluationOptions(straight_m=args.straight_mm * 1e-3, overrides=overrides)
+        # the fit takes the tube's nominal radius as the truth; errors against the same
+        options = EvaluationOptions(truth=Truth('plan'), straight_m=args.straight_mm * 1e-3,
+                                    overrides=overrides)
         overall, per_tube, rows = run_in_situ(trials, base, options,
                                               margin_m=args.margin_mm * 1e-3)
         if not any(math.isfinite(f.gain) for f in overall):

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.evaluate import parse_truth
+from ctsdr_bag.evaluate import Truth, parse_truth
 from ctsdr_bag.plot import make_figures
 from ctsdr_bag.verbs.evaluate import (add_common_arguments, evaluate_bags, options_from_args,
                                       split_truth)
@@ -14,15 +14,17 @@ from ctsdr_bag.verbs.evaluate import (add_common_arguments, evaluate_bags, optio
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument('--truth', nargs='+', default=['plan'], metavar='KIND',
-                        help="'plan' (default), 'radius R' or 'centerline CSV'")
+    parser.add_argument('--truth', nargs='+', default=None, metavar='KIND',
+                        help="'plan', 'radius R' or 'centerline CSV'; default: per bag, a "
+                        "drilling trial's recorded drilled radius, else 'plan'")
     parser.add_argument('--out', type=Path, default=Path('out/plot'),
                         help='folder for the PNG and SVG files')
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        truth = parse_truth(split_truth(args))
+        words = split_truth(args)
+        truth = parse_truth(words) if words else Truth('auto')
         options = options_from_args(args, truth)
         trials = evaluate_bags(args.bags, options)
         paths = make_figures(trials, args.out, truth, options.straight_m)
