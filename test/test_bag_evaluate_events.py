@@ -124,3 +124,91 @@ def test_events_of_another_trial_and_repeats_are_left_out() -> None:
     # without custom_data: the last trial_start's trial
     assert parse_trial_events(texts).trial_id == 'b'
     assert 'INCOMPLETE' in parse_trial_events([json.dumps(e) for e in mine[:-1]]).status()
+
+
+@pytest.mark.ros
+def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, ros_env,
+                                                               rclpy_context) -> None:
+    """Real DDS, real bag_recorder: a peer plays the stage, the interrogator and the trial
+    runner (its event QoS and JSON), the recorder writes the bag, evaluate reads it back."""
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState, PointCloud2
+    from std_msgs.msg import String
+
+    from bag_helpers import only_bag, start_recorder, stop, wait_for
+    from ctsdr_shape.strain import StrainFrame
+    from ctsdr_shape.strain_msg import frame_to_msg
+
+    node = rclpy.create_node('trial_peer', context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    events_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    strain_pub = node.create_publisher(PointCloud2, 'strain', reliable)
+    joint_pub = node.create_publisher(JointState, 'joint_states', reliable)
+    events_pub = node.create_publisher(String, '/trial_events', events_qos)
+    base = {'trial_id': 'rec-1', 'protocol': 'test', 'tube': 'R39', 'repeat': 1}
+    seq = iter(range(1, 100))
+
+    def emit(kind: str, **fields) -> None:
+        events_pub.publish(String(data=json.dumps({'event': kind, 'seq': next(seq),
+                                                   'time': time.time(), **base, **fields})))
+
+    # before the recorder exists, as the runner does: transient local hands it over
+    emit('trial_start', time_scale=1.0, phantom='', radius_m=0.039, drilled_radius_m=None)
+    proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log',
+                          extra={'trial_id': 'rec-1', 'tube': 'R39'})
+    sensing = model(0.039, sensitivity=0.9)
+    sent_per_step = []
+    try:
+        assert wait_for(lambda: all(p.get_subscription_count() > 0
+                                    for p in (strain_pub, joint_pub, events_pub)), 30.0,
+                        spin=lambda t: executor.spin_once(timeout_sec=t)), \
+            (tmp_path / 'recorder.log').read_text()
+        time.sleep(0.5)                            # reliable matching on both sides
+        for index, q in enumerate((0.0, 0.020, 0.040)):
+            for _ in range(15):                     # the stage arrives and stands
+                joint_pub.publish(JointState(name=['ctsdr_insertion'], position=[q],
+                                             velocity=[0.0]))
+                time.sleep(0.02)
+            start_ns = time.time_ns()
+            frames = 0
+            while time.time_ns() - start_ns < 400_000_000:  # record: 0.4 s at ~30 Hz
+                joint_pub.publish(JointState(name=['ctsdr_insertion'], position=[q],
+                                             velocity=[0.0]))
+                strain, _ = sensing.measure(q)
+                strain_pub.publish(frame_to_msg(StrainFrame.create(
+                    stamp_ns=time.time_ns(), frame_id='ctsdr_fiber_ch1',
+                    s_m=sensing.positions_m, strain_ue=strain)))
+                frames += 1
+                time.sleep(0.03)
+            end_ns = time.time_ns()
+            sent_per_step.append(frames)
+            emit('snapshot', step=index, phase='insert', actuator='stage' if q else 'arm',
+                 arm_m=0.015, stage_m=q, window_start_ns=start_ns, window_end_ns=end_ns,
+                 live={'tip_error_m': None, 'shape_error_m': None, 'frames': 0})
+            executor.spin_once(timeout_sec=0.0)
+        emit('trial_end', snapshots=3)
+        time.sleep(1.0)                            # the recorder writes what it got
+    finally:
+        assert stop(proc) == 0, (tmp_path / 'recorder.log').read_text()
+        node.destroy_node()
+    bag = only_bag(tmp_path / 'bags')
+    result = evaluate_trial(load_trial(bag), EvaluationOptions())
+    assert result.step_source == STEP_SOURCE_EVENTS, result.notes
+    assert result.status == 'complete (3 snapshots)' and result.trial_id == 'rec-1'
+    # the arm snapshot at stage 0 has nothing deployed; the two stage snapshots are the steps,
+    # each with exactly the frames published inside its window
+    assert [round(s.step.insertion_m, 3) for s in result.steps] == [0.020, 0.040]
+    assert [s.frames for s in result.steps] == sent_per_step[1:]
+    assert any('1 of 3 snapshots left out' in n for n in result.notes)
+    positions = model(0.039).positions_m
+    for step in result.steps:
+        d = step.step.insertion_m
+        tip, _ = expected_errors(0.039, 0.9, d, positions, 0.445 - d)
+        assert step.tip_error_m == pytest.approx(tip, abs=1e-6)
