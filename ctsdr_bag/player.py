@@ -192,10 +192,7 @@ class Playback:
 
     # -- playing ----------------------------------------------------------------------------
     def window(self, start_ns: int) -> tuple[int, int | None]:
-        first = start_ns + int(round(self.options.start_offset_s * 1e9))
-        last = (None if self.options.duration_s is None
-                else first + int(round(self.options.duration_s * 1e9)))
-        return first, last
+        return play_window(self.options, start_ns)
 
     def _wait_until(self, bag_ns: int, bag_zero_ns: int, wall_zero: float) -> bool:
         """Sleep until `bag_ns` is due; False when stopped."""
@@ -237,6 +234,39 @@ class Playback:
                 return
 
 
+def play_window(options: PlayOptions, start_ns: int) -> tuple[int, int | None]:
+    """(first, last) bag time played, last inclusive (None = to the end)."""
+    first = start_ns + int(round(options.start_offset_s * 1e9))
+    last = (None if options.duration_s is None
+            else first + int(round(options.duration_s * 1e9)))
+    return first, last
+
+
+def check_window(options: PlayOptions, reader, topics: list[str]) -> None:
+    """BagError when the window to play holds no message of `topics`.
+
+    A start offset past the end (or a window between two messages) would otherwise play
+    nothing and exit 0 without a word, and with --loop spin on an empty window for ever.
+    Reads at most one message.
+    """
+    first, last = play_window(options, reader.start_time)
+    found = next(iter(iter_messages(reader, topics=topics, start_ns=first,
+                                    stop_ns=None if last is None else last + 1,
+                                    where=str(options.bag))), None)
+    if found is not None:
+        return
+    last_ns = reader.end_time - 1          # rosbags: end_time is one past the last message
+    length_s = max(0, last_ns - reader.start_time) / 1e9
+    if first > last_ns:
+        raise BagError(f'{options.bag}: start offset {options.start_offset_s:g} s is past the '
+                       f'end of the bag ({length_s:.3f} s of bag time): nothing would play')
+    until = ('the end' if options.duration_s is None
+             else f'{options.start_offset_s + options.duration_s:g} s')
+    raise BagError(f'{options.bag}: no message of {topics} between '
+                   f'{options.start_offset_s:g} s and {until} of bag time '
+                   f'({length_s:.3f} s long): nothing would play')
+
+
 def bag_source(options: PlayOptions, reader) -> Callable[[int, int | None],
                                                          Iterator[BagMessage]]:
     """Messages of the selected topics between two bag times (stop exclusive)."""
@@ -251,4 +281,4 @@ def bag_source(options: PlayOptions, reader) -> Callable[[int, int | None],
 
 
 __all__ = ['PlayOptions', 'QosOverride', 'Playback', 'parse_remaps', 'load_qos_overrides',
-           'bag_source', 'open_bag', 'lookup', 'normalized']
+           'bag_source', 'check_window', 'play_window', 'open_bag', 'lookup', 'normalized']

@@ -25,8 +25,8 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
 from ctsdr_bag.errors import BagError
-from ctsdr_bag.player import (PlayOptions, Playback, bag_source, load_qos_overrides, lookup,
-                              parse_remaps)
+from ctsdr_bag.player import (PlayOptions, Playback, bag_source, check_window, load_qos_overrides,
+                              lookup, parse_remaps)
 from ctsdr_bag.reading import open_bag
 from ctsdr_bag.ros_types import message_class, playback_qos
 from ctsdr_shape.strain_msg import set_stamp_ns
@@ -73,6 +73,11 @@ class BagPlayerNode(Node):
                            f' is in the bag ({in_bag})')
         if skipped:
             self.options = replace(self.options, topics=tuple(self._publishers_by_topic))
+        try:
+            check_window(self.options, reader, list(self._publishers_by_topic))
+        except BagError:
+            self._reader_cm.__exit__(None, None, None)
+            raise
         self.playback = Playback(self.options, self._publish)
         self._clock_pub = None
         if self.options.clock_hz > 0:

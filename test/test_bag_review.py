@@ -146,6 +146,11 @@ def test_a_storage_file_missing_from_the_bag_is_named_not_called_a_damaged_sqlit
     (['--start-offset', 'inf'], 'start offset inf s: expected a finite number'),
     (['--duration', 'nan'], 'duration nan s: expected a finite number'),
     (['--clock', 'nan'], 'clock rate nan Hz'),
+    # a 0.128 s bag: an offset past its end played nothing and exited 0 without a word
+    (['--start-offset', '5'], 'start offset 5 s is past the end of the bag (0.128 s'),
+    (['--start-offset', '5', '--loop'], 'past the end of the bag'),    # spun for ever
+    (['--topics', '/odisi_node/state', '--start-offset', '0.05'],
+     "no message of ['/odisi_node/state'] between 0.05 s and the end"),
 ])
 def test_play_option_and_topic_errors_are_one_line(tmp_path: Path, ros_env, args,
                                                    expected: str) -> None:
