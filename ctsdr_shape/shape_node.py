@@ -50,11 +50,13 @@ from ctsdr_shape.ros_node import describe, diagnostic_status, run
 # the table and the value conversions are ROS-free, shared with the offline tools
 from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
-from ctsdr_shape.strain_msg import msg_to_frame, set_stamp_ns
+from ctsdr_shape.strain_msg import (OversizeMessage, check_serialized, msg_to_frame,
+                                   set_stamp_ns)
 
 MAX_MARKER_POINTS = 256
 STRAIN_QOS_DEPTH = 100
 MALFORMED = 'malformed_message'
+OVERSIZE = 'oversize_message'      # over strain_msg's limits, refused before deserializing
 
 
 PARAMETERS: tuple[tuple[str, object, ParameterDescriptor], ...] = tuple(
@@ -190,12 +192,15 @@ class ShapeNode(Node):
     def _on_strain(self, raw: bytes) -> None:
         started = time.perf_counter()
         try:
+            # the declared size and layout first: a hostile 100 MB sample costs O(fields)
+            check_serialized(raw)
             # RMWError (a RuntimeError): bytes that are no PointCloud2, e.g. a truncated
             # sample from any participant on the domain. It must not end the node.
             frame = msg_to_frame(deserialize_message(raw, PointCloud2))
         except (ShapeError, ValueError, TypeError, RuntimeError) as exc:
-            self.pipeline.count_refusal(MALFORMED)
-            self.health.refused(MALFORMED, str(exc))
+            reason = OVERSIZE if isinstance(exc, OversizeMessage) else MALFORMED
+            self.pipeline.count_refusal(reason)
+            self.health.refused(reason, str(exc))
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         # Both views from every frame; the frame counts once, refused if either view was.

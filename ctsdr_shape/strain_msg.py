@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import array
 import struct
+from typing import NamedTuple
 
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
@@ -20,8 +21,22 @@ from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.strain import NS_PER_S, StrainFrame, split_stamp_ns
 
 FIELD_NAMES = ('s', 'strain', 'quality')
+#: Limits a strain message is checked against on its serialized bytes, before it is
+#: deserialized (`check_serialized`). The ODiSI reads up to ~38,500 gauges per sensor (50 m
+#: at 1.3 mm); our points are 12 bytes (3 x FLOAT32), 24 as FLOAT64, and the step leaves
+#: room for a producer's extra fields.
+MAX_STRAIN_GAUGES = 38_500
+MAX_POINT_STEP = 64
+MAX_FIELDS = 16
+MAX_FRAME_ID_BYTES = 1024
+#: header, frame_id and fields at their limits fit well inside 8 KiB
+MAX_STRAIN_MSG_BYTES = MAX_STRAIN_GAUGES * MAX_POINT_STEP + 8192
 _POINT_DTYPE = np.dtype([('s', '<f4'), ('strain', '<f4'), ('quality', '<f4')])
 _NUMPY_OF_DATATYPE = {PointField.FLOAT32: 'f4', PointField.FLOAT64: 'f8'}
+
+
+class OversizeMessage(ShapeError):
+    """A strain message over the limits (bytes, gauges, point step, fields)."""
 
 
 def _fields() -> list[PointField]:
@@ -80,6 +95,9 @@ def msg_to_frame(msg: PointCloud2) -> StrainFrame:
             raise ShapeError(f"strain message has no field '{required}'; fields are "
                              f'{[f.name for f in msg.fields]}')
     n = int(msg.width) * int(msg.height)
+    if n > MAX_STRAIN_GAUGES:
+        raise OversizeMessage(f'strain message declares {n} gauges; the limit is '
+                              f'{MAX_STRAIN_GAUGES}')
     step = int(msg.point_step)
     data = memoryview(msg.data).cast('B') if not isinstance(msg.data, bytes) else msg.data
     if len(data) < n * step:
@@ -95,6 +113,79 @@ def msg_to_frame(msg: PointCloud2) -> StrainFrame:
     return StrainFrame.create(stamp_ns=stamp_to_ns(msg.header.stamp),
                               frame_id=msg.header.frame_id, s_m=points['s'],
                               strain_ue=points['strain'], quality=quality)
+
+
+class SerializedLayout(NamedTuple):
+    height: int
+    width: int
+    point_step: int
+    data_bytes: int
+
+
+def check_serialized(raw: bytes | memoryview) -> SerializedLayout:
+    """The declared layout of a serialized PointCloud2, checked against the limits above.
+
+    Costs O(fields), whatever the size: a 100 MB message is refused here without being
+    copied into a Python object (deserializing it took ~0.9 s, the whole callback ~5 s).
+    Raises OversizeMessage over a limit, ShapeError when the bytes end before the layout
+    does (deserialization would fail on them too).
+    """
+    size = len(raw)
+    if size > MAX_STRAIN_MSG_BYTES:
+        raise OversizeMessage(
+            f'strain message of {size} bytes is over the limit of {MAX_STRAIN_MSG_BYTES} '
+            f'({MAX_STRAIN_GAUGES} gauges of at most {MAX_POINT_STEP} bytes)')
+    view = memoryview(raw).cast('B') if not isinstance(raw, bytes) else raw
+    if size < 4 or view[0] != 0 or view[1] not in (0, 1):
+        raise ShapeError(f'strain message of {size} bytes has no CDR header')
+    order = '<' if view[1] == 1 else '>'
+    pos = 4
+
+    def u32(what: str) -> int:
+        nonlocal pos
+        pos = 4 + (-(-(pos - 4) // 4)) * 4          # 4-aligned from the CDR body start
+        if pos + 4 > size:
+            raise ShapeError(f'strain message of {size} bytes ends inside its {what}')
+        (value,) = struct.unpack_from(order + 'I', view, pos)
+        pos += 4
+        return int(value)
+
+    def skip(count: int, what: str) -> None:
+        nonlocal pos
+        if pos + count > size:
+            raise ShapeError(f'strain message of {size} bytes ends inside its {what}')
+        pos += count
+
+    u32('stamp'), u32('stamp')
+    frame_id = u32('frame_id length')
+    if frame_id > MAX_FRAME_ID_BYTES:
+        raise OversizeMessage(f'strain message frame_id of {frame_id} bytes is over the limit '
+                              f'of {MAX_FRAME_ID_BYTES}')
+    skip(frame_id, 'frame_id')
+    height, width = u32('height'), u32('width')
+    fields = u32('field count')
+    if fields > MAX_FIELDS:
+        raise OversizeMessage(f'strain message with {fields} fields is over the limit of '
+                              f'{MAX_FIELDS}')
+    for _ in range(fields):
+        name = u32('field name length')
+        if name > MAX_FRAME_ID_BYTES:
+            raise OversizeMessage(f'strain message field name of {name} bytes is over the '
+                                  f'limit of {MAX_FRAME_ID_BYTES}')
+        skip(name, 'field name')
+        u32('field offset')
+        skip(1, 'field datatype')
+        u32('field count')
+    skip(1, 'is_bigendian')
+    point_step, _row_step, data_bytes = u32('point_step'), u32('row_step'), u32('data length')
+    if height * width > MAX_STRAIN_GAUGES:
+        raise OversizeMessage(f'strain message declares {height} x {width} = {height * width} '
+                              f'gauges; the limit is {MAX_STRAIN_GAUGES}')
+    if point_step > MAX_POINT_STEP:
+        raise OversizeMessage(f'strain message point_step {point_step} bytes is over the '
+                              f'limit of {MAX_POINT_STEP}')
+    skip(data_bytes, 'data')
+    return SerializedLayout(height, width, point_step, data_bytes)
 
 
 def _fields_cdr() -> bytes:

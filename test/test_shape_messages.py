@@ -12,7 +12,9 @@ from sensor_msgs.msg import PointCloud2, PointField
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.path_cdr import serialize_planar_path
 from ctsdr_shape.strain import StrainFrame
-from ctsdr_shape.strain_msg import frame_to_msg, msg_to_frame
+from ctsdr_shape.strain_msg import (MAX_STRAIN_GAUGES, MAX_STRAIN_MSG_BYTES, OversizeMessage,
+                                   SerializedLayout, check_serialized, frame_to_msg,
+                                   msg_to_frame, serialize_frame)
 
 
 def _frame(n: int = 50) -> StrainFrame:
@@ -95,6 +97,45 @@ def test_reader_rejects_contract_breaches() -> None:
     wrong.fields[1].datatype = PointField.INT16
     with pytest.raises(ShapeError, match="field 'strain' has datatype 3"):
         msg_to_frame(wrong)
+
+
+@pytest.mark.parametrize('bigendian', [False, True])
+def test_serialized_layout_is_read_without_deserializing(bigendian: bool) -> None:
+    frame = _frame(50)
+    msg = frame_to_msg(frame)
+    msg.header.frame_id = 'a frame id of some length'
+    msg.is_bigendian = bigendian            # the point order; the CDR stays little-endian
+    for raw in (serialize_message(msg), serialize_frame(frame)):
+        assert check_serialized(raw) == SerializedLayout(1, 50, 12, 600)
+    # the instrument's largest sensor passes
+    big = StrainFrame.create(stamp_ns=1, frame_id='f', s_m=np.arange(MAX_STRAIN_GAUGES) * 1e-3,
+                             strain_ue=np.zeros(MAX_STRAIN_GAUGES))
+    assert check_serialized(serialize_frame(big)).width == MAX_STRAIN_GAUGES
+
+
+def test_serialized_limits_refuse_before_deserializing() -> None:
+    raw = serialize_frame(_frame(50))
+    with pytest.raises(OversizeMessage, match=f'of {MAX_STRAIN_MSG_BYTES + 1} bytes is over'):
+        check_serialized(raw + bytes(MAX_STRAIN_MSG_BYTES + 1 - len(raw)))
+    # a small message that declares a huge layout
+    msg = frame_to_msg(_frame(50))
+    msg.width = MAX_STRAIN_GAUGES + 1
+    with pytest.raises(OversizeMessage, match='declares 1 x 38501 = 38501 gauges'):
+        check_serialized(serialize_message(msg))
+    with pytest.raises(OversizeMessage, match='declares 38501 gauges'):
+        msg_to_frame(msg)                   # the offline path keeps the same limit
+    msg = frame_to_msg(_frame(50))
+    msg.point_step = 65
+    with pytest.raises(OversizeMessage, match='point_step 65 bytes'):
+        check_serialized(serialize_message(msg))
+    msg = frame_to_msg(_frame(50))
+    msg.fields = msg.fields * 6
+    with pytest.raises(OversizeMessage, match='18 fields'):
+        check_serialized(serialize_message(msg))
+    # cut anywhere: a clear ShapeError, never an exception of another type
+    for cut in (0, 3, 10, 40, 100, len(raw) - 2):
+        with pytest.raises(ShapeError):
+            check_serialized(raw[:cut])
 
 
 def _reference_path(stamp_ns: int, frame_id: str, x, y, heading) -> Path:

@@ -113,3 +113,23 @@ def test_the_strain_queue_is_deep_enough_for_measured_stalls(node):
 
     strain = [s for s in node.subscriptions if s.topic_name == '/strain']
     assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 100
+
+
+def test_a_huge_strain_message_is_refused_before_deserializing_and_counted(node):
+    import time
+
+    from ctsdr_shape.strain_msg import serialize_frame
+    n = 8_800_000                           # 105.6 MB: 8.8 million gauges
+    raw = serialize_frame(StrainFrame.create(stamp_ns=1, frame_id='f',
+                                             s_m=np.arange(n) * 0.00065, strain_ue=np.zeros(n)))
+    assert len(raw) > 100e6
+    started = time.perf_counter()
+    node._on_strain(raw)
+    seconds = time.perf_counter() - started
+    print(f'\n{len(raw) / 1e6:.1f} MB strain message refused in {seconds * 1e3:.3f} ms')
+    assert node.pipeline.counters.refused == {'oversize_message': 1}
+    report = node.health.report().values
+    assert report['refused total'] == '1' and 'over the limit' in report['last refusal']
+    assert seconds < 0.5        # deserializing it first took ~5 s (about 0.01 ms now)
+    node._on_strain(raw_frame())           # and the next frame is processed as usual
+    assert node.pipeline.counters.frames_in == 2
