@@ -4,6 +4,11 @@
 message is due: wall time since start = (bag time - first bag time) / rate, with time
 spent paused left out, as `ros2 bag play` does. It runs on its own thread so the node's
 executor keeps serving pause/resume and /clock. No ROS imports.
+
+A stored message of 0 bytes is never published (counted in `skipped_empty`): with
+rmw_fastrtps_cpp 8.4 / Fast DDS 2.14 an empty sample on a reliable topic stalls that
+writer's stream for good in every other process, so nothing after it arrives (measured:
+5 of 16 messages, the rest lost). A sample of 2 or 4 bytes does not.
 """
 from __future__ import annotations
 
@@ -132,6 +137,7 @@ class Playback:
         self._paused_at: float | None = clock() if self._paused else None
         self._paused_total = 0.0
         self.published = 0
+        self.skipped_empty = 0      # 0-byte messages left out (they stall Fast DDS)
         self.loops_done = 0
         self.bag_time_ns = 0
         self.error = ''
@@ -225,6 +231,9 @@ class Playback:
                 if not self._wait_until(msg.log_time_ns, first, wall_zero):
                     return
                 self.bag_time_ns = msg.log_time_ns
+                if not len(msg.data):
+                    self.skipped_empty += 1
+                    continue
                 self._publish(msg.topic, msg.data)
                 self.published += 1
             self.loops_done += 1

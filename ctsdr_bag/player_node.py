@@ -125,6 +125,10 @@ class BagPlayerNode(Node):
                 time.sleep(0.05)
             start_ns = self._reader.start_time
             self.playback.run(bag_source(self.options, self._reader), start_ns)
+            if self.playback.skipped_empty:
+                self.get_logger().warning(
+                    f'{self.playback.skipped_empty} empty (0-byte) messages not published: '
+                    'an empty sample stalls a reliable Fast DDS stream for every reader')
             # Reliable readers still receiving the last messages would lose them if the
             # process ended now. Not after a stop (Ctrl-C): the context is gone then.
             if not self.playback.stopped:

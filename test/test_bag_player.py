@@ -158,3 +158,44 @@ def test_loop_and_qos_override(tmp_path: Path, ros_env, sub_node) -> None:
         proc.send_signal(signal.SIGINT)
         output = proc.communicate(timeout=20)[0]
     assert proc.returncode == 0, output
+
+
+def test_an_empty_message_in_a_bag_is_skipped_and_the_stream_goes_on(tmp_path: Path, ros_env,
+                                                                   sub_node) -> None:
+    # With rmw_fastrtps an empty (0-byte) sample on a reliable topic stalls the writer's
+    # stream in every other process for good: before the player skipped it, only the
+    # messages before it arrived.
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from sensor_msgs.msg import PointCloud2
+
+    from bag_helpers import POINTCLOUD2, strain_bytes
+    from ctsdr_bag.layout import make_qos
+    from ctsdr_bag.reading import TYPESTORE
+    node, executor = sub_node
+    bag = tmp_path / 'bag'
+    stored = []
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/strain', POINTCLOUD2, typestore=TYPESTORE,
+                                     offered_qos_profiles=[make_qos(reliable=True)])
+        for i in range(12):
+            t = 1_000_000_000 + i * 20_000_000
+            data = b'' if i == 4 else strain_bytes(46, t)
+            writer.write(conn, t, data)
+            if data:
+                stored.append(data)
+    strain = _collect(node, '/strain', PointCloud2)
+    spin = lambda t: executor.spin_once(timeout_sec=t)  # noqa: E731
+    proc = _play(ros_env, str(bag), '--wait-for-subscribers', '20')
+    try:
+        assert wait_for(lambda: len(strain) == len(stored) or proc.poll() is not None, 40.0,
+                        spin)
+        wait_for(lambda: len(strain) == len(stored), 5.0, spin)
+        wait_for(lambda: proc.poll() is not None, 20.0, spin)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        output = proc.communicate()[0]
+    assert proc.returncode == 0, output
+    assert [unpadded(raw, len(ref)) for (_, raw), ref in zip(strain, stored)] == stored
+    assert len(strain) == len(stored) == 11
+    assert '1 empty (0-byte) messages not published' in output
