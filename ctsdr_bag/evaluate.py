@@ -174,8 +174,8 @@ def resolve_truth(truth: Truth, events: TrialEvents | None) -> tuple[Truth, str]
         return truth, '--truth'
     if events is not None and events.phantom and events.drilled_radius_m is not None:
         return (Truth('radius', radius_m=events.drilled_radius_m),
-                f'trial_start: phantom {events.phantom}, drilled_radius_m '
-                f'{events.drilled_radius_m:g}')
+                f'trial_start: phantom {events.phantom}, drilled radius '
+                f'{radius_label(events.drilled_radius_m)}')
     return Truth('plan'), 'no --truth, no drilled radius in the bag'
 
 

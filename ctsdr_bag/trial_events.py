@@ -61,16 +61,13 @@ class TrialEvents:
 
     @property
     def drilled_radius_m(self) -> float | None:
-        return _positive((self.start or {}).get('drilled_radius_m'))
+        """The measured drilled radius from trial_start (inf for 0 = straight), or None."""
+        return _radius((self.start or {}).get('drilled_radius_m'))
 
     @property
     def radius_m(self) -> float | None:
         """The tube's planned radius from trial_start (inf for 0 = straight), or None."""
-        value = (self.start or {}).get('radius_m')
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value) or value < 0:
-            return None
-        return math.inf if value == 0 else float(value)
+        return _radius((self.start or {}).get('radius_m'))
 
     @property
     def tube(self) -> str:
@@ -102,10 +99,12 @@ class TrialEvents:
         return text
 
 
-def _positive(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+def _radius(value: Any) -> float | None:
+    """A radius as the protocols give it (m, 0 = straight) -> m (inf = straight), or None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or value < 0:
         return None
-    return float(value) if math.isfinite(value) and value > 0 else None
+    return math.inf if value == 0 else float(value)
 
 
 def _snapshot(event: dict[str, Any]) -> Snapshot | None:

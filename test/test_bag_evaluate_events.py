@@ -84,6 +84,14 @@ def test_drilled_radius_from_trial_start_unless_truth_is_given(tmp_path: Path) -
     free = write_trial_bag(tmp_path / 'free', radius_m=0.039, sensitivity=0.9,
                            trial_events=runner_events(STEPS_M, drilled_radius_m=drilled))
     assert evaluate_trial(load_trial(free), EvaluationOptions()).truth == 'plan R39'
+    # the straight tube in Sawbones: drilled_radius_m 0 is straight, the paper's R-inf row
+    straight = write_trial_bag(tmp_path / 'straight', radius_m=float('inf'), tube='R-inf',
+                               trial_events=runner_events(STEPS_M, tube='R-inf', radius_m=0.0,
+                                                          phantom='Sawbones',
+                                                          drilled_radius_m=0.0))
+    result = evaluate_trial(load_trial(straight), EvaluationOptions())
+    assert result.truth == 'measured R-inf' and result.plan_radius_m == float('inf')
+    assert max(s.tip_error_m for s in result.steps) < 1e-6
 
 
 def test_aborted_trial_is_reported_and_counted(tmp_path: Path, capsys) -> None:

@@ -84,3 +84,7 @@ def test_a_short_simulated_trial_records_snapshots_and_stays_on_the_plan(ros_env
     for r in rows:
         assert float(r[7].split()[0]) < TIP_TOLERANCE_M * 1e3, r
     assert 'ctsdr trial' not in result.stderr       # no error line
+    # evaluate took the steps from the runner's snapshots: 8, of which the 4 arm steps
+    # (stage at 0) deploy nothing
+    assert any(line.startswith('- sim_short_R117_r1 (') and 'steps from trial events; '
+               'complete (8 snapshots)' in line for line in table), table
