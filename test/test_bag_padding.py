@@ -63,7 +63,10 @@ def test_evaluate_export_and_plot_read_padded_messages(bags, tmp_path: Path, cap
         tables.append(capsys.readouterr().out)
         assert ctsdr(['export', str(bag), '--csv', str(tmp_path / f'csv_{bag.name}')]) == 0
         capsys.readouterr()
-    assert tables[0] == tables[1] and '| R39 | plan R39 | 30.0 |' in tables[1]
+    # the table is the same; the trial lines below it name the bag
+    rows = [[line for line in table.splitlines() if line.startswith('|')] for table in tables]
+    assert rows[0] == rows[1] and '| R39 | plan R39 | 30.0 |' in tables[1]
+    assert '- trial-1 (padded): 2 steps from stage rests; no trial events' in tables[1]
     for name in ('frames.csv', 'joint_states.csv', 'strain.csv', 'deployed_shapes.csv'):
         assert filecmp.cmp(tmp_path / 'csv_plain' / name, tmp_path / 'csv_padded' / name,
                            shallow=False), name
