@@ -5,7 +5,9 @@ Reads any rosbag2 bag through `ctsdr_bag.reading` (the one reading path: MCAP or
 deserializes only the topics evaluation needs (no ROS installation, no DDS). Times are
 the bag's receive (log) times in nanoseconds, which stand in for live shape_node's clock:
 when a frame arrived, which joint state was the latest (`InsertionReplay`, shared with
-`ctsdr reprocess`). Every way a bag can be unusable is one BagError line.
+`ctsdr reprocess`). The trial runner's `/trial_events`, when recorded, are parsed by
+`ctsdr_bag.trial_events` (`TrialData.events`). Every way a bag can be unusable is one
+BagError line.
 """
 from __future__ import annotations
 
