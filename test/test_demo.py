@@ -58,7 +58,13 @@ def test_the_main_job_runs_a_trial_set_through_the_trial_runner(ros_env: dict[st
     # the drilled radius, each with the paper's Table I row beside its last step
     table = (out / 'table.md').read_text().strip()
     assert table in result.stdout
-    rows = [[c.strip() for c in line.split('|')[1:-1]] for line in table.splitlines()[2:]]
+    lines = table.splitlines()
+    rows = [[c.strip() for c in line.split('|')[1:-1]] for line in lines[2:]
+            if line.startswith('|')]
+    # below it, one line per trial: steps from the runner's snapshots, complete
+    for trial in ('free_bending_R117_r1', 'sawbones_drilling_R39_r1'):
+        assert any(line.startswith(f'- {trial} (') and 'steps from trial events; '
+                   'complete (8 snapshots)' in line for line in lines), lines
     assert [(r[0], r[1], r[2]) for r in rows] == [
         ('R117', 'plan R117', '10.0'), ('R117', 'plan R117', '20.0'),
         ('R39', 'measured R46', '10.0'), ('R39', 'measured R46', '20.0')]
