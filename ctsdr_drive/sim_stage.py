@@ -3,9 +3,15 @@
 The drive node opens the pty exactly as it would open /dev/ttyUSB0. The device
 behaviour is `device_model.DeviceModel` (the firmware's rules in Python), run in
 real time by one thread; faults are injected on demand: unplug (the pty closes),
-garbage bytes, dropped or delayed replies, a spontaneous reset. Runnable without ROS::
+a cut data link (the pty closes, the board keeps running), garbage bytes, dropped or
+delayed replies, a spontaneous reset. Runnable without ROS::
 
     sim_stage [--link /tmp/ctsdr-stage]   # prints the port path, serves until Ctrl-C
+
+As a process (the bringup sim profile), SIGUSR1 cuts the link and SIGUSR2 restores it
+(`cut_link` / `restore_link`), and every change of the device's outputs is one line on
+stdout, `sim_stage: device t=<UNIX s> drill_rpm=<PWM output> moving=<0|1> state=<S>
+alarm=<A>`: what the board did, seen from the board, not from drive_node.
 """
 from __future__ import annotations
 
@@ -87,6 +93,28 @@ class SimStage:
             if os.path.lexists(self.port):
                 os.unlink(self.port)
             self.model.reset(self.now(), ResetCause.POWER)   # banner goes nowhere
+
+    def cut_link(self) -> None:
+        """The data link goes away while the board keeps running (a broken USB data pair,
+        an externally powered board): the pty and its symlink vanish, the device model keeps
+        its state and time, so its comm watchdog must stop drill and stage by itself."""
+        with self._lock:
+            self._close_pty()
+            if os.path.lexists(self.port):
+                os.unlink(self.port)
+
+    def restore_link(self) -> None:
+        """After `cut_link`: a new pty under the same path, no reboot (no banner)."""
+        with self._lock:
+            if self._master < 0:
+                self._open_pty()
+
+    def outputs(self) -> tuple[float, bool, str, str]:
+        """(drill PWM output rpm, carriage moving, device state, alarm) as the board has them."""
+        with self._lock:
+            m = self.model
+            return (m.physical.drill_output_rpm, bool(m.motion.running), m.state.name,
+                    m.alarm.name)
 
     def replug(self) -> None:
         """A new pty appears under the same port path; the board boots (banner)."""
@@ -228,9 +256,27 @@ def main(argv: list[str] | None = None) -> int:
     print(sim.port, flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # the link cut a test (or an operator) injects from outside: the board keeps running.
+    # The handlers only record the request (a print inside a handler can re-enter the
+    # main loop's print); the loop below applies it within 10 ms.
+    requests: list[str] = []
+    signal.signal(signal.SIGUSR1, lambda *_: requests.append('cut'))
+    signal.signal(signal.SIGUSR2, lambda *_: requests.append('restore'))
+    last: tuple[float, bool, str, str] | None = None
     try:
-        while not stop.wait(0.5):
-            pass
+        while not stop.wait(0.01):
+            while requests:
+                if requests.pop(0) == 'cut':
+                    sim.cut_link()
+                    print(f'sim_stage: link cut t={time.time():.3f}', flush=True)
+                else:
+                    sim.restore_link()
+                    print(f'sim_stage: link restored t={time.time():.3f}', flush=True)
+            now = sim.outputs()
+            if now != last:
+                last = now
+                print(f'sim_stage: device t={time.time():.3f} drill_rpm={now[0]:.0f} '
+                      f'moving={int(now[1])} state={now[2]} alarm={now[3]}', flush=True)
     except KeyboardInterrupt:
         pass
     finally:

@@ -188,9 +188,14 @@ class RigClient:
 
     # -- shape ------------------------------------------------------------------------------
     def wait_for_shapes(self, check=None) -> None:
-        count = len(self.shapes)
-        self.spin_until(lambda: len(self.shapes) > count + 3, 30.0, 'shapes from shape_node',
-                        check)
+        """Until 4 shapes of measurements taken after this call have arrived.
+
+        By stamp, not by count: shapes queued before a restart of the chain (the executor
+        not spun while the nodes restart) would otherwise pass for a working new chain."""
+        since_ns = time.time_ns()
+        self.spin_until(lambda: sum(1 for p in self.shapes[-8:]
+                                    if stamp_to_ns(p.header.stamp) > since_ns) > 3,
+                        30.0, 'shapes from shape_node', check)
 
     def record(self, duration_s: float) -> Recording:
         shapes0, tips0, errs0 = len(self.shapes), len(self.tip_errors), len(self.shape_errors)

@@ -294,11 +294,14 @@ class TrialRunner:
                         continue
                     raise TrialAborted(f'{tid}: supervisor tripped ({cause}) at step '
                                        f'{step.index}: {exc}') from None
-        except TrialError as exc:
+        except Exception as exc:       # whatever ends a trial: drill and stage stopped, bag closed
             result.aborted = str(exc)
             self.rig.stop_all()
             self._event('abort', base, reason=str(exc))
-            self.rig.stop_bag()
+            try:
+                self.rig.stop_bag()
+            except TrialError as stop_exc:   # e.g. the recorder died: its bag is recovered
+                self.log(f'[trial] {tid}: the bag was not closed: {stop_exc}')
             raise
         self._event('trial_end', base, snapshots=len(result.snapshots))
         self.rig.stop_bag()

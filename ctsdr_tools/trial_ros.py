@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ctsdr_tools.bringup import BringupError, Rig, RigFailure
+from ctsdr_tools.bringup import EXIT_CONFIG, BringupError, ConfigError, Rig, RigFailure
 from ctsdr_tools.demo_rig import RigError
 from ctsdr_tools.trial import (
     Protocol,
@@ -78,6 +78,7 @@ class RosTrialRig:
         self._drive_reset = node.create_client(Trigger, '/drive_node/reset')
         self._Trigger = Trigger
         self.bags: list[Path] = []
+        self._recorder_restarts = 0
 
     # -- callbacks ------------------------------------------------------------------------------
     def _on_tool(self, msg) -> None:
@@ -96,6 +97,17 @@ class RosTrialRig:
         self.rig.poll()
         if self.tripped:
             raise TrialAborted(f'supervisor tripped ({self.trip_cause or "see /diagnostics"})')
+        # Faults the supervisor does not watch, but that end a trial all the same: the
+        # drive's link lost (the device's comm watchdog stops drill and stage; the trial
+        # must not wait out a move that no longer happens), and a recorder that died and
+        # was restarted (the trial's bag is cut short: `ctsdr bag recover` it).
+        values = self.client._device[1]
+        if values.get('node state') in ('FAULT', 'DISCONNECTED'):
+            raise TrialAborted(f"drive link lost ({values.get('node state')}: "
+                               f"{values.get('last error', '')})")
+        if self.rig.restarts('bag_recorder') > self._recorder_restarts:
+            raise TrialAborted('bag_recorder died mid-trial; recover the bag with '
+                               '`ctsdr bag recover`')
 
     def _call(self, client, what: str, timeout_s: float = 10.0, *,
               expected_alarm: str | None = None):
@@ -133,6 +145,13 @@ class RosTrialRig:
                     except TrialError:
                         pass            # nothing latched
                     self._call(self._zero, 'drive_node/zero', expected_alarm='NOT_HOMED')
+                    # a /diagnostics report sent before the zero may arrive after it and
+                    # read NOT_HOMED: wait for one that shows the zero taken
+                    zeroed = time.monotonic()
+                    self.client.spin_until(
+                        lambda: self.client.device_state_since(zeroed) not in ('', 'ALARM'),
+                        10.0, 'the drive to report the zero', self.rig.poll,
+                        expected_alarm='NOT_HOMED')
                     break
                 except TrialError:
                     if attempt == 4:
@@ -164,10 +183,15 @@ class RosTrialRig:
         finally:
             self.node.destroy_client(client)
         message = self._call(self._bag_start, 'bag_recorder/start')
+        self._recorder_restarts = self.rig.restarts('bag_recorder')
         return message
 
     def stop_bag(self) -> str:
         from rclpy.duration import Duration as _Duration
+        if self.rig.restarts('bag_recorder') > self._recorder_restarts:
+            # the recorder that held this trial's bag is gone; its successor has none open
+            raise TrialError('bag_recorder died during the trial: its bag was not closed '
+                             '(`ctsdr bag recover BAG` makes it readable)')
         # The last events (trial_end) must be in the bag: the events topic is reliable, so
         # wait until every subscriber (the recorder) acknowledged them before closing it.
         self._events_pub.wait_for_all_acked(_Duration(seconds=2.0))
@@ -218,6 +242,12 @@ class RosTrialRig:
 
     def trip(self) -> str | None:
         self.client.spin_for(0.0)
+        if self.tripped and not self.trip_cause:
+            # ~/tripped and ~/events are two topics: the latched flag may come first; the
+            # event naming the cause follows within ms (the bag's trip event names it)
+            deadline = time.monotonic() + 1.0
+            while not self.trip_cause and time.monotonic() < deadline:
+                self.client.spin_for(0.02)
         return (self.trip_cause or 'tripped') if self.tripped else None
 
     def reset_trip(self) -> None:
@@ -313,6 +343,9 @@ def run(args: argparse.Namespace) -> int:
     except RigFailure as exc:
         print(f'ctsdr trial: {exc}', file=sys.stderr)
         return exc.code
+    except ConfigError as exc:        # a bad parameter file or --set: as `ctsdr bringup`
+        print(f'ctsdr trial: {exc}', file=sys.stderr)
+        return EXIT_CONFIG
     except (BringupError, TrialError, RigError) as exc:
         print(f'ctsdr trial: {exc}', file=sys.stderr)
         return 1

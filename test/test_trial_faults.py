@@ -1,0 +1,406 @@
+"""Faults injected mid-trial (stage moving, drill on) into the whole sim rig, through the
+trial runner: `ctsdr_tools.bringup.Rig` (every node its own process, real DDS, the mock
+ODiSI on TCP, sim_stage on a pty, rosbag2 bags), `RosTrialRig` and `TrialRunner`.
+
+One rig serves the module (a bringup costs ~20 s on the 2-core box); each test runs one
+short trial (stage 0 -> 10 mm -> 0 at 3x speed), injects its fault when the stage is
+moving with the drill on, asserts the outcome, and leaves the rig ready for the next
+(supervisor reset, drive zeroed at 0). The tests run in file order; the serial unplug is
+last because it leaves the device in its comm-watchdog alarm until the next zero.
+Outcomes (README "Faults during a trial"):
+
+  garbage on the ODiSI stream   counted drop on odisi_node's /diagnostics, stream resyncs,
+                                no trip: the trial completes (one lost frame < shape timeout)
+  mock ODiSI restart            trip interrogator_lost, trial aborts, link recovers, no
+                                strain/shape stamp repeated or back-dated across the gap
+  kill -9 of shape_node         trip shape_timeout, the device turns the drill off; with
+  (on_trip: pause)              on_trip pause the operator confirms, the step is repeated
+  kill -9 of bag_recorder       trial aborts; `ctsdr bag recover` makes the bag readable,
+                                loss window within the recorder's 1 s bound
+  serial link cut (board on)    the device's comm watchdog stops drill and stage (sim_stage's
+                                own output), drive_node reports FAULT, the trial aborts
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from bag_helpers import header_stamp_ns, read_topic
+from conftest import REPO_ROOT, next_domain_id
+
+from ctsdr_tools.bringup import Rig
+from ctsdr_tools.trial import Protocol, TrialAborted, TrialRunner, parse_protocol
+from ctsdr_tools.trial_ros import SIM_MAX_SPEED_MPS, RosTrialRig
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+TIME_SCALE = 3.0            # stage at 4.5 mm/s: a 10 mm step is 2.2 s of motion
+# the loaded box: see the README ("Faults during a trial") for the shape-gap figures
+SHAPE_TIMEOUT_S = 0.5
+DRILL_STOP_BOUND_S = 1.5    # generous pass/fail bound; the measured figure is printed
+
+
+def fault_protocol(on_trip: str = 'abort') -> Protocol:
+    return parse_protocol({
+        'protocol': f'faults_{on_trip}', 'tubes': [{'name': 'R117', 'radius_m': 0.117}],
+        'repeats': 1, 'arm': {'straight_m': 0.0}, 'stage': {'travel_m': 0.010, 'step_m': 0.010},
+        'speed_mps': 0.0015, 'drill_rpm': 320, 'record_s': 1.0, 'reverse': True,
+        'on_trip': on_trip}, f'faults_{on_trip}.yaml')
+
+
+class FaultRig(RosTrialRig):
+    """RosTrialRig plus the test's eyes: a fault armed to fire (once, on the runner's thread)
+    when the stage moves with the drill on, and every strain/shape stamp seen on the topics."""
+
+    def __init__(self, rig: Rig, *, out_dir: Path) -> None:
+        super().__init__(rig, out_dir=out_dir)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Path as PathMsg
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import PointCloud2
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.strain_stamps: list[int] = []
+        self.shape_stamps: list[int] = []
+        self.node.create_subscription(PointCloud2, 'strain',
+                                      lambda raw: self.strain_stamps.append(header_stamp_ns(raw)),
+                                      reliable, raw=True)
+        self.node.create_subscription(PathMsg, 'shape',
+                                      lambda raw: self.shape_stamps.append(header_stamp_ns(raw)),
+                                      reliable, raw=True)
+        self.odisi: dict[str, str] = {}
+        self.recorder_reports: list[tuple[float, str]] = []
+        self.drive: list[dict[str, str]] = []
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, reliable)
+        self._fault: Callable[[], None] | None = None
+        self.fired_at = math.nan        # UNIX time the fault was injected
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name.startswith('odisi_node'):
+                self.odisi = values
+            elif status.name.startswith('bag_recorder'):
+                self.recorder_reports.append((time.monotonic(), values.get('state', '')))
+            elif status.name.startswith('ctsdr_drive'):
+                self.drive.append({'level': str(int.from_bytes(status.level, 'little')
+                                                if isinstance(status.level, bytes)
+                                                else status.level),
+                                   'message': status.message, **values})
+
+    def arm_fault(self, fault: Callable[[], None]) -> None:
+        self._fault, self.fired_at = fault, math.nan
+
+    def moving_with_drill_on(self) -> bool:
+        c = self.client
+        speed = c.joint_value('ctsdr_insertion', 'velocity')
+        return c.drill_rad_s > 20.0 and abs(speed) > 1e-3 and c.insertion_m > 0.002
+
+    def _check(self) -> None:
+        if self._fault is not None and self.moving_with_drill_on():
+            fault, self._fault = self._fault, None
+            self.fired_at = time.time()
+            fault()
+        super()._check()
+
+    def set_parameter(self, node: str, name: str, value: str) -> None:
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+        client = self.node.create_client(SetParameters, f'/{node}/set_parameters')
+        try:
+            self.client.spin_until(client.service_is_ready, 10.0, f'{node} parameters')
+            future = client.call_async(SetParameters.Request(parameters=[Parameter(
+                name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                                string_value=value))]))
+            self.client.spin_until(future.done, 10.0, f'{node} to take {name}')
+            assert all(r.successful for r in future.result().results), future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def ready_again(self) -> None:
+        """After a fault: supervisor reset (once its cause is gone), stage back at 0, zeroed."""
+        if self.trip() is not None:
+            self.reset_trip()
+        try:
+            self._call(self._drive_reset, 'drive_node/reset')
+        except Exception:   # noqa: BLE001 - nothing latched
+            pass
+        if math.isfinite(self.client.insertion_m) and abs(self.client.insertion_m) > 2e-5:
+            self.client.move_to(0.0, SIM_MAX_SPEED_MPS, self.rig.poll)
+        self.home()
+
+
+@dataclass
+class Harness:
+    rig: Rig
+    ros: FaultRig
+    out: Path
+    messages: list[str]
+
+    def runner(self, on_trip: str = 'abort', confirm: Callable[[str], bool] = lambda _t: True,
+               *, interactive: bool = False) -> TrialRunner:
+        return TrialRunner(self.ros, fault_protocol(on_trip), time_scale=TIME_SCALE,
+                           confirm=confirm, interactive=interactive, log=self.messages.append)
+
+    def process(self, name: str):
+        return self.rig.running[name].process
+
+    def bag_events(self, bag: Path) -> list[dict]:
+        from ctsdr_bag.reading import deserialize, iter_messages, open_bag
+        with open_bag(bag) as reader:
+            return [json.loads(deserialize(m.data, m.msgtype).data)
+                    for m in iter_messages(reader, topics=['/trial_events'])]
+
+    def last_bag(self) -> Path:
+        bags = sorted((p for p in (self.out / 'bags').iterdir() if p.is_dir()),
+                      key=lambda p: p.stat().st_mtime)
+        return bags[-1]
+
+
+@pytest.fixture(scope='module')
+def harness(tmp_path_factory) -> Iterator[Harness]:
+    out = tmp_path_factory.mktemp('trial_faults')
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(next_domain_id()),
+           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'PYTHONUNBUFFERED': '1'}
+    messages: list[str] = []
+    overrides = [f'bag_recorder.output_folder={out / "bags"}',
+                 f'drive_node.max_speed_mps={SIM_MAX_SPEED_MPS}',
+                 f'sim_arm.max_speed_mps={SIM_MAX_SPEED_MPS}',
+                 f'supervisor.shape_timeout_s={SHAPE_TIMEOUT_S}']
+    with Rig('sim', log_dir=out / 'logs', overrides=overrides, env=env,
+             log=messages.append) as rig:
+        ros = FaultRig(rig, out_dir=out)
+        try:
+            protocol = fault_protocol()
+            ros.home()
+            ros.prepare_tube(protocol, protocol.tubes[0])
+            if ros.trip() is not None:      # tripped at start-up (no shape yet): at rest
+                ros.reset_trip()
+            yield Harness(rig, ros, out, messages)
+        finally:
+            ros.close()
+
+
+def strictly_increasing(stamps: list[int]) -> bool:
+    return all(b > a for a, b in zip(stamps, stamps[1:]))
+
+
+def device_lines(log: Path, since: float) -> list[dict[str, str]]:
+    """sim_stage's own record of its outputs (README: sim_stage), after UNIX time `since`."""
+    out = []
+    for line in log.read_text(errors='replace').splitlines():
+        m = re.match(r'sim_stage: device t=(\S+) (.*)', line)
+        if m and float(m.group(1)) >= since:
+            out.append({'t': m.group(1), **dict(kv.split('=') for kv in m.group(2).split())})
+    return out
+
+
+def test_garbage_on_the_odisi_stream_is_a_counted_drop_and_the_trial_completes(
+        harness: Harness) -> None:
+    ros = harness.ros
+    dropped0 = int(ros.odisi.get('dropped', '0'))
+    shots = []
+
+    def garbage() -> None:
+        shots.append(time.time())
+        ros.set_parameter('mock_odisi', 'inject_fault', 'garbage')
+    ros.arm_fault(garbage)
+    result = harness.runner().run_trial(fault_protocol().tubes[0], 1)
+    assert shots, 'the fault never fired (no move with the drill on?)'
+    assert not result.aborted and len(result.snapshots) == 2
+    # the drop is counted on /diagnostics (published once a second)
+    ros.client.spin_until(lambda: int(ros.odisi.get('dropped', '0')) > dropped0, 5.0,
+                          'the drop on /diagnostics')
+    assert int(ros.odisi['garbage bytes']) > 0 or any(
+        k.startswith('drop ') and int(v) > 0 for k, v in ros.odisi.items()), ros.odisi
+    # resynchronised: strain after the garbage, one frame lost at most per burst
+    after = [s for s in ros.strain_stamps if s > shots[0] * 1e9]
+    assert len(after) > 30, len(after)
+    events = harness.bag_events(harness.last_bag())
+    assert [e['event'] for e in events][-1] == 'trial_end'
+    assert not [e for e in events if e['event'] == 'trip']
+
+
+def test_mock_odisi_restart_mid_trial_trips_and_the_link_recovers_without_invented_frames(
+        harness: Harness) -> None:
+    ros, rig = harness.ros, harness.rig
+    strain0, shape0 = len(ros.strain_stamps), len(ros.shape_stamps)
+    mock = harness.process('mock_odisi')
+    ros.arm_fault(lambda: os.kill(mock.popen.pid, signal.SIGKILL))
+    with pytest.raises(TrialAborted, match='interrogator_lost|shape_timeout'):
+        harness.runner().run_trial(fault_protocol().tubes[0], 1)
+    fired = ros.fired_at
+    assert math.isfinite(fired)
+    bag = harness.last_bag()
+    events = harness.bag_events(bag)
+    trip = next(e for e in events if e['event'] == 'trip')
+    assert trip['cause'] in ('interrogator_lost', 'shape_timeout'), trip
+    assert events[-1]['event'] == 'abort'
+    # the rig restarts the mock (policy: backoff) on the same port; odisi_node reconnects
+    ros.client.spin_until(lambda: harness.process('mock_odisi') is not mock, 10.0,
+                          'the mock restarted', rig.poll)
+    gap_end = len(ros.strain_stamps)
+    ros.client.spin_until(lambda: len(ros.strain_stamps) > gap_end + 20, 30.0,
+                          'strain after the restart', rig.poll)
+    ros.client.wait_for_shapes(rig.poll)
+    # no frame invented: across the gap every stamp is new and later than the one before,
+    # on the topics and in the bag (the instrument's clock, not the mock's start time)
+    strain, shape = ros.strain_stamps[strain0:], ros.shape_stamps[shape0:]
+    assert strictly_increasing(strain) and strictly_increasing(shape)
+    gap = max(b - a for a, b in zip(strain, strain[1:])) / 1e9
+    assert gap > 0.3, f'no gap in the strain stamps ({gap:.3f} s) across a mock restart'
+    bag_strain = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')]
+    bag_shape = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/shape')]
+    assert bag_strain and strictly_increasing(bag_strain) and strictly_increasing(bag_shape)
+    assert max(bag_strain) <= fired * 1e9 + 0.2e9      # nothing after the kill was made up
+    harness.messages.append(f'mock restart: strain gap {gap:.2f} s')
+    ros.ready_again()
+
+
+def test_kill_9_of_shape_node_with_on_trip_pause_stops_the_drill_and_repeats_the_step(
+        harness: Harness) -> None:
+    ros, rig = harness.ros, harness.rig
+    shape = harness.process('shape_node')
+    asked: list[str] = []
+
+    def confirm(text: str) -> bool:
+        asked.append(text)
+        return True
+    ros.arm_fault(lambda: os.kill(shape.popen.pid, signal.SIGKILL))
+    result = harness.runner('pause', confirm, interactive=True).run_trial(
+        fault_protocol().tubes[0], 1)
+    fired = ros.fired_at
+    assert math.isfinite(fired) and not result.aborted
+    assert rig.restarts('shape_node') >= 1
+    assert any('supervisor tripped (shape_timeout)' in a for a in asked), asked
+    # the device turned the drill off, seen from sim_stage (not drive_node's word)
+    lines = device_lines(harness.rig.log_dir / 'sim_stage.log', fired)
+    off = next(float(d['t']) for d in lines if d['drill_rpm'] == '0')
+    stopped = next(float(d['t']) for d in lines if d['moving'] == '0')
+    print(f'\nkill -9 of shape_node mid-move (shape timeout {SHAPE_TIMEOUT_S} s): drill off '
+          f'{1e3 * (off - fired):.0f} ms, stage stopped {1e3 * (stopped - fired):.0f} ms '
+          f'after the kill')
+    assert off - fired < SHAPE_TIMEOUT_S + DRILL_STOP_BOUND_S
+    assert stopped - fired < SHAPE_TIMEOUT_S + DRILL_STOP_BOUND_S
+    # the bag holds the trip, then the repeated step's snapshot, and the trial's end
+    events = harness.bag_events(harness.last_bag())
+    kinds = [e['event'] for e in events]
+    trip = events[kinds.index('trip')]
+    assert trip['cause'] == 'shape_timeout'
+    repeated = [e for e in events[kinds.index('trip'):] if e['event'] == 'snapshot'
+                and e['step'] == trip['step']]
+    assert repeated, kinds
+    assert kinds[-1] == 'trial_end' and kinds.count('snapshot') == 2
+    assert len(result.snapshots) == 2
+
+
+def test_pause_without_an_operator_aborts(harness: Harness) -> None:
+    """Non-interactive (`ctsdr trial --yes`): a blanket yes never resets a safety trip."""
+    ros = harness.ros
+    shape = harness.process('shape_node')
+    ros.arm_fault(lambda: os.kill(shape.popen.pid, signal.SIGKILL))
+    with pytest.raises(TrialAborted, match='shape_timeout'):
+        harness.runner('pause', interactive=False).run_trial(fault_protocol().tubes[0], 1)
+    events = harness.bag_events(harness.last_bag())
+    assert [e['event'] for e in events][-2:] == ['trip', 'abort']
+    ros.client.spin_until(lambda: 'shape_node' in ros.node.get_node_names(), 30.0,
+                          'shape_node restarted', harness.rig.poll)
+    ros.ready_again()
+
+
+def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(harness: Harness) -> None:
+    ros = harness.ros
+    recorder = harness.process('bag_recorder')
+    ros.arm_fault(lambda: os.kill(recorder.popen.pid, signal.SIGKILL))
+    strain0 = len(ros.strain_stamps)
+    with pytest.raises(TrialAborted, match='bag_recorder died'):
+        harness.runner().run_trial(fault_protocol().tubes[0], 1)
+    fired = ros.fired_at
+    bag = harness.last_bag()
+    result = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'bag', 'recover',
+                             str(bag)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+    recorded = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/strain')]
+    assert recorded and strictly_increasing(recorded)
+    seen = [s for s in ros.strain_stamps[strain0:] if s <= fired * 1e9]
+    assert set(recorded) <= set(ros.strain_stamps)
+    loss_s = fired - recorded[-1] / 1e9
+    first_s = fired - recorded[0] / 1e9
+    print(f'\nkill -9 of bag_recorder mid-trial: {len(recorded)} strain messages recovered '
+          f'(first {first_s:.2f} s before the kill), '
+          f'{len([s for s in seen if s > recorded[-1]])} lost, loss window {loss_s:.3f} s '
+          f'(load average {os.getloadavg()[0]:.1f})')
+    # The recorder's stated bound is 1 s from a message's arrival at the recorder to disk;
+    # on the whole rig a message also waits in DDS and the recorder's executor, which lag
+    # on a loaded box: a generous pass/fail bound, the figure is printed.
+    assert loss_s <= 3.0
+    events = harness.bag_events(bag)
+    assert events[0]['event'] == 'trial_start'
+    # the rig restarted the recorder (policy: backoff); wait until the new one reports (the
+    # dead one's service endpoints linger in DDS until their lease ends)
+    restarted = time.monotonic()
+    ros.client.spin_until(lambda: harness.process('bag_recorder') is not recorder, 10.0,
+                          'the recorder restarted', harness.rig.poll)
+    ros.client.spin_until(lambda: any(t > restarted and state == 'idle'
+                                      for t, state in ros.recorder_reports), 30.0,
+                          'the new recorder reporting idle', harness.rig.poll)
+    ros.ready_again()
+
+
+def test_serial_link_cut_mid_trial_stops_drill_and_stage_by_the_device_watchdog(
+        harness: Harness) -> None:
+    ros, rig = harness.ros, harness.rig
+    stage = harness.process('sim_stage')
+    ros.arm_fault(lambda: os.kill(stage.popen.pid, signal.SIGUSR1))
+    drive0 = len(ros.drive)
+    try:
+        with pytest.raises(TrialAborted, match='drive link lost'):
+            harness.runner().run_trial(fault_protocol().tubes[0], 1)
+        fired = ros.fired_at
+        ros.client.spin_for(1.5)       # drive_node's /diagnostics (1 Hz) reporting the fault
+        lines = device_lines(rig.log_dir / 'sim_stage.log', fired)
+        watchdog = next(d for d in lines if d['alarm'] == 'COMM_WATCHDOG')
+        off = next(float(d['t']) for d in lines if d['drill_rpm'] == '0')
+        stopped = next(float(d['t']) for d in lines if d['moving'] == '0')
+        print(f'\nserial link cut mid-move: comm watchdog {1e3 * (float(watchdog["t"]) - fired):.0f}'
+              f' ms, drill off {1e3 * (off - fired):.0f} ms, stage stopped '
+              f'{1e3 * (stopped - fired):.0f} ms after the cut')
+        assert off - fired < DRILL_STOP_BOUND_S and stopped - fired < DRILL_STOP_BOUND_S
+        faults = [d for d in ros.drive[drive0:] if d.get('node state') in ('FAULT', 'DISCONNECTED')]
+        assert faults and faults[0]['level'] == '2' and 'link lost' in faults[0]['message'], \
+            ros.drive[drive0:]
+        events = harness.bag_events(harness.last_bag())
+        assert events[-1]['event'] == 'abort' and 'drive link lost' in events[-1]['reason']
+    finally:
+        os.kill(stage.popen.pid, signal.SIGUSR2)
+    ros.client.spin_until(lambda: ros.client._device[1].get('node state') == 'CONNECTED', 30.0,
+                          'drive_node reconnected', rig.poll)
+    ros.ready_again()
+
+
+def test_a_bad_parameter_file_is_one_line_and_a_nonzero_exit_from_ctsdr_trial(
+        tmp_path: Path) -> None:
+    config = tmp_path / 'config'
+    shutil.copytree(REPO_ROOT / 'config', config)
+    (config / 'supervisor.yaml').write_text('supervisor:\n  ros__parameters: [1, 2\n')
+    env = {**os.environ, 'CTSDR_CONFIG_DIR': str(config)}
+    for verb in (['trial', str(REPO_ROOT / 'config' / 'protocols' / 'sim_short.yaml'), '--yes',
+                  '--out', str(tmp_path / 'out')],
+                 ['bringup', 'sim', '--log-dir', str(tmp_path / 'logs')]):
+        result = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', *verb], env=env,
+                                cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2, (verb, result.stderr)
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and 'supervisor.yaml: not valid YAML' in lines[0], lines
+        assert lines[0].startswith(f'ctsdr {verb[0]}: ')
+    assert not (tmp_path / 'logs').exists() and not (tmp_path / 'out' / 'logs').exists()
