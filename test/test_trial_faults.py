@@ -40,7 +40,8 @@ from bag_helpers import header_stamp_ns, read_topic
 from conftest import REPO_ROOT, next_domain_id
 
 from ctsdr_tools.bringup import Rig
-from ctsdr_tools.trial import Protocol, TrialAborted, TrialRunner, parse_protocol
+from ctsdr_tools.demo_rig import RigError
+from ctsdr_tools.trial import Protocol, TrialAborted, TrialError, TrialRunner, parse_protocol
 from ctsdr_tools.trial_ros import SIM_MAX_SPEED_MPS, RosTrialRig
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -75,15 +76,16 @@ class FaultRig(RosTrialRig):
         self.node.create_subscription(PointCloud2, 'strain',
                                       lambda raw: self.strain_stamps.append(header_stamp_ns(raw)),
                                       reliable, raw=True)
-        self.node.create_subscription(PathMsg, 'shape',
-                                      lambda raw: self.shape_stamps.append(header_stamp_ns(raw)),
-                                      reliable, raw=True)
+        self.node.create_subscription(PathMsg, 'shape', self._on_shape, reliable, raw=True)
         self.odisi: dict[str, str] = {}
         self.recorder_reports: list[tuple[float, str]] = []
         self.drive: list[dict[str, str]] = []
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, reliable)
         self._fault: Callable[[], None] | None = None
         self.fired_at = math.nan        # UNIX time the fault was injected
+
+    def _on_shape(self, raw: bytes) -> None:
+        self.shape_stamps.append(header_stamp_ns(raw))
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
@@ -129,12 +131,19 @@ class FaultRig(RosTrialRig):
 
     def ready_again(self) -> None:
         """After a fault: supervisor reset (once its cause is gone), stage back at 0, zeroed."""
-        if self.trip() is not None:
-            self.reset_trip()
-        try:
-            self._call(self._drive_reset, 'drive_node/reset')
-        except Exception:   # noqa: BLE001 - nothing latched
-            pass
+        for attempt in range(5):
+            try:
+                try:
+                    self._call(self._drive_reset, 'drive_node/reset')
+                except TrialError:
+                    pass            # nothing latched
+                if self.trip() is not None:
+                    self.reset_trip()
+                break
+            except RigError:        # a report of the e-stop the reset just cleared
+                if attempt == 4:
+                    raise
+                self.client.spin_for(0.5)
         if math.isfinite(self.client.insertion_m) and abs(self.client.insertion_m) > 2e-5:
             self.client.move_to(0.0, SIM_MAX_SPEED_MPS, self.rig.poll)
         self.home()
@@ -146,6 +155,7 @@ class Harness:
     ros: FaultRig
     out: Path
     messages: list[str]
+    gaps: Path          # GAP_LISTENER's record
 
     def runner(self, on_trip: str = 'abort', confirm: Callable[[str], bool] = lambda _t: True,
                *, interactive: bool = False) -> TrialRunner:
@@ -179,6 +189,8 @@ def harness(tmp_path_factory) -> Iterator[Harness]:
                  f'supervisor.shape_timeout_s={SHAPE_TIMEOUT_S}']
     with Rig('sim', log_dir=out / 'logs', overrides=overrides, env=env,
              log=messages.append) as rig:
+        rig.group.start('gap_listener', [sys.executable, '-c', GAP_LISTENER,
+                                         str(out / 'gaps.txt')])
         ros = FaultRig(rig, out_dir=out)
         try:
             protocol = fault_protocol()
@@ -186,13 +198,69 @@ def harness(tmp_path_factory) -> Iterator[Harness]:
             ros.prepare_tube(protocol, protocol.tubes[0])
             if ros.trip() is not None:      # tripped at start-up (no shape yet): at rest
                 ros.reset_trip()
-            yield Harness(rig, ros, out, messages)
+            yield Harness(rig, ros, out, messages, out / 'gaps.txt')
         finally:
             ros.close()
 
 
 def strictly_increasing(stamps: list[int]) -> bool:
     return all(b > a for a, b in zip(stamps, stamps[1:]))
+
+
+# A listener process that only spins: shape and strain arrival times as a supervisor gets
+# them (the test's own node is not spun while the runner blocks in a call).
+GAP_LISTENER = r'''
+import struct, sys, time
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from nav_msgs.msg import Path
+from sensor_msgs.msg import PointCloud2
+rclpy.init()
+node = rclpy.create_node('gap_listener')
+out = open(sys.argv[1], 'w', buffering=1)
+def callback(kind):
+    def on(raw):
+        sec, nanosec = struct.unpack_from('<iI', raw, 4)
+        out.write(f'{kind} {time.time_ns()} {sec * 1_000_000_000 + nanosec}\n')
+    return on
+qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+node.create_subscription(Path, 'shape', callback('shape'), qos, raw=True)
+node.create_subscription(PointCloud2, 'strain', callback('strain'), qos, raw=True)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+'''
+
+
+def print_chain_gaps(path: Path, t0_ns: int, t1_ns: int, what: str) -> None:
+    """Inter-shape gaps as a listener process saw them between t0 and t1, and where each
+    gap > 100 ms came from: a frame missing upstream (the stamps gap too), or the chain
+    late (stamps regular) while strain kept arriving (shape_node late), or both late at
+    once (the listener itself, i.e. the whole box, starved). README figures."""
+    rows: dict[str, list[tuple[int, int]]] = {'shape': [], 'strain': []}
+    for line in path.read_text().splitlines():
+        kind, arrival, stamp = line.split()
+        if t0_ns <= int(arrival) <= t1_ns:
+            rows[kind].append((int(arrival), int(stamp)))
+    shapes, strains = rows['shape'], rows['strain']
+    if len(shapes) < 2:
+        print(f'\n{what}: {len(shapes)} shapes')
+        return
+    gaps = [((b[0] - a[0]) / 1e6, (b[1] - a[1]) / 1e6, a[0], b[0])
+            for a, b in zip(shapes, shapes[1:])]
+    big = [g for g in gaps if g[0] > 100]
+    upstream = sum(g[1] > 100 for g in big)
+    both = sum(1 for g in big if g[1] <= 100 and not any(g[2] < t < g[3] for t, _ in strains))
+    ages = sorted((a - st) / 1e6 for a, st in shapes)
+    arrival = sorted(g[0] for g in gaps)
+    print(f'\n{what} (load average {os.getloadavg()[0]:.1f}): {len(shapes)} shapes, arrival gap '
+          f'median {arrival[len(arrival) // 2]:.0f} ms, max {arrival[-1]:.0f} ms; {len(big)} gaps '
+          f'> 100 ms: {upstream} with a frame missing upstream, {both} with strain starved too '
+          f'(the box), {len(big) - upstream - both} shape_node alone; shape age at arrival '
+          f'median {ages[len(ages) // 2]:.0f} ms, p99 {ages[int(0.99 * (len(ages) - 1))]:.0f} ms, '
+          f'max {ages[-1]:.0f} ms')
 
 
 def device_lines(log: Path, since: float) -> list[dict[str, str]]:
@@ -215,7 +283,9 @@ def test_garbage_on_the_odisi_stream_is_a_counted_drop_and_the_trial_completes(
         shots.append(time.time())
         ros.set_parameter('mock_odisi', 'inject_fault', 'garbage')
     ros.arm_fault(garbage)
+    t0 = time.time_ns()
     result = harness.runner().run_trial(fault_protocol().tubes[0], 1)
+    print_chain_gaps(harness.gaps, t0, time.time_ns(), 'a complete trial (one garbage burst)')
     assert shots, 'the fault never fired (no move with the drill on?)'
     assert not result.aborted and len(result.snapshots) == 2
     # the drop is counted on /diagnostics (published once a second)
@@ -237,15 +307,17 @@ def test_mock_odisi_restart_mid_trial_trips_and_the_link_recovers_without_invent
     strain0, shape0 = len(ros.strain_stamps), len(ros.shape_stamps)
     mock = harness.process('mock_odisi')
     ros.arm_fault(lambda: os.kill(mock.popen.pid, signal.SIGKILL))
+    # on_trip pause without an operator (`ctsdr trial --yes`): a blanket yes never resets
+    # a safety trip, the trial aborts as with on_trip abort
     with pytest.raises(TrialAborted, match='interrogator_lost|shape_timeout'):
-        harness.runner().run_trial(fault_protocol().tubes[0], 1)
+        harness.runner('pause', interactive=False).run_trial(fault_protocol().tubes[0], 1)
     fired = ros.fired_at
     assert math.isfinite(fired)
     bag = harness.last_bag()
     events = harness.bag_events(bag)
     trip = next(e for e in events if e['event'] == 'trip')
     assert trip['cause'] in ('interrogator_lost', 'shape_timeout'), trip
-    assert events[-1]['event'] == 'abort'
+    assert [e['event'] for e in events][-2:] == ['trip', 'abort']
     # the rig restarts the mock (policy: backoff) on the same port; odisi_node reconnects
     ros.client.spin_until(lambda: harness.process('mock_odisi') is not mock, 10.0,
                           'the mock restarted', rig.poll)
@@ -302,20 +374,6 @@ def test_kill_9_of_shape_node_with_on_trip_pause_stops_the_drill_and_repeats_the
     assert repeated, kinds
     assert kinds[-1] == 'trial_end' and kinds.count('snapshot') == 2
     assert len(result.snapshots) == 2
-
-
-def test_pause_without_an_operator_aborts(harness: Harness) -> None:
-    """Non-interactive (`ctsdr trial --yes`): a blanket yes never resets a safety trip."""
-    ros = harness.ros
-    shape = harness.process('shape_node')
-    ros.arm_fault(lambda: os.kill(shape.popen.pid, signal.SIGKILL))
-    with pytest.raises(TrialAborted, match='shape_timeout'):
-        harness.runner('pause', interactive=False).run_trial(fault_protocol().tubes[0], 1)
-    events = harness.bag_events(harness.last_bag())
-    assert [e['event'] for e in events][-2:] == ['trip', 'abort']
-    ros.client.spin_until(lambda: 'shape_node' in ros.node.get_node_names(), 30.0,
-                          'shape_node restarted', harness.rig.poll)
-    ros.ready_again()
 
 
 def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(harness: Harness) -> None:
