@@ -113,3 +113,34 @@ def test_bad_parameters_end_every_node_with_one_line(module: str, case: str, ros
     assert result.returncode == 1, result.stderr
     assert 'Traceback' not in result.stderr, result.stderr
     assert len(lines) == 1 and lines[0].startswith(f'{node}: '), result.stderr
+
+
+FREEZE_PROBE = '''
+import gc
+from rclpy.node import Node
+from ctsdr_shape.ros_node import run
+
+
+class Probe(Node):
+    def __init__(self) -> None:
+        super().__init__('ros_node_freeze_probe')
+        self.create_timer(0.05, self.tick)
+
+    def tick(self) -> None:
+        print('frozen', gc.get_freeze_count(), 'collectable', len(gc.get_objects()), flush=True)
+        self.context.try_shutdown()
+
+
+raise SystemExit(run(Probe, 'ros_node_freeze_probe', ()))
+'''
+
+
+def test_spin_starts_with_the_import_time_objects_frozen(ros_env) -> None:
+    """A full collection mid-run must not scan numpy's and rclpy's ~10^5 objects (they live
+    as long as the process): 27-82 ms gen-2 pauses per node on the 2-core box before."""
+    result = subprocess.run([sys.executable, '-c', FREEZE_PROBE], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    words = next(line for line in result.stdout.splitlines() if line.startswith('frozen')).split()
+    frozen, collectable = int(words[1]), int(words[3])
+    assert frozen > 10_000 and collectable < frozen / 10, result.stdout
