@@ -149,7 +149,7 @@ class RosTrialRig:
                     # read NOT_HOMED: wait for one that shows the zero taken
                     zeroed = time.monotonic()
                     self.client.spin_until(
-                        lambda: self.client.device_state_since(zeroed) not in ('', 'ALARM'),
+                        lambda z=zeroed: self.client.device_state_since(z) not in ('', 'ALARM'),
                         10.0, 'the drive to report the zero', self.rig.poll,
                         expected_alarm='NOT_HOMED')
                     break
