@@ -219,7 +219,9 @@ class TrialRunner:
     confirm(text) -> bool asks the operator (False = abort); `--yes` answers yes. A
     supervisor trip during a step: `on_trip: abort` stops drill and stage, closes the bag
     (it holds the trip) and raises TrialAborted; `pause` asks the operator, resets the
-    supervisor and repeats the step (non-interactive runs abort)."""
+    supervisor and repeats the step. Non-interactive runs (`--yes`) abort on a trip under
+    either policy: a blanket yes given before the run is no judgement that the cause of
+    this trip is gone, and a reset restarts a spinning drill next to tissue."""
 
     def __init__(self, rig: TrialRig, protocol: Protocol, *, time_scale: float = 1.0,
                  confirm: Callable[[str], bool] = lambda _text: True, interactive: bool = False,

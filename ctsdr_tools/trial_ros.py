@@ -286,7 +286,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--profile', choices=('sim', 'lab'), default='sim')
     parser.add_argument('--firmware', action='store_true', help='sim: the sketch under simavr')
     parser.add_argument('--yes', action='store_true',
-                        help='non-interactive: every operator prompt is confirmed')
+                        help='non-interactive: every operator prompt is confirmed, but never '
+                             'the reset of a supervisor trip (on_trip: pause then aborts)')
     parser.add_argument('--time-scale', type=float, default=1.0,
                         help='sim only: speeds x K, durations / K (speed capped at 10 mm/s)')
     parser.add_argument('--tubes', nargs='*', default=[], help='only these tubes (names)')
