@@ -182,7 +182,9 @@ class RosTrialRig:
                 raise TrialError(f'bag_recorder refused the trial metadata: {refused}')
         finally:
             self.node.destroy_client(client)
-        message = self._call(self._bag_start, 'bag_recorder/start')
+        # the recorder's one executor also takes every recorded topic: on a loaded box its
+        # answer waits behind them (seen > 10 s at load average 24 on 2 cores)
+        message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         self._recorder_restarts = self.rig.restarts('bag_recorder')
         return message
 
@@ -195,7 +197,7 @@ class RosTrialRig:
         # The last events (trial_end) must be in the bag: the events topic is reliable, so
         # wait until every subscriber (the recorder) acknowledged them before closing it.
         self._events_pub.wait_for_all_acked(_Duration(seconds=2.0))
-        message = self._call(self._bag_stop, 'bag_recorder/stop')
+        message = self._call(self._bag_stop, 'bag_recorder/stop', timeout_s=30.0)
         if message.startswith('closed '):
             self.bags.append(Path(message[len('closed '):]))
         return message
