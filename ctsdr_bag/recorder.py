@@ -88,7 +88,7 @@ class Recorder:
         """Open a new bag (stopping one in progress first). Raises BagError."""
         self.stop()
         trial = custom_data.get('ctsdr.trial_id', '')
-        bag_dir = self.folder / (name or bag_name(trial, time.time()))
+        bag_dir = self.folder / (name or self._free_name(bag_name(trial, time.time())))
         with self._write_lock:
             try:
                 writer = BagWriter(bag_dir, custom_data=custom_data, options=self.options)
@@ -109,8 +109,19 @@ class Recorder:
         self._log(f'recording to {bag_dir}')
         return bag_dir
 
+    def _free_name(self, base: str) -> str:
+        """`base`, or `base_1`, `base_2`, ... when a bag of that name exists: names are to the
+        second, and a second `~/start` of one trial within it must not fail the recorder."""
+        name, n = base, 0
+        while (self.folder / name).exists():
+            n += 1
+            name = f'{base}_{n}'
+        return name
+
     def stop(self) -> Path | None:
-        """Write what is queued, close the bag (summary + metadata). Returns the bag or None."""
+        """Write what is queued, close the bag (summary + metadata). Returns the bag or None.
+
+        A failed close leaves the state FAILED with the reason in `error`."""
         with self._lock:
             if self.state is not RecorderState.RECORDING:
                 return None
@@ -123,7 +134,8 @@ class Recorder:
             try:
                 writer.close()
             except BagError as exc:
-                self._fail(str(exc))
+                # we hold _write_lock: _fail() would take it again and hang ~/stop forever
+                self._fail_locked(str(exc))
                 writer.abandon()
                 return writer.bag_dir
         self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')
