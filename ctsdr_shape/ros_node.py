@@ -99,7 +99,7 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
         # Everything built so far (numpy, rclpy, scipy, the node) lives as long as the
         # process: move it out of the collector's reach, so that a full (gen 2) collection
         # mid-run scans only what was made since, not the ~10^5 import-time objects
-        # (README "Faults during a trial": full collections were 27-82 ms mid-run per node).
+        # (docs/bringup.md, "Inter-shape gaps": full collections were 27-82 ms mid-run per node).
         gc.freeze()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

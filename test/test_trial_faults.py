@@ -7,7 +7,7 @@ short trial (stage 0 -> 10 mm -> 0 at 3x speed), injects its fault when the stag
 moving with the drill on, asserts the outcome, and leaves the rig ready for the next
 (supervisor reset, drive zeroed at 0). The tests run in file order; the serial unplug is
 last because it leaves the device in its comm-watchdog alarm until the next zero.
-Outcomes (README "Faults during a trial"):
+Outcomes (docs/bringup.md, "Faults during a trial"):
 
   garbage on the ODiSI stream   counted drop on odisi_node's /diagnostics, stream resyncs,
                                 no trip: the trial completes (one lost frame < shape timeout)
@@ -47,7 +47,7 @@ from ctsdr_tools.trial_ros import SIM_MAX_SPEED_MPS, RosTrialRig
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 TIME_SCALE = 3.0            # stage at 4.5 mm/s: a 10 mm step is 2.2 s of motion
-# the loaded box: see the README ("Faults during a trial") for the shape-gap figures
+# the loaded box: docs/bringup.md, "Inter-shape gaps", has the figures
 SHAPE_TIMEOUT_S = 0.5
 DRILL_STOP_BOUND_S = 1.5    # generous pass/fail bound; the measured figure is printed
 WATCHDOG_MS = 1000          # the device's comm watchdog on this rig (config: 250 ms)
@@ -357,7 +357,7 @@ def test_mock_odisi_restart_mid_trial_trips_and_the_link_recovers_without_invent
     bag_shape = [header_stamp_ns(raw) for _, raw in read_topic(bag, '/shape')]
     assert bag_strain and strictly_increasing(bag_strain) and strictly_increasing(bag_shape)
     assert max(bag_strain) <= fired * 1e9 + 0.2e9      # nothing after the kill was made up
-    harness.messages.append(f'mock restart: strain gap {gap:.2f} s')
+    print(f'\nmock ODiSI restart mid-trial: strain gap {gap:.2f} s on the topic')
 
 
 def test_kill_9_of_shape_node_with_on_trip_pause_stops_the_drill_and_repeats_the_step(
