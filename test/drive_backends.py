@@ -153,6 +153,13 @@ class FirmwareBackend:
     def set_joystick(self, x: float) -> None:
         self._ask(f'adc {round(2500 + 2500 * max(-1.0, min(1.0, x)))}')
 
+    def cut_link(self) -> None:
+        """The data link goes away while the MCU runs on (the harness's `cut`)."""
+        assert self._ask('cut').startswith('ok')
+
+    def restore_link(self) -> None:
+        assert self._ask('restore').startswith('ok')
+
     def close(self) -> None:
         if self._proc.poll() is None:
             try:
@@ -207,6 +214,12 @@ class SimBackend:
 
     def unplug(self) -> None:
         self.sim.unplug()
+
+    def cut_link(self) -> None:
+        self.sim.cut_link()
+
+    def restore_link(self) -> None:
+        self.sim.restore_link()
 
     def set_joystick(self, x: float) -> None:
         self.sim.set_joystick(x)

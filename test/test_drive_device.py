@@ -367,6 +367,37 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     assert status(lk).state is State.IDLE
 
 
+def test_a_cut_link_mid_move_the_board_stops_itself_and_keeps_its_state(backend, link) -> None:
+    """The data link goes away while the board runs on (sim_stage SIGUSR1 / the harness's
+    `cut`): no host can stop it, its comm watchdog must; after `restore` it did not reboot."""
+    lk, events = link
+    unlocked(lk)
+    lk.command('WDT', 250)
+    lk.command('DRILL', 320, 2000)
+    speed, accel = 2000, 20000
+    lk.command('MOVR', 20000, speed, accel)
+    assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
+    backend.cut_link()
+    assert wait_for(lambda: lk.lost_reason is not None, 2.0)
+    lk.close()
+    assert wait_for(lambda: not backend.probe().drill_on, 1.0)
+    time.sleep(0.05 + speed / accel)
+    p = backend.probe()
+    stop_s, drill_s = p.last_step_t - p.last_line_t, p.drill_off_t - p.last_line_t
+    assert 0.25 <= drill_s <= 0.30 and stop_s <= 0.25 + speed / accel + 0.05, (drill_s, stop_s)
+    assert p.steps < 20000
+    backend.restore_link()
+    lk.open()
+    lk.handshake()
+    s = status(lk)
+    # the same board: alarm raised by its watchdog, position kept (a power loss would boot
+    # into NOT_HOMED with the position unknown)
+    assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
+    assert s.position_steps == p.steps
+    lk.command('RESET')
+    assert status(lk).state is State.IDLE
+
+
 def test_hellos_alone_do_not_feed_the_watchdog(backend, link) -> None:
     """A host that lost track and only re-handshakes must not keep the stage and drill going."""
     lk, events = link

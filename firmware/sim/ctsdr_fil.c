@@ -15,6 +15,8 @@
  *   ctsdr_fil FIRMWARE.elf LINK [--free] [--start-steps N] [--max-switch N]
  *
  * stdin, one command per line:  stat | estop 0|1 | adc MILLIVOLTS | reset | clear | quit |
+ *                               cut | restore (the data link goes away while the MCU runs on:
+ *                               pty and LINK vanish; restore: a new pty behind LINK, no reset) |
  *                               poke ADDR BYTE (one byte of data memory, e.g. a variable that
  *                               avr-nm names, to reach a state without replaying hours of input)
  * stdout: "pty <path>" once ready; "stat k=v ..." per stat (times in simulated seconds, -1 = never;
@@ -57,6 +59,8 @@
 
 static avr_t *avr;
 static int pty_master = -1;
+static int pty_slave = -1;             /* kept open: reads never see EIO while no host has it open */
+static const char *link_path;          /* LINK: our symlink to the current pty */
 static char pty_name[256];
 static uint8_t host_buf[4096];           /* bytes read from the pty, not yet in the UART */
 static size_t host_len = 0, host_done = 0;
@@ -203,6 +207,34 @@ static void watch_uart_fifo(void) {
   if ((b & 0xFF) == '!') { last_hold = (long long)avr->cycle; hold_steps = steps; }
 }
 
+/* A new pty behind LINK (start-up, and `restore` after `cut`); 0 on success. */
+static int open_link(void) {
+  if (openpty(&pty_master, &pty_slave, pty_name, NULL, NULL) < 0) {
+    fprintf(stderr, "cannot open a pty: %s\n", strerror(errno));
+    return -1;
+  }
+  struct termios tio;
+  tcgetattr(pty_slave, &tio);
+  cfmakeraw(&tio);
+  tcsetattr(pty_slave, TCSANOW, &tio);
+  fcntl(pty_master, F_SETFL, fcntl(pty_master, F_GETFL) | O_NONBLOCK);
+  unlink(link_path);
+  if (symlink(pty_name, link_path) != 0) {
+    fprintf(stderr, "cannot link %s -> %s: %s\n", link_path, pty_name, strerror(errno));
+    return -1;
+  }
+  return 0;
+}
+
+/* `cut`: the data link goes away while the MCU keeps running (its comm watchdog must act). */
+static void cut_link(void) {
+  if (pty_master >= 0) close(pty_master);
+  if (pty_slave >= 0) close(pty_slave);
+  pty_master = pty_slave = -1;
+  host_len = host_done = 0;
+  unlink(link_path);
+}
+
 static int handle_command(char *line, double wall) {
   int v;
   unsigned addr, byte;
@@ -226,6 +258,12 @@ static int handle_command(char *line, double wall) {
     if (uart0) rx_read = uart0->input.read;
     step_level = 0; en_level = 0;
     set_inputs_idle();
+    printf("ok\n"); fflush(stdout);
+  } else if (!strncmp(line, "cut", 3)) {
+    cut_link();
+    printf("ok\n"); fflush(stdout);
+  } else if (!strncmp(line, "restore", 7)) {
+    if (pty_master < 0 && open_link() != 0) { printf("error restore\n"); fflush(stdout); return 0; }
     printf("ok\n"); fflush(stdout);
   } else if (!strncmp(line, "clear", 5)) {
     steps = 0; first_step = last_step = en_fall = duty_off = -1;
@@ -283,21 +321,8 @@ int main(int argc, char **argv) {
   uart_flags &= ~AVR_UART_FLAG_STDIO;
   avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &uart_flags);
   uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
-  int pty_slave = -1;                  /* kept open: reads never see EIO while no host has it open */
-  if (openpty(&pty_master, &pty_slave, pty_name, NULL, NULL) < 0) {
-    fprintf(stderr, "cannot open a pty: %s\n", strerror(errno));
-    return 1;
-  }
-  struct termios tio;
-  tcgetattr(pty_slave, &tio);
-  cfmakeraw(&tio);
-  tcsetattr(pty_slave, TCSANOW, &tio);
-  fcntl(pty_master, F_SETFL, fcntl(pty_master, F_GETFL) | O_NONBLOCK);
-  unlink(argv[2]);
-  if (symlink(pty_name, argv[2]) != 0) {
-    fprintf(stderr, "cannot link %s -> %s: %s\n", argv[2], pty_name, strerror(errno));
-    return 1;
-  }
+  link_path = argv[2];
+  if (open_link() != 0) return 1;
   printf("pty %s\n", pty_name);
   fflush(stdout);
 
