@@ -192,10 +192,16 @@ class RigClient:
 
         By stamp, not by count: shapes queued before a restart of the chain (the executor
         not spun while the nodes restart) would otherwise pass for a working new chain."""
-        since_ns = time.time_ns()
-        self.spin_until(lambda: sum(1 for p in self.shapes[-8:]
-                                    if stamp_to_ns(p.header.stamp) > since_ns) > 3,
-                        30.0, 'shapes from shape_node', check)
+        since_ns, count = time.time_ns(), len(self.shapes)
+
+        def fresh() -> bool:
+            new = self.shapes[count:]
+            if len(new) < 4:
+                return False
+            if abs(stamp_to_ns(new[-1].header.stamp) - since_ns) > 60e9:
+                return True     # a replayed export keeps its own clock: arrivals only
+            return sum(1 for p in new[-8:] if stamp_to_ns(p.header.stamp) > since_ns) > 3
+        self.spin_until(fresh, 30.0, 'shapes from shape_node', check)
 
     def record(self, duration_s: float) -> Recording:
         shapes0, tips0, errs0 = len(self.shapes), len(self.tip_errors), len(self.shape_errors)
