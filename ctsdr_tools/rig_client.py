@@ -195,9 +195,15 @@ class RigClient:
 
         By stamp, not by count: shapes queued before a restart of the chain (the executor
         not spun while the nodes restart) would otherwise pass for a working new chain."""
-        since_ns = time.time_ns()
-        self.spin_until(lambda: sum(1 for t in self.shape_stamps_ns if t > since_ns) > 3,
-                        30.0, 'shapes from shape_node', check)
+        since_ns, arrived = time.time_ns(), self.shape_count
+
+        def fresh() -> bool:
+            if self.shape_count - arrived < 4:
+                return False
+            if abs(self.shape_stamps_ns[-1] - since_ns) > 60e9:
+                return True     # a replayed export keeps its own clock: arrivals only
+            return sum(1 for t in self.shape_stamps_ns if t > since_ns) > 3
+        self.spin_until(fresh, 30.0, 'shapes from shape_node', check)
 
     def destroy(self) -> None:
         self.node.destroy_node()

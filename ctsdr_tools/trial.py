@@ -239,7 +239,9 @@ class TrialRunner:
     confirm(text) -> bool asks the operator (False = abort); `--yes` answers yes. A
     supervisor trip during a step: `on_trip: abort` stops drill and stage, closes the bag
     (it holds the trip) and raises TrialAborted; `pause` asks the operator, resets the
-    supervisor and repeats the step (non-interactive runs abort)."""
+    supervisor and repeats the step. Non-interactive runs (`--yes`) abort on a trip under
+    either policy: a blanket yes given before the run is no judgement that the cause of
+    this trip is gone, and a reset restarts a spinning drill next to tissue."""
 
     def __init__(self, rig: TrialRig, protocol: Protocol, *, time_scale: float = 1.0,
                  confirm: Callable[[str], bool] = lambda _text: True, interactive: bool = False,
@@ -314,11 +316,14 @@ class TrialRunner:
                         continue
                     raise TrialAborted(f'{tid}: supervisor tripped ({cause}) at step '
                                        f'{step.index}: {exc}') from None
-        except TrialError as exc:
+        except Exception as exc:       # whatever ends a trial: drill and stage stopped, bag closed
             result.aborted = str(exc)
             self.rig.stop_all()
             self._event('abort', base, reason=str(exc))
-            self.rig.stop_bag()
+            try:
+                self.rig.stop_bag()
+            except TrialError as stop_exc:   # e.g. the recorder died: its bag is recovered
+                self.log(f'[trial] {tid}: the bag was not closed: {stop_exc}')
             raise
         self._event('trial_end', base, snapshots=len(result.snapshots))
         self.rig.stop_bag()
