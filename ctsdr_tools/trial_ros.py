@@ -272,7 +272,18 @@ class RosTrialRig:
         # the recorder answers between its subscriptions' callbacks: slow on a loaded box
         message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         self._recorder_restarts = self.rig.restarts('bag_recorder')
+        # The trial's events must be in its bag: the recorder subscribes to /trial_events
+        # only once its discovery (every 0.5 s) has seen our publisher, later still after a
+        # recorder restart. Events sent before that match would be missing from the bag.
+        self.client.spin_until(self._recorder_hears_events, 30.0,
+                               'bag_recorder to subscribe to /trial_events', self.rig.poll)
         return message
+
+    def _recorder_hears_events(self) -> bool:
+        if self._events_pub.get_subscription_count() == 0:
+            return False
+        return any(info.node_name == 'bag_recorder'
+                   for info in self.node.get_subscriptions_info_by_topic('/trial_events'))
 
     def stop_bag(self) -> str:
         from rclpy.duration import Duration as _Duration
@@ -543,7 +554,7 @@ def evaluate_table(trial_bags: Sequence[TrialBag], out: Path, *,
     the summary with the paper's Table I beside the last step of every tube and truth,
     printed and written to OUT/table.md, OUT/table.csv and OUT/trials.csv."""
     from ctsdr_bag.evaluate import (EvaluationOptions, markdown_table, summarize,
-                                    write_summary_csv, write_trials_csv)
+                                    trials_report, write_summary_csv, write_trials_csv)
     from ctsdr_bag.errors import BagError
     from ctsdr_bag.verbs.evaluate import evaluate_bags
     trials = []
@@ -553,7 +564,9 @@ def evaluate_table(trial_bags: Sequence[TrialBag], out: Path, *,
     rows = summarize(trials)
     if not rows:
         raise BagError('no insertion step with a deployed shape in the trial bags')
-    table = markdown_table(rows, with_paper=True)
+    # below the table, as `ctsdr evaluate` prints it: per trial, where its steps came from,
+    # whether it is complete, its truth
+    table = markdown_table(rows, with_paper=True) + '\n\n' + trials_report(trials)
     log('\nTip and shape error per insertion step (mean over the step\'s frames and the '
         'trials; [% of the deployed length d]); the paper\'s Table I beside the last step '
         '(figures as printed, [% of its 45 mm])')

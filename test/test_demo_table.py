@@ -38,7 +38,12 @@ def test_every_bag_is_evaluated_against_its_own_truth(tmp_path: Path) -> None:
     trials = evaluate_table([TrialBag(free, FREE, FREE.tubes[0]),
                              TrialBag(drilled, DRILL, DRILL.tubes[0])], tmp_path / 'out',
                             log=lines.append)
-    rows = [[c.strip() for c in line.split('|')[1:-1]] for line in lines[-1].splitlines()[2:]]
+    rows = [[c.strip() for c in line.split('|')[1:-1]] for line in lines[-1].splitlines()[2:]
+            if line.startswith('|')]
+    # below the table, one line per trial as `ctsdr evaluate` prints it (rest-found steps:
+    # these synthetic bags hold no trial events)
+    assert 'Trials (steps from; status; truth):' in lines[-1]
+    assert lines[-1].count('\n- ') == 2, lines[-1]
     assert [(r[0], r[1], r[2]) for r in rows] == [
         ('R39', 'measured R46', '20.0'), ('R39', 'measured R46', '40.0'),
         ('R39', 'plan R39', '20.0'), ('R39', 'plan R39', '40.0')]

@@ -40,7 +40,7 @@ from bag_helpers import header_stamp_ns, read_topic
 from conftest import REPO_ROOT, next_domain_id
 
 from ctsdr_tools.bringup import Rig
-from ctsdr_tools.demo_rig import RigError
+from ctsdr_tools.rig_client import RigError
 from ctsdr_tools.trial import Protocol, TrialAborted, TrialError, TrialRunner, parse_protocol
 from ctsdr_tools.trial_ros import SIM_MAX_SPEED_MPS, RosTrialRig
 
