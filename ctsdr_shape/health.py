@@ -49,8 +49,10 @@ from dataclasses import dataclass
 from typing import Callable, Iterable, NamedTuple
 
 
-# Lowercase words (a reason keeps its underscores), then optionally a unit in brackets.
-KEY_PATTERN = re.compile(r'^[a-z0-9_./-]+( [a-z0-9_./-]+)*( \[[^\]]+\])?$')
+# Lowercase words (a reason after the first word keeps its underscores), then optionally a
+# unit in brackets. The first word has no underscore, so an identifier-style key with its
+# unit glued on (`shape_age_s`, `trip_cause`) does not pass.
+KEY_PATTERN = re.compile(r'^[a-z0-9./-]+( [a-z0-9_./-]+)*( \[[^\]]+\])?$')
 
 
 class Level(enum.IntEnum):

@@ -114,7 +114,8 @@ def test_keys_follow_the_one_style():
     h.accepted(0.001)
     for key in h.report().values:
         assert KEY_PATTERN.match(key), key
-    for bad in ('input rate (Hz)', 'joint_states_rate_hz ', 'Rate [Hz]'):
+    for bad in ('input rate (Hz)', 'joint_states_rate_hz ', 'joint_states_rate_hz', 'Rate [Hz]',
+                'shape_age_s', 'trip_cause', 'write rate (msg/s)', 'dropped: queue_full'):
         assert not KEY_PATTERN.match(bad)
 
 

@@ -131,6 +131,11 @@ def test_no_drive_services_is_reported_not_raised(rclpy_context) -> None:
     events: list[dict] = []
     listener.create_subscription(String, 'supervisor/events',
                                  lambda m: events.append(json.loads(m.data)), EVENTS)
+    from diagnostic_msgs.msg import DiagnosticArray
+    tripped: list[dict[str, str]] = []        # the supervisor's /diagnostics values once tripped
+    listener.create_subscription(DiagnosticArray, '/diagnostics', lambda m: tripped.extend(
+        {kv.key: kv.value for kv in st.values} for st in m.status
+        if st.hardware_id == 'supervisor' and st.message.startswith('TRIPPED')), 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
     executor.add_node(listener)
@@ -140,6 +145,13 @@ def test_no_drive_services_is_reported_not_raised(rclpy_context) -> None:
         assert stopped['action'] == 'none' and not stopped['ok']
         assert 'watchdog' in stopped['message']
         assert node.interlocks.tripped is not None
+        # /diagnostics in the key style of every node (lowercase words, unit in brackets)
+        assert spin_until(executor, lambda: tripped, 10.0)
+        from ctsdr_shape.health import KEY_PATTERN
+        values = tripped[-1]
+        assert [k for k in values if not KEY_PATTERN.match(k)] == []
+        assert values['trip cause'] == 'shape_timeout' and values['shape age [s]'] == 'never'
+        assert {'tip error [m]', 'insertion speed [m/s]', 'drill speed [rad/s]'} <= set(values)
     finally:
         executor.shutdown()
         node.destroy_node()
