@@ -168,7 +168,7 @@ def bench_recorder(seconds: float, factors: list[float]) -> None:
             print(f'{factor:6.1f} {asked:15.1f} {sent["strain"] / result["elapsed"]:9.1f} '
                   f'{sum(sent.values()):7d} {sum(got.values()):7d} {lost:5d} '
                   f'{counters.get("dropped", "?"):>11} '
-                  f'{int(counters.get("queued max (bytes)", 0)) / 1e6:12.2f} '
+                  f'{int(counters.get("queued max [bytes]", 0)) / 1e6:12.2f} '
                   f'{100 * result["cpu_share"]:11.0f}%')
 
 

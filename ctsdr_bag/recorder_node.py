@@ -252,15 +252,15 @@ class BagRecorderNode(Node):
             'received': str(received),
             'written': str(written),
             'dropped': str(dropped),
-            'write rate (msg/s)': f'{rate:.1f}',
-            'queued (bytes)': str(rec.queue_bytes),
-            'queued max (bytes)': str(counters.max_queue_bytes),
+            'write rate [msg/s]': f'{rate:.1f}',
+            'queued [bytes]': str(rec.queue_bytes),
+            'queued max [bytes]': str(counters.max_queue_bytes),
             'ignored while idle': str(counters.ignored_while_idle),
             'topics recorded': str(len(self._recorded)),
             'topics waiting for a publisher': ' '.join(waiting) or 'none',
         }
         for reason, count in sorted(counters.dropped.items()):
-            values[f'dropped: {reason}'] = str(count)
+            values[f'dropped {reason}'] = str(count)
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

@@ -172,6 +172,10 @@ def test_full_disk_keeps_what_was_written(tmp_path: Path, ros_env, pub_node):
         assert ok, [s.message for s in seen]
         values = {kv.key: kv.value for kv in seen[-1].values}
         assert int(values['dropped']) > 0
+        assert int(values['dropped write_failed']) > 0      # one counter per reason
+        from ctsdr_shape.health import KEY_PATTERN          # the key style of every node
+        assert [k for k in values if not KEY_PATTERN.match(k)] == []
+        assert {'write rate [msg/s]', 'queued [bytes]', 'queued max [bytes]'} <= set(values)
         assert proc.poll() is None
     finally:
         assert stop(proc) == 0
