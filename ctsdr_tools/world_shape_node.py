@@ -225,10 +225,10 @@ class WorldShapeNode(Node):
             level, message = DiagnosticStatus.WARN, f'refusing: {self._last_refusal}'
         else:
             level, message = DiagnosticStatus.OK, f'shapes in {self._world_frame}'
-        values = {'world_frame': self._world_frame or 'unknown', 'static_tf': self.static_tf,
-                  'refused': str(refused), 'last_refusal': self._last_refusal or 'none',
-                  'max_pose_age_s': f'{self._max_age_s:g}',
-                  'arm_pose_history': str(len(self.history.stamps_ns))}
+        values = {'world frame': self._world_frame or 'unknown', 'static tf': self.static_tf,
+                  'refused': str(refused), 'last refusal': self._last_refusal or 'none',
+                  'max pose age [s]': f'{self._max_age_s:g}',
+                  'arm pose history': str(len(self.history.stamps_ns))}
         values.update({k: str(v) for k, v in sorted(self.counts.items())})
         status = DiagnosticStatus(level=level, name='shape_world: shape in the arm frame',
                                   message=message, hardware_id='shape_world',

@@ -135,7 +135,9 @@ def test_shapes_without_a_recent_pose_are_refused_and_counted(harness) -> None:
                   and h.node.counts['refused pose_too_old'] == 2), h.node.counts
     assert h.shapes_world == [] and h.tips_world == []
     assert h.spin(lambda: h.diags.get('refused') == '5', 3.0), h.diags
-    assert 'pose_too_old' in h.diags['last_refusal'] or 'bad_arm_pose' in h.diags['last_refusal']
+    from ctsdr_shape.health import KEY_PATTERN          # the key style of every node
+    assert [k for k in h.diags if not KEY_PATTERN.match(k)] == []
+    assert 'pose_too_old' in h.diags['last refusal'] or 'bad_arm_pose' in h.diags['last refusal']
 
 
 def test_static_tf_guard_reports_that_tf2_is_missing(harness) -> None:
@@ -146,7 +148,7 @@ def test_static_tf_guard_reports_that_tf2_is_missing(harness) -> None:
     except ImportError:
         assert broadcaster is None and 'tf2_ros is not importable' in why
         assert harness.node.static_tf == why
-        assert harness.spin(lambda: harness.diags.get('static_tf') == why, 3.0)
+        assert harness.spin(lambda: harness.diags.get('static tf') == why, 3.0)
     else:
         assert broadcaster is not None and harness.node.static_tf.startswith('published')
 
