@@ -161,7 +161,17 @@ class ProcessGroup:
                                    f'({process.log_path}):\n{process.log_tail()}')
 
     def stop(self, process: ManagedProcess, timeout_s: float = 10.0) -> int:
+        """Stop one process: a stdin pipe is closed first (the simavr harness's clean exit:
+        it unlinks its pty and exits 0; it has no SIGINT handler, and a SIGINT inherited as
+        ignored would leave it to the SIGTERM half a timeout later), then SIGINT, SIGTERM,
+        SIGKILL, each given half of `timeout_s`."""
         popen = process.popen
+        if popen.stdin is not None and popen.poll() is None:
+            try:
+                popen.stdin.close()
+                popen.wait(timeout=timeout_s / 2)
+            except (OSError, subprocess.TimeoutExpired):
+                pass
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if popen.poll() is not None:
                 break

@@ -54,7 +54,10 @@ class FirmwareBuild:
 
 
 def build_firmware(out_dir: Path) -> FirmwareBuild:
-    """Compile the sketch with arduino-mk and the simavr harness with gcc into `out_dir`."""
+    """Compile the sketch with arduino-mk and the simavr harness with gcc into `out_dir`.
+
+    Incremental: make rebuilds only what changed, and a harness newer than its source is
+    kept, so a second bringup (or test) with the same `out_dir` starts at once."""
     obj = out_dir / 'fw'
     result = subprocess.run(['make', '-s', '-C', str(FIRMWARE_DIR), f'OBJDIR={obj}'],
                             capture_output=True, text=True, timeout=300)
@@ -64,6 +67,8 @@ def build_firmware(out_dir: Path) -> FirmwareBuild:
     if not elves:
         raise FirmwareBuildError(f'firmware build left no ELF in {obj}')
     harness = out_dir / 'ctsdr_fil'
+    if harness.exists() and harness.stat().st_mtime_ns >= HARNESS_SRC.stat().st_mtime_ns:
+        return FirmwareBuild(elves[0], harness)
     result = subprocess.run(['gcc', '-O2', '-Wall', f'-I{SIMAVR_INCLUDE}', '-o', str(harness),
                              str(HARNESS_SRC), '-lsimavr', '-lutil', '-lpthread'],
                             capture_output=True, text=True, timeout=120)

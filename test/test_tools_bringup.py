@@ -136,17 +136,24 @@ def test_bringup_sim_firmware_runs_the_sketch_under_simavr(ros_env, tmp_path) ->
     reason = firmware_missing()
     if reason is not None:
         pytest.skip(reason)
+    from drive_backends import cached_firmware_build
+    build = cached_firmware_build()          # the suite's one build: only checked up to date
+    built = (build.elf.stat().st_mtime_ns, build.harness.stat().st_mtime_ns)
     messages: list[str] = []
     rig = B.Rig('sim', firmware=True, log_dir=tmp_path / 'logs', env=ros_env,
-                log=messages.append)
+                log=messages.append, firmware_build_dir=build.harness.parent)
     with rig:
+        assert (build.elf.stat().st_mtime_ns, build.harness.stat().st_mtime_ns) == built
         assert rig.stage_port == str(tmp_path / 'logs' / 'ttyFIL')
-        assert rig.running['firmware'].process.popen.poll() is None
+        harness = rig.running['firmware'].process.popen
+        assert harness.poll() is None
         deadline = time.monotonic() + 30.0
         while 'CONNECTED' not in (tmp_path / 'logs' / 'drive_node.log').read_text():
             rig.poll()
             assert time.monotonic() < deadline, rig.running['drive_node'].process.log_tail()
             time.sleep(0.1)
     assert rig.stop_order[0] == 'drive_node' and rig.stop_order[-1] == 'bag_recorder'
+    # its clean exit (stdin closed: pty unlinked, 0), not a signal half a timeout later
+    assert harness.returncode == 0 and not Path(rig.stage_port).exists()
     assert any(m.startswith('/drive_node/stop: ') or m.startswith('/drive_node/estop: ')
                for m in messages), messages
