@@ -18,13 +18,15 @@ from ros_helpers import spin_until
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
-@pytest.mark.parametrize(('name', 'module'), [
-    ('supervisor', 'ctsdr_tools.supervisor_node'),
-    ('shape_world', 'ctsdr_tools.world_shape_node'),
-    ('sim_arm', 'ctsdr_tools.sim_arm'),
-])
-def test_node_starts_from_its_config_and_stops_cleanly(name, module, rclpy_context, ros_env,
-                                                       tmp_path) -> None:
+NODES = {'supervisor': 'ctsdr_tools.supervisor_node',
+         'shape_world': 'ctsdr_tools.world_shape_node',
+         'sim_arm': 'ctsdr_tools.sim_arm'}
+
+
+def test_nodes_start_from_their_config_and_stop_cleanly(rclpy_context, ros_env,
+                                                        tmp_path) -> None:
+    """All three at once (as bringup starts them): their start-ups overlap, and each
+    must still come up on its own evidence and exit 0 on its own SIGINT."""
     from rclpy.node import Node
     listener = Node('config_test_listener', context=rclpy_context)
     seen: set[str] = set()
@@ -32,20 +34,24 @@ def test_node_starts_from_its_config_and_stops_cleanly(name, module, rclpy_conte
         s.hardware_id for s in m.status), 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(listener)
-    config = REPO_ROOT / 'config' / f'{name}.yaml'
     try:
         with ProcessGroup(tmp_path / 'logs', env=ros_env) as group:
-            process = group.start(name, [sys.executable, '-m', module, '--ros-args', '-r',
-                                         f'__node:={name}', '--params-file', str(config)])
+            processes = {name: group.start(name, [
+                sys.executable, '-m', module, '--ros-args', '-r', f'__node:={name}',
+                '--params-file', str(REPO_ROOT / 'config' / f'{name}.yaml')])
+                for name, module in NODES.items()}
 
-            def up() -> bool:
+            def up(name: str) -> bool:
                 group.check_alive()
                 if name == 'sim_arm':
                     return listener.count_publishers('/arm_pose') > 0 and \
                         f'/{name}/tool_command' in dict(listener.get_topic_names_and_types())
                 return name in seen
-            assert spin_until(executor, up, 60.0), process.log_tail()
-            assert group.stop(process) == 0, process.log_tail()
+            for name, process in processes.items():
+                assert spin_until(executor, lambda: up(name), 60.0), \
+                    f'{name}:\n{process.log_tail()}'
+            for name, process in processes.items():
+                assert group.stop(process) == 0, f'{name}:\n{process.log_tail()}'
     finally:
         executor.shutdown()
         listener.destroy_node()
