@@ -187,6 +187,20 @@ class ProcessGroup:
             self.processes.remove(process)
         return int(popen.returncode)
 
+    def signal_stop(self, process: ManagedProcess) -> None:
+        """The first step of `stop` without waiting: stdin closed or SIGINT, so several
+        processes shut down at once (their interpreter and DDS teardown overlap)."""
+        popen = process.popen
+        if popen.poll() is not None:
+            return
+        try:
+            if popen.stdin is not None:
+                popen.stdin.close()
+            else:
+                popen.send_signal(signal.SIGINT)
+        except OSError:
+            pass
+
     def stop_all(self, timeout_s: float = 10.0) -> None:
         for process in reversed(list(self.processes)):
             self.stop(process, timeout_s)
@@ -606,8 +620,9 @@ class Rig:
         return False
 
     def shutdown(self) -> int:
-        """The safe order: drive_node/stop, drive_node, supervisor, the others in reverse
-        start order, the recorder last (it records the stop). Returns EXIT_OK or EXIT_STOP_UNCONFIRMED."""
+        """The safe order: drive_node/stop, drive_node, supervisor, the others (signalled
+        together, waited for in reverse start order), the recorder last (it records the
+        stop). Returns EXIT_OK or EXIT_STOP_UNCONFIRMED."""
         code = EXIT_OK
         if 'drive_node' in self.running:
             try:
@@ -627,7 +642,15 @@ class Rig:
         if 'bag_recorder' in self.running:
             order.append('bag_recorder')
         self.stop_order = order
+        # once the drive and the supervisor are down, the others have nothing left to stop
+        # safely: they get their SIGINT together, then are waited for (and escalated) in
+        # order; their shutdowns overlap instead of adding up
+        others = [name for name in order if name not in ('drive_node', 'supervisor',
+                                                          'bag_recorder')]
         for name in order:
+            if others and name == others[0]:
+                for other in others:
+                    self.group.signal_stop(self.running[other].process)
             run = self.running.pop(name)
             try:
                 self.group.stop(run.process)

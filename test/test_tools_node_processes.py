@@ -48,7 +48,7 @@ def test_nodes_start_from_their_config_and_stop_cleanly(rclpy_context, ros_env,
                         f'/{name}/tool_command' in dict(listener.get_topic_names_and_types())
                 return name in seen
             for name, process in processes.items():
-                assert spin_until(executor, lambda: up(name), 60.0), \
+                assert spin_until(executor, lambda name=name: up(name), 60.0), \
                     f'{name}:\n{process.log_tail()}'
             for name, process in processes.items():
                 assert group.stop(process) == 0, f'{name}:\n{process.log_tail()}'
