@@ -207,11 +207,18 @@ def test_kill_9_of_shape_node_mid_move_trips_and_stops_drill_and_stage(
             shapes = op.shapes
             op.spin(lambda: op.shapes > shapes + 10, 60.0, 'shapes again', group.check_alive)
             assert op.tripped is True and op.state == 'TRIPPED'      # no reset by itself
-            res = op.call('supervisor/reset')
-            assert res.success, res.message
+            # The supervisor's own subscription matches the new shape_node independently of
+            # ours (DDS discovery per pair): seconds apart at times. Until its shapes arrive
+            # a reset is refused for the same cause; the operator asks again.
+            deadline = time.monotonic() + 15.0
+            while not (res := op.call('supervisor/reset')).success:
+                assert 'shape_timeout' in res.message, res.message
+                assert time.monotonic() < deadline, res.message
+                spin_until(op.executor, lambda: False, 0.5)
             op.spin(lambda: op.tripped is False and op.state == 'DISARMED', 5.0, 'reset state')
-            assert [e['event'] for e in op.events if e['event'].startswith('reset')] == \
-                ['reset_refused', 'reset']
+            resets = [e['event'] for e in op.events if e['event'].startswith('reset')]
+            assert resets[-1] == 'reset' and len(resets) >= 2 and \
+                set(resets[:-1]) == {'reset_refused'}, resets
             assert len(op.trips()) == 1
     finally:
         op.destroy()
