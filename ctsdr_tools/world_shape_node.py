@@ -106,7 +106,8 @@ class WorldShapeNode(Node):
         self._last_refusal = ''
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.create_subscription(PoseStamped, 'arm_pose', self._on_arm_pose, reliable)
+        self._arm_pose_topic = self.create_subscription(
+            PoseStamped, 'arm_pose', self._on_arm_pose, reliable).topic_name
         self.create_subscription(Path, 'shape', self._on_shape, reliable)
         self.create_subscription(PoseStamped, 'tip', self._on_tip, reliable)
         self._shape_pub = self.create_publisher(Path, 'shape_world', reliable)
@@ -163,8 +164,12 @@ class WorldShapeNode(Node):
             return
         if msg.header.frame_id != self._world_frame:
             if self._world_frame:
+                # counted and throttled: two arm_pose sources (sim_arm beside a lab adapter)
+                # change the frame at every message
+                self.counts['arm frame changes'] += 1
                 self.get_logger().warning(f'arm_pose frame changed from {self._world_frame!r} '
-                                          f'to {msg.header.frame_id!r}: history cleared')
+                                          f'to {msg.header.frame_id!r}: history cleared',
+                                          throttle_duration_sec=5.0)
             self.history.clear()
             self._world_frame = msg.header.frame_id
         if not self.history.add(_stamp_ns(msg.header.stamp), T):
@@ -219,7 +224,13 @@ class WorldShapeNode(Node):
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
         refused = sum(v for k, v in self.counts.items() if k.startswith('refused'))
-        if not self.history.stamps_ns:
+        publishers = self.count_publishers(self._arm_pose_topic)
+        if publishers > 1:
+            # poses of two arms (or two frames) interleave: every output is suspect
+            level, message = DiagnosticStatus.WARN, (
+                f'{publishers} publishers on arm_pose: poses of more than one source mix '
+                '(e.g. sim_arm beside a lab adapter); shape_world follows the last one')
+        elif not self.history.stamps_ns:
             level, message = DiagnosticStatus.WARN, 'no arm_pose yet'
         elif self._last_refusal and self.counts['shapes out'] == 0:
             level, message = DiagnosticStatus.WARN, f'refusing: {self._last_refusal}'
@@ -228,7 +239,9 @@ class WorldShapeNode(Node):
         values = {'world frame': self._world_frame or 'unknown', 'static tf': self.static_tf,
                   'refused': str(refused), 'last refusal': self._last_refusal or 'none',
                   'max pose age [s]': f'{self._max_age_s:g}',
-                  'arm pose history': str(len(self.history.stamps_ns))}
+                  'arm pose history': str(len(self.history.stamps_ns)),
+                  'arm pose publishers': str(publishers),
+                  'arm frame changes': str(self.counts['arm frame changes'])}
         values.update({k: str(v) for k, v in sorted(self.counts.items())})
         status = DiagnosticStatus(level=level, name='shape_world: shape in the arm frame',
                                   message=message, hardware_id='shape_world',

@@ -224,3 +224,40 @@ def test_static_chain_messages_where_tf2_exists(rclpy_context, monkeypatch) -> N
         assert node.static_tf == 'published: lbr_link_ee -> ctsdr_mount -> ctsdr_base'
     finally:
         node.destroy_node()
+
+
+def test_two_arm_pose_publishers_are_reported_not_silently_mixed(rclpy_context) -> None:
+    """Found by review (rv10b): a lab adapter run beside the sim profile's sim_arm gives
+    /arm_pose two publishers in two frames; shape_world cleared its history at every
+    message and tip_world flipped between the frames while /diagnostics said OK (and the
+    log had one unthrottled warning per pose: 2569 lines in a 30 s trial)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.node import Node
+    h = Harness(rclpy_context, diagnostics_period_s=0.2)
+    other = Node('second_arm', context=rclpy_context)
+    statuses: list = []
+    h.peer.create_subscription(DiagnosticArray, '/diagnostics', lambda m: statuses.extend(
+        s for s in m.status if s.hardware_id == 'shape_world'), 10)
+    try:
+        arm2 = other.create_publisher(PoseStamped, 'arm_pose', 10)
+        h.executor.add_node(other)
+        assert h.spin(lambda: arm2.get_subscription_count() > 0)
+        for i in range(6):
+            msg = PoseStamped()
+            set_stamp_ns(msg.header.stamp, T0_NS + (2 * i + 1) * 10_000_000)
+            msg.header.frame_id = 'lbr_link_0'
+            msg.pose.orientation.w = 1.0
+            h.publish_arm(T0_NS + 2 * i * 10_000_000, (0.0, 0.0, 0.5), (0, 0, 0, 1))
+            arm2.publish(msg)
+            assert h.spin(lambda: h.node.counts['arm poses'] == 2 * i + 2)
+
+        def reported() -> bool:
+            return bool(statuses) and statuses[-1].level == DiagnosticStatus.WARN \
+                and '2 publishers on arm_pose' in statuses[-1].message
+        assert h.spin(reported, 3.0), [(s.level, s.message) for s in statuses[-3:]]
+        values = {kv.key: kv.value for kv in statuses[-1].values}
+        assert values['arm pose publishers'] == '2'
+        assert int(values['arm frame changes']) >= 10
+    finally:
+        h.close()
+        other.destroy_node()
