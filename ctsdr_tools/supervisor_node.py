@@ -129,6 +129,7 @@ class SupervisorNode(Node):
         self._estop_client = self.create_client(Trigger, f'{drive}/estop')
 
         self._seq = 0
+        self._held_events: list[tuple[str, dict[str, Any]]] | None = None   # see _on_trip
         self._bad_messages = 0
         self._restops = 0
         self._stop_in_flight: tuple[float, float, Any] | None = None   # (mono, wall, future)
@@ -198,12 +199,20 @@ class SupervisorNode(Node):
         self._publish_state()
 
     def _on_trip(self, trip: Trip, now: float) -> None:
-        # Stop first, report after: the service call goes out before any logging.
-        self._request_stop(now)
+        # Stop first, report after: the service call goes out before any logging. Events
+        # the stop emits at once (no drive service: `stopped` action none) wait for the
+        # trip's, so `seq` orders them trip -> stopped as the documented stream does.
+        self._held_events = []
+        try:
+            self._request_stop(now)
+        finally:
+            held, self._held_events = self._held_events, None
         self._event('trip', cause=trip.cause.value, value=trip.value, limit=trip.limit,
                     detail=trip.detail,
                     conditions=[{'cause': c.cause.value, 'value': c.value, 'detail': c.detail}
                                 for c in trip.conditions])
+        for kind, fields in held:
+            self._event(kind, **fields)
         self.get_logger().error(f'TRIPPED: {trip.cause.value}: {trip.detail}; drill and stage '
                                 'stopped, reset with ~/reset')
         self._publish_state()
@@ -280,6 +289,9 @@ class SupervisorNode(Node):
         self._tripped_pub.publish(Bool(data=name == 'TRIPPED'))
 
     def _event(self, kind: str, **fields: Any) -> None:
+        if self._held_events is not None:
+            self._held_events.append((kind, fields))
+            return
         self._seq += 1
         record = {'event': kind, 'seq': self._seq, 'time': time.time(), 'node':
                   self.get_fully_qualified_name(), **fields}

@@ -145,6 +145,10 @@ def test_no_drive_services_is_reported_not_raised(rclpy_context) -> None:
         assert stopped['action'] == 'none' and not stopped['ok']
         assert 'watchdog' in stopped['message']
         assert node.interlocks.tripped is not None
+        # the trip comes first, as with a drive (review rv10b: 'stopped' had seq 1, 'trip' 2)
+        assert spin_until(executor, lambda: 'trip' in kinds(events), 5.0)
+        trip = next(e for e in events if e['event'] == 'trip')
+        assert trip['seq'] < stopped['seq'], events
         # /diagnostics in the key style of every node (lowercase words, unit in brackets)
         assert spin_until(executor, lambda: tripped, 10.0)
         from ctsdr_shape.health import KEY_PATTERN
