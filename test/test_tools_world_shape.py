@@ -249,7 +249,7 @@ def test_two_arm_pose_publishers_are_reported_not_silently_mixed(rclpy_context) 
             msg.pose.orientation.w = 1.0
             h.publish_arm(T0_NS + 2 * i * 10_000_000, (0.0, 0.0, 0.5), (0, 0, 0, 1))
             arm2.publish(msg)
-            assert h.spin(lambda: h.node.counts['arm poses'] == 2 * i + 2)
+            assert h.spin(lambda n=2 * i + 2: h.node.counts['arm poses'] == n)
 
         def reported() -> bool:
             return bool(statuses) and statuses[-1].level == DiagnosticStatus.WARN \
