@@ -2,10 +2,19 @@
 
 A test node commands the tool axis, waits for `arrived`, and feeds shapes (stamped now,
 as shape_node stamps them with the strain time) so that `tip_world` must follow the arm.
+
+The acceptance test of a second implementation (docs/arm-interface.md): run it against an
+adapter without editing it, e.g.
+`CTSDR_ARM_ADAPTER='python3 my_adapter.py' CTSDR_ARM_NODE=lbr_ctsdr CTSDR_ARM_TOL_M=1e-4
+pytest test/test_tools_sim_arm.py -k follows`: the command is started as a process (it must
+serve the interface under node CTSDR_ARM_NODE and publish `arm_pose`, tool axis the mount's
++z, at least 5 mm/s accepted); its start pose and frame are then taken as they come.
 """
 from __future__ import annotations
 
 import json
+import os
+import shlex
 import time
 
 import numpy as np
@@ -18,6 +27,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from scipy.spatial.transform import Rotation
+
 from ctsdr_shape.path_cdr import serialize_planar_path
 from ctsdr_tools.bringup import ProcessGroup
 from ros_helpers import spin_until
@@ -25,6 +36,9 @@ from ros_helpers import spin_until
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+ADAPTER = os.environ.get('CTSDR_ARM_ADAPTER', '')          # '' = sim_arm (the reference)
+NODE = os.environ.get('CTSDR_ARM_NODE', 'sim_arm')
+TOL_M = max(1e-9, float(os.environ.get('CTSDR_ARM_TOL_M', '0')))   # the adapter's tolerance
 
 
 class ArmClient:
@@ -37,14 +51,14 @@ class ArmClient:
         self.poses: list[PoseStamped] = []
         self.tips: list[PoseStamped] = []
         self.tool: JointState | None = None
-        self.node.create_subscription(String, 'sim_arm/state',
+        self.node.create_subscription(String, f'{NODE}/state',
                                       lambda m: setattr(self, 'state', json.loads(m.data)),
                                       LATCHED)
         self.node.create_subscription(PoseStamped, 'arm_pose', self.poses.append, 10)
         self.node.create_subscription(PoseStamped, 'tip_world', self.tips.append, 10)
-        self.node.create_subscription(JointState, 'sim_arm/tool_state',
+        self.node.create_subscription(JointState, f'{NODE}/tool_state',
                                       lambda m: setattr(self, 'tool', m), 10)
-        self.command = self.node.create_publisher(JointState, 'sim_arm/tool_command', 10)
+        self.command = self.node.create_publisher(JointState, f'{NODE}/tool_command', 10)
         self.shape = self.node.create_publisher(Path, 'shape', 10)
         self.tip = self.node.create_publisher(PoseStamped, 'tip', 10)
         self.node.create_timer(1.0 / 30.0, self._publish_shape)
@@ -94,7 +108,10 @@ def test_arm_moves_the_mount_along_the_tool_axis_and_the_world_shape_follows(
     arm = ArmClient(rclpy_context)
     try:
         with ProcessGroup(tmp_path / 'logs', env=ros_env) as group:
-            group.start_node('sim_arm', 'ctsdr_tools.sim_arm', {})
+            if ADAPTER:
+                group.start(NODE, shlex.split(ADAPTER))
+            else:
+                group.start_node('sim_arm', 'ctsdr_tools.sim_arm', {})
             # this test's base frame sits 0.1 m out along the tool axis
             group.start_node('shape_world', 'ctsdr_tools.world_shape_node',
                              {'base_in_mount_xyz_m': [0.0, 0.0, 0.1]})
@@ -102,11 +119,17 @@ def test_arm_moves_the_mount_along_the_tool_axis_and_the_world_shape_follows(
             arm.spin(lambda: arm.state.get('state') == 'idle' and arm.poses and arm.tips, 60.0,
                      'sim_arm idle and tip_world flowing', check)
             start, tip0 = position(arm.poses[-1]), position(arm.tips[-1])
-            assert arm.poses[-1].header.frame_id == 'world' and arm.tips[-1].header.frame_id == \
-                'world'
-            # default start pose: tool axis along world +x; the tip 0.1 + 0.045 m out
-            np.testing.assert_allclose(start, [0.6, 0.0, 0.3], atol=1e-9)
-            np.testing.assert_allclose(tip0, [0.745, 0.0, 0.3], atol=1e-9)
+            frame = arm.poses[-1].header.frame_id
+            assert arm.tips[-1].header.frame_id == frame
+            o = arm.poses[-1].pose.orientation
+            axis = Rotation.from_quat([o.x, o.y, o.z, o.w]).apply([0.0, 0.0, 1.0])
+            if not ADAPTER:
+                # default start pose: tool axis along world +x
+                assert frame == 'world'
+                np.testing.assert_allclose(start, [0.6, 0.0, 0.3], atol=1e-9)
+                np.testing.assert_allclose(axis, [1.0, 0.0, 0.0], atol=1e-9)
+            # the tip 0.1 + 0.045 m out along the tool axis (base +x = mount +z)
+            np.testing.assert_allclose(tip0, start + 0.145 * axis, atol=1e-9)
 
             sent = time.monotonic()
             arm.goal(0.010, 0.005)
@@ -115,25 +138,26 @@ def test_arm_moves_the_mount_along_the_tool_axis_and_the_world_shape_follows(
             arm.spin(lambda: arm.state.get('state') == 'arrived', 10.0, 'arrived', check)
             took = time.monotonic() - sent
             assert 1.5 < took < 6.0, took                  # 10 mm at 5 mm/s = 2 s
-            arm.spin(lambda: arm.tool is not None and arm.tool.position[0] == 0.010, 2.0,
-                     'tool_state at the goal')
+            arm.spin(lambda: arm.tool is not None and abs(arm.tool.position[0] - 0.010) < TOL_M,
+                     2.0, 'tool_state at the goal')
             count = len(arm.tips)
             arm.spin(lambda: len(arm.tips) > count + 5, 5.0, 'tips after arrival', check)
-            np.testing.assert_allclose(position(arm.poses[-1]), start + [0.010, 0.0, 0.0],
-                                       atol=1e-9)
-            np.testing.assert_allclose(position(arm.tips[-1]), tip0 + [0.010, 0.0, 0.0],
-                                       atol=1e-9)
+            np.testing.assert_allclose(position(arm.poses[-1]), start + 0.010 * axis,
+                                       atol=TOL_M)
+            np.testing.assert_allclose(position(arm.tips[-1]), tip0 + 0.010 * axis,
+                                       atol=TOL_M)
 
             # refused: beyond the travel; the arm stays and says why
             arm.goal(0.5, 0.001)
             arm.spin(lambda: arm.state.get('refusals') == 1, 5.0, 'refusal', check)
-            assert 'outside the travel' in arm.state['last_refusal']
+            assert '0.5' in arm.state['last_refusal']          # names the value
+            assert ADAPTER or 'outside the travel' in arm.state['last_refusal']
             assert arm.state['state'] == 'arrived' and arm.state['goal_id'] == 1
 
             # stop mid-move: stays where it stopped
             arm.goal(0.0, 0.002)
             arm.spin(lambda: arm.tool.position[0] < 0.009, 5.0, 'moving back', check)
-            assert arm.call('sim_arm/stop').success
+            assert arm.call(f'{NODE}/stop').success
             arm.spin(lambda: arm.state.get('state') == 'stopped', 5.0, 'stopped', check)
             held = arm.tool.position[0]
             spin_until(arm.executor, lambda: False, 0.3)
