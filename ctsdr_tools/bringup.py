@@ -590,6 +590,13 @@ class Rig:
         run.argv = argv
         self._log(f'{name} restarted with {dict(parameters)}')
 
+    def remember_parameters(self, name: str, parameters: Mapping[str, str]) -> None:
+        """Keep these parameters (already set on the running node) for its next start: a
+        node restarted after a crash comes back with them, not with its file's values."""
+        run = self.running[name]
+        for key, value in parameters.items():
+            run.argv += ['-p', f'{key}:={value}']
+
     def restarts(self, name: str) -> int:
         return len(self.running[name].crashes) if name in self.running else 0
 

@@ -8,11 +8,12 @@ config/arm_interface.yaml; bag_recorder's parameters and ~/start, ~/stop; superv
 ~/tripped, ~/events, ~/reset) and publishes the trial's events on /trial_events. The rig
 itself comes from `ctsdr_tools.bringup.Rig` (the same profile code as `ctsdr bringup`): a
 tube change restarts mock_odisi (sim: the simulated tube, and for a protocol with a
-phantom its drilling mode with the tube's drilled radius) and shape_node (its planned
-trajectory: `Protocol.plan_radius_m`, the drilled radius in a drilling trial) with the
-tube's parameters. After the trials, `evaluate_table` evaluates every bag against its own
-truth (drilling: the drilled radius; free bending: the plan), prints the Table-I style
-table beside the paper's figures and `write_figures` draws ctsdr_bag.plot's figures.
+phantom its drilling mode with the tube's drilled radius) and sets shape_node's planned
+trajectory on the running node (`Protocol.plan_radius_m`, the drilled radius in a
+drilling trial; kept by the rig for a crash restart). After the trials, `evaluate_table`
+evaluates every bag against its own truth (drilling: the drilled radius; free bending:
+the plan), prints the Table-I style table beside the paper's figures and `write_figures`
+draws ctsdr_bag.plot's figures.
 """
 from __future__ import annotations
 
@@ -117,6 +118,13 @@ def tube_parameters(protocol: Protocol, tube: Tube) -> tuple[dict[str, str], dic
     return mock, shape
 
 
+def _typed(text: str) -> float | bool:
+    """A tube parameter as tube_parameters() gives it ('true', '0.046') as its ROS type."""
+    if text in ('true', 'false'):
+        return text == 'true'
+    return float(text)
+
+
 class RosTrialRig:
     def __init__(self, rig: Rig, *, out_dir: Path, arm: ArmInterface = ArmInterface()) -> None:
         import rclpy
@@ -159,6 +167,7 @@ class RosTrialRig:
         # made once, here: a client made per trial waits for DDS discovery every time
         # (seconds on a loaded machine); this one is matched while the rig homes
         self._bag_params = node.create_client(SetParameters, '/bag_recorder/set_parameters')
+        self._shape_params = node.create_client(SetParameters, '/shape_node/set_parameters')
         self._bag_start = node.create_client(Trigger, '/bag_recorder/start')
         self._bag_stop = node.create_client(Trigger, '/bag_recorder/stop')
         self._sup_reset = node.create_client(Trigger, '/supervisor/reset')
@@ -214,11 +223,15 @@ class RosTrialRig:
     # -- TrialRig -------------------------------------------------------------------------------
     def prepare_tube(self, protocol: Protocol, tube: Tube) -> None:
         mock, shape = tube_parameters(protocol, tube)
-        # shape_node first: its start does not wait, so it boots while the mock does
-        # (which waits until it listens); shape_node meanwhile waits for strain
-        self.rig.reconfigure('shape_node', shape)
+        # shape_node's plan is set on the running node, not by a restart: a freshly started
+        # shape_node stalls for more than the 100 ms shape timeout in its first seconds on
+        # a loaded box, which tripped the first step. The rig keeps the values too, so a
+        # crashed shape_node restarted by bringup comes back with this tube's plan.
+        self.rig.remember_parameters('shape_node', shape)
+        self._set_parameters(self._shape_params, 'shape_node',
+                             {k: _typed(v) for k, v in shape.items()})
         if 'mock_odisi' in self.rig.running:
-            self.rig.reconfigure('mock_odisi', mock)
+            self.rig.reconfigure('mock_odisi', mock)    # sim: the mounted tube changes
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
 
@@ -254,21 +267,28 @@ class RosTrialRig:
                                    self.rig.poll)
         self.move_arm(0.0, 0.005, check=self.rig.poll)   # at rest, drill off: no trip check
 
-    def start_bag(self, metadata: dict[str, str]) -> str:
+    def _set_parameters(self, client, node: str, values: dict[str, str | float | bool]) -> None:
+        """One SetParameters call (all values at once); a refusal is a TrialError."""
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
         from rcl_interfaces.srv import SetParameters
-        client = self._bag_params
-        self.client.spin_until(client.service_is_ready, 30.0, 'bag_recorder parameters',
+
+        def value(v: str | float | bool) -> ParameterValue:
+            if isinstance(v, bool):
+                return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
+            if isinstance(v, float):
+                return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=v)
+            return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
+        self.client.spin_until(client.service_is_ready, 30.0, f'{node} parameters',
                                self.rig.poll)
-        request = SetParameters.Request(parameters=[
-            Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                   string_value=v))
-            for k, v in metadata.items()])
-        future = client.call_async(request)
-        self.client.spin_until(future.done, 30.0, 'bag_recorder parameters', self.rig.poll)
+        future = client.call_async(SetParameters.Request(parameters=[
+            Parameter(name=k, value=value(v)) for k, v in values.items()]))
+        self.client.spin_until(future.done, 30.0, f'{node} parameters', self.rig.poll)
         refused = [r.reason for r in future.result().results if not r.successful]
         if refused:
-            raise TrialError(f'bag_recorder refused the trial metadata: {refused}')
+            raise TrialError(f'{node} refused {sorted(values)}: {refused}')
+
+    def start_bag(self, metadata: dict[str, str]) -> str:
+        self._set_parameters(self._bag_params, 'bag_recorder', dict(metadata))
         # the recorder answers between its subscriptions' callbacks: slow on a loaded box
         message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         self._recorder_restarts = self.rig.restarts('bag_recorder')

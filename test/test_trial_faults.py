@@ -396,6 +396,23 @@ def test_kill_9_of_shape_node_with_on_trip_pause_stops_the_drill_and_repeats_the
     assert repeated, kinds
     assert kinds[-1] == 'trial_end' and kinds.count('snapshot') == 2
     assert len(result.snapshots) == 2
+    # the restarted shape_node has the tube's plan (the trial set it on the running node;
+    # the rig restarts a crashed one with it), so tip_error and its interlock are live
+    assert shape_parameters(ros, ['planned_enabled', 'planned_radius_m']) == [
+        True, fault_protocol().tubes[0].radius_m]
+
+
+def shape_parameters(ros, names: list[str]) -> list:
+    from rcl_interfaces.srv import GetParameters
+    client = ros.node.create_client(GetParameters, '/shape_node/get_parameters')
+    try:
+        ros.client.spin_until(client.service_is_ready, 30.0, 'shape_node parameters')
+        future = client.call_async(GetParameters.Request(names=names))
+        ros.client.spin_until(future.done, 30.0, 'shape_node parameters')
+        values = future.result().values
+        return [v.bool_value if v.type == 1 else v.double_value for v in values]
+    finally:
+        ros.node.destroy_client(client)
 
 
 def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Harness) -> None:
