@@ -49,6 +49,8 @@ class RigClient:
         self._device: tuple[float, dict[str, str]] = (-math.inf, {})
         # mock_odisi reports the endpoint it bound (it starts on port 0): (stamp ns, values)
         self._mock: tuple[int, dict[str, str]] = (-1, {})
+        # the supervisor's interlock report: (stamp ns, values)
+        self._supervisor: tuple[int, dict[str, str]] = (-1, {})
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                       reliable)
         self.node.create_subscription(Path, 'shape', self._on_shape, reliable)
@@ -80,6 +82,9 @@ class RigClient:
         for status in msg.status:
             if status.name.startswith('ctsdr_drive'):
                 self._device = (time.monotonic(), {kv.key: kv.value for kv in status.values})
+            elif status.name.startswith('ctsdr supervisor'):
+                self._supervisor = (stamp_to_ns(msg.header.stamp),
+                                    {kv.key: kv.value for kv in status.values})
             elif status.name.startswith('mock_odisi'):
                 self._mock = (stamp_to_ns(msg.header.stamp),
                               {kv.key: kv.value for kv in status.values})
@@ -204,6 +209,22 @@ class RigClient:
                 return True     # a replayed export keeps its own clock: arrivals only
             return sum(1 for t in self.shape_stamps_ns if t > since_ns) > 3
         self.spin_until(fresh, 30.0, 'shapes from shape_node', check)
+
+    def wait_for_supervisor_shapes(self, check=None, timeout_s: float = 30.0) -> None:
+        """Until the supervisor reports, after this call, a shape and no `shape_timeout`.
+
+        Shapes reaching this client say nothing of the supervisor's own subscription: DDS
+        matches each publisher-subscriber pair on its own, so after a shape_node restart
+        the supervisor can see the new node a second or more later than we do. A trial
+        that spins the drill in that gap trips `shape_timeout` at step 0.
+        """
+        since_ns = time.time_ns()
+
+        def seen() -> bool:
+            stamp_ns, values = self._supervisor
+            return (stamp_ns > since_ns and values.get('shape age [s]', 'never') != 'never'
+                    and 'shape_timeout' not in values.get('conditions', ''))
+        self.spin_until(seen, timeout_s, 'the supervisor to see shapes', check)
 
     def destroy(self) -> None:
         self.node.destroy_node()

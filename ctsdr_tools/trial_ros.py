@@ -221,6 +221,9 @@ class RosTrialRig:
             self.rig.reconfigure('mock_odisi', mock)
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
+        if 'supervisor' in self.rig.running:
+            # the step after this spins the drill: the supervisor must see the new chain too
+            self.client.wait_for_supervisor_shapes(self.rig.poll)
 
     def home(self) -> None:
         if self.rig.profile == 'sim':
