@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 TIP_TOLERANCE_MM = 1.0      # R117 and R39-in-R46 at <= 20 mm deployed: ~0.2 and ~0.5 mm
@@ -93,6 +94,16 @@ def test_the_main_job_runs_a_trial_set_through_the_trial_runner(ros_env: dict[st
             live_mm = s['live']['tip_error_m'] * 1e3
             assert s['live']['frames'] > 0 and live_mm < TIP_TOLERANCE_MM, s
             assert abs(live_mm - evaluated[round(s['stage_m'] * 1e3, 1)]) < 0.3, (s, evaluated)
+        # the demo-only settings the README lists are what the rig ran under, in the bag
+        custom = yaml.safe_load((bag / 'metadata.yaml').read_text())[
+            'rosbag2_bagfile_information']['custom_data']
+        for node, setting in (('supervisor', 'shape_timeout_s: 0.5'),
+                              ('supervisor', 'max_refused_frames: 10'),
+                              ('supervisor', 'tip_error_frames: 10'),
+                              ('mock_odisi', 'sensitivity: 1.0'),
+                              ('drive_node', 'watchdog_ms: 1000')):
+            assert setting in custom.get(f'ctsdr.parameters.{node}', '').splitlines(), (
+                node, setting, sorted(custom))
         if phantom:
             assert drilling and all(d.startswith('on: drilled R46') for d in drilling), drilling
         else:
