@@ -462,6 +462,23 @@ def _bags_of(results: list[TrialResult], closed: list[Path], protocol: Protocol)
     return out
 
 
+def operator_confirm(text: str, *, yes: bool, read: Callable[[str], str] = input) -> bool:
+    """The operator's answer to one prompt: only `y`/`yes` confirms.
+
+    End of input (stdin closed or not a terminal, e.g. `ctsdr trial ... < /dev/null` or a
+    pipe that ran dry) is a decline, so the trial aborts cleanly (exit 3, drill and stage
+    stopped) instead of an EOFError traceback (exit 1)."""
+    if yes:
+        print(f'[trial] operator: {text} -- confirmed (--yes)', flush=True)
+        return True
+    try:
+        answer = read(f'[trial] operator: {text}. Done? [y/N] ')
+    except EOFError:
+        print('\n[trial] operator: no answer (end of input): declined', flush=True)
+        return False
+    return answer.strip().lower() in ('y', 'yes')
+
+
 def run_trial_set(jobs: Sequence[TrialJob], *, out: Path, profile: str = 'sim',
                   firmware: bool = False, yes: bool = False, time_scale: float = 1.0,
                   overrides: Sequence[str] = (), arm: ArmInterface | None = None,
@@ -495,11 +512,7 @@ def run_trial_set(jobs: Sequence[TrialJob], *, out: Path, profile: str = 'sim',
     rig_overrides += list(overrides)
 
     def confirm(text: str) -> bool:
-        if yes:
-            print(f'[trial] operator: {text} -- confirmed (--yes)', flush=True)
-            return True
-        answer = input(f'[trial] operator: {text}. Done? [y/N] ')
-        return answer.strip().lower() in ('y', 'yes')
+        return operator_confirm(text, yes=yes)
 
     started = time.monotonic()
     trial_bags: list[TrialBag] = []

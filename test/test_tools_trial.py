@@ -112,3 +112,17 @@ def test_the_trial_verb_refuses_bad_input_before_starting_anything(tmp_path, cap
         assert cli.main(['trial', *argv, '--out', str(tmp_path / 'out')]) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert not (tmp_path / 'out').exists()
+
+
+def test_end_of_input_at_a_prompt_is_a_decline(capsys):
+    """`ctsdr trial ... < /dev/null` died with an EOFError traceback (exit 1) at the first
+    prompt; a closed stdin is no confirmation: declined, so the trial aborts (exit 3)."""
+    from ctsdr_tools.trial_ros import operator_confirm
+
+    def closed(prompt: str) -> str:
+        raise EOFError
+    assert operator_confirm('mount the R117 tube', yes=False, read=closed) is False
+    assert 'end of input' in capsys.readouterr().out
+    assert operator_confirm('mount', yes=False, read=lambda _: ' Y ') is True
+    assert operator_confirm('mount', yes=False, read=lambda _: 'sure') is False
+    assert operator_confirm('mount', yes=True, read=closed) is True
