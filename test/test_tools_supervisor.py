@@ -197,7 +197,9 @@ def test_kill_9_of_shape_node_mid_move_trips_and_stops_drill_and_stage(
                   f'{1e3 * step_s:.0f} ms after the kill')
             # timeout 100 ms + confirmation 20 ms + a loaded machine: generous bounds
             assert 0.06 <= detect_s < 1.5 and command_s < 1.5     # last shape <= 32 ms before
-            assert 0.1 <= step_s < 2.0 and 0.1 <= drill_s < 2.0
+            # not before the interlock could have acted (the same bound as the trip's: the
+            # 100 ms run from the last shape, up to a frame period before the kill)
+            assert 0.06 <= step_s < 2.0 and 0.06 <= drill_s < 2.0
             assert p.steps < 0.04 * SPM                              # stopped short of 40 mm
 
             # latched: shape_node still gone -> reset refused, naming the cause
