@@ -5,11 +5,14 @@ messages of shape_node's per-frame topics. shape_node publishes these bytes as t
 and `ctsdr reprocess` writes them into a bag, so the live node and offline reprocessing
 cannot drift apart: the same frames, calibration and joint states give equal bytes.
 
-Per frame (both views from every frame):
-  shape_fiber  nav_msgs/Path            the fiber-fixed view (`ShapePipeline.process`)
+Per frame (both views from every frame), in this order:
   shape        nav_msgs/Path            the deployed shape at the tracker's insertion
   tip          geometry_msgs/PoseStamped  its last point
   tip_error, shape_error  std_msgs/Float64  deployed shape vs the plan (when one is set)
+  shape_fiber  nav_msgs/Path            the fiber-fixed view (`ShapePipeline.process`)
+The deployed shape is what RViz, the supervisor and the recorder wait for, so it is made
+and handed to `emit` first; the fiber view follows (460 gauges: ~0.3 ms less latency on
+`shape` than when the fiber view came first, docs/benchmarks.md).
 A view that is refused publishes nothing and says why (`Refusal`). The markers are
 RViz decoration built by the node from `deployed`; they are not part of this contract.
 
@@ -20,7 +23,7 @@ staleness of the last joint state. Header stamps are the frame's acquisition sta
 from __future__ import annotations
 
 import enum
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 from ctsdr_shape.geometry import InsertionTracker, InsertionUnavailable
 from ctsdr_shape.path_cdr import (serialize_float64, serialize_planar_path,
@@ -33,11 +36,11 @@ INTERNAL_ERROR = 'internal_error'
 
 #: Per-frame output topics (relative names) and their message types, in publish order.
 OUTPUT_TOPICS: dict[str, str] = {
-    'shape_fiber': 'nav_msgs/msg/Path',
     'shape': 'nav_msgs/msg/Path',
     'tip': 'geometry_msgs/msg/PoseStamped',
     'tip_error': 'std_msgs/msg/Float64',
     'shape_error': 'std_msgs/msg/Float64',
+    'shape_fiber': 'nav_msgs/msg/Path',
 }
 
 
@@ -80,20 +83,21 @@ def _path(shape: Shape, stamp_ns: int, frame_id: str) -> bytes:
 
 
 def shape_frame(pipeline: ShapePipeline, tracker: InsertionTracker, frame: StrainFrame,
-                now_ns: int, *, frame_id: str, fiber_frame_id: str) -> FrameOutput:
-    """Both views of one frame, counted in `pipeline.counters`; never raises for a frame."""
+                now_ns: int, *, frame_id: str, fiber_frame_id: str,
+                emit: Callable[[str, bytes], None] | None = None) -> FrameOutput:
+    """Both views of one frame, counted in `pipeline.counters`; never raises for a frame.
+
+    `emit(topic, data)`, when given, is called with each message as soon as its bytes
+    exist (shape_node publishes from it), so the deployed shape is out before the fiber
+    view is computed. An exception from `emit` propagates (a publish that failed is the
+    caller's to handle).
+    """
     messages: dict[str, bytes] = {}
-    fiber: FrameResult | None = None
-    fiber_refusal: Refusal | None = None
-    try:
-        fiber = pipeline.process(frame)
-    except FrameRefused as exc:
-        fiber_refusal = Refusal(RefusalKind.REFUSED, exc.reason.value, exc.detail, exc)
-    except Exception as exc:  # noqa: BLE001 - one odd frame must not end shape sensing
-        pipeline.count_failure(INTERNAL_ERROR)   # process() counted it in already
-        fiber_refusal = Refusal(RefusalKind.FAILED, INTERNAL_ERROR, repr(exc), exc)
-    else:
-        messages['shape_fiber'] = _path(fiber.shape, frame.stamp_ns, fiber_frame_id)
+
+    def put(topic: str, data: bytes) -> None:
+        messages[topic] = data
+        if emit is not None:
+            emit(topic, data)
 
     deployed: DeployedResult | None = None
     deployed_refusal: Refusal | None = None
@@ -116,11 +120,23 @@ def shape_frame(pipeline: ShapePipeline, tracker: InsertionTracker, frame: Strai
             deployed_refusal = Refusal(RefusalKind.FAILED, INTERNAL_ERROR, repr(exc), exc)
     if deployed is not None:
         shape = deployed.shape
-        messages['shape'] = _path(shape, frame.stamp_ns, frame_id)
-        messages['tip'] = serialize_planar_pose_stamped(
+        put('shape', _path(shape, frame.stamp_ns, frame_id))
+        put('tip', serialize_planar_pose_stamped(
             stamp_ns=frame.stamp_ns, frame_id=frame_id, x_m=float(shape.x_m[-1]),
-            y_m=float(shape.y_m[-1]), heading_rad=float(shape.heading_rad[-1]))
+            y_m=float(shape.y_m[-1]), heading_rad=float(shape.heading_rad[-1])))
         if deployed.errors is not None:
-            messages['tip_error'] = serialize_float64(deployed.errors.tip_error_m)
-            messages['shape_error'] = serialize_float64(deployed.errors.shape_error_m)
+            put('tip_error', serialize_float64(deployed.errors.tip_error_m))
+            put('shape_error', serialize_float64(deployed.errors.shape_error_m))
+
+    fiber: FrameResult | None = None
+    fiber_refusal: Refusal | None = None
+    try:
+        fiber = pipeline.process(frame)
+    except FrameRefused as exc:
+        fiber_refusal = Refusal(RefusalKind.REFUSED, exc.reason.value, exc.detail, exc)
+    except Exception as exc:  # noqa: BLE001 - one odd frame must not end shape sensing
+        pipeline.count_failure(INTERNAL_ERROR)   # process() counted it in already
+        fiber_refusal = Refusal(RefusalKind.FAILED, INTERNAL_ERROR, repr(exc), exc)
+    else:
+        put('shape_fiber', _path(fiber.shape, frame.stamp_ns, fiber_frame_id))
     return FrameOutput(messages, fiber, deployed, fiber_refusal, deployed_refusal)

@@ -231,12 +231,11 @@ class ShapeNode(Node):
             self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
             return
         # Both views from every frame; the frame counts once, refused if either view was.
-        # frame_output is the one definition of the bytes, shared with `ctsdr reprocess`.
+        # frame_output is the one definition of the bytes, shared with `ctsdr reprocess`;
+        # each message is published as soon as it is made, the deployed shape first.
         output = shape_frame(self.pipeline, self.insertion, frame,
                              self.get_clock().now().nanoseconds, frame_id=self._frame_id,
-                             fiber_frame_id=self._fiber_frame_id)
-        for topic, data in output.messages.items():
-            self._publishers_by_topic[topic].publish(data)
+                             fiber_frame_id=self._fiber_frame_id, emit=self._emit)
         if output.deployed is not None:
             result = output.deployed
             self._last_deployed = (result.insertion_m, result.deployed_m)
@@ -254,6 +253,9 @@ class ShapeNode(Node):
                                  age_s=(time.time_ns() - frame.stamp_ns) * 1e-9)
         else:
             self.health.refused(*refusal)
+
+    def _emit(self, topic: str, data: bytes) -> None:
+        self._publishers_by_topic[topic].publish(data)
 
     def _on_joint_states(self, msg: JointState) -> None:
         # the node's clock at reception: the same clock `_on_strain` asks the tracker with
