@@ -8,8 +8,8 @@ unhandled exception.
 from __future__ import annotations
 
 import gc
-
 import sys
+import threading
 from typing import Any, Callable, Mapping
 
 import rclpy
@@ -17,9 +17,12 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterImmutableException)
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException
+from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 
 from ctsdr_shape.health import HealthReport
 
@@ -70,6 +73,121 @@ def _one_line(exc: BaseException) -> str:
     """rcl's messages span lines and end in C source locations (', at /project/src/...')."""
     text = ' '.join(str(exc).split())
     return text.split(', at /', 1)[0]
+
+
+
+class _ServedByOwnThread(CallbackGroup):
+    """A callback group no executor runs: a `SubscriptionThread` serves its subscription."""
+
+    def can_execute(self, entity: Any) -> bool:
+        return False
+
+    def beginning_execution(self, entity: Any) -> bool:
+        return False
+
+    def ending_execution(self, entity: Any) -> None:
+        pass
+
+
+class SubscriptionThread:
+    """One raw subscription of `node`, served by a thread of its own instead of the executor.
+
+    Why: rclpy's executor rebuilds its wait set in Python over every entity of the node
+    (subscriptions, timers, the six parameter services, guard conditions) on each wake and
+    wraps each callback in a task, ~0.3 ms of one core per message on the lab's 2-core PC:
+    as much as shape_node's own work for a 460-gauge frame, and what lost frames at
+    1000 Hz (docs/benchmarks.md). This thread waits on a wait set of just the subscription
+    and a stop guard (as rclpy's own `wait_for_message` does), then takes every queued
+    message and calls `callback(raw_bytes)` for each, in arrival order.
+
+    The subscription is a normal entity of the node (its topic, remapping, QoS and graph
+    presence are the node's), in a callback group that executors skip, so exactly one
+    thread takes its messages. `callback` runs on this thread: state it shares with the
+    node's other callbacks needs a lock. An exception from `callback` is logged (throttled)
+    and counted in `failures`; the thread goes on with the next message. Should the wait
+    itself fail while the context is valid, the thread ends, says why on the log and in
+    `error`, and the node's health goes stale. Call `start()` once the node is built and
+    `stop()` before destroying the node.
+    """
+
+    WAIT_S = 0.25      # a stop() also wakes the wait at once; this bounds a missed wake
+
+    def __init__(self, node: Node, msg_type: Any, topic: str,
+                 callback: Callable[[bytes], None], qos: QoSProfile, *, name: str) -> None:
+        self._node = node
+        self._msg_type = msg_type
+        self._callback = callback
+        self.subscription = node.create_subscription(
+            msg_type, topic, self._never_called, qos, raw=True,
+            callback_group=_ServedByOwnThread())
+        self._wake = GuardCondition(None, None, node.context)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.failures = 0
+        self.error = ''        # why the thread ended early; '' while it serves
+
+    @staticmethod
+    def _never_called(_: bytes) -> None:   # executors skip the group; kept for rclpy's API
+        raise AssertionError('a SubscriptionThread subscription was run by an executor')
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Wake and end the thread; returns once it has finished its current message."""
+        self._stop.set()
+        try:
+            self._wake.trigger()
+        except Exception:  # noqa: BLE001 - the context may be gone already: the wait ends
+            pass
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+        self._wake.destroy()
+
+    def _run(self) -> None:
+        try:
+            self._serve()
+        except Exception as exc:  # noqa: BLE001 - said on the log and on /diagnostics
+            self.error = f'{type(exc).__name__}: {exc}'
+            self._node.get_logger().error(f'{self._thread.name} ended: {self.error}')
+
+    def _serve(self) -> None:
+        context = self._node.context
+        context_handle = context.handle
+        assert context_handle is not None, 'the node has a context'
+        handle = self.subscription.handle
+        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, context_handle)
+        timeout_ns = int(self.WAIT_S * 1e9)
+        while not self._stop.is_set():
+            try:
+                with context_handle, handle, self._wake.handle:
+                    wait_set.clear_entities()
+                    wait_set.add_subscription(handle)
+                    wait_set.add_guard_condition(self._wake.handle)
+                    wait_set.wait(timeout_ns)
+            except Exception:
+                if self._stop.is_set() or not context.ok():
+                    return
+                raise
+            while not self._stop.is_set():
+                try:
+                    with handle:
+                        taken = handle.take_message(self._msg_type, True)
+                except Exception:
+                    if self._stop.is_set() or not context.ok():
+                        return
+                    raise
+                if taken is None:
+                    break
+                try:
+                    self._callback(taken[0])
+                except Exception as exc:  # noqa: BLE001 - one message must not end the thread
+                    if not context.ok():
+                        return          # a publish after shutdown began
+                    self.failures += 1
+                    self._node.get_logger().error(
+                        f'{self._thread.name}: callback failed: {exc!r}',
+                        throttle_duration_sec=5.0)
 
 
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],

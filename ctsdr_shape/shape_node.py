@@ -20,11 +20,12 @@ frames; a bad value is rejected with the reason and the old one keeps working.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from typing import Any, NamedTuple
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -46,7 +47,7 @@ from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.reconstruction import Shape
-from ctsdr_shape.ros_node import describe, diagnostic_status, run
+from ctsdr_shape.ros_node import SubscriptionThread, describe, diagnostic_status, run
 # the table and the value conversions are ROS-free, shared with the offline tools
 from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
@@ -55,7 +56,6 @@ from ctsdr_shape.strain_msg import (OversizeMessage, cdr_to_frame, check_seriali
 
 MAX_MARKER_POINTS = 256
 STRAIN_QOS_DEPTH = 250
-DRAIN_MAX = 20          # frames taken per executor callback: 20 ms of strain at 1000 Hz
 MALFORMED = 'malformed_message'
 OVERSIZE = 'oversize_message'      # over strain_msg's limits, refused before deserializing
 
@@ -83,6 +83,7 @@ class ShapeNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__('shape_node', **kwargs)
+        self._lock = threading.Lock()     # strain thread vs the executor's callbacks
         for name, default, descriptor in PARAMETERS:
             self.declare_parameter(name, default, descriptor)
         values = self._values()
@@ -109,8 +110,13 @@ class ShapeNode(Node):
         # what a slower reader has not taken once its own history is full. Memory bound at
         # 25,800 gauges: 250 x 310 KB = 78 MB, only while shape_node is that far behind.
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        self._strain_sub = self.create_subscription(PointCloud2, 'strain', self._on_strain,
-                                                    strain_qos, raw=True)
+        # Strain is served by a thread of its own, not the executor (SubscriptionThread:
+        # the executor's per-message cost matched the frame's own work at 460 gauges).
+        # Everything it shares with the executor's callbacks (pipeline, tracker, health,
+        # frame ids, last results) is touched under self._lock.
+        self._strain = SubscriptionThread(self, PointCloud2, 'strain', self._on_strain,
+                                          strain_qos, name='shape_node-strain')
+        self._strain_sub = self._strain.subscription
         # best effort matches reliable and best-effort joint_states publishers alike; a lost
         # sample only ages the last one, and staleness is checked per frame
         self.create_subscription(JointState, 'joint_states', self._on_joint_states,
@@ -139,6 +145,7 @@ class ShapeNode(Node):
         self.get_logger().info(
             f'shape_node ready: region {self.pipeline.config.region}, calibration '
             f"{self._calibration_file or 'paper (shipped)'}")
+        self._strain.start()
 
     # -- parameters -------------------------------------------------------------------------
     def _values(self, overrides: list[Parameter] | None = None) -> dict[str, Any]:
@@ -152,7 +159,8 @@ class ShapeNode(Node):
         values = self._values(params)
         try:
             config = config_from_values(values)
-            tracker = tracker_from_values(values, self.insertion)
+            with self._lock:      # the strain thread reads the tracker it reconfigures
+                tracker = tracker_from_values(values, self.insertion)
             new_file = str(values['calibration_file'])
             calibration = (calibration_from_value(new_file)
                            if new_file != self._calibration_file else None)
@@ -170,6 +178,11 @@ class ShapeNode(Node):
         pending, self._pending = self._pending, None
         if pending is None:
             return
+        with self._lock:
+            self._swap_in(pending)
+        self._publish_plan()
+
+    def _swap_in(self, pending: _Pending) -> None:
         if pending.calibration is not None:
             self.pipeline.calibration = pending.calibration
             self._calibration_file = pending.calibration_file
@@ -180,37 +193,25 @@ class ShapeNode(Node):
         self._fiber_frame_id = pending.fiber_frame_id
         self.insertion = pending.tracker
         self.health.stale_timeout_s = pending.stale_timeout_s
-        self._publish_plan()
 
     def _on_reload_calibration(self, request: Trigger.Request,
                                response: Trigger.Response) -> Trigger.Response:
         try:
-            self.pipeline.calibration = calibration_from_value(self._calibration_file)
+            calibration = calibration_from_value(self._calibration_file)
         except ShapeError as exc:
             response.success, response.message = False, f'kept the old calibration: {exc}'
         else:
+            with self._lock:
+                self.pipeline.calibration = calibration
             response.success = True
             response.message = f"reloaded {self._calibration_file or 'paper (shipped)'}"
         return response
 
     # -- per frame --------------------------------------------------------------------------
     def _on_strain(self, raw: bytes) -> None:
-        """One frame from the executor, then the frames that queued meanwhile, taken directly.
-
-        rclpy's executor costs ~0.3 ms of Python per callback (it rebuilds its wait set
-        over every entity of the node), as much as the frame's own work at 460 gauges; at
-        1000 Hz that overhead alone lost frames. Taking the backlog straight from the
-        subscription skips it for every frame but the first. At most DRAIN_MAX frames per
-        call, so joint states, timers and services still get their turn.
-        """
-        self._on_strain_frame(raw)
-        handle = self._strain_sub.handle
-        for _ in range(DRAIN_MAX):
-            with handle:
-                taken = handle.take_message(PointCloud2, True)
-            if taken is None:
-                return
-            self._on_strain_frame(taken[0])
+        """One strain message (its CDR bytes), from the strain thread."""
+        with self._lock:
+            self._on_strain_frame(raw)
 
     def _on_strain_frame(self, raw: bytes) -> None:
         started = time.perf_counter()
@@ -259,7 +260,9 @@ class ShapeNode(Node):
 
     def _on_joint_states(self, msg: JointState) -> None:
         # the node's clock at reception: the same clock `_on_strain` asks the tracker with
-        self.insertion.update(msg.name, msg.position, self.get_clock().now().nanoseconds)
+        now_ns = self.get_clock().now().nanoseconds
+        with self._lock:
+            self.insertion.update(msg.name, msg.position, now_ns)
 
     def _log_refusals(self, output: FrameOutput) -> None:
         """One throttled log line per kind of refusal (each call site throttles on its own)."""
@@ -319,6 +322,13 @@ class ShapeNode(Node):
 
     # -- diagnostics ------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
+        with self._lock:
+            status = self._diagnostic_status()
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(array)
+
+    def _diagnostic_status(self) -> DiagnosticStatus:
         counters = self.pipeline.counters
         values: dict[str, object] = {
             'frames in': counters.frames_in,
@@ -338,12 +348,17 @@ class ShapeNode(Node):
         if self._last_errors is not None:
             values['tip error [mm]'] = f'{self._last_errors[0] * 1e3:.3f}'
             values['shape error [mm]'] = f'{self._last_errors[1] * 1e3:.3f}'
-        status = diagnostic_status(self.health.report(),
-                                   name=f'{self.get_name()}: shape reconstruction',
-                                   hardware_id=self._frame_id, values=values)
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(array)
+        if self._strain.failures:
+            values['strain thread failures'] = self._strain.failures
+        if self._strain.error:
+            values['strain thread'] = f'ended: {self._strain.error}'
+        return diagnostic_status(self.health.report(),
+                                 name=f'{self.get_name()}: shape reconstruction',
+                                 hardware_id=self._frame_id, values=values)
+
+    def destroy_node(self) -> None:
+        self._strain.stop()       # no frame in flight while the entities go
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:

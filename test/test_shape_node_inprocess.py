@@ -115,22 +115,24 @@ def test_the_strain_queue_is_deep_enough_for_measured_stalls(node):
     assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 250
 
 
-def test_frames_queued_during_a_callback_are_taken_in_it(rclpy_context, node):
-    """One executor callback drains the strain backlog (up to DRAIN_MAX frames), so the
-    executor's per-callback cost is paid once per backlog, not once per frame."""
+def test_strain_is_served_by_its_own_thread_not_the_executor(rclpy_context, node):
+    """Nobody spins shape_node here, yet every frame is reconstructed and published: its
+    strain thread takes them (the executor's per-message cost is out of the frame path),
+    while parameter changes from another thread are applied between frames."""
+    import threading
     import time
 
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
-    from ctsdr_shape.shape_node import DRAIN_MAX, ShapeNode
     from ctsdr_shape.strain_msg import serialize_frame
-    publisher_node = ShapeNode.__mro__[1]('drain_test_pub', context=rclpy_context)
-    pub = publisher_node.create_publisher(
+    peer = Node('strain_thread_test_peer', context=rclpy_context)
+    pub = peer.create_publisher(
         PointCloud2, 'strain', QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
+    threads: set[str] = set()
+    frame = node._on_strain_frame
+    node._on_strain_frame = lambda raw: threads.add(threading.current_thread().name) or frame(raw)
     try:
         deadline = time.monotonic() + 10.0
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
@@ -138,20 +140,32 @@ def test_frames_queued_during_a_callback_are_taken_in_it(rclpy_context, node):
         strain = paper_calibration().strain_ue(np.full(S_M.size, 1 / 0.05))
         raw = serialize_frame(StrainFrame.create(stamp_ns=1, frame_id='f', s_m=S_M,
                                                  strain_ue=strain))
-        count = DRAIN_MAX + 5
-        for _ in range(count):
+        count = 60
+        for i in range(count):
             pub.publish(raw)
-        time.sleep(0.5)        # all delivered into the subscription's queue
-        callbacks = 0
-        deadline = time.monotonic() + 10.0
+            if i == count // 2:
+                assert node.set_parameters([Parameter('max_bridge_gauges', value=4)])[0] \
+                    .successful
+        deadline = time.monotonic() + 20.0
         while node.pipeline.counters.frames_in < count and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.2)
-            callbacks += 1
+            time.sleep(0.05)
         assert node.pipeline.counters.frames_in == count
-        assert callbacks < count / 2, callbacks
+        assert node.pipeline.counters.frames_out == count
+        assert threads == {'shape_node-strain'}
+        assert node.pipeline.config.options.max_bridge_gauges == 4
+        assert node._strain.failures == 0
     finally:
-        executor.remove_node(node)
-        publisher_node.destroy_node()
+        peer.destroy_node()
+
+
+def test_the_strain_thread_ends_with_the_node(rclpy_context):
+    from ctsdr_shape.shape_node import ShapeNode
+
+    shape = ShapeNode(context=rclpy_context)
+    thread = shape._strain._thread
+    assert thread.is_alive()
+    shape.destroy_node()
+    assert not thread.is_alive()
 
 
 def test_a_huge_strain_message_is_refused_before_deserializing_and_counted(node):
