@@ -173,6 +173,8 @@ def _stop_on_signal(stop: threading.Event) -> None:
 def run_subscriber(topic: str, out: Path) -> int:
     """Record (stamp, receive time) of every message on `topic` until SIGINT; write JSON."""
     from nav_msgs.msg import Path as PathMsg
+
+    from ctsdr_shape.ros_node import SubscriptionThread
     rclpy, node, executor = _ros('bench_subscriber')
     rows: list[tuple[int, int]] = []
     ready = out.with_suffix('.ready')
@@ -182,11 +184,16 @@ def run_subscriber(topic: str, out: Path) -> int:
         if len(rows) == 1:
             ready.touch()        # the chain is up end to end: the bench may start its clock
 
-    node.create_subscription(PathMsg, topic, on_message, _reliable(DEPTH), raw=True)
+    # served like shape_node's strain (its own thread, not the executor), so the bench's
+    # own subscriber costs the machine as little as the node it measures
+    served = SubscriptionThread(node, PathMsg, topic, on_message, _reliable(DEPTH),
+                                name='bench-sub')
+    served.start()
     stop = threading.Event()
     _stop_on_signal(stop)
     while not stop.is_set():
         executor.spin_once(timeout_sec=0.05)
+    served.stop()
     out.write_text(json.dumps(rows))
     node.destroy_node()
     rclpy.try_shutdown()
@@ -236,6 +243,7 @@ def run_floor_shape(poses: int) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from ctsdr_shape.path_cdr import serialize_planar_path
+    from ctsdr_shape.ros_node import SubscriptionThread
     rclpy, node, executor = _ros('bench_floor_shape')
     template = bytearray(serialize_planar_path(
         stamp_ns=0, frame_id='ctsdr_base', x_m=np.linspace(0, 0.045, poses),
@@ -246,11 +254,15 @@ def run_floor_shape(poses: int) -> int:
         template[STAMP_OFFSET:STAMP_OFFSET + 8] = raw[STAMP_OFFSET:STAMP_OFFSET + 8]
         pub.publish(bytes(template))
 
-    node.create_subscription(PointCloud2, 'strain', relay, _reliable(10), raw=True)
+    # the same wait as shape_node's strain thread: the floor is that process doing nothing
+    served = SubscriptionThread(node, PointCloud2, 'strain', relay, _reliable(10),
+                                name='floor-relay')
+    served.start()
     stop = threading.Event()
     _stop_on_signal(stop)
     while not stop.is_set():
         executor.spin_once(timeout_sec=0.05)
+    served.stop()
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
