@@ -210,3 +210,37 @@ class FrameHealth:
             agrees = min(ages) >= -AGE_FUTURE_S and max(ages) <= AGE_PLAUSIBLE_S
             values['age clock'] = 'agrees' if agrees else 'disagrees'
         return HealthReport(level, message, values)
+
+
+class DiagnosticsSchedule:
+    """When a node publishes /diagnostics: right after a frame, or from its timer when none come.
+
+    Building a report costs 0.6 to 1.1 ms of Python (percentiles, dozens of keys). On the
+    executor's timer it sometimes ran while a frame arrived on the node's data thread
+    (about 1 in 30 frames at 31.25 Hz), and held that frame up by as much through the GIL
+    and the node's lock: the chain's p99 (docs/benchmarks.md). Claimed by the data thread
+    right after it has published a frame, the report lands in the gap before the next
+    one. The timer still publishes whenever no frame claimed a report for a whole period
+    (no data, a stopped instrument), so /diagnostics keeps its period either way.
+
+    `due()` is atomic: of two threads asking at once, one gets True. The timer asks with
+    `slack_s` (a tenth of the period), so a tick that comes a little early still counts.
+    """
+
+    def __init__(self, period_s: float, *, clock: Callable[[], float] = time.monotonic) -> None:
+        if not period_s > 0.0:
+            raise ValueError(f'period_s = {period_s}: expected > 0')
+        self.period_s = float(period_s)
+        self._clock = clock
+        self._last_s = -math.inf
+        self._lock = threading.Lock()
+
+    def due(self, *, slack_s: float = 0.0) -> bool:
+        """True (and the period restarts) when the last report is a period (less
+        `slack_s`) old or more."""
+        now = self._clock()
+        with self._lock:
+            if now - self._last_s < self.period_s - slack_s:
+                return False
+            self._last_s = now
+            return True

@@ -6,7 +6,8 @@ import threading
 
 import pytest
 
-from ctsdr_shape.health import KEY_PATTERN, FrameHealth, Level, summarize_ms, worst
+from ctsdr_shape.health import (KEY_PATTERN, DiagnosticsSchedule, FrameHealth, Level,
+                                summarize_ms, worst)
 
 
 class Clock:
@@ -143,3 +144,39 @@ def test_summarize_ms():
     assert s.p95_ms == 3.0           # nearest rank below: index int(0.95 * 3) = 2
     assert math.isnan(summarize_ms([]).median_ms)
     assert worst(Level.OK, Level.ERROR, Level.WARN) is Level.ERROR
+
+
+def test_diagnostics_are_due_once_a_period_from_whichever_thread_asks_first():
+    now = [100.0]
+    schedule = DiagnosticsSchedule(1.0, clock=lambda: now[0])
+    assert schedule.due()                  # the first report goes out at once
+    assert not schedule.due()
+    now[0] = 100.95
+    assert not schedule.due()              # a frame asks: not a period yet
+    assert schedule.due(slack_s=0.1)       # the timer's tick, a little early, counts
+    now[0] = 101.5
+    assert not schedule.due(slack_s=0.1)   # claimed 0.55 s ago
+    now[0] = 102.0
+    assert schedule.due() and not schedule.due(slack_s=0.1)
+
+
+def test_only_one_of_many_threads_asking_at_once_gets_the_report():
+    schedule = DiagnosticsSchedule(60.0)
+    results: list[bool] = []
+    barrier = threading.Barrier(8)
+
+    def ask() -> None:
+        barrier.wait()
+        results.append(schedule.due())
+
+    threads = [threading.Thread(target=ask) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(results) == [False] * 7 + [True]
+
+
+def test_a_schedule_needs_a_positive_period():
+    with pytest.raises(ValueError, match='period_s'):
+        DiagnosticsSchedule(0.0)
