@@ -31,6 +31,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-orjson</exec_depend>
+  <!-- ctsdr_interrogator.protocol: the fast measurement decoder (pip: pysimdjson==7.0.2);
+       optional in the code: without it measurements decode through orjson, slower -->
+  <exec_depend>python3-pysimdjson-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- ctsdr_bag: MCAP writing with time-bounded chunks (pip: mcap==1.6.0) -->
   <exec_depend>python3-mcap-pip</exec_depend>

@@ -1,10 +1,13 @@
-"""Decode benchmark: orjson against the stdlib json, measured in the same run.
+"""Decode benchmark: the decoders against each other, measured in the same run.
 
     python -m ctsdr_interrogator.bench [--repeat N]
 
-For 460 gauges (a 30 cm sensor) and 25,800 gauges (a 16.8 m ODiSI 6104 sensor
-at 0.65 mm, ~200 KB of JSON) it times, per measurement message:
-- the JSON parse alone;
+For 70, 460 gauges (a 30 cm sensor) and 25,800 gauges (a 16.8 m ODiSI 6104 sensor
+at 0.65 mm, ~285 KiB of JSON) it times, per measurement message and decoder (the
+stdlib json and orjson through `decode_message(loads=...)`'s general path, and the
+default: the simdjson fast path):
+- the JSON parse alone (`loads`; the fast path has no separate parse);
+- `decode_message`: parse, type and range checks, the Measurement record;
 - the whole receive path: framer, CRC-16 check, decode and validation, strain
   frame, PointCloud2 build (`frame_to_msg`), i.e. what odisi_node does before
   publish. The budget is one frame at 31.25 Hz: 32 ms.
@@ -23,13 +26,16 @@ from ctsdr_interrogator.mock_sources import ModelConfig, ModelSource, build_mode
 from ctsdr_interrogator.checksum import FrameFormat
 from ctsdr_interrogator.encoding import (Instrument, dumps, measurement_document,
                                          metadata_document, values_for_json)
-from ctsdr_interrogator.protocol import SystemStatus
+from ctsdr_interrogator.protocol import SystemStatus, decode_message
 from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
 from ctsdr_shape.health import summarize_ms
 from ctsdr_shape.strain_msg import frame_to_msg
 
 FRAME_BUDGET_MS = 1000.0 / 31.25
 PARSERS: dict[str, Callable] = {'json (stdlib)': json.loads, 'orjson': orjson.loads}
+FAST_PATH = 'simdjson fast path'
+# decoder name -> `loads` for decode_message and the session; None = the default decoders
+DECODERS: dict[str, Callable | None] = {**PARSERS, FAST_PATH: None}
 
 
 def make_stream(gauges: int, count: int) -> tuple[bytes, list[bytes]]:
@@ -68,13 +74,22 @@ def _summary(times_ms: list[float]) -> tuple[float, float]:
 
 
 def measure(gauges: int, repeat: int, messages: int = 20) -> dict:
-    """Parse and receive-path median / p95 [ms] per parser, for `main` and `ctsdr bench`."""
+    """Parse, decode and receive-path median / p95 [ms] per decoder, for `main` and
+    `ctsdr bench`. Each decoder's figures come from the same messages, one after another."""
     meta, frames = make_stream(gauges, messages)
     texts = [f[:f.rindex(b'\r\n')] for f in frames]
     result: dict = {'gauges': gauges, 'message_bytes': len(frames[0]),
                     'samples': len(frames) * repeat}
-    for name, loads in PARSERS.items():
-        parse = _summary(_time_ms(loads, texts, repeat))
+    for name, loads in DECODERS.items():
+        figures: dict = {}
+        if loads is not None:
+            parse = _summary(_time_ms(loads, texts, repeat))
+            figures.update(parse_median_ms=parse[0], parse_p95_ms=parse[1])
+        def decode_one(text: bytes, loads: Callable | None = loads) -> object:
+            return decode_message(text, received_ns=0, loads=loads)
+
+        decode = _summary(_time_ms(decode_one, texts, repeat))
+        figures.update(decode_median_ms=decode[0], decode_p95_ms=decode[1])
         session = OdisiSession(SessionConfig(loads=loads))
         session.on_connect()
         session.feed(meta)
@@ -86,8 +101,8 @@ def measure(gauges: int, repeat: int, messages: int = 20) -> dict:
 
         full = _summary(_time_ms(receive, frames, repeat))
         assert session.stats.dropped == 0
-        result[name] = {'parse_median_ms': parse[0], 'parse_p95_ms': parse[1],
-                        'receive_median_ms': full[0], 'receive_p95_ms': full[1]}
+        figures.update(receive_median_ms=full[0], receive_p95_ms=full[1])
+        result[name] = figures
     return result
 
 
@@ -95,15 +110,18 @@ def bench(gauges: int, repeat: int) -> None:
     r = measure(gauges, repeat)
     print(f'\n{gauges} gauges: {r["message_bytes"] / 1024:.0f} KiB per message, '
           f'{r["samples"]} messages per figure')
-    for name in PARSERS:
+    for name in DECODERS:
         m = r[name]
-        print(f'  {name:14s} parse {m["parse_median_ms"]:7.3f} ms (p95 {m["parse_p95_ms"]:7.3f})'
-              f'   receive path {m["receive_median_ms"]:7.3f} ms '
+        parse = (f'parse {m["parse_median_ms"]:7.3f} ms (p95 {m["parse_p95_ms"]:7.3f})'
+                 if 'parse_median_ms' in m else ' ' * 32)
+        print(f'  {name:18s} {parse}   decode {m["decode_median_ms"]:7.3f} ms '
+              f'(p95 {m["decode_p95_ms"]:7.3f})   receive path {m["receive_median_ms"]:7.3f} ms '
               f'(p95 {m["receive_p95_ms"]:7.3f})   '
               f'= {100 * m["receive_median_ms"] / FRAME_BUDGET_MS:4.1f} % of a 32 ms frame')
-    std, fast = r['json (stdlib)'], r['orjson']
-    print(f'  orjson speed-up: parse x{std["parse_median_ms"] / fast["parse_median_ms"]:.1f}, '
-          f'receive path x{std["receive_median_ms"] / fast["receive_median_ms"]:.1f}')
+    std, orj, fast = r['json (stdlib)'], r['orjson'], r[FAST_PATH]
+    print(f'  orjson vs stdlib: parse x{std["parse_median_ms"] / orj["parse_median_ms"]:.1f}; '
+          f'fast path vs orjson: decode x{orj["decode_median_ms"] / fast["decode_median_ms"]:.1f}'
+          f', receive path x{orj["receive_median_ms"] / fast["receive_median_ms"]:.1f}')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.splitlines()[0])
     parser.add_argument('--repeat', type=int, default=5)
     args = parser.parse_args(argv)
-    for gauges in (460, 25_800):
+    for gauges in (70, 460, 25_800):
         bench(gauges, args.repeat)
     return 0
 

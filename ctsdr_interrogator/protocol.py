@@ -7,6 +7,14 @@ received_ns=...)` returns one of `Acknowledgement`, `Metadata`, `Measurement`,
 what it drops by reason. The encoding side (the instrument's `*_document`s, for
 the mock, the tests and the benchmark) is `encoding.py`.
 
+Two decoders, one result. The general path (orjson, or any `loads=`) builds Python
+objects and checks every value's type. Measurements, the messages that arrive at up
+to 1000 Hz with up to ~38,500 gauges, first take a fast path (`fast_measurement`,
+pysimdjson) that parses the numbers straight into float64 arrays without a Python
+object per gauge; whenever it meets anything it cannot vouch for, the general path
+decodes the same bytes, so the fast path never accepts, refuses or words an error
+differently (test/test_interrogator_decode_paths.py).
+
 Units: the wire carries mm (locations, pitch), m (length) and microstrain; the
 records here carry metres and microstrain.
 """
@@ -17,11 +25,17 @@ import datetime as _dt
 import enum
 import math
 import re
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Union
 
 import numpy as np
 import orjson
+
+try:   # optional like fastcrc: without it measurements take the general path (slower)
+    import simdjson
+except ImportError:   # pragma: no cover - requirements.txt installs it
+    simdjson = None  # type: ignore[assignment]
 
 from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_shape.errors import ShapeError
@@ -201,9 +215,20 @@ Message = Union[Acknowledgement, Metadata, Measurement, Tare]
 
 # ---------------------------------------------------------------------------- decoding
 
-def decode_message(json_text: bytes, *, received_ns: int, loads: JsonLoads = orjson.loads,
+def decode_message(json_text: bytes, *, received_ns: int, loads: JsonLoads | None = None,
                    honor_time_zone: bool = False) -> Message:
-    """Decode one message's JSON text. Raises DecodeError (with a DropReason) when bad."""
+    """Decode one message's JSON text. Raises DecodeError (with a DropReason) when bad.
+
+    `loads=None` (the default) tries the fast measurement path, then orjson. A given
+    `loads` (the benchmark passes the stdlib's) decodes every message with it alone.
+    """
+    if loads is None:
+        if simdjson is not None and type(json_text) is bytes:
+            fast = fast_measurement(json_text, received_ns=received_ns,
+                                    honor_time_zone=honor_time_zone)
+            if fast is not None:
+                return fast
+        loads = orjson.loads
     try:
         doc = loads(json_text)
     except (ValueError, TypeError, RecursionError) as exc:  # orjson.JSONDecodeError is ValueError
@@ -290,11 +315,15 @@ def float_array(values: Any, key: str) -> np.ndarray:
         array = np.array(values, dtype=np.float64)
     except (OverflowError, ValueError, TypeError) as exc:
         raise DecodeError(DropReason.BAD_VALUE, f"field '{key}': {exc}") from None
-    # NaN compares false, so null gauges pass
+    check_float32(array, key)
+    return array
+
+
+def check_float32(array: np.ndarray, key: str) -> None:
+    """Refuse values the float32 PointCloud2 would publish as inf; NaN (null) passes."""
     if array.size and (np.abs(array) > FLOAT32_MAX).any():
         raise DecodeError(DropReason.BAD_VALUE, f"field '{key}' holds a value beyond "
                           f'+-{FLOAT32_MAX:.3g}; expected a float32 number')
-    return array
 
 
 def measurement_stamp_ns(doc: Mapping[str, Any], *, honor_time_zone: bool = False) -> int:
@@ -372,6 +401,13 @@ def _measurement(doc: dict, received_ns: int, honor_time_zone: bool) -> Measurem
     if quality.size != count:
         raise DecodeError(DropReason.LENGTH_MISMATCH, f"'quality factor' holds {quality.size} "
                           f"values; 'number of gages' = {count}")
+    return _measurement_record(doc, count, data, quality, received_ns, honor_time_zone)
+
+
+def _measurement_record(doc: Mapping[str, Any], count: int, data: np.ndarray,
+                        quality: np.ndarray, received_ns: int,
+                        honor_time_zone: bool) -> Measurement:
+    """The scalar fields' checks and the record, shared by both decoding paths."""
     return Measurement(
         message_version=_get_int(doc, 'message version', 0, 1_000_000, default=MEASUREMENT_VERSION),
         product=_get(doc, 'product', str, default=''),
@@ -380,6 +416,119 @@ def _measurement(doc: dict, received_ns: int, honor_time_zone: bool) -> Measurem
         stamp_ns=measurement_stamp_ns(doc, honor_time_zone=honor_time_zone),
         channel=_channel(doc), gauge_count=count, strain_ue=data, quality=quality,
         received_ns=received_ns)
+
+
+# ---------------------------------------------------------------------------- fast path
+
+# `null` has no float64 form in simdjson's buffers, so each null token is read as this
+# number and turned back into NaN. It is beyond float32 (a real one must be refused) and
+# starts with '-', so it can never join a neighbouring character into another valid
+# number: `1null`, `1enull`, `0.null` stay invalid JSON, `null5` overflows. Each
+# replacement lengthens the text by one byte, so the count of nulls is free.
+_NULL = b'null'
+_NULL_STANDIN = b'-7e77'
+_NULL_STANDIN_VALUE = -7e77
+_NULL_STANDIN_TEXT = _NULL_STANDIN.decode()
+_UTF8_BOM = b'\xef\xbb\xbf'        # simdjson skips one, orjson refuses it
+_MEASUREMENT_ARRAYS = ('data', 'quality factor')
+# Every field a version 2 measurement carries (docs/odisi-streaming.md); any other key
+# sends the message to the general path, which reads the same subset and ignores the rest.
+_MEASUREMENT_KEYS = frozenset((
+    'message type', 'message version', 'product', 'system serial number',
+    'sequence number', 'year', 'month', 'day', 'hours', 'minutes', 'seconds',
+    'milliseconds', 'microseconds', 'time zone', 'channel', 'number of gages')
+    + _MEASUREMENT_ARRAYS)
+_parsers = threading.local()   # a simdjson.Parser is not to be shared between threads
+
+
+def fast_measurement(json_text: bytes, *, received_ns: int,
+                     honor_time_zone: bool = False) -> Measurement | None:
+    """The measurement in `json_text`, or None when the general path must decide.
+
+    None covers every message that is not a well-formed measurement (metadata, tare,
+    anything bad) and every corner where simdjson and orjson differ: duplicate keys
+    (simdjson's lookup finds the first, orjson keeps the last), keys outside the
+    documented set, nested arrays (simdjson's buffers flatten them), integers beyond
+    64 bits (orjson reads them as floats), a byte order mark, a string holding the
+    null stand-in. The general path then gives the one answer, error text included.
+    """
+    if json_text.startswith(_UTF8_BOM) or json_text.count(b'[') != 2:
+        return None        # a measurement has exactly the two arrays
+    text = json_text.replace(_NULL, _NULL_STANDIN)
+    nulls = len(text) - len(json_text)
+    read = _simd_read(text)
+    if read is None:
+        return None
+    fields, data, quality = read
+    kind = fields.get('message type')
+    if not isinstance(kind, str) or kind.strip().lower() != 'measurement':
+        return None
+    if nulls:
+        hits = 0
+        for array in (data, quality):
+            standin = array == _NULL_STANDIN_VALUE
+            found = int(np.count_nonzero(standin))
+            if found:
+                array[standin] = np.nan
+                hits += found
+        if hits != nulls:      # a null elsewhere, or a real -7e77 (beyond float32)
+            return None
+    try:
+        count = _get_int(fields, 'number of gages', 0, MAX_GAUGES_PER_SENSOR)
+        check_float32(data, 'data')
+        check_float32(quality, 'quality factor')
+        if data.size == 0 or data.size != count or quality.size != count:
+            return None
+        return _measurement_record(fields, count, data, quality, received_ns,
+                                   honor_time_zone)
+    except DecodeError:
+        return None
+
+
+def _simd_read(text: bytes) -> tuple[dict[str, Any], np.ndarray, np.ndarray] | None:
+    """Scalar fields (int or str only) and the two arrays as float64, or None.
+
+    No simdjson proxy outlives this call: the parser refuses to parse again while one
+    exists, so everything returned is a plain value or a copied buffer.
+    """
+    parser = getattr(_parsers, 'parser', None)
+    if parser is None:
+        parser = _parsers.parser = simdjson.Parser()
+    try:
+        doc = parser.parse(text)
+    except RuntimeError:   # a proxy was kept somewhere: start afresh next time
+        _parsers.parser = None
+        return None
+    except (ValueError, TypeError, UnicodeDecodeError):
+        return None
+    try:
+        if type(doc) is not simdjson.Object:
+            return None
+        keys = list(doc.keys())
+        if len(set(keys)) != len(keys) or not _MEASUREMENT_KEYS.issuperset(keys):
+            return None
+        fields: dict[str, Any] = {}
+        for key in keys:
+            if key in _MEASUREMENT_ARRAYS:
+                continue
+            value = doc[key]
+            if type(value) is str:
+                if _NULL_STANDIN_TEXT in value:   # it may have been "null" on the wire
+                    return None
+            elif type(value) is not int:  # bool, float, null, list, object: general path
+                return None
+            fields[key] = value
+        data, quality = doc['data'], doc['quality factor']
+        if type(data) is not simdjson.Array or type(quality) is not simdjson.Array:
+            return None
+        # raises TypeError on true/false, strings and objects
+        data_values = np.frombuffer(data.as_buffer(of_type='d'), dtype=np.float64)
+        quality_values = np.frombuffer(quality.as_buffer(of_type='d'), dtype=np.float64)
+        if data_values.size != len(data) or quality_values.size != len(quality):
+            return None
+        return fields, data_values, quality_values
+    except (KeyError, ValueError, TypeError, UnicodeDecodeError):
+        return None
 
 
 def _tare(doc: dict, received_ns: int) -> Tare:

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, NamedTuple, Union
 
 import numpy as np
-import orjson
 
 from ctsdr_interrogator.checksum import (VARIANTS, ChecksumMode, Coverage, DEFAULT_VARIANT,
                                          FrameFormat, parse_checksum)
@@ -78,7 +77,9 @@ class SessionConfig:
     max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES
     honor_time_zone: bool = False
     emit_raw: bool = False
-    loads: JsonLoads = orjson.loads
+    # None: protocol.decode_message's own decoders (the fast measurement path, then
+    # orjson); a function here (the benchmark's stdlib json) decodes every message alone.
+    loads: JsonLoads | None = None
 
     def __post_init__(self) -> None:
         if not self.channels or len(set(self.channels)) != len(self.channels) \

@@ -397,6 +397,7 @@ def _f(x: float, digits: int = 2) -> str:
 
 
 def markdown(r: dict) -> str:
+    from ctsdr_interrogator.bench import FAST_PATH
     out = [f'ctsdr bench{" --quick (rough figures)" if r["quick"] else ""}: {r["date_utc"]}, '
            f'{r["machine"]}', '', '### Per-stage costs (median / p95 ms, baseline in the same run)',
            '', '| gauges | stage | ours | ours ms | baseline | baseline ms | speed-up |',
@@ -409,8 +410,14 @@ def markdown(r: dict) -> str:
         rows.append((m['gauges'], f'JSON parse ({m["message_bytes"] / 1024:.0f} KiB)', 'orjson',
                      fast['parse_median_ms'], fast['parse_p95_ms'], 'json (stdlib)',
                      std['parse_median_ms'], std['parse_p95_ms']))
-        rows.append((m['gauges'], 'receive path (frame, CRC, parse, PointCloud2)', 'orjson',
-                     fast['receive_median_ms'], fast['receive_p95_ms'], 'json (stdlib)',
+        # odisi_node's default decoder (the fast path) against the orjson path it falls back to
+        default, name = (m[FAST_PATH], FAST_PATH) if FAST_PATH in m else (fast, 'orjson')
+        if FAST_PATH in m:
+            rows.append((m['gauges'], 'decode_message (parse, checks, record)', name,
+                         default['decode_median_ms'], default['decode_p95_ms'], 'orjson',
+                         fast['decode_median_ms'], fast['decode_p95_ms']))
+        rows.append((m['gauges'], 'receive path (frame, CRC, parse, PointCloud2)', name,
+                     default['receive_median_ms'], default['receive_p95_ms'], 'json (stdlib)',
                      std['receive_median_ms'], std['receive_p95_ms']))
     for g, stage, ours, om, op, base, bm, bp in sorted(rows, key=lambda x: x[0]):
         out.append(f'| {g:,} | {stage} | {ours} | {_f(om, 3)} / {_f(op, 3)} | {base} | '

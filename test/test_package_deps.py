@@ -37,6 +37,8 @@ DEPENDENCIES: dict[str, Dependency] = {
     'yaml': Dependency('python3-yaml', 'PyYAML'),
     'matplotlib': Dependency('python3-matplotlib', 'matplotlib'),
     'orjson': Dependency('python3-orjson', 'orjson'),
+    # protocol.py's fast measurement path; without it the orjson path decodes (slower)
+    'simdjson': Dependency('python3-pysimdjson-pip', 'pysimdjson', optional=True),
     'rosbags': Dependency('python3-rosbags-pip', 'rosbags'),
     'mcap': Dependency('python3-mcap-pip', 'mcap'),
     # ctsdr_bag.layout writes metadata.yaml as rosbags does (rosbags depends on it too)
