@@ -423,9 +423,7 @@ def _measurement_record(doc: Mapping[str, Any], count: int, data: np.ndarray,
 # `null` has no float64 form in simdjson's buffers, so each null token is read as this
 # number and turned back into NaN. It is beyond float32 (a real one must be refused) and
 # starts with '-', so it can never join a neighbouring character into another valid
-# number: `1null`, `1enull`, `0.null` stay invalid JSON, `null5` overflows. Each
-# replacement lengthens the text by one byte, so the count of nulls is free.
-_NULL = b'null'
+# number: `1null`, `1enull`, `0.null` stay invalid JSON, `null5` overflows.
 _NULL_STANDIN = b'-7e77'
 _NULL_STANDIN_VALUE = -7e77
 _NULL_STANDIN_TEXT = _NULL_STANDIN.decode()
@@ -452,10 +450,12 @@ def fast_measurement(json_text: bytes, *, received_ns: int,
     64 bits (orjson reads them as floats), a byte order mark, a string holding the
     null stand-in. The general path then gives the one answer, error text included.
     """
-    if json_text.startswith(_UTF8_BOM) or json_text.count(b'[') != 2:
-        return None        # a measurement has exactly the two arrays
-    text = json_text.replace(_NULL, _NULL_STANDIN)
-    nulls = len(text) - len(json_text)
+    if json_text.startswith(_UTF8_BOM):
+        return None
+    standins = with_null_standins(json_text)
+    if standins is None:
+        return None
+    text, nulls = standins
     read = _simd_read(text)
     if read is None:
         return None
@@ -483,6 +483,31 @@ def fast_measurement(json_text: bytes, *, received_ns: int,
                                    honor_time_zone)
     except DecodeError:
         return None
+
+
+_OPEN, _N, _U, _L = b'[nul'    # byte values
+_STANDIN_BYTES = np.frombuffer(_NULL_STANDIN, dtype=np.uint8)
+
+
+def with_null_standins(json_text: bytes) -> tuple[bytes, int] | None:
+    """(`json_text` with every `null` replaced by the stand-in, how many), or None when
+    the text holds other than two `[` (a measurement has two arrays and nothing nested).
+
+    The same as `json_text.replace(b'null', b'-7e77')` and a count, in numpy: bytes'
+    own search walks the 285 KiB text twice (~0.45 ms), numpy's compares ~0.2 ms.
+    """
+    text = np.frombuffer(json_text, dtype=np.uint8)
+    if np.count_nonzero(text == _OPEN) != 2:
+        return None
+    at = np.flatnonzero(text[:-3] == _N)
+    if at.size:
+        at = at[(text[at + 1] == _U) & (text[at + 2] == _L) & (text[at + 3] == _L)]
+    if not at.size:
+        return json_text, 0
+    out = text.copy()
+    for i in range(4):
+        out[at + i] = _STANDIN_BYTES[i]
+    return np.insert(out, at + 4, _STANDIN_BYTES[4]).tobytes(), int(at.size)
 
 
 def _simd_read(text: bytes) -> tuple[dict[str, Any], np.ndarray, np.ndarray] | None:

@@ -292,3 +292,17 @@ def test_a_kept_simdjson_proxy_costs_one_message_the_fast_path_not_its_record():
     assert agree(GOOD)[0] == 'Measurement'                     # the general path answers
     assert fast_measurement(GOOD, received_ns=7) is not None   # and a new parser is in use
     del kept
+
+
+# -- the null stand-ins ---------------------------------------------------------------
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from([b'null', b'nul', b'ull', b'n', b'[', b'1', b',', b'"', b'l',
+                                 b'nnull', b'nulll', b'\xff']), max_size=30))
+def test_null_standins_equal_bytes_replace(pieces):
+    text = b''.join(pieces)
+    got = protocol.with_null_standins(text)
+    if text.count(b'[') != 2:
+        assert got is None
+    else:
+        assert got == (text.replace(b'null', b'-7e77'), text.count(b'null'))
