@@ -489,13 +489,29 @@ _OPEN, _N, _U, _L = b'[nul'    # byte values
 _STANDIN_BYTES = np.frombuffer(_NULL_STANDIN, dtype=np.uint8)
 
 
+# Below this size bytes' own search wins (numpy's fixed cost is ~10 us), above it numpy.
+_NUMPY_SEARCH_BYTES = 16 * 1024
+
+
 def with_null_standins(json_text: bytes) -> tuple[bytes, int] | None:
     """(`json_text` with every `null` replaced by the stand-in, how many), or None when
     the text holds other than two `[` (a measurement has two arrays and nothing nested).
-
-    The same as `json_text.replace(b'null', b'-7e77')` and a count, in numpy: bytes'
-    own search walks the 285 KiB text twice (~0.45 ms), numpy's compares ~0.2 ms.
     """
+    if len(json_text) < _NUMPY_SEARCH_BYTES:
+        return _standins_by_bytes(json_text)
+    return _standins_by_numpy(json_text)
+
+
+def _standins_by_bytes(json_text: bytes) -> tuple[bytes, int] | None:
+    if json_text.count(b'[') != 2:
+        return None
+    text = json_text.replace(b'null', _NULL_STANDIN)
+    return text, len(text) - len(json_text)    # each replacement adds one byte
+
+
+def _standins_by_numpy(json_text: bytes) -> tuple[bytes, int] | None:
+    """The same in numpy: bytes' search walks a 285 KiB text twice (~0.5 ms), numpy's
+    compares take ~0.3 ms."""
     text = np.frombuffer(json_text, dtype=np.uint8)
     if np.count_nonzero(text == _OPEN) != 2:
         return None

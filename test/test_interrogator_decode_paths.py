@@ -301,8 +301,25 @@ def test_a_kept_simdjson_proxy_costs_one_message_the_fast_path_not_its_record():
                                  b'nnull', b'nulll', b'\xff']), max_size=30))
 def test_null_standins_equal_bytes_replace(pieces):
     text = b''.join(pieces)
-    got = protocol.with_null_standins(text)
-    if text.count(b'[') != 2:
-        assert got is None
-    else:
-        assert got == (text.replace(b'null', b'-7e77'), text.count(b'null'))
+    want = (None if text.count(b'[') != 2
+            else (text.replace(b'null', b'-7e77'), text.count(b'null')))
+    assert protocol._standins_by_bytes(text) == want
+    assert protocol._standins_by_numpy(text) == want
+    assert protocol.with_null_standins(text) == want
+
+
+@pytest.mark.parametrize('change', [
+    lambda t: t,
+    lambda t: t.replace(b'null', b'1null', 1),
+    lambda t: t.replace(b'null', b'0.' + b'0' * 50 + b'null', 1).replace(b',', b',-7e77,', 1),
+    lambda t: t.replace(b'null', b'-7e77', 1),
+    lambda t: t.replace(b'null', b'[null]', 1),
+    lambda t: t.replace(b'"data":[', b'"data":[[', 1).replace(b'],"quality', b']],"quality', 1),
+    lambda t: t.replace(b'null', b'true', 1),
+    lambda t: t[:-1] + b',"channel":3}',
+])
+def test_large_messages_decode_alike(change):
+    """Above 16 KiB the nulls are found with numpy instead of bytes.replace."""
+    text = texts_of(make_stream(2000, 1)[1])[0]
+    assert len(text) > protocol._NUMPY_SEARCH_BYTES and b'null' in text
+    agree(change(text))
