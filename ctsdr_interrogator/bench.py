@@ -75,33 +75,40 @@ def _summary(times_ms: list[float]) -> tuple[float, float]:
 
 def measure(gauges: int, repeat: int, messages: int = 20) -> dict:
     """Parse, decode and receive-path median / p95 [ms] per decoder, for `main` and
-    `ctsdr bench`. Each decoder's figures come from the same messages, one after another."""
+    `ctsdr bench`. The decoders take turns on the same messages, once per repeat, so a
+    load that comes and goes during the run weighs on each of them alike."""
     meta, frames = make_stream(gauges, messages)
     texts = [f[:f.rindex(b'\r\n')] for f in frames]
     result: dict = {'gauges': gauges, 'message_bytes': len(frames[0]),
                     'samples': len(frames) * repeat}
+    sessions = {}
     for name, loads in DECODERS.items():
-        figures: dict = {}
-        if loads is not None:
-            parse = _summary(_time_ms(loads, texts, repeat))
-            figures.update(parse_median_ms=parse[0], parse_p95_ms=parse[1])
-        def decode_one(text: bytes, loads: Callable | None = loads) -> object:
-            return decode_message(text, received_ns=0, loads=loads)
-
-        decode = _summary(_time_ms(decode_one, texts, repeat))
-        figures.update(decode_median_ms=decode[0], decode_p95_ms=decode[1])
         session = OdisiSession(SessionConfig(loads=loads))
         session.on_connect()
         session.feed(meta)
+        sessions[name] = session
+    times: dict = {name: {'parse': [], 'decode': [], 'receive': []} for name in DECODERS}
+    for _ in range(repeat):
+        for name, loads in DECODERS.items():
+            def decode_one(text: bytes, loads: Callable | None = loads) -> object:
+                return decode_message(text, received_ns=0, loads=loads)
 
-        def receive(frame: bytes, session=session) -> None:
-            for event in session.feed(frame):
-                if isinstance(event, StrainEvent):
-                    frame_to_msg(event.frame)
+            def receive(frame: bytes, session: OdisiSession = sessions[name]) -> None:
+                for event in session.feed(frame):
+                    if isinstance(event, StrainEvent):
+                        frame_to_msg(event.frame)
 
-        full = _summary(_time_ms(receive, frames, repeat))
+            if loads is not None:
+                times[name]['parse'] += _time_ms(loads, texts, 1)
+            times[name]['decode'] += _time_ms(decode_one, texts, 1)
+            times[name]['receive'] += _time_ms(receive, frames, 1)
+    for name, session in sessions.items():
         assert session.stats.dropped == 0
-        figures.update(receive_median_ms=full[0], receive_p95_ms=full[1])
+        figures: dict = {}
+        for stage, values in times[name].items():
+            if values:
+                median, p95 = _summary(values)
+                figures[f'{stage}_median_ms'], figures[f'{stage}_p95_ms'] = median, p95
         result[name] = figures
     return result
 

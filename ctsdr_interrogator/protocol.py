@@ -537,10 +537,10 @@ def _simd_read(text: bytes) -> tuple[dict[str, Any], np.ndarray, np.ndarray] | N
         parser = _parsers.parser = simdjson.Parser()
     try:
         doc = parser.parse(text)
-    except RuntimeError:   # a proxy was kept somewhere: start afresh next time
+    except RuntimeError:   # a proxy kept somewhere (or BIGINT_ERROR): a new parser next time
         _parsers.parser = None
         return None
-    except (ValueError, TypeError, UnicodeDecodeError):
+    except Exception:      # noqa: BLE001 - whatever simdjson refuses, the general path words
         return None
     try:
         if type(doc) is not simdjson.Object:
@@ -568,8 +568,8 @@ def _simd_read(text: bytes) -> tuple[dict[str, Any], np.ndarray, np.ndarray] | N
         if data_values.size != len(data) or quality_values.size != len(quality):
             return None
         return fields, data_values, quality_values
-    except (KeyError, ValueError, TypeError, UnicodeDecodeError):
-        return None
+    except Exception:      # noqa: BLE001 - KeyError, TypeError, UnicodeDecodeError, ...
+        return None        # (the mock-stream test fails if this ever hides the fast path)
 
 
 def _tare(doc: dict, received_ns: int) -> Tare:
