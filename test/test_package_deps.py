@@ -202,3 +202,26 @@ def test_the_check_catches_an_undeclared_import(tmp_path: Path) -> None:
     assert [p for p in problems if 'fastcrc' in p] == [
         "x.py:7: 'fastcrc' has no rosdep key, so it may only be imported under try/except "
         'ImportError with a fallback']
+
+
+# Keys of package.xml that rosdistro's rosdep/python.yaml did not list when last checked
+# (2026-08-22): the project's own rosdep source, rosdep/ctsdr.yaml, defines them.
+NOT_IN_ROSDISTRO = {'python3-mcap-pip', 'python3-pysimdjson-pip'}
+
+
+def test_keys_rosdistro_lacks_are_defined_by_the_projects_rosdep_source():
+    """`rosdep install` stops at the first key it cannot resolve: without our source a
+    native install failed on python3-mcap-pip before building anything."""
+    import yaml
+
+    source = yaml.safe_load((REPO_ROOT / 'rosdep' / 'ctsdr.yaml').read_text())
+    keys = set().union(*package_xml_keys().values())
+    assert NOT_IN_ROSDISTRO <= keys
+    assert set(source) == NOT_IN_ROSDISTRO
+    pins = requirement_names('requirements.txt')
+    by_key = {d.rosdep: d.pip for d in DEPENDENCIES.values() if d.rosdep}
+    for key, platforms in source.items():
+        assert set(platforms) == {'debian', 'ubuntu'}, key
+        for platform, how in platforms.items():
+            assert how == {'pip': {'packages': [by_key[key]]}}, (key, platform)
+        assert by_key[key] in pins, key
