@@ -23,7 +23,8 @@ from ctsdr_shape.calibration import Calibration
 from ctsdr_shape.geometry import (InsertionGeometry, InsertionProblem, InsertionUnavailable,
                                   plan_points_in_base)
 from ctsdr_shape.reconstruction import (FrameRefused, ReconstructionOptions, RefusalReason,
-                                        RegionOfInterest, Shape, reconstruct)
+                                        RegionLayout, RegionOfInterest, Shape, reconstruct,
+                                        region_layout)
 from ctsdr_shape.strain import StrainFrame
 from ctsdr_shape.trajectory import JTrajectory, ShapeErrors, shape_errors
 
@@ -118,6 +119,25 @@ class ShapePipeline:
         self.calibration = calibration
         self.config = config
         self.counters = PipelineCounters()
+        # per view: (positions, region, options, layout) of the last frame shaped
+        self._layouts: dict[str, tuple[np.ndarray, RegionOfInterest, ReconstructionOptions,
+                                       RegionLayout]] = {}
+
+    def _layout(self, view: str, s_m: np.ndarray, region: RegionOfInterest,
+                options: ReconstructionOptions) -> RegionLayout:
+        """The region's layout on these positions, reused while they and the region stay.
+
+        A sensor's positions are the same in every frame; checking them, finding the
+        region's gauges and its cells cost as much as the strain's own work at 460 gauges.
+        Comparing the positions with the last frame's costs one pass over them.
+        """
+        cached = self._layouts.get(view)
+        if (cached is not None and cached[1] == region and cached[2] == options
+                and np.array_equal(cached[0], s_m)):
+            return cached[3]
+        layout = region_layout(s_m, region, options=options)   # FrameRefused: not kept
+        self._layouts[view] = (np.array(s_m, dtype=np.float64), region, options, layout)
+        return layout
 
     def process(self, frame: StrainFrame) -> FrameResult:
         """Reconstruct one frame. Raises FrameRefused (counted) when it cannot."""
@@ -125,8 +145,9 @@ class ShapePipeline:
         self.counters.frames_in += 1
         config = self.config
         try:
+            layout = self._layout('fiber', frame.s_m, config.region, config.options)
             shape = reconstruct(frame.s_m, frame.strain_ue, self.calibration, config.region,
-                                options=config.options)
+                                options=config.options, layout=layout)
         except FrameRefused as exc:
             self.counters.refused[exc.reason.value] += 1
             raise
@@ -155,8 +176,9 @@ class ShapePipeline:
             return DeployedResult(exit_point_shape(), None, insertion_m, 0.0,
                                   time.perf_counter() - started)
         try:
+            layout = self._layout('deployed', frame.s_m, region, config.options)
             shape = reconstruct(frame.s_m, frame.strain_ue, self.calibration, region,
-                                options=config.options)
+                                options=config.options, layout=layout)
         except FrameRefused as exc:
             if not (exc.reason is RefusalReason.TOO_FEW_GAUGES and too_short_to_resolve(
                     frame.s_m, deployed, config.options.min_gauges)):

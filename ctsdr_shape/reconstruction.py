@@ -246,10 +246,23 @@ def _check_coverage(s_window: np.ndarray, arc: np.ndarray, region: RegionOfInter
                            'must lie on the gauged fiber')
 
 
-def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration,
-                region: RegionOfInterest, *,
-                options: ReconstructionOptions = ReconstructionOptions()) -> Shape:
-    """One strain profile -> the shape of the region. Raises FrameRefused on bad input."""
+class RegionLayout(NamedTuple):
+    """What a frame's gauge positions and a region decide, before any strain is read.
+
+    Consecutive frames of one sensor share their positions, so `ShapePipeline` keeps the
+    last layout per view and reuses it while the positions and region are unchanged.
+    """
+
+    window: slice            # the region's gauges, as a slice of the frame
+    arc_m: np.ndarray        # their arc lengths from the region's base, base to tip
+    bounds_m: np.ndarray     # cell boundaries: 0, midpoints between gauges, length
+    ds_m: np.ndarray         # cell lengths
+    gauge_s_m: np.ndarray    # the gauges' fiber positions, base to tip
+
+
+def region_layout(s_m: np.ndarray, region: RegionOfInterest, *,
+                  options: ReconstructionOptions = ReconstructionOptions()) -> RegionLayout:
+    """The region's gauges and cells on this fiber; FrameRefused when it cannot be shaped."""
     s = np.asarray(s_m, dtype=np.float64)
     if s.size and not (np.isfinite(s).all() and (np.diff(s) > 0.0).all()):
         raise FrameRefused(RefusalReason.BAD_POSITIONS,
@@ -260,6 +273,30 @@ def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration
                            f'{arc.size} gauges in [{region.base_s_m}, +{region.length_m}] m '
                            f'({region.tip_direction.value}); need at least {options.min_gauges}')
     _check_coverage(s[window], arc, region)
+    bounds = np.empty(arc.size + 1)
+    bounds[0], bounds[-1] = 0.0, region.length_m
+    bounds[1:-1] = 0.5 * (arc[1:] + arc[:-1])
+    gauge_s = s[window] if region.tip_direction is TipDirection.INCREASING_S \
+        else s[window][::-1]
+    for array in (arc, bounds, gauge_s):
+        array.flags.writeable = False      # shared by every frame that reuses the layout
+    ds = np.diff(bounds)
+    ds.flags.writeable = False
+    return RegionLayout(window, arc, bounds, ds, gauge_s)
+
+
+def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration,
+                region: RegionOfInterest, *,
+                options: ReconstructionOptions = ReconstructionOptions(),
+                layout: RegionLayout | None = None) -> Shape:
+    """One strain profile -> the shape of the region. Raises FrameRefused on bad input.
+
+    `layout`: `region_layout(s_m, region, options=options)` computed before (the caller
+    vouches it is for these positions and this region); None computes it here.
+    """
+    if layout is None:
+        layout = region_layout(s_m, region, options=options)
+    window, arc = layout.window, layout.arc_m
     strain = np.asarray(strain_ue, dtype=np.float64)[window]
     implausible = np.abs(strain) > options.max_abs_strain_ue   # NaN (invalid) compares False
     if implausible.any():
@@ -273,12 +310,7 @@ def reconstruct(s_m: np.ndarray, strain_ue: np.ndarray, calibration: Calibration
     kappa, n_bridged = _bridge_invalid(arc, calibration.curvature_per_m(strain), options)
     if options.smoothing_window > 1:
         kappa = uniform_filter1d(kappa, size=options.smoothing_window, mode='nearest')
-    bounds = np.empty(arc.size + 1)
-    bounds[0], bounds[-1] = 0.0, region.length_m
-    bounds[1:-1] = 0.5 * (arc[1:] + arc[:-1])
-    x, y, heading = integrate_arcs(kappa, np.diff(bounds))
-    gauge_s = s[window] if region.tip_direction is TipDirection.INCREASING_S \
-        else s[window][::-1]
-    return Shape(arc_length_m=bounds, x_m=x, y_m=y, heading_rad=heading,
+    x, y, heading = integrate_arcs(kappa, layout.ds_m)
+    return Shape(arc_length_m=layout.bounds_m, x_m=x, y_m=y, heading_rad=heading,
                  curvature_per_m=np.concatenate((kappa[:1], kappa)),
-                 gauge_s_m=gauge_s, bridged_gauges=n_bridged)
+                 gauge_s_m=layout.gauge_s_m, bridged_gauges=n_bridged)

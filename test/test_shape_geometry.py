@@ -168,3 +168,36 @@ def test_a_long_stretch_without_gauges_is_still_refused() -> None:
                                strain_ue=frame.strain_ue[cut])
     with pytest.raises(Exception, match='too_few_gauges|region_not_covered'):
         pipeline.process_deployed(short, 0.010)
+
+
+def test_a_reused_region_layout_follows_the_positions_and_the_region() -> None:
+    """The pipeline reuses the last frame's region layout only while the positions and
+    the region are the same: a fiber whose positions change, or a new insertion, is shaped
+    from its own positions, and bad positions are refused after good ones."""
+    from ctsdr_shape.reconstruction import FrameRefused, RefusalReason, reconstruct
+
+    pipeline = pipeline_for(0.050)
+    frame = mock_frame(0.050, 0.030)
+    first = pipeline.process_deployed(frame, 0.030).shape
+    again = pipeline.process_deployed(frame, 0.030).shape
+    np.testing.assert_array_equal(first.x_m, again.x_m)
+    # the same strain read at positions 0.2 mm further along the fiber
+    moved = StrainFrame.create(stamp_ns=0, frame_id='f', s_m=frame.s_m + 0.0002,
+                               strain_ue=frame.strain_ue, quality=frame.quality)
+    for insertion_m in (0.030, 0.031):
+        got = pipeline.process_deployed(moved, insertion_m).shape
+        want = ShapePipeline(CAL, pipeline.config).process_deployed(moved, insertion_m).shape
+        np.testing.assert_array_equal(got.gauge_s_m, want.gauge_s_m)
+        np.testing.assert_array_equal(got.x_m, want.x_m)
+        np.testing.assert_array_equal(got.arc_length_m, want.arc_length_m)
+    region = RegionOfInterest(0.400, 0.045)
+    plain = reconstruct(moved.s_m, moved.strain_ue, CAL, region)
+    np.testing.assert_array_equal(pipeline.process(moved).shape.y_m, plain.y_m)
+    bad = moved.s_m.copy()
+    bad[10] = bad[9]
+    unordered = StrainFrame.create(stamp_ns=0, frame_id='f', s_m=bad,
+                                   strain_ue=frame.strain_ue, quality=frame.quality)
+    with pytest.raises(FrameRefused) as refused:
+        pipeline.process(unordered)
+    assert refused.value.reason is RefusalReason.BAD_POSITIONS
+    assert pipeline.counters.refused == {RefusalReason.BAD_POSITIONS.value: 1}
