@@ -11,6 +11,12 @@ and about once a second while writing, so even a killed bag names its topics, Qo
 trial data with counts at most a second old; `ctsdr bag recover` then rebuilds the
 MCAP summary and the exact counts.
 
+Memory: the summary written at close needs one chunk index per chunk, and a time-bounded
+chunk every 0.2 s is ~5 chunks/s (~18,000 an hour). mcap's Writer keeps each as a
+ChunkIndex object with a dict of offsets (~0.9 KiB at 8 channels, ~16 MiB an hour of
+recording); `_PackedChunkIndexes` keeps the same records serialized instead (~100-200 B
+each), and the file written is byte for byte the same.
+
 No ROS imports. Raises BagError (an OSError underneath: full disk, unwritable folder).
 """
 from __future__ import annotations
@@ -20,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Mapping, Sequence
 
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 from rosbags.interfaces import Qos
 
@@ -51,6 +59,57 @@ class WriterOptions:
                            f'{sorted(COMPRESSIONS)}')
 
 
+class _SerializedRecords:
+    """Stands in for the ChunkIndex objects in Writer.finish(): writes their bytes as they are."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+class _PackedChunkIndexes:
+    """The chunk-index list of mcap's Writer, kept as serialized records in one bytearray.
+
+    The Writer only appends to the list (once per chunk) and iterates it once in finish(),
+    calling `write(builder)` on each entry; serializing at append time writes exactly the
+    bytes it would have written at the end, without keeping a Python object per chunk.
+    """
+
+    def __init__(self) -> None:
+        self._records = bytearray()
+        self._count = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        builder = RecordBuilder()
+        index.write(builder)
+        self._records += builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def nbytes(self) -> int:
+        return len(self._records)
+
+    def __iter__(self):
+        if self._records:
+            yield _SerializedRecords(bytes(self._records))
+
+
+def _pack_chunk_indexes(mcap: Writer) -> _PackedChunkIndexes | None:
+    """Swap the Writer's chunk-index list (mcap 1.6's private `__chunk_indices`) for the
+    packed one; None if this mcap version keeps them elsewhere (then nothing changes)."""
+    attribute = '_Writer__chunk_indices'
+    if not isinstance(getattr(mcap, attribute, None), list) or getattr(mcap, attribute):
+        return None
+    packed = _PackedChunkIndexes()
+    setattr(mcap, attribute, packed)
+    return packed
+
+
 class _File:
     """One storage file of the bag and its running statistics."""
 
@@ -62,6 +121,7 @@ class _File:
         self.path = path
         self.mcap = Writer(self.stream, chunk_size=options.chunk_size_bytes,
                            compression=COMPRESSIONS[options.compression])
+        self.chunk_indexes = _pack_chunk_indexes(self.mcap)
         self.record = FileRecord(path=path.name)
         self.end_ns = 0
         self.channels: dict[str, int] = {}

@@ -1,0 +1,71 @@
+"""bag_recorder's memory over a long recording: what grows per chunk.
+
+mcap's Writer kept a ~0.9 KiB ChunkIndex object for each of the ~4-5 chunks a second of a
+recording (0.2 s flush period): ~15 MiB an hour. The bound is pinned by counting objects,
+not by timing or RSS thresholds.
+"""
+from __future__ import annotations
+
+import gc
+import io
+from pathlib import Path
+
+import pytest
+from bag_helpers import POINTCLOUD2, read_topic, strain_bytes
+from mcap.reader import make_reader
+from mcap.records import ChunkIndex
+from mcap.writer import CompressionType, Writer
+
+from ctsdr_bag.layout import make_qos
+from ctsdr_bag.writer import BagWriter, WriterOptions, _pack_chunk_indexes
+
+
+def _live_chunk_indexes() -> int:
+    gc.collect()
+    return sum(isinstance(o, ChunkIndex) for o in gc.get_objects())
+
+
+def test_chunk_indexes_are_not_kept_as_an_object_per_chunk(tmp_path: Path) -> None:
+    now = [0.0]
+    writer = BagWriter(tmp_path / 'b', options=WriterOptions(flush_period_s=0.2),
+                       clock=lambda: now[0])
+    writer.add_topic('/strain', POINTCLOUD2, [make_qos()])
+    writer.add_topic('/tip', 'std_msgs/msg/String', [make_qos()])
+    before = _live_chunk_indexes()
+    frames = 2000
+    for i in range(frames):                  # every frame 0.25 s later: one chunk each
+        now[0] = i * 0.25
+        writer.write('/strain', i, strain_bytes(10, i))
+        writer.write('/tip', i, b'\x00\x01\x00\x00' + (1).to_bytes(4, 'little') + b'\x00')
+    # mcap's own list held one ChunkIndex (with a dict) per chunk: ~2000 objects here
+    assert _live_chunk_indexes() - before == 0
+    packed = writer._file.chunk_indexes
+    assert packed is not None and len(packed) >= frames - 1
+    assert packed.nbytes / len(packed) < 200          # the serialized record, ~130 B
+    writer.close()                           # finishes the last chunk too
+    with open(writer.current_file, 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) == len(packed) == frames
+    stamps = [t for t, _ in read_topic(tmp_path / 'b', '/strain')]
+    assert stamps == list(range(frames))
+
+
+@pytest.mark.parametrize('compression', [CompressionType.NONE, CompressionType.ZSTD])
+def test_packed_chunk_indexes_write_the_same_file(compression: CompressionType) -> None:
+    def write(pack: bool) -> bytes:
+        out = io.BytesIO()
+        mcap = Writer(out, chunk_size=4096, compression=compression)
+        if pack:
+            assert _pack_chunk_indexes(mcap) is not None
+        mcap.start(profile='ros2', library='test')
+        schema = mcap.register_schema('s', 'ros2msg', b'')
+        channels = [mcap.register_channel(f'/t{c}', 'cdr', schema) for c in range(3)]
+        for i in range(300):
+            mcap.add_message(channels[i % 3], log_time=i, data=bytes(i % 97) * 7,
+                             publish_time=i)
+            if i % 17 == 0:
+                mcap.flush()
+        mcap.finish()
+        return out.getvalue()
+
+    assert write(pack=True) == write(pack=False)
