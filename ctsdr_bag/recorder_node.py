@@ -20,6 +20,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
 from ctsdr_bag.errors import BagError
+from ctsdr_bag.native_memory import keep_large_buffers_mapped
 from ctsdr_bag.provenance import trial_custom_data
 from ctsdr_bag.recorder import Recorder, RecorderState
 from ctsdr_bag.ros_types import message_class, qos_from_rclpy, subscription_qos
@@ -276,6 +277,8 @@ def main(args: list[str] | None = None) -> int:
     # A file-size limit must become an error we report, not a signal that kills the recorder.
     if hasattr(signal, 'SIGXFSZ'):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    # 310 KiB messages would otherwise fragment the heap for good (native_memory.py).
+    keep_large_buffers_mapped()
     return run(BagRecorderNode, 'bag_recorder', (BagError,), args)
 
 

@@ -1,13 +1,19 @@
-"""bag_recorder's memory over a long recording: what grows per chunk.
+"""bag_recorder's memory over a long recording: what grows per chunk, and glibc's heap.
 
-mcap's Writer kept a ~0.9 KiB ChunkIndex object for each of the ~4-5 chunks a second of a
-recording (0.2 s flush period): ~15 MiB an hour. The bound is pinned by counting objects,
-not by timing or RSS thresholds.
+A 150 s soak (25,800 gauges at 31.25 Hz) grew bag_recorder's RSS by 22 MB: its heap kept
+that much free space it never returned (glibc had moved the 310 KiB messages and the MCAP
+chunk buffers into the heap, native_memory.py), and mcap's Writer kept a ~0.9 KiB
+ChunkIndex object for each of the ~4-5 chunks a second. These tests pin both bounds by
+counting objects and mappings, not by timing or RSS thresholds.
 """
 from __future__ import annotations
 
 import gc
 import io
+import platform
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -69,3 +75,38 @@ def test_packed_chunk_indexes_write_the_same_file(compression: CompressionType) 
         return out.getvalue()
 
     assert write(pack=True) == write(pack=False)
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != 'glibc', reason='glibc malloc only')
+@pytest.mark.parametrize('pinned', [False, True])
+def test_large_buffers_stay_mapped_after_a_bigger_one_was_freed(pinned: bool) -> None:
+    """glibc raises its mmap threshold to any freed mapped block, so a 310 KiB message then
+    comes from the heap (and its hole stays there); pinned at start, it keeps its own mapping."""
+    script = textwrap.dedent(f'''
+        import ctypes
+        from ctsdr_bag.native_memory import keep_large_buffers_mapped
+        libc = ctypes.CDLL('libc.so.6')
+        class Info(ctypes.Structure):
+            _fields_ = [(n, ctypes.c_size_t) for n in ('arena', 'ordblks', 'smblks',
+                        'hblks', 'hblkhd', 'usmblks', 'fsmblks', 'uordblks', 'fordblks',
+                        'keepcost')]
+        libc.mallinfo2.restype = Info
+        if {pinned}:
+            assert keep_large_buffers_mapped()
+        chunk = bytearray(8 << 20); del chunk    # a freed 8 MiB chunk buffer
+        before = libc.mallinfo2().hblks
+        message = bytearray(310 * 1024)
+        print(libc.mallinfo2().hblks - before)
+    ''')
+    out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    assert out == (['1'] if pinned else ['0'])
+
+
+def test_the_recorder_node_pins_the_threshold_before_it_starts(monkeypatch) -> None:
+    import ctsdr_bag.recorder_node as node
+    calls: list[str] = []
+    monkeypatch.setattr(node, 'keep_large_buffers_mapped', lambda: calls.append('pinned'))
+    monkeypatch.setattr(node, 'run', lambda *a, **k: calls.append('run') or 0)
+    assert node.main([]) == 0
+    assert calls == ['pinned', 'run']
