@@ -12,10 +12,10 @@ trial data with counts at most a second old; `ctsdr bag recover` then rebuilds t
 MCAP summary and the exact counts.
 
 Memory: the summary written at close needs one chunk index per chunk, and a time-bounded
-chunk every 0.2 s is ~5 chunks/s (~18,000 an hour). mcap's Writer keeps each as a
-ChunkIndex object with a dict of offsets (~0.9 KiB at 8 channels, ~16 MiB an hour of
-recording); `_PackedChunkIndexes` keeps the same records serialized instead (~100-200 B
-each), and the file written is byte for byte the same.
+chunk every 0.2 s is ~4-5 chunks/s (~16,000 an hour). mcap's Writer keeps each as a
+ChunkIndex object with a dict of offsets (0.6-0.9 KiB at 2-8 channels, 10-15 MB an hour
+of recording); `_PackedChunkIndexes` keeps the same records serialized instead (73 B + 10 B
+per channel in the chunk), and the file written is byte for byte the same.
 
 No ROS imports. Raises BagError (an OSError underneath: full disk, unwritable folder).
 """
