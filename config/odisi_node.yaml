@@ -17,7 +17,7 @@ odisi_node:
     max_buffer_bytes: 4194304    # framer bound; a few times the largest legal message
     honor_time_zone: false       # the guide says measurement times are UTC
     publish_raw: false           # exact frames on ~/raw for later re-parse
-    strain_qos_depth: 250        # reliable keep-last: 8 s at 31.25 Hz, 0.25 s at 1000 Hz
+    strain_qos_depth: 500        # reliable keep-last: 16 s at 31.25 Hz, 0.5 s at 1000 Hz
     connect_timeout_s: 1.0
     reconnect_max_s: 1.0         # backoff cap: back within ~1 s of the instrument
     stale_timeout_s: 0.0         # 0: a stopped instrument may stay silent

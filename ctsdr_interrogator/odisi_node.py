@@ -5,8 +5,8 @@ capped reconnect backoff) to topics. Topics (relative names, remappable):
 
 - `strain` (sensor_msgs/PointCloud2, strain message contract), one per channel:
   `strain` when one channel is configured, `ch<N>/strain` for several.
-  QoS: reliable, keep-last `strain_qos_depth` (250: 8 s at 31.25 Hz, 0.25 s at
-  1000 Hz, 1.2x the longest stall `ctsdr bench` measured there), volatile.
+  QoS: reliable, keep-last `strain_qos_depth` (500: 16 s at 31.25 Hz, 0.5 s at
+  1000 Hz, 1.9x the furthest behind `ctsdr bench` measured the chain there), volatile.
   Reliable so a recorder or shape node that keeps up never loses a sample to a
   dropped UDP fragment (a 25,800-gauge frame is ~310 KB on the wire); the depth
   lets a briefly slow subscriber catch up instead of losing frames; keep-last
@@ -104,7 +104,7 @@ class OdisiNode(Node):
         honor_tz = ro('honor_time_zone', False, "apply the measurement's 'time zone' offset "
                       '(the guide says stamps are UTC; default ignores the field)')
         self._publish_raw = ro('publish_raw', False, 'publish every frame on ~/raw')
-        depth = ro('strain_qos_depth', 250, 'strain topic keep-last depth [messages]',
+        depth = ro('strain_qos_depth', 500, 'strain topic keep-last depth [messages]',
                    int_range=(1, 10000))
         connect_timeout = ro('connect_timeout_s', 1.0, 'TCP connect timeout [s]')
         backoff_max = ro('reconnect_max_s', 1.0, 'cap of the reconnect backoff [s]')

@@ -55,7 +55,7 @@ from ctsdr_shape.strain_msg import (OversizeMessage, cdr_to_frame, check_seriali
                                     set_stamp_ns)
 
 MAX_MARKER_POINTS = 256
-STRAIN_QOS_DEPTH = 250
+STRAIN_QOS_DEPTH = 500
 MALFORMED = 'malformed_message'
 OVERSIZE = 'oversize_message'      # over strain_msg's limits, refused before deserializing
 
@@ -103,12 +103,13 @@ class ShapeNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # raw=True: we parse the PointCloud2 ourselves and skip rclpy's per-field conversion.
-        # Depth from `ctsdr bench` (docs/benchmarks.md): the longest stall of the chain on
-        # a loaded 2-core PC was 190-205 ms at 1000 Hz (its "longest stall" column), so
-        # keep-last 250 rides out 1.2x that at 1000 Hz (1 s at 250 Hz, 8 s at 31.25 Hz);
-        # odisi_node's writer history is the same, since a reliable keep-last writer drops
-        # what a slower reader has not taken once its own history is full. Memory bound at
-        # 25,800 gauges: 250 x 310 KB = 78 MB, only while shape_node is that far behind.
+        # Depth from `ctsdr bench` (docs/benchmarks.md, "Queue depths"): at 1000 Hz on an
+        # idle 2-core PC the chain fell up to 260 ms behind (260 frames in flight), and
+        # keep-last 250 lost 68 of 60,000; 500 is 1.9x that (2 s at 250 Hz, 16 s at
+        # 31.25 Hz). odisi_node's writer history is the same, since a reliable keep-last
+        # writer drops what a slower reader has not taken once its own history is full.
+        # Memory: only while shape_node is that far behind (25,800 gauges: 500 x 310 KB =
+        # 155 MB); taken samples are freed (RSS did not change with the depth).
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         # Strain is served by a thread of its own, not the executor (SubscriptionThread:
         # the executor's per-message cost matched the frame's own work at 460 gauges).

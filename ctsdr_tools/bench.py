@@ -74,9 +74,12 @@ class Phase:
         return float(np.diff(np.sort(np.asarray(self.received_ns))).max() * 1e-6)
 
     def depth_needed(self) -> int:
-        """Frames that arrive during the longest stall: the keep-last depth that rides it out."""
-        gap = self.longest_gap_ms()
-        return 0 if math.isnan(gap) else math.ceil(gap * 1e-3 * self.rate_hz)
+        """Frames in flight when the chain was furthest behind (its largest latency x rate):
+        the keep-last depth that rides that moment out. A stall alone undercounts it: a
+        chain a little slower than the rate for a few seconds falls behind with no gap."""
+        if not self.latencies_ms:
+            return 0
+        return math.ceil(max(self.latencies_ms) * 1e-3 * self.rate_hz)
 
     @property
     def received(self) -> int:
@@ -448,14 +451,14 @@ def markdown(r: dict) -> str:
                    f'{_f(100 * cpu["floor_shape"], 1)} % | {goal} |')
     out += ['', '### Sustained rate at 460 gauges (end to end, no frame may be lost)', '',
             '| rate asked | achieved | seconds | sent | received | lost | p50 / p99 ms | '
-            'CPU odisi_node / shape_node | longest stall ms (depth it needs) | '
-            'peer late p99 ms |', '|---|---|---|---|---|---|---|---|---|---|']
+            'CPU odisi_node / shape_node | longest stall ms | depth it needs (max latency x rate) | '
+            'peer late p99 ms |', '|---|---|---|---|---|---|---|---|---|---|---|']
     for p in r['rates']:
         out.append(f'| {p["rate_hz"]:.0f} Hz | {p["achieved_hz"]:.0f} Hz | {p["seconds"]:.0f} | '
                    f'{p["sent"]} | {p["received"]} | {p["lost"]} | {_f(p["p50_ms"])} / '
                    f'{_f(p["p99_ms"])} | {_f(100 * p["cpu_share"]["odisi_node"], 0)} % / '
                    f'{_f(100 * p["cpu_share"]["shape_node"], 0)} % | '
-                   f'{_f(p["longest_gap_ms"], 1)} ({p["depth_needed"]}) | '
+                   f'{_f(p["longest_gap_ms"], 1)} | {p["depth_needed"]} | '
                    f'{_f(p["peer_late_p99_ms"])} |')
     out += ['', '### Serial round trip (one HB frame -> ok, ms)', '',
             '| back end | median | p95 | max | samples | note |', '|---|---|---|---|---|---|']

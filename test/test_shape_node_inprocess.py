@@ -108,11 +108,11 @@ def test_markers_are_built_only_while_someone_subscribes(rclpy_context):
 
 
 def test_the_strain_queue_is_deep_enough_for_measured_stalls(node):
-    """The longest stall ctsdr bench measured at 1000 Hz was ~200 ms: 250 frames ride it out."""
+    """ctsdr bench measured the chain 260 ms behind at 1000 Hz: 500 frames ride it out."""
     from ctsdr_shape.shape_node import STRAIN_QOS_DEPTH
 
     strain = [s for s in node.subscriptions if s.topic_name == '/strain']
-    assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 250
+    assert len(strain) == 1 and strain[0].qos_profile.depth == STRAIN_QOS_DEPTH == 500
 
 
 def test_strain_is_served_by_its_own_thread_not_the_executor(rclpy_context, node):
