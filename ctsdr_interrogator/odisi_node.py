@@ -225,7 +225,7 @@ class OdisiNode(Node):
                 if isinstance(event, StrainEvent):
                     self.health.accepted(latency_s, age_s=(now_ns - event.frame.stamp_ns) * 1e-9)
             # in the gap before the next measurement, not in its way (DiagnosticsSchedule)
-            if self._diag_schedule.due():
+            if self._diag_schedule.due_after_frame():
                 self._publish_diagnostics()
         except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
             if not self.context.ok():
@@ -265,7 +265,7 @@ class OdisiNode(Node):
     # -- diagnostics (reader thread after a measurement, or the executor's timer) -------
     def _on_diagnostics_timer(self) -> None:
         # only when the reader thread has not published them for a period (no data)
-        if self._diag_schedule.due(slack_s=0.1 * self._diag_schedule.period_s):
+        if self._diag_schedule.due_on_timer():
             self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:

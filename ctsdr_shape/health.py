@@ -218,13 +218,12 @@ class DiagnosticsSchedule:
     Building a report costs 0.6 to 1.1 ms of Python (percentiles, dozens of keys). On the
     executor's timer it sometimes ran while a frame arrived on the node's data thread
     (about 1 in 30 frames at 31.25 Hz), and held that frame up by as much through the GIL
-    and the node's lock: the chain's p99 (docs/benchmarks.md). Claimed by the data thread
-    right after it has published a frame, the report lands in the gap before the next
-    one. The timer still publishes whenever no frame claimed a report for a whole period
-    (no data, a stopped instrument), so /diagnostics keeps its period either way.
-
-    `due()` is atomic: of two threads asking at once, one gets True. The timer asks with
-    `slack_s` (a tenth of the period), so a tick that comes a little early still counts.
+    and the node's lock: the chain's p99 (docs/benchmarks.md). The data thread asks
+    `due_after_frame()` right after it has published a frame, so the report lands in the
+    gap before the next one. The timer asks `due_on_timer()`, which says yes only when the
+    data thread has not asked for a whole period (no data, a stopped instrument), so
+    /diagnostics keeps its period either way and, while data flows, comes from the data
+    thread alone. Both are atomic: of two threads asking at once, at most one gets True.
     """
 
     def __init__(self, period_s: float, *, clock: Callable[[], float] = time.monotonic) -> None:
@@ -232,15 +231,29 @@ class DiagnosticsSchedule:
             raise ValueError(f'period_s = {period_s}: expected > 0')
         self.period_s = float(period_s)
         self._clock = clock
-        self._last_s = -math.inf
+        self._last_s = -math.inf         # the last report
+        self._data_asked_s = -math.inf   # the data thread's last question
         self._lock = threading.Lock()
 
-    def due(self, *, slack_s: float = 0.0) -> bool:
-        """True (and the period restarts) when the last report is a period (less
-        `slack_s`) old or more."""
+    def due_after_frame(self) -> bool:
+        """The data thread, after a frame: True (and the period restarts) once the last
+        report is a period old."""
         now = self._clock()
         with self._lock:
-            if now - self._last_s < self.period_s - slack_s:
+            self._data_asked_s = now
+            if now - self._last_s < self.period_s:
+                return False
+            self._last_s = now
+            return True
+
+    def due_on_timer(self) -> bool:
+        """The timer's tick: True only while no frame came for a period and the last report
+        is a period old (less a tenth: a tick that comes a little early still counts)."""
+        now = self._clock()
+        with self._lock:
+            if now - self._data_asked_s < self.period_s:
+                return False        # data flows: the data thread publishes
+            if now - self._last_s < 0.9 * self.period_s:
                 return False
             self._last_s = now
             return True

@@ -134,7 +134,10 @@ class SubscriptionThread:
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        """Wake and end the thread; returns once it has finished its current message."""
+        """Wake and end the thread; returns once it has finished its current message.
+        A second call does nothing."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         try:
             self._wake.trigger()

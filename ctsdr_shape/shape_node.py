@@ -106,8 +106,9 @@ class ShapeNode(Node):
         # Depth from `ctsdr bench` (docs/benchmarks.md, "Queue depths"): at 1000 Hz on an
         # idle 2-core PC the chain fell up to 260 ms behind (260 frames in flight), and
         # keep-last 250 lost 68 of 60,000; 500 is 1.9x that (2 s at 250 Hz, 16 s at
-        # 31.25 Hz). odisi_node's writer history is the same, since a reliable keep-last
-        # writer drops what a slower reader has not taken once its own history is full.
+        # 31.25 Hz). This depth is what decides loss while shape_node is behind: a reader's
+        # keep-last history drops its oldest untaken sample; odisi_node's writer history,
+        # the same depth, only holds samples not yet acknowledged.
         # Memory: only while shape_node is that far behind (25,800 gauges: 500 x 310 KB =
         # 155 MB); taken samples are freed (RSS did not change with the depth).
         strain_qos = QoSProfile(depth=STRAIN_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
@@ -216,7 +217,7 @@ class ShapeNode(Node):
         when due, in the gap before the next frame (DiagnosticsSchedule)."""
         with self._lock:
             self._on_strain_frame(raw)
-        if self._diag_schedule.due():
+        if self._diag_schedule.due_after_frame():
             self._publish_diagnostics()
 
     def _on_strain_frame(self, raw: bytes) -> None:
@@ -329,7 +330,7 @@ class ShapeNode(Node):
     # -- diagnostics ------------------------------------------------------------------------
     def _on_diagnostics_timer(self) -> None:
         # only when no frame has published them for a period (no strain coming)
-        if self._diag_schedule.due(slack_s=0.1 * self._diag_schedule.period_s):
+        if self._diag_schedule.due_on_timer():
             self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:

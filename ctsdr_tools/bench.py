@@ -1,14 +1,15 @@
 """`ctsdr bench`: the suite's speed in one run, as a Markdown table (and JSON).
 
-    ctsdr bench [--quick] [--json FILE] [--soak MINUTES]
+    ctsdr bench [--quick] [--json FILE] [--soak MINUTES] [--rt-priority PRIO [--rt-load N]]
 
 Measures, on this machine, each figure next to a baseline measured in the same run
 (absolute times on a shared machine are not stable; ratios are):
 
 - per-stage costs at 70, 460 and 25,800 gauges (ctsdr_shape.bench, ctsdr_interrogator.bench):
   reconstruction (exact arcs vs the paper's forward-Euler loop), Path publishing (numpy CDR
-  bytes vs one PoseStamped per pose), JSON parse and the whole receive path (orjson vs the
-  stdlib json);
+  bytes vs one PoseStamped per pose), the JSON parse (orjson vs the stdlib json),
+  decode_message (the simdjson fast path vs orjson) and the whole receive path (the fast
+  path vs the stdlib json);
 - end to end (ctsdr_tools.bench_chain): an independent ODiSI peer -> odisi_node -> shape_node
   -> a subscriber in another process, p50 / p99 / max, against the chain floor (the same
   processes and transports doing no processing), at 460 and 25,800 gauges, 31.25 Hz;
@@ -498,7 +499,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='under a minute, small samples (the smoke test; rough figures)')
     parser.add_argument('--json', type=Path, metavar='FILE', help='also write the figures as JSON')
     parser.add_argument('--soak', type=float, default=0.0, metavar='MINUTES',
-                        help='also run 25,800 gauges at 31.25 Hz for this long')
+                        help='also run 25,800 gauges at 31.25 Hz for this long, bag_recorder on')
     parser.add_argument('--rt-priority', type=int, default=0, metavar='PRIO',
                         help='also run 460 gauges under load with the nodes at SCHED_FIFO PRIO '
                              '(chrt -f; needs root or an rtprio limit) against the default')
@@ -510,6 +511,16 @@ def run(args: argparse.Namespace) -> int:
     def log(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
+    if args.rt_priority:
+        # a refused chrt would end the nodes at once and the run minutes later, with nothing
+        probe = subprocess.run(['chrt', '-f', str(args.rt_priority), 'true'],
+                               capture_output=True, text=True)
+        if probe.returncode != 0:
+            reason = (probe.stderr.strip().splitlines() or ['refused'])[-1]
+            log(f'ctsdr bench: --rt-priority {args.rt_priority}: chrt -f cannot run here '
+                f'({reason}); allow real-time priority first (docs/benchmarks.md, '
+                '"Real-time priority on a lab PC")')
+            return 1
     result = measure_all(args.quick, args.soak, log, args.rt_priority, args.rt_load)
     print(markdown(result), end='')
     if args.json is not None:

@@ -84,3 +84,20 @@ def test_serial_round_trip_uses_the_product_firmware_harness():
         assert _positive(firmware['median_ms']), firmware
     else:
         assert firmware['note'].startswith('skipped'), firmware
+
+
+def test_a_real_time_priority_chrt_refuses_ends_the_bench_at_once(capsys):
+    """Before, a refused chrt ended the nodes at once and the bench minutes later with
+    nothing printed; now it says so before measuring anything."""
+    import argparse
+    import time
+
+    from ctsdr_tools import bench
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    args = parser.parse_args(['--quick', '--rt-priority', '1000'])   # SCHED_FIFO is 1..99
+    started = time.monotonic()
+    assert bench.run(args) == 1
+    assert time.monotonic() - started < 10.0
+    err = capsys.readouterr().err
+    assert '--rt-priority 1000: chrt -f cannot run here' in err and 'per-stage' not in err

@@ -186,3 +186,13 @@ def test_a_huge_strain_message_is_refused_before_deserializing_and_counted(node)
     assert seconds < 0.5        # deserializing it first took ~5 s (about 0.01 ms now)
     node._on_strain(raw_frame())           # and the next frame is processed as usual
     assert node.pipeline.counters.frames_in == 2
+
+
+def test_stopping_the_strain_thread_twice_is_harmless(rclpy_context):
+    from ctsdr_shape.shape_node import ShapeNode
+
+    shape = ShapeNode(context=rclpy_context)
+    shape._strain.stop()
+    shape._strain.stop()
+    shape.destroy_node()
+    assert not shape._strain._thread.is_alive()
