@@ -42,8 +42,7 @@ from std_msgs.msg import String, UInt8MultiArray
 
 from ctsdr_interrogator.checksum import VARIANTS, ChecksumMode, Coverage
 from ctsdr_interrogator.errors import InterrogatorError
-from ctsdr_shape.health import (DiagnosticsSchedule, FrameHealth, HealthReport, Level,
-                                summarize_ms, worst)
+from ctsdr_shape.health import FrameHealth, HealthReport, Level, summarize_ms, worst
 from ctsdr_shape.ros_node import declare, diagnostic_status, run
 from ctsdr_interrogator.session import (Event, IdentityEvent, LinkState, MetadataEvent,
                                         NotMeasuringPolicy, OdisiSession, RawFrameEvent,
@@ -156,9 +155,7 @@ class OdisiNode(Node):
                             backoff_max_s=max(backoff_max, 0.1), stale_timeout_s=stale),
             on_connect=self._on_connect, on_bytes=self._on_bytes,
             on_disconnect=self._on_disconnect)
-        self._diag_schedule = DiagnosticsSchedule(period)
-        self._diag_lock = threading.Lock()    # one report at a time, from either thread
-        self._diag_timer = self.create_timer(period, self._on_diagnostics_timer)
+        self._diag_timer = self.create_timer(period, self._publish_diagnostics)
         self._client.start()
         self.get_logger().info(f'streaming from ODiSI at {self._endpoint}, channels '
                                f'{list(self._channels)}')
@@ -224,9 +221,6 @@ class OdisiNode(Node):
             for event in events:
                 if isinstance(event, StrainEvent):
                     self.health.accepted(latency_s, age_s=(now_ns - event.frame.stamp_ns) * 1e-9)
-            # in the gap before the next measurement, not in its way (DiagnosticsSchedule)
-            if self._diag_schedule.due_after_frame():
-                self._publish_diagnostics()
         except Exception as exc:  # noqa: BLE001 - a bug must not end the reader thread
             if not self.context.ok():
                 return  # shutting down: the context went away under a publish
@@ -262,17 +256,8 @@ class OdisiNode(Node):
     def _publish_state(self, state: LinkState) -> None:
         self._state_pub.publish(String(data=state.value))
 
-    # -- diagnostics (reader thread after a measurement, or the executor's timer) -------
-    def _on_diagnostics_timer(self) -> None:
-        # only when the reader thread has not published them for a period (no data)
-        if self._diag_schedule.due_on_timer():
-            self._publish_diagnostics()
-
+    # -- diagnostics (executor) --------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        with self._diag_lock:
-            self._publish_diagnostics_locked()
-
-    def _publish_diagnostics_locked(self) -> None:
         now = time.monotonic()
         with self._lock:
             s = self._session

@@ -43,7 +43,7 @@ from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.frame_output import FrameOutput, RefusalKind, shape_frame
 from ctsdr_shape.geometry import (InsertionTracker, plan_heading_in_base,
                                   plan_points_in_base)
-from ctsdr_shape.health import DiagnosticsSchedule, FrameHealth
+from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.reconstruction import Shape
@@ -143,9 +143,7 @@ class ShapeNode(Node):
         self._last_errors: tuple[float, float] | None = None
         self._last_deployed: tuple[float, float] | None = None   # (insertion m, deployed m)
         self._publish_plan()
-        period = float(values['diagnostics_period_s'])
-        self._diag_schedule = DiagnosticsSchedule(period)
-        self.create_timer(period, self._on_diagnostics_timer)
+        self.create_timer(float(values['diagnostics_period_s']), self._publish_diagnostics)
         self.get_logger().info(
             f'shape_node ready: region {self.pipeline.config.region}, calibration '
             f"{self._calibration_file or 'paper (shipped)'}")
@@ -213,12 +211,9 @@ class ShapeNode(Node):
 
     # -- per frame --------------------------------------------------------------------------
     def _on_strain(self, raw: bytes) -> None:
-        """One strain message (its CDR bytes), from the strain thread; then /diagnostics,
-        when due, in the gap before the next frame (DiagnosticsSchedule)."""
+        """One strain message (its CDR bytes), from the strain thread."""
         with self._lock:
             self._on_strain_frame(raw)
-        if self._diag_schedule.due_after_frame():
-            self._publish_diagnostics()
 
     def _on_strain_frame(self, raw: bytes) -> None:
         started = time.perf_counter()
@@ -328,11 +323,6 @@ class ShapeNode(Node):
             x_m=xy[:, 0], y_m=xy[:, 1], heading_rad=plan_heading_in_base(plan, arc)), Path))
 
     # -- diagnostics ------------------------------------------------------------------------
-    def _on_diagnostics_timer(self) -> None:
-        # only when no frame has published them for a period (no strain coming)
-        if self._diag_schedule.due_on_timer():
-            self._publish_diagnostics()
-
     def _publish_diagnostics(self) -> None:
         with self._lock:
             status = self._diagnostic_status()

@@ -43,11 +43,6 @@ class Clock:
     def now(self) -> 'Clock':
         return self
 
-    def to_msg(self):      # /diagnostics, which the strain path now publishes when due
-        from builtin_interfaces.msg import Time
-        return Time(sec=self.nanoseconds // 1_000_000_000,
-                    nanosec=self.nanoseconds % 1_000_000_000)
-
 
 class Captured:
     def __init__(self, topic: str, sink: dict[str, list[bytes]]) -> None:

@@ -6,8 +6,7 @@ import threading
 
 import pytest
 
-from ctsdr_shape.health import (KEY_PATTERN, DiagnosticsSchedule, FrameHealth, Level,
-                                summarize_ms, worst)
+from ctsdr_shape.health import KEY_PATTERN, FrameHealth, Level, summarize_ms, worst
 
 
 class Clock:
@@ -145,65 +144,3 @@ def test_summarize_ms():
     assert math.isnan(summarize_ms([]).median_ms)
     assert worst(Level.OK, Level.ERROR, Level.WARN) is Level.ERROR
 
-
-def _simulate(schedule_clock, schedule, *, seconds, frame_hz, stop_frames_at=None,
-              timer_phase_s=0.37):
-    """Frames at frame_hz (until stop_frames_at) and a fixed-phase 1 s timer that ticks
-    up to 2 ms early; returns who published each report, in time order."""
-    events = [(timer_phase_s + k - 0.002 * (k % 2), 'timer') for k in range(int(seconds))]
-    if frame_hz:
-        end = seconds if stop_frames_at is None else stop_frames_at
-        events += [(n / frame_hz, 'frame') for n in range(int(end * frame_hz))]
-    who = []
-    for t, kind in sorted(events):
-        schedule_clock[0] = t
-        due = schedule.due_after_frame() if kind == 'frame' else schedule.due_on_timer()
-        if due:
-            who.append((t, kind))
-    return who
-
-
-def test_while_frames_flow_the_data_thread_publishes_every_report():
-    """The timer must not win the race it was meant to leave (reviewer: with a 10 % slack
-    on the timer alone, it claimed 599 of 600 reports at 31.25 Hz)."""
-    now = [0.0]
-    schedule = DiagnosticsSchedule(1.0, clock=lambda: now[0])
-    who = _simulate(now, schedule, seconds=600, frame_hz=31.25)
-    assert [kind for _, kind in who].count('frame') == len(who) >= 580   # 1 s + a frame
-    gaps = [b - a for (a, _), (b, _) in zip(who, who[1:])]
-    assert 1.0 <= min(gaps) and max(gaps) < 1.0 + 1 / 31.25 + 1e-9   # the period kept
-
-
-def test_without_frames_the_timer_keeps_the_period_and_takes_over_when_they_stop():
-    now = [0.0]
-    idle = DiagnosticsSchedule(1.0, clock=lambda: now[0])
-    who = _simulate(now, idle, seconds=30, frame_hz=0)
-    assert len(who) == 30 and {kind for _, kind in who} == {'timer'}   # early ticks count
-    now = [0.0]
-    stops = DiagnosticsSchedule(1.0, clock=lambda: now[0])
-    who = _simulate(now, stops, seconds=30, frame_hz=31.25, stop_frames_at=10.0)
-    frames = [t for t, kind in who if kind == 'frame']
-    timers = [t for t, kind in who if kind == 'timer']
-    assert max(frames) < 10.0 and min(timers) < 12.0 and len(timers) >= 18
-
-
-def test_only_one_of_many_threads_asking_at_once_gets_the_report():
-    schedule = DiagnosticsSchedule(60.0)
-    results: list[bool] = []
-    barrier = threading.Barrier(8)
-
-    def ask() -> None:
-        barrier.wait()
-        results.append(schedule.due_after_frame())
-
-    threads = [threading.Thread(target=ask) for _ in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert sorted(results) == [False] * 7 + [True]
-
-
-def test_a_schedule_needs_a_positive_period():
-    with pytest.raises(ValueError, match='period_s'):
-        DiagnosticsSchedule(0.0)
