@@ -210,4 +210,3 @@ class FrameHealth:
             agrees = min(ages) >= -AGE_FUTURE_S and max(ages) <= AGE_PLAUSIBLE_S
             values['age clock'] = 'agrees' if agrees else 'disagrees'
         return HealthReport(level, message, values)
-

@@ -94,9 +94,9 @@ class SubscriptionThread:
 
     Why: rclpy's executor rebuilds its wait set in Python over every entity of the node
     (subscriptions, timers, the six parameter services, guard conditions) on each wake and
-    wraps each callback in a task, ~0.3 ms of one core per message on the lab's 2-core PC:
-    as much as shape_node's own work for a 460-gauge frame, and what lost frames at
-    1000 Hz (docs/benchmarks.md). This thread waits on a wait set of just the subscription
+    wraps each callback in a task: shape_node at 460 gauges and 500 Hz used 1.5 ms of CPU
+    per frame on the executor and 0.8 ms on this thread (in one process with its
+    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz. This thread waits on a wait set of just the subscription
     and a stop guard (as rclpy's own `wait_for_message` does), then takes every queued
     message and calls `callback(raw_bytes)` for each, in arrival order.
 
