@@ -96,9 +96,10 @@ class SubscriptionThread:
     (subscriptions, timers, the six parameter services, guard conditions) on each wake and
     wraps each callback in a task: shape_node at 460 gauges and 500 Hz used 1.5 ms of CPU
     per frame on the executor and 0.8 ms on this thread (in one process with its
-    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz. This thread waits on a wait set of just the subscription
-    and a stop guard (as rclpy's own `wait_for_message` does), then takes every queued
-    message and calls `callback(raw_bytes)` for each, in arrival order.
+    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz.
+    This thread waits on a wait set of just the subscription and a stop guard (as rclpy's
+    own `wait_for_message` does), then takes every queued message and calls
+    `callback(raw_bytes)` for each, in arrival order.
 
     The subscription is a normal entity of the node (its topic, remapping, QoS and graph
     presence are the node's), in a callback group that executors skip, so exactly one
