@@ -89,6 +89,19 @@ class Peer:
         assert self.wait(lambda: len(self.shapes) > count), 'no shape published for the frame'
         return self.shapes[-1]
 
+    def first_shape_for(self, frame: StrainFrame) -> Path:
+        """The first frame after discovery, resent until its shape comes back. Until both
+        sides have matched, a volatile sample can go to a reader that does not know its
+        writer yet, or a shape to no reader (each side sees the other at its own time):
+        a clean-clone CI run lost the first frame so once. Repeats of a good frame change
+        no refusal count."""
+        for _ in range(15):
+            count = len(self.shapes)
+            self.strain_pub.publish(frame_to_msg(frame))
+            if self.wait(lambda count=count: len(self.shapes) > count, timeout_s=2.0):
+                return self.shapes[-1]
+        raise AssertionError('no shape published for the frame in 30 s')
+
     def set_calibration_file(self, path: str):
         request = SetParameters.Request(parameters=[ParameterMsg(
             name='calibration_file',
@@ -144,7 +157,7 @@ def test_shape_node_in_another_process(shape_process, rclpy_context, tmp_path: F
     # 1. a good frame becomes the Path the core computes, stamped with acquisition time
     # (the fiber-fixed view; the insertion-aware `shape` is test_shape_node_insertion.py's)
     frame = strain_frame(1_765_000_000_000_000_001, paper_calibration())
-    path = peer.shape_for(frame)
+    path = peer.first_shape_for(frame)
     assert path.header.frame_id == 'ctsdr_fiber_base'
     assert (path.header.stamp.sec, path.header.stamp.nanosec) == (1_765_000_000, 1)
     assert len(path.poses) == 70  # base + 69 gauges in 45 mm
@@ -194,6 +207,7 @@ def test_truncated_serialized_sample_is_counted_and_the_node_goes_on(shape_proce
     assert peer.wait(lambda: peer.node.count_subscribers('/strain') > 0
                      and peer.node.count_publishers('/shape') > 0, timeout_s=30.0), \
         'shape_node did not come up'
+    peer.first_shape_for(strain_frame(1_765_000_000_000_000_008, paper_calibration()))
     whole = serialize_message(frame_to_msg(strain_frame(1_765_000_000_000_000_001,
                                                         paper_calibration())))
     for cut in (len(whole) // 2, 40, 7):
