@@ -98,17 +98,21 @@ def _number(data: dict, key: str, default: float, path: str, *, lo: float, hi: f
     return float(value)
 
 
-def load_protocol(path: str | Path) -> Protocol:
-    """Read and check a protocol YAML; every problem is a TrialError naming file and key."""
+def read_yaml(path: Path) -> Any:
+    """The YAML document in `path`; an unreadable or invalid file is a TrialError naming it."""
     import yaml
-    path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except OSError as exc:
         raise TrialError(f'{path}: cannot read ({exc.strerror})') from None
     except yaml.YAMLError as exc:
         raise TrialError(f'{path}: not valid YAML: {" ".join(str(exc).split())}') from None
-    return parse_protocol(data, str(path))
+
+
+def load_protocol(path: str | Path) -> Protocol:
+    """Read and check a protocol YAML; every problem is a TrialError naming file and key."""
+    path = Path(path)
+    return parse_protocol(read_yaml(path), str(path))
 
 
 def parse_protocol(data: Any, path: str = '<protocol>') -> Protocol:

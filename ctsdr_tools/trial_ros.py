@@ -37,6 +37,7 @@ from ctsdr_tools.trial import (
     TrialRunner,
     Tube,
     load_protocol,
+    read_yaml,
 )
 
 SIM_MAX_SPEED_MPS = 0.01        # drive_node's and sim_arm's ceiling for a sped-up sim
@@ -85,13 +86,7 @@ class ArmInterface:
     @classmethod
     def load(cls, path: Path) -> 'ArmInterface':
         """The names in `path` (top-level key arm_interface); a missing file is an error."""
-        import yaml
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise TrialError(f'{path}: cannot read ({exc.strerror})') from None
-        except yaml.YAMLError as exc:
-            raise TrialError(f'{path}: not valid YAML: {" ".join(str(exc).split())}') from None
+        data = read_yaml(path)
         if not isinstance(data, dict) or 'arm_interface' not in data:
             raise TrialError(f'{path}: expected a top-level key arm_interface')
         return cls.from_mapping(data['arm_interface'], f'{path}: arm_interface')
