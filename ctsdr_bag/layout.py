@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -21,6 +22,7 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
                                 QosTime)
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import Stores, get_typestore
+import yaml
 from ruamel.yaml import YAML
 
 from ctsdr_bag.errors import BagError
@@ -56,6 +58,37 @@ def _yaml() -> YAML:
     yaml = YAML(typ='safe')
     yaml.default_flow_style = False
     return yaml
+
+
+# metadata.yaml is written with PyYAML's libyaml emitter: ruamel's pure-Python one took
+# 68-78 ms for a 24 KB trial metadata (custom data holds every node's parameters), once a
+# second while recording and once per topic added; libyaml takes ~8 ms. PyYAML's resolver
+# is YAML 1.1, the readers (ruamel here, yaml-cpp in rosbag2) are YAML 1.2: a plain string
+# that 1.2 reads as something else ('1e3', '0o17', '1_000') is quoted.
+_YAML12_NOT_STR = re.compile(
+    r'[-+]?(?:[0-9][0-9_]*|0o[0-7_]+|0x[0-9a-fA-F_]+)'
+    r'|[-+]?(?:\.[0-9_]+|[0-9][0-9_]*(?:\.[0-9_]*)?)(?:[eE][-+]?[0-9]+)?'
+    r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN)'
+    r'|~|null|Null|NULL|true|True|TRUE|false|False|FALSE')
+
+
+class _MetadataDumper(getattr(yaml, 'CSafeDumper', yaml.SafeDumper)):  # type: ignore[misc]
+    pass
+
+
+def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
+    if _YAML12_NOT_STR.fullmatch(value):
+        return dumper.represent_scalar('tag:yaml.org,2002:str', value, style="'")
+    return dumper.represent_str(value)
+
+
+_MetadataDumper.add_representer(str, _represent_str)
+
+
+def dump_yaml(data: object) -> str:
+    """Block-style YAML of plain data, in dict order, that YAML 1.2 readers read back equal."""
+    return yaml.dump(data, Dumper=_MetadataDumper, default_flow_style=False, sort_keys=False,
+                     allow_unicode=True, width=1000)
 
 
 def qos_to_text(profiles: Sequence[Qos]) -> str:
@@ -183,16 +216,15 @@ class BagMetadata:
 
     def to_text(self, *, inner: bool = False) -> str:
         data = self.to_dict()
-        stream = io.StringIO()
-        _yaml().dump(data['rosbag2_bagfile_information'] if inner else data, stream)
-        return stream.getvalue()
+        return dump_yaml(data['rosbag2_bagfile_information'] if inner else data)
 
 
 def write_metadata(bag_dir: Path, metadata: BagMetadata, *, fsync: bool = True) -> None:
     """Replace metadata.yaml atomically: a crash leaves the old or the new file, never half.
 
-    `fsync=False` for the recorder's periodic refresh: a killed process loses nothing
-    from the page cache, and an fsync there could stall the writer behind the data.
+    `fsync=False` for the recorder's updates while it writes (periodic refresh, a topic
+    added, trial data arriving): a killed process loses nothing from the page cache, and
+    an fsync there could stall the writer behind the data.
     """
     target = bag_dir / METADATA_FILE
     tmp = bag_dir / (METADATA_FILE + '.tmp')

@@ -10,6 +10,7 @@ Services (std_srvs/Trigger): ~/start (new bag for the trial in the parameters),
 from __future__ import annotations
 
 import signal
+import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -25,7 +26,7 @@ from ctsdr_bag.provenance import trial_custom_data
 from ctsdr_bag.recorder import Recorder, RecorderState
 from ctsdr_bag.ros_types import message_class, qos_from_rclpy, subscription_qos
 from ctsdr_bag.writer import WriterOptions
-from ctsdr_shape.ros_node import run
+from ctsdr_shape.ros_node import SubscriptionServer, run
 
 #: Everything the suite publishes (docs/bags.md); topics without a publisher are simply waited for.
 SUITE_TOPICS = [
@@ -35,6 +36,9 @@ SUITE_TOPICS = [
     '/parameter_events',
 ]
 PARAMETER_NODES = ['odisi_node', 'shape_node', 'drive_node']
+#: A message taken this long after DDS received it makes the report WARN: what a kill -9
+#: can lose is the flush period plus this delay (docs/bags.md, "Crash safety").
+INTAKE_WARN_MS = 1000.0
 
 
 def _parameter_text(values) -> str:
@@ -108,11 +112,19 @@ class BagRecorderNode(Node):
         self.create_service(Trigger, '~/split', self._on_split)
         self._last_error_logged = ''
         self._window = (time.monotonic(), 0)
+        # Subscriptions are served by a thread of their own, not the executor (rclpy's
+        # executor cost ~2 ms of CPU per message here with 22 subscriptions: docs/bags.md);
+        # callbacks only offer() bytes, and timers, services and parameter replies stay on
+        # the executor.
+        self._served = SubscriptionServer(self, name='bag_recorder-subscriptions')
+        self._intake_lock = threading.Lock()
+        self._intake_max_ns = 0     # longest DDS receive -> offer() since the last report
         self._discover()
         self.create_timer(float(discovery_s), self._discover)
         self.create_timer(float(diag_s), self._publish_diagnostics)
         if autostart:
             self._start()
+        self._served.start()
 
     # -- trials -----------------------------------------------------------------------------
     def _custom_data(self) -> dict[str, str]:
@@ -212,14 +224,15 @@ class BagRecorderNode(Node):
             recorder = self.recorder
 
             def on_message(raw: bytes, info, name=name, recorder=recorder) -> None:
-                received = info.get('received_timestamp') or time.time_ns()
+                now = time.time_ns()
+                received = info.get('received_timestamp') or now
                 recorder.offer(name, raw, received, info.get('source_timestamp') or received)
+                with self._intake_lock:
+                    self._intake_max_ns = max(self._intake_max_ns, now - received)
 
-            # rclpy passes the MessageInfo (receive and source stamps) to a two-argument
-            # callback; its type hints only know the one-argument form.
-            self._recorded[name] = self.create_subscription(
-                cls, name, on_message, subscription_qos(offered, int(self._depth)),  # type: ignore[arg-type]
-                raw=True)
+            self._recorded[name] = self._served.add(
+                cls, name, on_message, subscription_qos(offered, int(self._depth)),
+                with_info=True)
             self.get_logger().info(f'recording {name} ({msgtype}, {len(infos)} publisher(s))')
 
     # -- diagnostics ------------------------------------------------------------------------
@@ -232,9 +245,15 @@ class BagRecorderNode(Node):
         started, written_before = self._window
         rate = (written - written_before) / max(now - started, 1e-9)
         self._window = (now, written)
+        with self._intake_lock:
+            intake_ms, self._intake_max_ns = self._intake_max_ns / 1e6, 0
+        served = self._served
         status = DiagnosticStatus(name=f'{self.get_name()}: recording',
                                   hardware_id=str(rec.folder))
-        if rec.state is RecorderState.FAILED:
+        if served.error:
+            status.level = DiagnosticStatus.ERROR
+            status.message = f'not receiving: the subscription thread ended ({served.error})'
+        elif rec.state is RecorderState.FAILED:
             status.level, status.message = DiagnosticStatus.ERROR, f'not recording: {rec.error}'
             if rec.error != self._last_error_logged:
                 self.get_logger().error(f'recording failed: {rec.error}')
@@ -243,6 +262,9 @@ class BagRecorderNode(Node):
             status.level, status.message = DiagnosticStatus.OK, 'idle (call ~/start)'
         elif dropped:
             status.level, status.message = DiagnosticStatus.WARN, f'recording, {dropped} dropped'
+        elif intake_ms > INTAKE_WARN_MS:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'recording, {intake_ms:.0f} ms behind the topics'
         else:
             status.level, status.message = DiagnosticStatus.OK, 'recording'
         waiting = [t for t in self._topics if self.resolve_topic_name(t) not in self._recorded]
@@ -257,6 +279,8 @@ class BagRecorderNode(Node):
             'queued [bytes]': str(rec.queue_bytes),
             'queued max [bytes]': str(counters.max_queue_bytes),
             'ignored while idle': str(counters.ignored_while_idle),
+            'intake delay max [ms]': f'{intake_ms:.1f}',
+            'callback failures': str(served.failures),
             'topics recorded': str(len(self._recorded)),
             'topics waiting for a publisher': ' '.join(waiting) or 'none',
         }
@@ -268,7 +292,9 @@ class BagRecorderNode(Node):
         self._diag_pub.publish(array)
 
     def destroy_node(self) -> None:
-        # SIGINT/SIGTERM end up here through `run`: the bag gets its summary and metadata.
+        # SIGINT/SIGTERM end up here through `run`: the bag gets its summary and metadata
+        # (after the last message in flight has been offered).
+        self._served.stop()
         self.recorder.close()
         super().destroy_node()
 

@@ -171,7 +171,7 @@ class BagWriter:
                                                   offered_qos=list(offered_qos),
                                                   type_hash=type_hash)
         self._register(self._file, self.metadata.topics[topic])
-        self._write_metadata()
+        self._write_metadata(fsync=False)
 
     def _register(self, file: _File, topic: TopicRecord) -> None:
         try:
@@ -190,7 +190,7 @@ class BagWriter:
 
     def set_custom_data(self, key: str, value: str) -> None:
         self.metadata.custom_data[str(key)] = str(value)
-        self._write_metadata()
+        self._write_metadata(fsync=False)
 
     # -- messages ---------------------------------------------------------------------------
     def write(self, topic: str, log_time_ns: int, data: bytes, *,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import sys
 import threading
+from contextlib import ExitStack
 from typing import Any, Callable, Mapping
 
 import rclpy
@@ -77,7 +78,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 class _ServedByOwnThread(CallbackGroup):
-    """A callback group no executor runs: a `SubscriptionThread` serves its subscription."""
+    """A callback group no executor runs: a `SubscriptionServer` serves its subscriptions."""
 
     def can_execute(self, entity: Any) -> bool:
         return False
@@ -89,47 +90,62 @@ class _ServedByOwnThread(CallbackGroup):
         pass
 
 
-class SubscriptionThread:
-    """One raw subscription of `node`, served by a thread of its own instead of the executor.
+class SubscriptionServer:
+    """Raw subscriptions of `node`, served by one thread of their own instead of the executor.
 
     Why: rclpy's executor rebuilds its wait set in Python over every entity of the node
     (subscriptions, timers, the six parameter services, guard conditions) on each wake and
     wraps each callback in a task: shape_node at 460 gauges and 500 Hz used 1.5 ms of CPU
     per frame on the executor and 0.8 ms on this thread (in one process with its
-    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz.
-    This thread waits on a wait set of just the subscription and a stop guard (as rclpy's
-    own `wait_for_message` does), then takes every queued message and calls
-    `callback(raw_bytes)` for each, in arrival order.
+    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz;
+    bag_recorder, with 22 subscriptions, used 43 % of a core for ~220 messages/s on the
+    executor in the simulated rig (docs/bags.md). This thread waits on a wait set of just
+    its subscriptions and a wake guard (as rclpy's own `wait_for_message` does), then
+    takes every queued message of each ready subscription and calls its callback for each,
+    in arrival order per subscription.
 
-    The subscription is a normal entity of the node (its topic, remapping, QoS and graph
-    presence are the node's), in a callback group that executors skip, so exactly one
-    thread takes its messages. `callback` runs on this thread: state it shares with the
-    node's other callbacks needs a lock. An exception from `callback` is logged (throttled)
-    and counted in `failures`; the thread goes on with the next message. Should the wait
-    itself fail while the context is valid, the thread ends, says why on the log and in
-    `error`, and the node's health goes stale. Call `start()` once the node is built and
-    `stop()` before destroying the node.
+    `add()` may be called before or after `start()`, from any thread: the next wait
+    includes the new subscription. Each subscription is a normal entity of the node (its
+    topic, remapping, QoS and graph presence are the node's), in a callback group that
+    executors skip, so exactly one thread takes its messages. Callbacks run on this thread:
+    state they share with the node's other callbacks needs a lock. An exception from a
+    callback is logged (throttled) and counted in `failures`; the thread goes on with the
+    next message. Should the wait itself fail while the context is valid, the thread ends,
+    says why on the log and in `error`, and the node's health goes stale. Call `stop()`
+    before destroying the node.
     """
 
     WAIT_S = 0.25      # a stop() also wakes the wait at once; this bounds a missed wake
 
-    def __init__(self, node: Node, msg_type: Any, topic: str,
-                 callback: Callable[[bytes], None], qos: QoSProfile, *, name: str) -> None:
+    def __init__(self, node: Node, *, name: str) -> None:
         self._node = node
-        self._msg_type = msg_type
-        self._callback = callback
-        self.subscription = node.create_subscription(
-            msg_type, topic, self._never_called, qos, raw=True,
-            callback_group=_ServedByOwnThread())
+        # (subscription, message type, callback, pass MessageInfo); replaced, never mutated,
+        # so the thread reads a consistent tuple without a lock
+        self._entries: tuple[tuple[Any, Any, Callable[..., None], bool], ...] = ()
+        self._add_lock = threading.Lock()
         self._wake = GuardCondition(None, None, node.context)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.failures = 0
         self.error = ''        # why the thread ended early; '' while it serves
 
+    def add(self, msg_type: Any, topic: str, callback: Callable[..., None], qos: QoSProfile,
+            *, with_info: bool = False) -> Any:
+        """Subscribe (raw=True) and serve it here: `callback(raw_bytes)`, or with
+        `with_info` `callback(raw_bytes, message_info)` (rclpy's MessageInfo dict:
+        `source_timestamp`, `received_timestamp`, ... in ns). Returns the subscription."""
+        subscription = self._node.create_subscription(
+            msg_type, topic, self._never_called, qos, raw=True,
+            callback_group=_ServedByOwnThread())
+        with self._add_lock:
+            self._entries = (*self._entries, (subscription, msg_type, callback, with_info))
+        if not self._stop.is_set():
+            self._wake.trigger()
+        return subscription
+
     @staticmethod
     def _never_called(_: bytes) -> None:   # executors skip the group; kept for rclpy's API
-        raise AssertionError('a SubscriptionThread subscription was run by an executor')
+        raise AssertionError('a SubscriptionServer subscription was run by an executor')
 
     def start(self) -> None:
         self._thread.start()
@@ -159,39 +175,72 @@ class SubscriptionThread:
         context = self._node.context
         context_handle = context.handle
         assert context_handle is not None, 'the node has a context'
-        handle = self.subscription.handle
-        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, context_handle)
         timeout_ns = int(self.WAIT_S * 1e9)
+        entries: tuple = ()
+        wait_set = None
         while not self._stop.is_set():
+            if wait_set is None or entries is not self._entries:
+                entries = self._entries
+                wait_set = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, context_handle)
             try:
-                with context_handle, handle, self._wake.handle:
+                with ExitStack() as held:
+                    held.enter_context(context_handle)
+                    held.enter_context(self._wake.handle)
+                    for subscription, *_ in entries:
+                        held.enter_context(subscription.handle)
                     wait_set.clear_entities()
-                    wait_set.add_subscription(handle)
+                    for subscription, *_ in entries:
+                        wait_set.add_subscription(subscription.handle)
                     wait_set.add_guard_condition(self._wake.handle)
                     wait_set.wait(timeout_ns)
+                    ready = wait_set.get_ready_entities('subscription')
             except Exception:
                 if self._stop.is_set() or not context.ok():
                     return
                 raise
-            while not self._stop.is_set():
-                try:
-                    with handle:
-                        taken = handle.take_message(self._msg_type, True)
-                except Exception:
-                    if self._stop.is_set() or not context.ok():
+            for subscription, msg_type, callback, with_info in entries:
+                if ready and subscription.handle.pointer in ready:
+                    if not self._take_all(subscription.handle, msg_type, callback, with_info,
+                                          context):
                         return
-                    raise
-                if taken is None:
-                    break
-                try:
-                    self._callback(taken[0])
-                except Exception as exc:  # noqa: BLE001 - one message must not end the thread
-                    if not context.ok():
-                        return          # a publish after shutdown began
-                    self.failures += 1
-                    self._node.get_logger().error(
-                        f'{self._thread.name}: callback failed: {exc!r}',
-                        throttle_duration_sec=5.0)
+
+    def _take_all(self, handle: Any, msg_type: Any, callback: Callable[..., None],
+                  with_info: bool, context: Any) -> bool:
+        """Every queued message of one subscription; False once the thread must end."""
+        while not self._stop.is_set():
+            try:
+                with handle:
+                    taken = handle.take_message(msg_type, True)
+            except Exception:
+                if self._stop.is_set() or not context.ok():
+                    return False
+                raise
+            if taken is None:
+                return True
+            try:
+                if with_info:
+                    callback(taken[0], taken[1])
+                else:
+                    callback(taken[0])
+            except Exception as exc:  # noqa: BLE001 - one message must not end the thread
+                if not context.ok():
+                    return False        # a publish after shutdown began
+                self.failures += 1
+                self._node.get_logger().error(
+                    f'{self._thread.name}: callback failed: {exc!r}',
+                    throttle_duration_sec=5.0)
+        return False
+
+
+class SubscriptionThread(SubscriptionServer):
+    """One raw subscription served by a thread of its own (`SubscriptionServer` with one
+    entry): `callback(raw_bytes)` for each message, in arrival order. Call `start()` once
+    the node is built and `stop()` before destroying the node."""
+
+    def __init__(self, node: Node, msg_type: Any, topic: str,
+                 callback: Callable[[bytes], None], qos: QoSProfile, *, name: str) -> None:
+        super().__init__(node, name=name)
+        self.subscription = self.add(msg_type, topic, callback, qos)
 
 
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],

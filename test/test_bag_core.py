@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from bag_helpers import (PERIOD_NS, POINTCLOUD2, header_stamp_ns, read_topic,
                          ros2_record_layout_bag, string_bytes, strain_bytes)
 from rosbags.interfaces import QosDurability
@@ -386,6 +388,21 @@ def test_metadata_yaml_has_the_shapes_rosbag2_jazzy_decodes(tmp_path: Path) -> N
         channel = next(iter(make_reader(handle).get_summary().channels.values()))
     assert isinstance(channel.metadata['offered_qos_profiles'], str)
     assert 'durability: transient_local' in channel.metadata['offered_qos_profiles']
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=12), st.one_of(
+    st.text(max_size=40),
+    st.sampled_from(['1e3', '-1.5E-3', '0o17', '0x1F', '1_000', '.5', '+.inf', '.NaN', 'null',
+                     '~', 'True', 'FALSE', 'yes', 'on', '12:30', '0b101', '', ' lead', 'a: b',
+                     '- x', '#c', "it's", 'line\nbreak', '\u00fcml\u00e4ut'])), max_size=6))
+def test_metadata_text_reads_back_equal_in_yaml_1_2(custom: dict[str, str]) -> None:
+    """metadata.yaml is written by PyYAML (YAML 1.1) and read by YAML 1.2 parsers (ruamel
+    here, yaml-cpp in rosbag2): a trial note or parameter that 1.2 would read as a number,
+    bool or null must come back as the same string."""
+    from ctsdr_bag.layout import BagMetadata, parse_metadata
+    metadata = BagMetadata(storage='mcap', custom_data=custom)
+    assert parse_metadata(metadata.to_text(), 'test').custom_data == custom
 
 
 def test_offline_tools_import_no_rclpy() -> None:

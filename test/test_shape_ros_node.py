@@ -144,3 +144,66 @@ def test_spin_starts_with_the_import_time_objects_frozen(ros_env) -> None:
     words = next(line for line in result.stdout.splitlines() if line.startswith('frozen')).split()
     frozen, collectable = int(words[1]), int(words[3])
     assert frozen > 10_000 and collectable < frozen / 10, result.stdout
+
+
+SERVER_PROBE = '''
+import threading, time
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from ctsdr_shape.ros_node import SubscriptionServer
+
+rclpy.init()
+node = rclpy.create_node('server_probe')
+qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+got = {'a': [], 'b': []}
+threads = set()
+
+def on_a(raw):
+    threads.add(threading.current_thread().name)
+    got['a'].append(raw)
+    if len(got['a']) == 2:
+        raise ValueError('the second message of a')
+
+def on_b(raw, info):
+    threads.add(threading.current_thread().name)
+    got['b'].append((raw, info['received_timestamp'] > 0, info['source_timestamp'] > 0))
+
+server = SubscriptionServer(node, name='probe-subscriptions')
+server.add(String, 'a', on_a, qos)          # before start
+server.start()
+server.add(String, 'b', on_b, qos, with_info=True)   # while it serves
+pub_a, pub_b = node.create_publisher(String, 'a', qos), node.create_publisher(String, 'b', qos)
+executor = SingleThreadedExecutor()
+executor.add_node(node)              # the executor must never run the served subscriptions
+deadline = time.monotonic() + 20
+while (pub_a.get_subscription_count() < 1 or pub_b.get_subscription_count() < 1) \\
+        and time.monotonic() < deadline:
+    executor.spin_once(timeout_sec=0.05)
+for i in range(5):
+    pub_a.publish(String(data=f'a{i}'))
+    pub_b.publish(String(data=f'b{i}'))
+while (len(got['a']) < 5 or len(got['b']) < 5) and time.monotonic() < deadline:
+    executor.spin_once(timeout_sec=0.05)
+server.stop()
+server.stop()                        # a second stop does nothing
+print('a', len(got['a']), 'b', len(got['b']), 'failures', server.failures,
+      'error', repr(server.error), 'threads', sorted(threads),
+      'info', all(r and s for _, r, s in got['b']), 'raw', type(got['b'][0][0]).__name__)
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+
+def test_subscription_server_serves_subscriptions_added_before_and_after_start(ros_env) -> None:
+    """What bag_recorder and shape_node rely on: every message of each subscription reaches
+    its callback on the server's thread (never the executor's), a subscription added while
+    it serves is included, the MessageInfo is passed on request, and a callback that raises
+    is counted without ending the thread."""
+    result = subprocess.run([sys.executable, '-c', SERVER_PROBE], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert ("a 5 b 5 failures 1 error '' threads ['probe-subscriptions'] info True raw bytes"
+            in output), output
