@@ -80,6 +80,7 @@ class FaultRig(RosTrialRig):
         self.node.create_subscription(PathMsg, 'shape', self._on_shape, reliable, raw=True)
         self.odisi: dict[str, str] = {}
         self.recorder_reports: list[tuple[float, str]] = []
+        self.recorder_intake_ms: list[str] = []     # its `intake delay max [ms]`, per report
         self.drive: list[dict[str, str]] = []
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, reliable)
         self._fault: Callable[[], None] | None = None
@@ -95,6 +96,7 @@ class FaultRig(RosTrialRig):
                 self.odisi = values
             elif status.name.startswith('bag_recorder'):
                 self.recorder_reports.append((time.monotonic(), values.get('state', '')))
+                self.recorder_intake_ms.append(values.get('intake delay max [ms]', '?'))
             elif status.name.startswith('ctsdr_drive'):
                 self.drive.append({'level': str(int.from_bytes(status.level, 'little')
                                                 if isinstance(status.level, bytes)
@@ -437,10 +439,12 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
     print(f'\nkill -9 of bag_recorder mid-trial: {len(recorded)} strain messages recovered '
           f'(first {first_s:.2f} s before the kill), '
           f'{len([s for s in seen if s > recorded[-1]])} lost, loss window {loss_s:.3f} s '
-          f'(load average {os.getloadavg()[0]:.1f})')
+          f'(load average {os.getloadavg()[0]:.1f}; the recorder\'s last intake delays '
+          f'{", ".join(ros.recorder_intake_ms[-4:])} ms)')
     # The recorder's stated bound is 1 s from a message's arrival at the recorder to disk;
-    # on the whole rig a message also waits in DDS and the recorder's executor, which lag
-    # on a loaded box: a generous pass/fail bound, the figure is printed.
+    # on the whole rig a message also waits in DDS and for the recorder's subscription
+    # thread (its intake delay), which lag on a loaded box: a generous pass/fail bound, the
+    # figure is printed.
     assert loss_s <= 3.0
     events = harness.bag_events(bag)
     assert events[0]['event'] == 'trial_start'
