@@ -1,6 +1,7 @@
 """`ctsdr bench`: the suite's speed in one run, as a Markdown table (and JSON).
 
-    ctsdr bench [--quick] [--json FILE] [--soak MINUTES] [--rt-priority PRIO [--rt-load N]]
+    ctsdr bench [--quick] [--json FILE] [--repeat N] [--soak MINUTES]
+                [--rt-priority PRIO [--rt-load N]]
 
 Measures, on this machine, each figure next to a baseline measured in the same run
 (absolute times on a shared machine are not stable; ratios are):
@@ -13,6 +14,7 @@ Measures, on this machine, each figure next to a baseline measured in the same r
 - end to end (ctsdr_tools.bench_chain): an independent ODiSI peer -> odisi_node -> shape_node
   -> a subscriber in another process, p50 / p99 / max, against the chain floor (the same
   processes and transports doing no processing), at 460 and 25,800 gauges, 31.25 Hz;
+  `--repeat N` runs that comparison N times and reads the p99 goals on the median ratio;
 - the highest rate at 460 gauges with no frame lost (250, 500, 1000 Hz);
 - CPU per node (share of one core, /proc/<pid>/stat) at 31.25 Hz;
 - the serial round trip of one framed command against sim_stage, and against the firmware
@@ -285,8 +287,31 @@ def serial_round_trip(count: int) -> list[dict]:
 
 # -- the run ---------------------------------------------------------------------------------
 
+def _end_to_end_row(gauges: int, runs: list[tuple[Phase, Phase]]) -> dict:
+    """One gauge count's end-to-end figures: the first run's in full, and with repeats the
+    p99 and p50 ratio of every run (floor and chain measured back to back), their medians
+    and ranges. The goal's verdict is read on the median: a 30 s phase holds 937 frames, so
+    its p99 is the tenth-slowest frame, and one run moves it by 2x on a shared machine."""
+    floor, mine = runs[0]
+    p99_ratios = [c.percentiles()['p99_ms'] / f.percentiles()['p99_ms'] for f, c in runs]
+    p50_ratios = [c.percentiles()['p50_ms'] / f.percentiles()['p50_ms'] for f, c in runs]
+    return {
+        'gauges': gauges, 'rate_hz': 31.25, 'chain': mine.percentiles(),
+        'floor': floor.percentiles(), 'chain_lost': mine.lost, 'floor_lost': floor.lost,
+        'sent': mine.sent, 'goal_ratio': CHAIN_GOALS[gauges],
+        'peer_late_p99_ms': {'chain': mine.peer_late_p99_ms(),
+                             'floor': floor.peer_late_p99_ms()},
+        'cpu_share': {**mine.cpu_share, **floor.cpu_share},
+        'runs': [{'chain': c.percentiles(), 'floor': f.percentiles(), 'p99_ratio': r99,
+                  'p50_ratio': r50, 'chain_lost': c.lost, 'floor_lost': f.lost}
+                 for (f, c), r99, r50 in zip(runs, p99_ratios, p50_ratios)],
+        'p99_ratio_median': float(np.median(p99_ratios)),
+        'p99_ratio_range': [min(p99_ratios), max(p99_ratios)],
+        'p50_ratio_median': float(np.median(p50_ratios))}
+
+
 def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
-                rt_load: int = 2) -> dict:
+                rt_load: int = 2, repeat: int = 1) -> dict:
     from ctsdr_interrogator import bench as ibench
     from ctsdr_shape import bench as sbench
     result: dict = {'date_utc': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
@@ -298,33 +323,31 @@ def measure_all(quick: bool, soak_minutes: float, log, rt_priority: int = 0,
     seconds = 3.0 if quick else 30.0
     rate_s = 2.0 if quick else 10.0
     rates = (250.0, 1000.0) if quick else (250.0, 500.0, 1000.0)
-    chain: dict = {}
-    for gauges in (460, 25_800):
-        for kind in ('floor', 'chain'):
-            log(f'end to end: {kind}, {gauges} gauges ...')
-            phases = [Phase(31.25, seconds)]
-            if gauges == 460 and kind == 'chain':
-                # issue 11's goal: 1000 Hz sustained for 60 s with no frame lost
-                phases += [Phase(r, 60.0 if r == 1000.0 and not quick else rate_s)
-                           for r in rates]
-            run_chain(kind, gauges, phases, warmup_s=2.0 if quick else 3.0)
-            chain[(kind, gauges)] = phases
-    result['end_to_end'] = []
-    for gauges in (460, 25_800):
-        floor, mine = chain[('floor', gauges)][0], chain[('chain', gauges)][0]
-        result['end_to_end'].append({
-            'gauges': gauges, 'rate_hz': 31.25, 'chain': mine.percentiles(),
-            'floor': floor.percentiles(), 'chain_lost': mine.lost, 'floor_lost': floor.lost,
-            'sent': mine.sent, 'goal_ratio': CHAIN_GOALS[gauges],
-            'peer_late_p99_ms': {'chain': mine.peer_late_p99_ms(),
-                                 'floor': floor.peer_late_p99_ms()},
-            'cpu_share': {**mine.cpu_share, **floor.cpu_share}})
+    runs: dict[int, list[tuple[Phase, Phase]]] = {460: [], 25_800: []}
+    rate_phases: list[Phase] = []
+    for n in range(repeat):
+        for gauges in (460, 25_800):
+            pair = []
+            for kind in ('floor', 'chain'):
+                log(f'end to end: {kind}, {gauges} gauges'
+                    f'{f" (run {n + 1} of {repeat})" if repeat > 1 else ""} ...')
+                phases = [Phase(31.25, seconds)]
+                if gauges == 460 and kind == 'chain' and n == 0:
+                    # issue 11's goal: 1000 Hz sustained for 60 s with no frame lost
+                    phases += [Phase(r, 60.0 if r == 1000.0 and not quick else rate_s)
+                               for r in rates]
+                run_chain(kind, gauges, phases, warmup_s=2.0 if quick else 3.0)
+                pair.append(phases[0])
+                if len(phases) > 1:
+                    rate_phases = phases[1:]
+            runs[gauges].append((pair[0], pair[1]))
+    result['end_to_end'] = [_end_to_end_row(g, runs[g]) for g in (460, 25_800)]
     result['rates'] = [{'gauges': 460, 'rate_hz': p.rate_hz, 'seconds': p.seconds,
                         'achieved_hz': p.achieved_hz, 'sent': p.sent, 'received': p.received,
                         'lost': p.lost, **p.percentiles(), 'cpu_share': p.cpu_share,
                         'peer_late_p99_ms': p.peer_late_p99_ms(),
                         'longest_gap_ms': p.longest_gap_ms(), 'depth_needed': p.depth_needed()}
-                       for p in chain[('chain', 460)][1:]]
+                       for p in rate_phases]
     log('serial round trip ...')
     result['serial'] = serial_round_trip(50 if quick else 300)
     if rt_priority:
@@ -433,14 +456,29 @@ def markdown(r: dict) -> str:
             '|---|---|---|---|---|---|---|']
     for e in r['end_to_end']:
         c, f = e['chain'], e['floor']
-        ratio = c['p99_ms'] / f['p99_ms']
+        ratio = e['p99_ratio_median']
         verdict = 'met' if ratio <= e['goal_ratio'] else 'missed'
+        shown = _f(ratio) + 'x'
+        if len(e['runs']) > 1:
+            low, high = e['p99_ratio_range']
+            shown = (f'median of {len(e["runs"])} runs {shown} ({_f(low)}x-{_f(high)}x; '
+                     f'p50 ratio {_f(e["p50_ratio_median"])}x)')
         out.append(f'| {e["gauges"]:,} | {_f(c["p50_ms"])} / {_f(c["p99_ms"])} / '
                    f'{_f(c["max_ms"])} | {_f(f["p50_ms"])} / {_f(f["p99_ms"])} / '
-                   f'{_f(f["max_ms"])} | {_f(ratio)}x | <= {e["goal_ratio"]}x ({verdict}) | '
+                   f'{_f(f["max_ms"])} | {shown} | <= {e["goal_ratio"]}x ({verdict}) | '
                    f'{e["sent"]} / {e["chain_lost"]}, {e["floor_lost"]} | '
                    f'{_f(e["peer_late_p99_ms"]["chain"])}, '
                    f'{_f(e["peer_late_p99_ms"]["floor"])} |')
+    if any(len(e['runs']) > 1 for e in r['end_to_end']):
+        out += ['', '(p50 / p99 / max are the first run\'s; every run, floor and chain back '
+                'to back:)', '', '| gauges | run | chain p50 / p99 | floor p50 / p99 | '
+                'p50 ratio | p99 ratio |', '|---|---|---|---|---|---|']
+        for e in r['end_to_end']:
+            for i, run in enumerate(e['runs'], 1):
+                c, f = run['chain'], run['floor']
+                out.append(f'| {e["gauges"]:,} | {i} | {_f(c["p50_ms"])} / {_f(c["p99_ms"])} | '
+                           f'{_f(f["p50_ms"])} / {_f(f["p99_ms"])} | {_f(run["p50_ratio"])}x | '
+                           f'{_f(run["p99_ratio"])}x |')
     out += ['', '### CPU per node at 31.25 Hz (share of one core)', '',
             '| gauges | odisi_node | shape_node | floor: odisi relay | floor: shape relay | '
             'goal |', '|---|---|---|---|---|---|']
@@ -505,6 +543,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '(chrt -f; needs root or an rtprio limit) against the default')
     parser.add_argument('--rt-load', type=int, default=2, metavar='N',
                         help='busy loops competing with the nodes in the --rt-priority run')
+    parser.add_argument('--repeat', type=int, default=1, metavar='N',
+                        help='run the 31.25 Hz end-to-end comparison N times (floor and chain '
+                             'back to back each time); the p99 goals are read on the median '
+                             '(5 recommended: one run\'s p99 ratio varies by 2x)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -521,7 +563,11 @@ def run(args: argparse.Namespace) -> int:
                 f'({reason}); allow real-time priority first (docs/benchmarks.md, '
                 '"Real-time priority on a lab PC")')
             return 1
-    result = measure_all(args.quick, args.soak, log, args.rt_priority, args.rt_load)
+    if args.repeat < 1:
+        log(f'ctsdr bench: --repeat {args.repeat}: expected 1 or more')
+        return 2
+    result = measure_all(args.quick, args.soak, log, args.rt_priority, args.rt_load,
+                         args.repeat)
     print(markdown(result), end='')
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1, allow_nan=False

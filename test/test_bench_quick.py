@@ -101,3 +101,43 @@ def test_a_real_time_priority_chrt_refuses_ends_the_bench_at_once(capsys):
     assert time.monotonic() - started < 10.0
     err = capsys.readouterr().err
     assert '--rt-priority 1000: chrt -f cannot run here' in err and 'per-stage' not in err
+
+
+def _phase(p50_ms: float, p99_ms: float):
+    from ctsdr_tools.bench import Phase
+    # 100 frames: 98 at p50, two at p99 (numpy's p99 of that is the p99 value)
+    phase = Phase(31.25, 3.0, sent=100)
+    phase.latencies_ms = [p50_ms] * 98 + [p99_ms] * 2
+    phase.cpu_share = dict.fromkeys(('odisi_node', 'shape_node', 'floor_odisi', 'floor_shape'),
+                                    0.1)
+    return phase
+
+
+def test_repeated_runs_read_the_goal_on_the_median_ratio():
+    """`--repeat N`: one run's p99 ratio varies by 2x here, so the verdict is the median's;
+    the table shows every run. Ratios 1.2x, 3.0x, 1.4x: median 1.4x meets 460's 1.5x goal
+    although the first run alone (1.2x) and the worst (3.0x) would each say otherwise."""
+    from ctsdr_tools.bench import _end_to_end_row, markdown
+    runs = [(_phase(1.0, 2.0), _phase(2.0, 2.4)), (_phase(1.0, 2.0), _phase(2.0, 6.0)),
+            (_phase(1.0, 2.0), _phase(2.0, 2.8))]
+    row = _end_to_end_row(460, runs)
+    assert [round(r['p99_ratio'], 6) for r in row['runs']] == [1.2, 3.0, 1.4]
+    assert math.isclose(row['p99_ratio_median'], 1.4)
+    assert row['p99_ratio_range'] == [pytest.approx(1.2), pytest.approx(3.0)]
+    assert math.isclose(row['p50_ratio_median'], 2.0)
+    table = markdown({'quick': False, 'date_utc': 'd', 'machine': 'm', 'stages': [],
+                      'receive': [], 'end_to_end': [row], 'rates': [], 'serial': []})
+    line = next(x for x in table.splitlines() if x.startswith('| 460 | 2.00 / 2.40'))
+    assert 'median of 3 runs 1.40x (1.20x-3.00x; p50 ratio 2.00x)' in line
+    assert '<= 1.5x (met)' in line
+    assert '| 460 | 2 | 2.00 / 6.00 | 1.00 / 2.00 | 2.00x | 3.00x |' in table
+    single = _end_to_end_row(460, runs[1:2])
+    table = markdown({'quick': False, 'date_utc': 'd', 'machine': 'm', 'stages': [],
+                      'receive': [], 'end_to_end': [single], 'rates': [], 'serial': []})
+    assert '| 3.00x | <= 1.5x (missed) |' in table and 'median of' not in table
+
+
+def test_repeat_must_be_positive():
+    proc = subprocess.run([sys.executable, '-m', 'ctsdr_tools.cli', 'bench', '--repeat', '0'],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and '--repeat 0: expected 1 or more' in proc.stderr
