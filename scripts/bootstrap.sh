@@ -15,7 +15,10 @@ want_test=0
 [ "${1:-}" = "--test" ] && want_test=1
 
 digest_of() {
-  cat "$root/requirements.txt" "$1" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1
+  # the package folders too: setup.py finds them, and the editable install maps only the
+  # ones that existed when it ran (a new one would not import until the next install)
+  { cat "$root/requirements.txt" "$1" "$root/setup.py" "$root/setup.cfg"
+    (cd "$root" && ls -1 -- */__init__.py); } | sha256sum | cut -d' ' -f1
 }
 runtime_digest="$(digest_of "$root/requirements.txt")"
 test_digest="$(digest_of "$root/requirements-test.txt")"

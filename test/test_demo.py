@@ -155,3 +155,30 @@ def test_readme_main_command_sets_itself_up(ros_env: dict[str, str], tmp_path: P
     after = subprocess.run(['git', 'status', '--porcelain', '--ignored'], cwd=REPO_ROOT,
                            capture_output=True, text=True).stdout
     assert after == before
+
+
+def test_a_new_package_folder_makes_the_next_run_reinstall(tmp_path: Path) -> None:
+    """setup.py finds the package folders, and the editable install maps only those that
+    existed when it ran: after a pull that adds one (ctsdr_bag did), the stamps must no
+    longer hold, or `ctsdr` fails with ModuleNotFoundError (found on a venv made before)."""
+    import shutil
+
+    from conftest import REPO_ROOT
+
+    (tmp_path / 'scripts').mkdir()
+    shutil.copy(REPO_ROOT / 'scripts' / 'bootstrap.sh', tmp_path / 'scripts')
+    for name in ('requirements.txt', 'requirements-test.txt', 'setup.py', 'setup.cfg'):
+        shutil.copy(REPO_ROOT / name, tmp_path)
+    (tmp_path / 'ctsdr_shape').mkdir()
+    (tmp_path / 'ctsdr_shape' / '__init__.py').write_text('')
+
+    def digests() -> str:
+        return subprocess.run([str(tmp_path / 'scripts' / 'bootstrap.sh'), '--print-digests'],
+                              capture_output=True, text=True, check=True).stdout
+
+    before = digests()
+    (tmp_path / 'ctsdr_new').mkdir()
+    (tmp_path / 'ctsdr_new' / '__init__.py').write_text('')
+    after = digests()
+    assert before.count('runtime ') == 1 and after.count('test ') == 1
+    assert set(before.split()) & set(after.split()) == {'runtime', 'test'}
