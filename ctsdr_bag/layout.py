@@ -64,9 +64,11 @@ def _yaml() -> YAML:
 # 68-78 ms for a 24 KB trial metadata (custom data holds every node's parameters), once a
 # second while recording and once per topic added; libyaml takes ~8 ms. PyYAML's resolver
 # is YAML 1.1, the readers (ruamel here, yaml-cpp in rosbag2) are YAML 1.2: a plain string
-# that 1.2 reads as something else ('1e3', '0o17', '1_000') is quoted.
+# that 1.2 reads as something else ('1e3', '0o17', '1_000') is quoted. ruamel's 1.2 int
+# pattern is `[-+]?[0-9_]+`: after a sign, underscores alone count ('-_1' is -1, '-_' fails
+# in int() and the whole file with it).
 _YAML12_NOT_STR = re.compile(
-    r'[-+]?(?:[0-9][0-9_]*|0o[0-7_]+|0x[0-9a-fA-F_]+)'
+    r'[-+]?(?:[0-9][0-9_]*|0o[0-7_]+|0x[0-9a-fA-F_]+)|[-+][0-9_]+'
     r'|[-+]?(?:\.[0-9_]+|[0-9][0-9_]*(?:\.[0-9_]*)?)(?:[eE][-+]?[0-9]+)?'
     r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN)'
     r'|~|null|Null|NULL|true|True|TRUE|false|False|FALSE')
@@ -76,6 +78,12 @@ class _MetadataDumper(getattr(yaml, 'CSafeDumper', yaml.SafeDumper)):  # type: i
     pass
 
 
+class _PythonMetadataDumper(yaml.SafeDumper):
+    """For text libyaml cannot take: it gets UTF-8, and a lone surrogate (a non-UTF-8 file
+    name decoded with surrogateescape) has none; PyYAML's Python emitter writes it as a
+    \\uXXXX escape, which YAML 1.2 readers read back to the same string."""
+
+
 def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
     if _YAML12_NOT_STR.fullmatch(value):
         return dumper.represent_scalar('tag:yaml.org,2002:str', value, style="'")
@@ -83,12 +91,16 @@ def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
 
 
 _MetadataDumper.add_representer(str, _represent_str)
+_PythonMetadataDumper.add_representer(str, _represent_str)
 
 
 def dump_yaml(data: object) -> str:
     """Block-style YAML of plain data, in dict order, that YAML 1.2 readers read back equal."""
-    return yaml.dump(data, Dumper=_MetadataDumper, default_flow_style=False, sort_keys=False,
-                     allow_unicode=True, width=1000)
+    options = dict(default_flow_style=False, sort_keys=False, allow_unicode=True, width=1000)
+    try:
+        return yaml.dump(data, Dumper=_MetadataDumper, **options)
+    except UnicodeEncodeError:
+        return yaml.dump(data, Dumper=_PythonMetadataDumper, **options)
 
 
 def qos_to_text(profiles: Sequence[Qos]) -> str:
@@ -237,6 +249,10 @@ def write_metadata(bag_dir: Path, metadata: BagMetadata, *, fsync: bool = True) 
         os.replace(tmp, target)
     except OSError as exc:
         raise BagError(f'{target}: cannot write metadata: {exc.strerror or exc}') from None
+    except (yaml.YAMLError, UnicodeError) as exc:
+        # a value YAML cannot hold: the recorder's callers catch BagError (its writer thread
+        # would otherwise end and the queue fill up unreported)
+        raise BagError(f'{target}: cannot write metadata: {exc}') from None
 
 
 def _get(mapping: Mapping, key: str, kind: type, where: str):

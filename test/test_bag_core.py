@@ -405,6 +405,41 @@ def test_metadata_text_reads_back_equal_in_yaml_1_2(custom: dict[str, str]) -> N
     assert parse_metadata(metadata.to_text(), 'test').custom_data == custom
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet='-+_.0179eEoxbn~:', min_size=1, max_size=5))
+def test_number_like_strings_read_back_equal_in_yaml_1_2(value: str) -> None:
+    """The corner of the previous test that st.text rarely reaches: ruamel's YAML 1.2 int
+    pattern `[-+]?[0-9_]+` reads '-_1' as -1 and fails on '-_' (int('')), which PyYAML's
+    1.1 resolver writes unquoted."""
+    from ctsdr_bag.layout import BagMetadata, parse_metadata
+    text = BagMetadata(storage='mcap', custom_data={'k': value, value: 'v'}).to_text()
+    assert parse_metadata(text, 'test').custom_data == {'k': value, value: 'v'}
+
+
+@pytest.mark.parametrize('value', ['-_', '+_1', '-_0', 'caf\udce9', '\ud800 lone'])
+def test_a_bag_with_awkward_trial_data_stays_readable(tmp_path: Path, value: str) -> None:
+    """A note like '-_' made metadata.yaml unreadable (rosbags, `ctsdr bag info`; recover
+    then rebuilt it without any trial data); a lone surrogate (a non-UTF-8 path decoded
+    with surrogateescape, e.g. the source bag of `ctsdr reprocess`) made libyaml raise
+    UnicodeEncodeError out of BagWriter."""
+    from rosbags.rosbag2 import Reader
+    writer = BagWriter(tmp_path / 'b', custom_data={'ctsdr.notes': value})
+    writer.add_topic('/state', 'std_msgs/msg/String', [make_qos()])
+    writer.write('/state', 1, string_bytes('x'))
+    writer.set_custom_data(value, value)
+    writer.close()
+    assert read_metadata(tmp_path / 'b').custom_data == {'ctsdr.notes': value, value: value}
+    with Reader(tmp_path / 'b') as reader:
+        assert [c.msgcount for c in reader.connections] == [1]
+
+
+def test_metadata_yaml_cannot_hold_is_a_bag_error(tmp_path: Path) -> None:
+    """The recorder catches BagError only: a RepresenterError out of BagWriter would end
+    its writer thread or the node instead of failing the bag with a reason."""
+    with pytest.raises(BagError, match='cannot write metadata'):
+        BagWriter(tmp_path / 'b', custom_data={'ctsdr.notes': object()})  # type: ignore[dict-item]
+
+
 def test_offline_tools_import_no_rclpy() -> None:
     # reprocess and evaluate run shape_node's code through its ROS-free modules
     code = ('import sys, ctsdr_bag, ctsdr_bag.reprocess, ctsdr_bag.evaluate, ctsdr_bag.plot, '
