@@ -119,6 +119,7 @@ class BagRecorderNode(Node):
         self._served = SubscriptionServer(self, name='bag_recorder-subscriptions')
         self._intake_lock = threading.Lock()
         self._intake_max_ns = 0     # longest DDS receive -> offer() since the last report
+        self._full_takes_reported = 0
         self._discover()
         self.create_timer(float(discovery_s), self._discover)
         self.create_timer(float(diag_s), self._publish_diagnostics)
@@ -248,6 +249,9 @@ class BagRecorderNode(Node):
         with self._intake_lock:
             intake_ms, self._intake_max_ns = self._intake_max_ns / 1e6, 0
         served = self._served
+        full_takes = served.full_takes
+        new_full_takes, self._full_takes_reported = (full_takes - self._full_takes_reported,
+                                                     full_takes)
         status = DiagnosticStatus(name=f'{self.get_name()}: recording',
                                   hardware_id=str(rec.folder))
         if served.error:
@@ -265,6 +269,11 @@ class BagRecorderNode(Node):
         elif intake_ms > INTAKE_WARN_MS:
             status.level = DiagnosticStatus.WARN
             status.message = f'recording, {intake_ms:.0f} ms behind the topics'
+        elif new_full_takes:
+            # the intake delay cannot show this: what DDS kept is at most depth messages old
+            status.level = DiagnosticStatus.WARN
+            status.message = (f'recording, behind the topics: a subscription history was full '
+                              f'{new_full_takes} time(s); older messages may be lost')
         else:
             status.level, status.message = DiagnosticStatus.OK, 'recording'
         waiting = [t for t in self._topics if self.resolve_topic_name(t) not in self._recorded]
@@ -281,6 +290,7 @@ class BagRecorderNode(Node):
             'ignored while idle': str(counters.ignored_while_idle),
             'intake delay max [ms]': f'{intake_ms:.1f}',
             'callback failures': str(served.failures),
+            'history full': str(full_takes),
             'topics recorded': str(len(self._recorded)),
             'topics waiting for a publisher': ' '.join(waiting) or 'none',
         }

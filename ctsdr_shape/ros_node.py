@@ -23,7 +23,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.qos import HistoryPolicy, QoSProfile
 
 from ctsdr_shape.health import HealthReport
 
@@ -113,20 +113,26 @@ class SubscriptionServer:
     next message. Should the wait itself fail while the context is valid, the thread ends,
     says why on the log and in `error`, and the node's health goes stale. Call `stop()`
     before destroying the node.
+
+    `full_takes` counts takes that emptied a full keep-last history (depth messages or
+    more in one go): the thread was at least depth x the message period behind, and DDS
+    may have overwritten older messages before they were taken. No delay measured on the
+    messages taken can show that loss, since none of them is older than the history.
     """
 
     WAIT_S = 0.25      # a stop() also wakes the wait at once; this bounds a missed wake
 
     def __init__(self, node: Node, *, name: str) -> None:
         self._node = node
-        # (subscription, message type, callback, pass MessageInfo); replaced, never mutated,
-        # so the thread reads a consistent tuple without a lock
-        self._entries: tuple[tuple[Any, Any, Callable[..., None], bool], ...] = ()
+        # (subscription, message type, callback, pass MessageInfo, keep-last depth or 0);
+        # replaced, never mutated, so the thread reads a consistent tuple without a lock
+        self._entries: tuple[tuple[Any, Any, Callable[..., None], bool, int], ...] = ()
         self._add_lock = threading.Lock()
         self._wake = GuardCondition(None, None, node.context)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.failures = 0
+        self.full_takes = 0
         self.error = ''        # why the thread ended early; '' while it serves
 
     def add(self, msg_type: Any, topic: str, callback: Callable[..., None], qos: QoSProfile,
@@ -137,8 +143,10 @@ class SubscriptionServer:
         subscription = self._node.create_subscription(
             msg_type, topic, self._never_called, qos, raw=True,
             callback_group=_ServedByOwnThread())
+        depth = qos.depth if qos.history != HistoryPolicy.KEEP_ALL else 0
         with self._add_lock:
-            self._entries = (*self._entries, (subscription, msg_type, callback, with_info))
+            self._entries = (*self._entries,
+                             (subscription, msg_type, callback, with_info, depth))
         if not self._stop.is_set():
             self._wake.trigger()
         return subscription
@@ -198,15 +206,16 @@ class SubscriptionServer:
                 if self._stop.is_set() or not context.ok():
                     return
                 raise
-            for subscription, msg_type, callback, with_info in entries:
+            for subscription, msg_type, callback, with_info, depth in entries:
                 if ready and subscription.handle.pointer in ready:
                     if not self._take_all(subscription.handle, msg_type, callback, with_info,
-                                          context):
+                                          depth, context):
                         return
 
     def _take_all(self, handle: Any, msg_type: Any, callback: Callable[..., None],
-                  with_info: bool, context: Any) -> bool:
+                  with_info: bool, depth: int, context: Any) -> bool:
         """Every queued message of one subscription; False once the thread must end."""
+        taken_here = 0
         while not self._stop.is_set():
             try:
                 with handle:
@@ -216,7 +225,10 @@ class SubscriptionServer:
                     return False
                 raise
             if taken is None:
+                if depth and taken_here >= depth:
+                    self.full_takes += 1
                 return True
+            taken_here += 1
             try:
                 if with_info:
                     callback(taken[0], taken[1])

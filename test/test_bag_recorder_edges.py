@@ -96,3 +96,69 @@ def test_stop_service_says_when_the_bag_could_not_be_closed(tmp_path: Path) -> N
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_a_recorder_thread_behind_by_more_than_its_history_warns(tmp_path: Path) -> None:
+    """At 250 Hz a keep-last depth of 100 holds 0.4 s: a subscription thread 1 s behind loses
+    messages in DDS, and every message it does take is under 0.4 s old, so the intake delay
+    (WARN above 1 s) stayed OK with 157 of 1500 messages missing. A take that found the
+    history full is reported."""
+    import time
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from ctsdr_bag.recorder_node import BagRecorderNode
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = BagRecorderNode(context=context, parameter_overrides=[
+        Parameter('output_folder', value=str(tmp_path / 'bags')),
+        Parameter('topics', value=['behind']), Parameter('parameter_nodes', value=['none']),
+        Parameter('subscription_depth', value=20), Parameter('discovery_period_s', value=0.1)])
+    offer, calls = node.recorder.offer, []
+
+    def stalling_offer(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            time.sleep(0.5)          # 0.5 s at 200 Hz: more than the 20 kept
+        return offer(*args, **kwargs)
+
+    node.recorder.offer = stalling_offer
+    peer = rclpy.create_node('behind_publisher', context=context)
+    statuses: list = []
+    peer.create_subscription(DiagnosticArray, '/diagnostics', lambda m: statuses.extend(
+        s for s in m.status if s.name.startswith('bag_recorder')), 10)
+    pub = peer.create_publisher(String, 'behind', QoSProfile(
+        depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        deadline = time.monotonic() + 20
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        for i in range(300):
+            pub.publish(String(data=str(i)))
+            time.sleep(0.005)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(
+                s.level == DiagnosticStatus.WARN for s in statuses):
+            time.sleep(0.1)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        peer.destroy_node()
+        rclpy.shutdown(context=context)
+    assert len(calls) < 300, 'nothing was lost: the stall did not outlast the history'
+    warned = [s for s in statuses if s.level == DiagnosticStatus.WARN]
+    assert warned, [s.message for s in statuses]
+    assert 'subscription history' in warned[0].message
+    values = {v.key: v.value for v in warned[0].values}
+    assert int(values['history full']) >= 1

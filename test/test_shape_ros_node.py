@@ -207,3 +207,61 @@ def test_subscription_server_serves_subscriptions_added_before_and_after_start(r
     assert result.returncode == 0, output
     assert ("a 5 b 5 failures 1 error '' threads ['probe-subscriptions'] info True raw bytes"
             in output), output
+
+
+FULL_HISTORY_PROBE = '''
+import time
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from ctsdr_shape.ros_node import SubscriptionServer
+
+rclpy.init()
+node = rclpy.create_node('full_history_probe')
+qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+got = []
+
+def on_message(raw):
+    if not got:
+        time.sleep(1.0)              # the thread falls behind; DDS keeps only the last 10
+    got.append(raw)
+
+server = SubscriptionServer(node, name='probe-subscriptions')
+server.add(String, 'slow', on_message, qos)
+server.start()
+pub = node.create_publisher(String, 'slow', qos)
+deadline = time.monotonic() + 20
+while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    time.sleep(0.05)
+time.sleep(0.5)
+for i in range(5):                   # one at a time: never a full history
+    pub.publish(String(data=str(i)))
+    time.sleep(0.3 if i == 0 else 0.05)
+calm = server.full_takes
+time.sleep(1.0)
+for i in range(60):                  # while the callback sleeps: more than the depth
+    pub.publish(String(data=str(i)))
+got.clear()
+for i in range(60):
+    pub.publish(String(data=str(i)))
+    time.sleep(0.002)
+time.sleep(2.0)
+server.stop()
+print('calm', calm, 'full', server.full_takes, 'got', len(got))
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+
+def test_subscription_server_counts_takes_that_found_the_history_full(ros_env) -> None:
+    """A thread behind by more than keep-last depth x message period loses messages in DDS
+    before it takes them, and no delay it measures on what it does take can show that
+    (what arrives is at most depth messages old): a take that empties a full history is
+    counted, so the node can say it may have lost messages."""
+    result = subprocess.run([sys.executable, '-c', FULL_HISTORY_PROBE], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    words = next(line for line in result.stdout.splitlines() if line.startswith('calm')).split()
+    calm, full = int(words[1]), int(words[3])
+    assert calm == 0 and full >= 1, output
