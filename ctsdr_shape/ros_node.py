@@ -112,7 +112,9 @@ class SubscriptionServer:
     callback is logged (throttled) and counted in `failures`; the thread goes on with the
     next message. Should the wait itself fail while the context is valid, the thread ends,
     says why on the log and in `error`, and the node's health goes stale. Call `stop()`
-    before destroying the node.
+    before destroying the node. There is no remove(): destroying a subscription it serves
+    (`node.destroy_subscription`) while it runs ends the thread for all of them
+    (`error` = 'InvalidHandle: ...').
 
     `full_takes` counts takes that emptied a full keep-last history (depth messages or
     more in one go): the thread was at least depth x the message period behind, and DDS
