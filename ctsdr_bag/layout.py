@@ -78,12 +78,6 @@ class _MetadataDumper(getattr(yaml, 'CSafeDumper', yaml.SafeDumper)):  # type: i
     pass
 
 
-class _PythonMetadataDumper(yaml.SafeDumper):
-    """For text libyaml cannot take: it gets UTF-8, and a lone surrogate (a non-UTF-8 file
-    name decoded with surrogateescape) has none; PyYAML's Python emitter writes it as a
-    \\uXXXX escape, which YAML 1.2 readers read back to the same string."""
-
-
 def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
     if _YAML12_NOT_STR.fullmatch(value):
         return dumper.represent_scalar('tag:yaml.org,2002:str', value, style="'")
@@ -91,16 +85,30 @@ def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
 
 
 _MetadataDumper.add_representer(str, _represent_str)
-_PythonMetadataDumper.add_representer(str, _represent_str)
+
+
+def _without_surrogates(data: object) -> object:
+    """Lone surrogates (a non-UTF-8 file name decoded with surrogateescape, e.g. the source
+    bag of `ctsdr reprocess`) as backslash text ('\\udce9'): libyaml takes UTF-8 only, and a
+    YAML escape of one ("\\uDCE9", what ruamel wrote) makes yaml-cpp, so rosbag2, refuse the
+    whole file ('invalid unicode')."""
+    if isinstance(data, str):
+        return data.encode('utf-8', 'backslashreplace').decode('utf-8')
+    if isinstance(data, dict):
+        return {_without_surrogates(k): _without_surrogates(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_without_surrogates(v) for v in data]
+    return data
 
 
 def dump_yaml(data: object) -> str:
-    """Block-style YAML of plain data, in dict order, that YAML 1.2 readers read back equal."""
+    """Block-style YAML of plain data, in dict order, that YAML 1.2 readers read back equal
+    (a string with a lone surrogate comes back with it as backslash text)."""
     options = dict(default_flow_style=False, sort_keys=False, allow_unicode=True, width=1000)
     try:
         return yaml.dump(data, Dumper=_MetadataDumper, **options)
     except UnicodeEncodeError:
-        return yaml.dump(data, Dumper=_PythonMetadataDumper, **options)
+        return yaml.dump(_without_surrogates(data), Dumper=_MetadataDumper, **options)
 
 
 def qos_to_text(profiles: Sequence[Qos]) -> str:

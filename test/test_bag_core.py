@@ -421,14 +421,17 @@ def test_a_bag_with_awkward_trial_data_stays_readable(tmp_path: Path, value: str
     """A note like '-_' made metadata.yaml unreadable (rosbags, `ctsdr bag info`; recover
     then rebuilt it without any trial data); a lone surrogate (a non-UTF-8 path decoded
     with surrogateescape, e.g. the source bag of `ctsdr reprocess`) made libyaml raise
-    UnicodeEncodeError out of BagWriter."""
+    UnicodeEncodeError out of BagWriter. It is kept as backslash text: a YAML escape of a
+    surrogate is an error in yaml-cpp (rosbag2's parser: 'invalid unicode')."""
     from rosbags.rosbag2 import Reader
     writer = BagWriter(tmp_path / 'b', custom_data={'ctsdr.notes': value})
     writer.add_topic('/state', 'std_msgs/msg/String', [make_qos()])
     writer.write('/state', 1, string_bytes('x'))
     writer.set_custom_data(value, value)
     writer.close()
-    assert read_metadata(tmp_path / 'b').custom_data == {'ctsdr.notes': value, value: value}
+    # no surrogate comes back: the file holds no "\\uDCE9" escape that yaml-cpp refuses
+    kept = value.encode('utf-8', 'backslashreplace').decode('utf-8')
+    assert read_metadata(tmp_path / 'b').custom_data == {'ctsdr.notes': kept, kept: kept}
     with Reader(tmp_path / 'b') as reader:
         assert [c.msgcount for c in reader.connections] == [1]
 
