@@ -57,6 +57,15 @@ def bag_name(trial_id: str, now_s: float) -> str:
     return f'{safe}_{stamp}' if safe else f'ctsdr_{stamp}'
 
 
+def _failure_text(exc: Exception) -> str:
+    """The writer thread's reason for FAILED. Anything but a BagError is a bug, named with
+    its type: it fails the bag like a write error (reported, later messages counted as
+    `write_failed`) instead of ending the thread while the queue fills unreported."""
+    if isinstance(exc, BagError):
+        return str(exc)
+    return f'unexpected {type(exc).__name__} in the writer: {exc}'
+
+
 class Recorder:
     """Thread-safe: `offer` from any callback, `start`/`stop`/`split` from services."""
 
@@ -226,17 +235,17 @@ class Recorder:
                 try:
                     writer.write(item.topic, item.log_time_ns, item.data,
                                  publish_time_ns=item.publish_time_ns)
-                except BagError as exc:
+                except Exception as exc:  # noqa: BLE001 - BagError, or a bug: both FAILED
                     with self._lock:
                         self.counters.dropped['write_failed'] += len(items) - index
-                    self._fail_locked(str(exc))
+                    self._fail_locked(_failure_text(exc))
                     return
                 with self._lock:
                     self.counters.written[item.topic] += 1
             try:
                 writer.flush_if_due()
-            except BagError as exc:
-                self._fail_locked(str(exc))
+            except Exception as exc:  # noqa: BLE001 - as above
+                self._fail_locked(_failure_text(exc))
 
     def _drain(self) -> None:
         items = self._take(0.0)
@@ -256,8 +265,8 @@ class Recorder:
                     if self._writer is not None:
                         try:
                             self._writer.flush_if_due()
-                        except BagError as exc:
-                            self._fail_locked(str(exc))
+                        except Exception as exc:  # noqa: BLE001 - as in _write
+                            self._fail_locked(_failure_text(exc))
             with self._lock:
                 if self._stop_thread and not self._queue:
                     return

@@ -162,3 +162,40 @@ def test_a_recorder_thread_behind_by_more_than_its_history_warns(tmp_path: Path)
     assert 'subscription history' in warned[0].message
     values = {v.key: v.value for v in warned[0].values}
     assert int(values['history full']) >= 1
+
+
+def test_an_unexpected_error_in_the_writer_fails_the_bag_and_the_thread_goes_on(
+        tmp_path: Path) -> None:
+    """A bug in the writer (anything but BagError) used to end the writer thread silently:
+    state stayed `recording` while the queue filled. It now fails the bag as a write error
+    does: FAILED with the reason, later messages counted as dropped, a new start works."""
+    import time
+
+    recorder = Recorder(tmp_path)
+    try:
+        recorder.add_topic('/trial_events', 'std_msgs/msg/String', [make_qos()])
+        recorder.start({'ctsdr.trial_id': 'bug'})
+        writer = recorder._writer
+        assert writer is not None
+
+        def broken(*_args, **_kwargs) -> None:
+            raise RuntimeError('injected bug')
+        writer.write = broken                        # type: ignore[method-assign]
+        recorder.offer('/trial_events', STRING_CDR, 1_000_000_000)
+        deadline = time.monotonic() + 10.0
+        while recorder.state is not RecorderState.FAILED and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert recorder.state is RecorderState.FAILED
+        assert recorder.error == 'unexpected RuntimeError in the writer: injected bug'
+        assert recorder.counters.dropped['write_failed'] == 1
+        recorder.offer('/trial_events', STRING_CDR, 2_000_000_000)
+        assert recorder.counters.dropped['write_failed'] == 2
+        assert recorder._thread.is_alive()
+        recorder.start({'ctsdr.trial_id': 'after'})
+        recorder.offer('/trial_events', STRING_CDR, 3_000_000_000)
+        bag = recorder.stop()
+        assert recorder.state is RecorderState.IDLE and bag is not None
+    finally:
+        recorder.close()
+    with AnyReader([bag]) as reader:
+        assert reader.message_count == 1
