@@ -94,11 +94,20 @@ class Recorder:
 
     # -- control ----------------------------------------------------------------------------
     def start(self, custom_data: Mapping[str, str], *, name: str | None = None) -> Path:
-        """Open a new bag (stopping one in progress first). Raises BagError."""
-        self.stop()
+        """Open a new bag (closing one in progress first). Raises BagError.
+
+        A switch from one bag to the next keeps recording: what was queued before the call
+        goes into the old bag, what arrives while it switches into the new one."""
         trial = custom_data.get('ctsdr.trial_id', '')
-        bag_dir = self.folder / (name or self._free_name(bag_name(trial, time.time())))
         with self._write_lock:
+            with self._lock:
+                switching = self.state is RecorderState.RECORDING
+            if switching:
+                self._write_locked(self._take_now())
+                old, self._writer = self._writer, None   # offers keep queuing meanwhile
+                if old is not None:
+                    self._close_writer(old)
+            bag_dir = self.folder / (name or self._free_name(bag_name(trial, time.time())))
             try:
                 writer = BagWriter(bag_dir, custom_data=custom_data, options=self.options)
             except BagError as exc:
@@ -112,9 +121,9 @@ class Recorder:
                 self._fail_locked(str(exc))
                 raise
             self._writer = writer
-        with self._lock:
-            self.state, self.error, self.bag_dir = RecorderState.RECORDING, '', bag_dir
-            self.bags.append(bag_dir)
+            with self._lock:
+                self.state, self.error, self.bag_dir = RecorderState.RECORDING, '', bag_dir
+                self.bags.append(bag_dir)
         self._log(f'recording to {bag_dir}')
         return bag_dir
 
@@ -127,33 +136,38 @@ class Recorder:
             name = f'{base}_{n}'
         return name
 
+    def _close_writer(self, writer: BagWriter) -> bool:
+        """Caller holds _write_lock. Summary + metadata; False (and FAILED) when that fails."""
+        try:
+            writer.close()
+        except BagError as exc:
+            # we hold _write_lock: _fail() would take it again and hang ~/stop forever
+            self._fail_locked(str(exc))
+            writer.abandon()
+            return False
+        self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')
+        return True
+
     def stop(self) -> Path | None:
         """Write what is queued, close the bag (summary + metadata). Returns the bag or None.
 
         A failed close leaves the state FAILED with the reason in `error`."""
-        with self._lock:
-            if self.state is not RecorderState.RECORDING:
-                return None
-            self.state = RecorderState.IDLE
-        self._drain()
         with self._write_lock:
+            with self._lock:
+                if self.state is not RecorderState.RECORDING:
+                    return None
+                self.state = RecorderState.IDLE
+            self._write_locked(self._take_now())
             writer, self._writer = self._writer, None
             if writer is None:
                 return None
-            try:
-                writer.close()
-            except BagError as exc:
-                # we hold _write_lock: _fail() would take it again and hang ~/stop forever
-                self._fail_locked(str(exc))
-                writer.abandon()
-                return writer.bag_dir
-        self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')
-        return writer.bag_dir
+            self._close_writer(writer)
+            return writer.bag_dir
 
     def split(self) -> Path:
         """Continue the bag in its next storage file (e.g. per insertion step)."""
-        self._drain()
         with self._write_lock:
+            self._write_locked(self._take_now())
             if self._writer is None:
                 raise BagError('not recording; nothing to split')
             try:
@@ -215,58 +229,55 @@ class Recorder:
     def queue_bytes(self) -> int:
         return self._queue_bytes
 
-    def _take(self, timeout_s: float) -> list[_Item]:
+    def _wait_for_items(self, timeout_s: float) -> None:
         with self._lock:
             if not self._queue and not self._stop_thread:
                 self._wake.wait(timeout_s)
+
+    def _take_now(self) -> list[_Item]:
+        """Everything queued. Taken only under _write_lock, so that stop(), start() and
+        split() (which hold it) write every message offered before them, and the writer
+        thread never holds messages outside the lock while a bag closes."""
+        with self._lock:
             items = list(self._queue)
             self._queue.clear()
             self._queue_bytes = 0
             return items
 
-    def _write(self, items: list[_Item]) -> None:
-        with self._write_lock:
-            writer = self._writer
-            if writer is None:
-                with self._lock:
-                    self.counters.dropped['not_recording'] += len(items)
-                return
-            for index, item in enumerate(items):
-                try:
-                    writer.write(item.topic, item.log_time_ns, item.data,
-                                 publish_time_ns=item.publish_time_ns)
-                except Exception as exc:  # noqa: BLE001 - BagError, or a bug: both FAILED
-                    with self._lock:
-                        self.counters.dropped['write_failed'] += len(items) - index
-                    self._fail_locked(_failure_text(exc))
-                    return
-                with self._lock:
-                    self.counters.written[item.topic] += 1
+    def _write_locked(self, items: list[_Item]) -> None:
+        """Caller holds _write_lock."""
+        if not items:
+            return
+        writer = self._writer
+        if writer is None:
+            with self._lock:
+                self.counters.dropped['not_recording'] += len(items)
+            return
+        for index, item in enumerate(items):
             try:
-                writer.flush_if_due()
-            except Exception as exc:  # noqa: BLE001 - as above
+                writer.write(item.topic, item.log_time_ns, item.data,
+                             publish_time_ns=item.publish_time_ns)
+            except Exception as exc:  # noqa: BLE001 - BagError, or a bug: both FAILED
+                with self._lock:
+                    self.counters.dropped['write_failed'] += len(items) - index
                 self._fail_locked(_failure_text(exc))
-
-    def _drain(self) -> None:
-        items = self._take(0.0)
-        if items:
-            self._write(items)
+                return
+            with self._lock:
+                self.counters.written[item.topic] += 1
 
     def _run(self) -> None:
         # Wake at least every half flush period so an idle topic's last chunk still reaches
         # the disk in time.
         period = self.options.flush_period_s / 2
         while True:
-            items = self._take(period)
-            if items:
-                self._write(items)
-            else:
-                with self._write_lock:
-                    if self._writer is not None:
-                        try:
-                            self._writer.flush_if_due()
-                        except Exception as exc:  # noqa: BLE001 - as in _write
-                            self._fail_locked(_failure_text(exc))
+            self._wait_for_items(period)
+            with self._write_lock:
+                self._write_locked(self._take_now())
+                if self._writer is not None:
+                    try:
+                        self._writer.flush_if_due()
+                    except Exception as exc:  # noqa: BLE001 - as in _write_locked
+                        self._fail_locked(_failure_text(exc))
             with self._lock:
                 if self._stop_thread and not self._queue:
                     return

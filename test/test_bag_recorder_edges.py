@@ -199,3 +199,45 @@ def test_an_unexpected_error_in_the_writer_fails_the_bag_and_the_thread_goes_on(
         recorder.close()
     with AnyReader([bag]) as reader:
         assert reader.message_count == 1
+
+
+def test_a_start_while_recording_switches_bags_without_losing_a_message(tmp_path: Path) -> None:
+    """`~/start` while a bag is open (autostart, then the trial's own start): the recorder
+    used to go idle while it closed the old bag and opened the next, and every message in
+    that window was `ignored while idle` (review: 55 of 800 at 200 Hz over two switches).
+    Now each message offered is in exactly one of the bags."""
+    import time
+
+    recorder = Recorder(tmp_path)
+    offered = 0
+    done = threading.Event()
+
+    def publish() -> None:
+        nonlocal offered
+        while not done.is_set():
+            offered += 1
+            recorder.offer('/trial_events', STRING_CDR, offered * 1_000_000)
+            time.sleep(0.0005)      # ~2 kHz: the switches happen between messages
+
+    try:
+        recorder.add_topic('/trial_events', 'std_msgs/msg/String', [make_qos()])
+        bags = [recorder.start({'ctsdr.trial_id': 'switch'})]
+        thread = threading.Thread(target=publish)
+        thread.start()
+        try:
+            for _ in range(3):
+                time.sleep(0.1)
+                bags.append(recorder.start({'ctsdr.trial_id': 'switch'}))
+        finally:
+            done.set()
+            thread.join()
+        assert recorder.stop() == bags[-1]
+    finally:
+        recorder.close()
+    assert recorder.counters.ignored_while_idle == 0
+    assert sum(recorder.counters.dropped.values()) == 0, recorder.counters.dropped
+    stamps: list[int] = []
+    for bag in bags:
+        with AnyReader([bag]) as reader:
+            stamps += [timestamp for _, timestamp, _ in reader.messages()]
+    assert offered > 0 and sorted(stamps) == [n * 1_000_000 for n in range(1, offered + 1)]
