@@ -120,6 +120,11 @@ def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) 
             assert 0.3 <= stopped['escalated_after_s'] < 2.5
     finally:
         executor.shutdown()
+        # rclpy 7.1.6's Executor.shutdown does not wait for callbacks in flight (it checks
+        # `_is_shutdown` right after setting it): the late stop (3 s) or a timer still in
+        # the pool would answer into destroyed nodes ("The following exception was never
+        # retrieved: cannot use Destroyable ...", printed at the end of every suite run).
+        executor._executor.shutdown(wait=True)
         node.destroy_node()
         drive.node.destroy_node()
 
