@@ -50,7 +50,13 @@ TIME_SCALE = 3.0            # stage at 4.5 mm/s: a 10 mm step is 2.2 s of motion
 # the loaded box: docs/bringup.md, "Inter-shape gaps", has the figures
 SHAPE_TIMEOUT_S = 0.5
 DRILL_STOP_BOUND_S = 1.5    # generous pass/fail bound; the measured figure is printed
-WATCHDOG_MS = 1000          # the device's comm watchdog on this rig (config: 250 ms)
+# The device's comm watchdog on this rig (config: 250 ms; the firmware's stop on it is
+# proven under simavr with the shipped value). A clean-clone CI run on 2026-12-15 starved
+# drive_node of the CPU for ~1.1-1.6 s while bringup restarted the killed shape_node: no
+# heartbeat, no ~/stop answer, and at 1000 ms the device tripped COMM_WATCHDOG mid-test
+# (drive_node.log: last traffic <= 795.26, supervisor's stop unanswered at 796.12, trip at
+# 796.26). 3 s rides such a stall out; the link-cut test's bound scales with it.
+WATCHDOG_MS = 3000
 
 
 def fault_protocol(on_trip: str = 'abort') -> Protocol:
@@ -193,8 +199,8 @@ def harness(tmp_path_factory) -> Iterator[Harness]:
                  f'drive_node.max_speed_mps={SIM_MAX_SPEED_MPS}',
                  f'sim_arm.max_speed_mps={SIM_MAX_SPEED_MPS}',
                  f'supervisor.shape_timeout_s={SHAPE_TIMEOUT_S}',
-                 # the loaded box starves sim_stage or drive_node for > 0.4 s at times: the
-                 # host would call the link lost, the device its host (as test_tools_supervisor)
+                 # the loaded box starves sim_stage or drive_node for > 1 s at times: the
+                 # host would call the link lost, the device its host (WATCHDOG_MS above)
                  f'drive_node.watchdog_ms={WATCHDOG_MS}', 'drive_node.reply_timeout_s=0.3']
     with Rig('sim', log_dir=out / 'logs', overrides=overrides, env=env,
              log=messages.append) as rig:
