@@ -62,7 +62,7 @@ def _yaml() -> YAML:
 
 # metadata.yaml is written with PyYAML's libyaml emitter: ruamel's pure-Python one took
 # 68-78 ms for a 24 KB trial metadata (custom data holds every node's parameters), once a
-# second while recording and once per topic added; libyaml takes ~8 ms. PyYAML's resolver
+# second while recording and once per topic added; libyaml takes ~5 ms. PyYAML's resolver
 # is YAML 1.1, the readers (ruamel here, yaml-cpp in rosbag2) are YAML 1.2: a plain string
 # that 1.2 reads as something else ('1e3', '0o17', '1_000') is quoted. ruamel's 1.2 int
 # pattern is `[-+]?[0-9_]+`: after a sign, underscores alone count ('-_1' is -1, '-_' fails

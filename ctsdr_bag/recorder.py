@@ -136,17 +136,16 @@ class Recorder:
             name = f'{base}_{n}'
         return name
 
-    def _close_writer(self, writer: BagWriter) -> bool:
-        """Caller holds _write_lock. Summary + metadata; False (and FAILED) when that fails."""
+    def _close_writer(self, writer: BagWriter) -> None:
+        """Caller holds _write_lock. Summary + metadata; FAILED when that fails."""
         try:
             writer.close()
         except BagError as exc:
             # we hold _write_lock: _fail() would take it again and hang ~/stop forever
             self._fail_locked(str(exc))
             writer.abandon()
-            return False
+            return
         self._log(f'closed {writer.bag_dir} ({writer.message_count} messages)')
-        return True
 
     def stop(self) -> Path | None:
         """Write what is queued, close the bag (summary + metadata). Returns the bag or None.

@@ -112,8 +112,9 @@ class BagRecorderNode(Node):
         self.create_service(Trigger, '~/split', self._on_split)
         self._last_error_logged = ''
         self._window = (time.monotonic(), 0)
-        # Subscriptions are served by a thread of their own, not the executor (rclpy's
-        # executor cost ~2 ms of CPU per message here with 22 subscriptions: docs/bags.md);
+        # Subscriptions are served by a thread of their own, not the executor (on the
+        # executor, with 22 subscriptions and the metadata writes, the recorder spent
+        # ~1.8 ms of CPU per message in the simulated rig: docs/bags.md);
         # callbacks only offer() bytes, and timers, services and parameter replies stay on
         # the executor.
         self._served = SubscriptionServer(self, name='bag_recorder-subscriptions')

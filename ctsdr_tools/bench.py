@@ -293,18 +293,19 @@ def _end_to_end_row(gauges: int, runs: list[tuple[Phase, Phase]]) -> dict:
     and ranges. The goal's verdict is read on the median: a 30 s phase holds 937 frames, so
     its p99 is the tenth-slowest frame, and one run moves it by 2x on a shared machine."""
     floor, mine = runs[0]
-    p99_ratios = [c.percentiles()['p99_ms'] / f.percentiles()['p99_ms'] for f, c in runs]
-    p50_ratios = [c.percentiles()['p50_ms'] / f.percentiles()['p50_ms'] for f, c in runs]
+    stats = [(f.percentiles(), c.percentiles()) for f, c in runs]
+    p99_ratios = [c['p99_ms'] / f['p99_ms'] for f, c in stats]
+    p50_ratios = [c['p50_ms'] / f['p50_ms'] for f, c in stats]
     return {
-        'gauges': gauges, 'rate_hz': 31.25, 'chain': mine.percentiles(),
-        'floor': floor.percentiles(), 'chain_lost': mine.lost, 'floor_lost': floor.lost,
+        'gauges': gauges, 'rate_hz': 31.25, 'chain': stats[0][1], 'floor': stats[0][0],
+        'chain_lost': mine.lost, 'floor_lost': floor.lost,
         'sent': mine.sent, 'goal_ratio': CHAIN_GOALS[gauges],
         'peer_late_p99_ms': {'chain': mine.peer_late_p99_ms(),
                              'floor': floor.peer_late_p99_ms()},
         'cpu_share': {**mine.cpu_share, **floor.cpu_share},
-        'runs': [{'chain': c.percentiles(), 'floor': f.percentiles(), 'p99_ratio': r99,
-                  'p50_ratio': r50, 'chain_lost': c.lost, 'floor_lost': f.lost}
-                 for (f, c), r99, r50 in zip(runs, p99_ratios, p50_ratios)],
+        'runs': [{'chain': cs, 'floor': fs, 'p99_ratio': r99, 'p50_ratio': r50,
+                  'chain_lost': c.lost, 'floor_lost': f.lost}
+                 for (f, c), (fs, cs), r99, r50 in zip(runs, stats, p99_ratios, p50_ratios)],
         'p99_ratio_median': float(np.median(p99_ratios)),
         'p99_ratio_range': [min(p99_ratios), max(p99_ratios)],
         'p50_ratio_median': float(np.median(p50_ratios))}
