@@ -81,7 +81,12 @@ def test_packed_chunk_indexes_write_the_same_file(compression: CompressionType) 
 @pytest.mark.parametrize('pinned', [False, True])
 def test_large_buffers_stay_mapped_after_a_bigger_one_was_freed(pinned: bool) -> None:
     """glibc raises its mmap threshold to any freed mapped block, so a 310 KiB message then
-    comes from the heap (and its hole stays there); pinned at start, it keeps its own mapping."""
+    comes from the heap (and its hole stays there); pinned at start, it keeps its own mapping.
+
+    glibc serves even a large block from a free heap block that fits, and what the interpreter
+    left free in the heap differs from run to run (CI once had a free block over 310 KiB), so
+    the block asked for is larger than all the heap's free space: then only the threshold
+    decides."""
     script = textwrap.dedent(f'''
         import ctypes
         from ctsdr_bag.native_memory import keep_large_buffers_mapped
@@ -94,9 +99,11 @@ def test_large_buffers_stay_mapped_after_a_bigger_one_was_freed(pinned: bool) ->
         if {pinned}:
             assert keep_large_buffers_mapped()
         chunk = bytearray(8 << 20); del chunk    # a freed 8 MiB chunk buffer
-        before = libc.mallinfo2().hblks
-        message = bytearray(310 * 1024)
-        print(libc.mallinfo2().hblks - before)
+        info = libc.mallinfo2()
+        size = max(310 * 1024, info.fordblks + (256 << 10))
+        assert size < 8 << 20, size     # under the raised threshold, so the test can fail
+        message = bytearray(size)
+        print(libc.mallinfo2().hblks - info.hblks)
     ''')
     out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                          timeout=60, check=True).stdout.split()
