@@ -290,6 +290,9 @@ class OdisiNode(Node):
                 'garbage bytes': stats.leading_garbage_bytes + s.framer.stats.overflow_bytes,
                 'buffered bytes': s.framer.buffered_bytes,
                 'last drop': stats.last_drop or 'none',
+                # same records either way; the general decoder is ~3x slower at 25,800 gauges
+                'fast path': 'on' if s.fast_path else 'off (pysimdjson not installed)',
+                'fast path declined': stats.fast_path_declined,
             }
             for reason, count in sorted(stats.drops.items()):
                 values[f'drop {reason}'] = count

@@ -222,13 +222,34 @@ def decode_message(json_text: bytes, *, received_ns: int, loads: JsonLoads | Non
     `loads=None` (the default) tries the fast measurement path, then orjson. A given
     `loads` (the benchmark passes the stdlib's) decodes every message with it alone.
     """
+    return decode_with_path(json_text, received_ns=received_ns, loads=loads,
+                            honor_time_zone=honor_time_zone)[0]
+
+
+def fast_path_available() -> bool:
+    """Whether `decode_message(loads=None)` can take the fast measurement path at all."""
+    return simdjson is not None
+
+
+def decode_with_path(json_text: bytes, *, received_ns: int, loads: JsonLoads | None = None,
+                     honor_time_zone: bool = False) -> tuple[Message, bool]:
+    """`decode_message`, and whether the fast path gave the record (False: orjson did).
+
+    The answer is the same either way; the path only costs time (about 3x at 25,800
+    gauges), so a session counts measurements the fast path declined.
+    """
     if loads is None:
         if simdjson is not None and type(json_text) is bytes:
             fast = fast_measurement(json_text, received_ns=received_ns,
                                     honor_time_zone=honor_time_zone)
             if fast is not None:
-                return fast
+                return fast, True
         loads = orjson.loads
+    return _decode_general(json_text, received_ns, loads, honor_time_zone), False
+
+
+def _decode_general(json_text: bytes, received_ns: int, loads: JsonLoads,
+                    honor_time_zone: bool) -> Message:
     try:
         doc = loads(json_text)
     except (ValueError, TypeError, RecursionError) as exc:  # orjson.JSONDecodeError is ValueError

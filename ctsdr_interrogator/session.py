@@ -34,7 +34,8 @@ from ctsdr_interrogator.errors import InterrogatorError
 from ctsdr_interrogator.framer import DEFAULT_MAX_BUFFER_BYTES, Framer, split_frame
 from ctsdr_interrogator.protocol import (Acknowledgement, DecodeError, DropReason, JsonLoads,
                                          Measurement, Metadata, SensorConfig, SystemStatus, Tare,
-                                         UINT32_MODULUS, decode_message)
+                                         UINT32_MODULUS, decode_with_path,
+                                         fast_path_available)
 from ctsdr_shape.strain import StrainFrame, position_order
 
 
@@ -179,6 +180,8 @@ class SessionStats:
     parse_times_s: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=512))
     last_drop: str = ''      # '<reason>: <detail>' of the latest drop that had a detail
+    # measurements the fast path could not vouch for (decoded by orjson: same record, slower)
+    fast_path_declined: int = 0
 
     def drop(self, reason: DropReason, detail: str = '') -> None:
         self.drops[reason.value] += 1
@@ -228,6 +231,8 @@ class OdisiSession:
         self.framer = Framer(max_buffer_bytes=self.config.max_buffer_bytes)
         self.format = FrameFormat(self.config.checksum_variant, self.config.checksum_coverage)
         self.stats = SessionStats()
+        #: measurements try the fast path (pysimdjson installed, no `loads` given)
+        self.fast_path = self.config.loads is None and fast_path_available()
         self.state = LinkState.DISCONNECTED
         self.metadata: Metadata | None = None
         self.product = ''
@@ -297,10 +302,13 @@ class OdisiSession:
                     self.stats.drop(DropReason.CHECKSUM)
                     return []
         try:
-            message = decode_message(parts.json_text, received_ns=now, loads=self.config.loads,
-                                     honor_time_zone=self.config.honor_time_zone)
+            message, fast = decode_with_path(parts.json_text, received_ns=now,
+                                             loads=self.config.loads,
+                                             honor_time_zone=self.config.honor_time_zone)
             self.stats.messages[type(message).__name__.lower()] += 1
             if isinstance(message, Measurement):
+                if not fast and self.fast_path:
+                    self.stats.fast_path_declined += 1
                 events = self._measurement(message)
                 self.stats.parse_times_s.append(time.perf_counter() - started)
                 return events

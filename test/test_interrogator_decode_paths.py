@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from ctsdr_interrogator import protocol
 from ctsdr_interrogator.bench import make_stream
+from ctsdr_interrogator.checksum import FrameFormat
 from ctsdr_interrogator.encoding import Instrument, measurement_document
 from ctsdr_interrogator.protocol import DecodeError, Measurement, decode_message, fast_measurement
 from ctsdr_interrogator.session import OdisiSession, SessionConfig, StrainEvent
@@ -323,3 +324,20 @@ def test_large_messages_decode_alike(change):
     text = texts_of(make_stream(2000, 1)[1])[0]
     assert len(text) > protocol._NUMPY_SEARCH_BYTES and b'null' in text
     agree(change(text))
+
+
+def test_the_session_counts_measurements_the_fast_path_declined():
+    """The same record either way, but ~3x slower: /diagnostics says how many went slow."""
+    meta, frames = make_stream(70, 3)
+    declined = measurement_text([1.5] * 70)
+    declined = declined[:-1] + b',"channel":1}'          # a duplicate key: orjson decides
+    assert fast_measurement(declined, received_ns=7) is None
+    assert isinstance(decode_message(declined, received_ns=7), Measurement)
+    for config, fast_path, expected in ((SessionConfig(), True, 1),
+                                        (SessionConfig(loads=orjson.loads), False, 0)):
+        session = OdisiSession(config)
+        assert session.fast_path is fast_path
+        session.on_connect()
+        events = session.feed(meta + b''.join(frames) + FrameFormat().encode(declined), 1)
+        assert len([e for e in events if isinstance(e, StrainEvent)]) == 4
+        assert session.stats.fast_path_declined == expected
