@@ -15,6 +15,7 @@ reprocess: frames per second of `ctsdr reprocess` at 460 and 25,800 gauges.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import shutil
@@ -39,9 +40,17 @@ def _frame(gauges: int, stamp_ns: int) -> StrainFrame:
                               strain_ue=strain)
 
 
-def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> dict:
+def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float, *,
+                 depth: int = 100, drain_timeout_s: float = 20.0) -> dict:
+    """Publish `streams` for `seconds`, then wait until the recorder has taken all of it
+    (its /diagnostics `received`, at most `drain_timeout_s`) before SIGINT, so what is
+    missing from the bag was lost, not cut off. `depth` is the keep-last depth of the
+    publishers and of the recorder's subscriptions (the recorder's default, 100, is what
+    the bench measures; the suite's pass/fail test may pass a deeper one)."""
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import serialize_message
 
@@ -49,11 +58,22 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
     context = Context()
     rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
     node = rclpy.create_node('bench_publisher', context=context)
-    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
     pubs = [(node.create_publisher(cls, topic, qos), serialize_message(msg), rate, topic)
             for topic, cls, msg, rate in streams]
+    # The recorder's reports, in arrival order; deep, as it is not spun while publishing and
+    # this bench's own synthetic /diagnostics arrive on it too (a lost report would make the
+    # drain check below stop early).
+    reports: list[dict[str, str]] = []
+    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: reports.extend(
+        {kv.key: kv.value for kv in s.values} for s in m.status
+        if s.name.startswith('bag_recorder')), QoSProfile(
+            depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
     proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_bag.recorder_node', '--ros-args',
                              '-p', f'output_folder:={folder}', '-p', 'discovery_period_s:=0.2',
+                             '-p', f'subscription_depth:={depth}',
                              '-p', "parameter_nodes:=['none']"], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -62,6 +82,11 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
                                                        pubs):
             time.sleep(0.05)
         time.sleep(1.0)
+        # a report from before the first message: the drain check below counts from it
+        deadline = time.monotonic() + 5.0
+        while not reports and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        base_n, base_received = len(reports) - 1, int(reports[-1]['received']) if reports else 0
         sent = {topic: 0 for *_, topic in pubs}
         cpu_start = _cpu_s(proc.pid)
         start = time.monotonic()
@@ -77,10 +102,22 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
             next_due[index] += 1.0 / rate
         elapsed = time.monotonic() - start
         cpu_share = (_cpu_s(proc.pid) - cpu_start) / elapsed
-        time.sleep(2.0)
+        total = sum(sent.values())
+
+        def drained() -> bool:
+            # `received` also counts the recorder's own reports (it records /diagnostics):
+            # since the base report it has taken at most one per report published since
+            return any(int(r['received']) - base_received - (n - base_n) >= total
+                       for n, r in enumerate(reports) if n > base_n)
+        drain_start = time.monotonic()
+        while not drained() and time.monotonic() < drain_start + drain_timeout_s:
+            executor.spin_once(timeout_sec=0.1)
+        drain_s = time.monotonic() - drain_start if drained() else math.inf
+        # what was taken is in the queue; SIGINT closes the bag after writing all of it
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(30)
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     bag = next(p for p in folder.iterdir() if p.is_dir())
@@ -102,7 +139,7 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float) -> 
                 got[name] += 1
     shutil.rmtree(folder)
     return {'sent': sent, 'got': got, 'elapsed': elapsed, 'diag': diag_values,
-            'cpu_share': cpu_share}
+            'cpu_share': cpu_share, 'drain_s': drain_s}
 
 
 def _cpu_s(pid: int) -> float:
