@@ -162,15 +162,20 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
     events_pub = node.create_publisher(String, '/trial_events', events_qos)
     base = {'trial_id': 'rec-1', 'protocol': 'test', 'tube': 'R39', 'repeat': 1}
     seq = iter(range(1, 100))
+    published = [0]     # messages on the recorded topics, to wait for the recorder to take
 
     def emit(kind: str, **fields) -> None:
+        published[0] += 1
         events_pub.publish(String(data=json.dumps({'event': kind, 'seq': next(seq),
                                                    'time': time.time(), **base, **fields})))
 
     # before the recorder exists, as the runner does: transient local hands it over
     emit('trial_start', time_scale=1.0, phantom='', radius_m=0.039, drilled_radius_m=None)
+    # only the peer's topics: the recorder's /diagnostics `received` then counts exactly
+    # what the peer published (with the default topics it also counts its own reports)
     proc = start_recorder(ros_env, tmp_path / 'bags', log=tmp_path / 'recorder.log',
-                          extra={'trial_id': 'rec-1', 'tube': 'R39'})
+                          extra={'trial_id': 'rec-1', 'tube': 'R39',
+                                 'topics': "['strain', 'joint_states', '/trial_events']"})
     sensing = model(0.039, sensitivity=0.9)
     sent_per_step = []
     try:
@@ -183,6 +188,7 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
             for _ in range(15):                     # the stage arrives and stands
                 joint_pub.publish(JointState(name=['ctsdr_insertion'], position=[q],
                                              velocity=[0.0]))
+                published[0] += 1
                 time.sleep(0.02)
             start_ns = time.time_ns()
             frames = 0
@@ -193,6 +199,7 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
                 strain_pub.publish(frame_to_msg(StrainFrame.create(
                     stamp_ns=time.time_ns(), frame_id='ctsdr_fiber_ch1',
                     s_m=sensing.positions_m, strain_ue=strain)))
+                published[0] += 2
                 frames += 1
                 time.sleep(0.03)
             end_ns = time.time_ns()
@@ -202,7 +209,16 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
                  live={'tip_error_m': None, 'shape_error_m': None, 'frames': 0})
             executor.spin_once(timeout_sec=0.0)
         emit('trial_end', snapshots=3)
-        time.sleep(1.0)                            # the recorder writes what it got
+        # the recorder has taken all of it before SIGINT (which writes what it took): a
+        # lagging one would otherwise miss the last frames or trial_end
+        from diagnostic_msgs.msg import DiagnosticArray
+        reports: list[int] = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: reports.extend(
+            int({kv.key: kv.value for kv in s.values}['received']) for s in m.status
+            if s.name.startswith('bag_recorder')), 10)
+        assert wait_for(lambda: any(r >= published[0] for r in reports), 20.0,
+                        spin=lambda t: executor.spin_once(timeout_sec=t)), \
+            (published[0], reports)
     finally:
         assert stop(proc) == 0, (tmp_path / 'recorder.log').read_text()
         node.destroy_node()
