@@ -48,9 +48,17 @@ def by_stamp(messages: list[tuple[int, bytes]]) -> dict[int, bytes]:
     return {header_stamp_ns(raw): raw for _, raw in messages}
 
 
-def rest_stamps(bag: Path, window_ns: int = 100_000_000) -> set[int]:
+#: Recorded topics the test reads, i.e. the recorder must be subscribed to them all before
+#: the stage moves (the recorder's names, as its `topics` parameter spells them).
+NEEDED = {'strain', 'joint_states', 'shape', 'shape_fiber', 'tip', 'tip_error', 'shape_error',
+          'planned_shape', '/diagnostics', 'odisi_node/state'}
+
+
+def rest_stamps(bag: Path, window_ns: int = 500_000_000) -> set[int]:
     """Strain stamps whose frame arrived while the stage stood still (every joint state
-    logged within +-window of the frame reads the same insertion)."""
+    logged within +-window of the frame reads the same insertion). Wide: shape_node
+    pairs a frame with the joint state it has when it gets to the frame, which on a loaded
+    box can be some 100 ms after the recorder logged it."""
     from ctsdr_bag.reading import deserialize
     joints = [(t, float(deserialize(raw, 'sensor_msgs/msg/JointState').position[0]))
               for t, raw in read_topic(bag, '/joint_states')]
@@ -101,6 +109,26 @@ def compare_sequence(live: list[bytes], other: list[bytes], topic: str) -> None:
     assert matched >= 0.9 * len(live) - 2, (topic, matched, len(live))
 
 
+def wait_for_recorder(rig, needed: set[str], check) -> None:
+    """Until bag_recorder's /diagnostics say it records and subscribes to all of `needed`
+    (it subscribes topic by topic as it discovers publishers)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    waiting: list[set[str] | None] = [None]
+
+    def on_diag(msg) -> None:
+        for status in msg.status:
+            if status.name.startswith('bag_recorder'):
+                values = {kv.key: kv.value for kv in status.values}
+                if values.get('state') == 'recording':
+                    waiting[0] = set(values['topics waiting for a publisher'].split())
+    sub = rig.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    try:
+        rig.spin_until(lambda: waiting[0] is not None and not waiting[0] & needed, 30.0,
+                       'bag_recorder subscribed to the rig\'s topics', check)
+    finally:
+        rig.node.destroy_subscription(sub)
+
+
 def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
     from ctsdr_tools.rig_client import RigClient
     with tempfile.TemporaryDirectory(prefix='ctsdr-bag-') as tmp, \
@@ -128,9 +156,10 @@ def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
                 'output_folder': str(tmp_path / 'bags'), 'trial_id': 'R39-1', 'tube': 'R39',
                 'protocol': 'free bending', 'discovery_period_s': 0.2,
                 'parameter_nodes': ['shape_node']})
-            rig.spin_for(3.0)                   # recorder discovers and subscribes
+            wait_for_recorder(rig, NEEDED, group.check_alive)
+            rig.spin_for(1.5)                   # frames at rest at 0 mm (rest_stamps)
             rig.move_to(0.02, 0.005, group.check_alive)
-            rig.spin_for(1.0)
+            rig.spin_for(1.5)                   # and at 20 mm
             assert group.stop(recorder) == 0    # SIGINT: closes the bag cleanly
             rig.stop()
         finally:
@@ -172,7 +201,8 @@ def test_record_replay_and_reprocess_reproduce_the_live_shapes(tmp_path: Path, r
     for topic in SCALARS:
         compare_sequence([raw for _, raw in read_topic(bag, topic)],
                          [raw for _, raw in read_topic(out, topic)], topic)
-    print(f'\nreprocess: {report.frames} frames in {report.seconds:.2f} s '
+    print(f'\nreprocess: {len(rest & set(live["/shape"]))} shapes at rest; '
+          f'{report.frames} frames in {report.seconds:.2f} s '
           f'({report.frames_per_s:.0f} frames/s); identical: {", ".join(figures)}')
 
     # (2) replay strain and joint_states into a fresh shape_node
