@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,10 +66,12 @@ def run_recorder(folder: Path, env: dict[str, str], streams, seconds: float, *,
     # this bench's own synthetic /diagnostics arrive on it too (a lost report would make the
     # drain check below stop early).
     reports: list[dict[str, str]] = []
-    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: reports.extend(
-        {kv.key: kv.value for kv in s.values} for s in m.status
-        if s.name.startswith('bag_recorder')), QoSProfile(
-            depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+
+    def on_report(msg: Any) -> None:
+        reports.extend({kv.key: kv.value for kv in s.values} for s in msg.status
+                       if s.name.startswith('bag_recorder'))
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_report, QoSProfile(
+        depth=5000, reliability=ReliabilityPolicy.RELIABLE))
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_bag.recorder_node', '--ros-args',
