@@ -490,7 +490,7 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
     # that kept only the bag's first few messages fails the second check: the bag holds at
     # least half of what the rig published while it was recording.
     assert loss_s <= 10.0
-    window = [s for s in seen if s >= recorded[0]]
+    window = [s for s in published if recorded[0] <= s <= fired * 1e9]
     assert len(recorded) >= len(window) / 2, (len(recorded), len(window))
     events = harness.bag_events(bag)
     assert events[0]['event'] == 'trial_start'
