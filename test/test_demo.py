@@ -31,6 +31,8 @@ def _bag_events(bag: Path) -> tuple[list[dict], list[str]]:
     return events, drilling
 
 
+# ~1.5 min alone, several on a loaded 2-core box; the subprocess itself may take 300 s
+@pytest.mark.timeout(420)
 def test_the_main_job_runs_a_trial_set_through_the_trial_runner(ros_env: dict[str, str],
                                                                  tmp_path: Path) -> None:
     """`ctsdr demo`, reduced: one free-bending tube and the drilling tube, one repeat, 20 mm

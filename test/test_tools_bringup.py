@@ -20,7 +20,9 @@ from conftest import REPO_ROOT
 
 from ctsdr_tools import bringup as B
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# Each test brings the whole rig up (up to 90 s on a loaded 2-core box) and down (60 s):
+# more than the suite's 120 s default.
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def _bringup(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.Popen:
