@@ -260,6 +260,8 @@ EXIT_STARTUP = 3            # a node exited or did not appear while starting
 EXIT_DRIVE_LOST = 4         # drive_node or the (simulated) device died: never restarted
 EXIT_CRASH_LOOP = 5         # a restartable node crashed more than its budget
 EXIT_STOP_UNCONFIRMED = 6   # at shutdown drive_node/stop failed (the e-stop was sent instead)
+# stop_drive's order: the controlled stop, the e-stop if that is not confirmed
+DRIVE_STOP_SERVICES = ('/drive_node/stop', '/drive_node/estop')
 
 PROFILES = ('sim', 'lab')
 
@@ -423,6 +425,7 @@ class Rig:
         self.stopped_drive_for: list[str] = []
         self._context = None
         self._ros = None
+        self._drive_clients: dict = {}
 
     # -- start ----------------------------------------------------------------------------------
     def _params_path(self, spec: NodeSpec) -> Path:
@@ -516,6 +519,12 @@ class Rig:
             from rclpy.executors import SingleThreadedExecutor
             self._executor = SingleThreadedExecutor(context=self._context)
             self._executor.add_node(self._ros)
+            # The stop clients exist from start-up on, so DDS has matched them with
+            # drive_node's services long before a shutdown or a crash needs them: a client
+            # made at that moment races its first contact against stop_drive's timeout.
+            from std_srvs.srv import Trigger
+            self._drive_clients = {service: self._ros.create_client(Trigger, service)
+                                   for service in DRIVE_STOP_SERVICES}
         return self._ros
 
     def _wait_ready(self) -> None:
@@ -608,22 +617,21 @@ class Rig:
         if run is None or run.process.popen.poll() is not None:
             return False
         from std_srvs.srv import Trigger
-        node = self._ros_node()
-        for service in ('/drive_node/stop', '/drive_node/estop'):
-            client = node.create_client(Trigger, service)
-            try:
-                if not client.wait_for_service(timeout_sec=timeout_s):
-                    self._log(f'{service}: not available')
-                    continue
-                future = client.call_async(Trigger.Request())
-                self._executor.spin_until_future_complete(future, timeout_sec=timeout_s)
-                result = future.result() if future.done() else None
-                if result is not None and result.success:
-                    self._log(f'{service}: {result.message}')
-                    return service.endswith('/stop')
-                self._log(f'{service}: {result.message if result else "no answer"}')
-            finally:
-                node.destroy_client(client)
+        self._ros_node()
+        for service in DRIVE_STOP_SERVICES:
+            client = self._drive_clients[service]
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                self._log(f'{service}: not available')
+                continue
+            future = client.call_async(Trigger.Request())
+            self._executor.spin_until_future_complete(future, timeout_sec=timeout_s)
+            result = future.result() if future.done() else None
+            if not future.done():
+                client.remove_pending_request(future)
+            if result is not None and result.success:
+                self._log(f'{service}: {result.message}')
+                return service.endswith('/stop')
+            self._log(f'{service}: {result.message if result else "no answer"}')
         return False
 
     def shutdown(self) -> int:
