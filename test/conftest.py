@@ -13,12 +13,20 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+# Hypothesis on a loaded 2-core CI box: a single example can take longer than the default
+# 200 ms deadline and data generation can trip too_slow, failing a test that found nothing.
+# No deadline and no too_slow check for every test; a test that passes its own
+# suppress_health_check list replaces this one, so such lists name too_slow as well.
+settings.register_profile('ctsdr', deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile('ctsdr')
 
 # Linux leaves domain ids 1..101 clear of the ephemeral port range.
 _RUN_BASE = int(os.environ.get('ROS_DOMAIN_ID', str(os.getpid() % 100)))

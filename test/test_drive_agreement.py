@@ -81,7 +81,8 @@ def _frame(seq: int, cmd: tuple) -> bytes:
     return P.seal(payload)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(steps=st.lists(step, min_size=1, max_size=10))
 def test_sim_stage_and_firmware_answer_alike(pair, steps) -> None:
     for port in pair:

@@ -547,7 +547,8 @@ def test_joystick_moves_only_when_not_locked(backend, link) -> None:
 
 # --- garbage ---------------------------------------------------------------------------------------
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(garbage=st.lists(st.binary(min_size=1, max_size=40), min_size=1, max_size=4))
 def test_garbage_on_the_line_never_moves_anything(backend, link, garbage: list[bytes]) -> None:
     lk, _ = link

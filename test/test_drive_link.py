@@ -188,7 +188,8 @@ def test_unplug_mid_move_stops_and_reconnect_finds_a_fresh_board(sim: SimStage, 
     assert (lk.last_status.state, lk.last_status.alarm) == (State.ALARM, Alarm.NOT_HOMED)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(st.binary(min_size=1, max_size=200))
 def test_garbage_from_the_device_is_counted_never_obeyed(sim: SimStage, link, garbage: bytes) -> None:
     lk, events = link

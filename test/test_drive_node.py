@@ -516,7 +516,8 @@ def test_silent_device_is_stopped_after_reconnect(in_process) -> None:
     assert c.spin(lambda: list(c.latest().velocity) == [0.0, 0.0], 2.0)
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=15, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(garbage=st.binary(min_size=1, max_size=120))
 def test_garbage_from_the_device_never_moves_or_breaks_the_node(in_process, garbage: bytes) -> None:
     node, c, backend = in_process

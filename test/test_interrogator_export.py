@@ -99,7 +99,8 @@ def test_timestamp_format_round_trip(stamp_ns):
         parse_timestamp_ns('2025-10-09 06:53:20.500000')
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(st.lists(st.lists(st.one_of(st.none(), st.floats(-1e5, 1e5, allow_nan=False)),
                          min_size=4, max_size=4), min_size=1, max_size=6))
 def test_any_values_round_trip_through_a_file(tmp_path, rows):

@@ -281,7 +281,9 @@ def test_full_size_receive_path_stays_far_inside_a_frame():
 
 
 @settings(max_examples=150, deadline=None)
-@given(garbage=st.lists(st.binary(min_size=1, max_size=200).filter(lambda b: b'\x00' not in b),
+# map, not filter: random bytes hold a NUL often enough that filtering trips too_slow /
+# filter_too_much on a slow box; the garbage must hold none (NUL ends a message)
+@given(garbage=st.lists(st.binary(min_size=1, max_size=200).map(lambda b: b.replace(b'\x00', b'\x01')),
                         min_size=1, max_size=6),
        cut=st.integers(min_value=1, max_value=500))
 def test_garbage_frames_between_messages_are_dropped_and_the_rest_comes_through(garbage, cut):
