@@ -5,6 +5,7 @@ edges, drill output), not on what the device reports.
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import Iterator
 
@@ -18,6 +19,11 @@ from ctsdr_drive.protocol import Alarm, DriveError, ErrorCode, State
 from drive_backends import RawPort, make_backend, wait_for
 
 BACKENDS = ['sim', pytest.param('firmware', marks=pytest.mark.firmware)]
+# Extra time a device-side stop may take on the back-end's clock when the host is loaded.
+# The firmware's times are simavr's simulated time: host load cannot stretch them. sim_stage
+# runs on the wall clock in a thread of this process, and its 1 ms tick (which checks the
+# watchdog) can be starved for a few hundred ms on a loaded 2-core box.
+TICK_SLACK_S = {'sim': 0.25, 'firmware': 0.0}
 
 
 @pytest.fixture(params=BACKENDS)
@@ -206,7 +212,8 @@ def test_move_10mm_at_1_5mm_s_is_exact_and_takes_the_trapezoid_time(backend, lin
     model_s = steps / speed + (speed - v0) ** 2 / (accel * speed)
     measured_s = p.last_step_t - p.first_step_t
     assert measured_s == pytest.approx(model_s, rel=0.01, abs=0.02)
-    assert p.first_step_t - t0 < 0.1
+    # t0 is read before the host sends the command: the host's scheduling is in it
+    assert p.first_step_t - t0 < 1.0
 
 
 # --- stop, hold, resume, home, drill --------------------------------------------------------------
@@ -306,12 +313,15 @@ def test_estop_byte_mid_move_latches(backend, link) -> None:
     lk.command('DRILL', 320, 2000)
     ack = lk.command('MOVR', 8000, 2000, 20000)
     assert keep_alive_until(lk, lambda: backend.probe().steps > 400, 2.0)
-    t_estop = backend.probe().t
     lk.send_oob(P.OOB_ESTOP)
     assert wait_for(lambda: events.done(ack.seq) is not None, 1.0)
     assert events.done(ack.seq).code is ErrorCode.ESTOPPED
     stopped_at = backend.probe()
-    # at once: a controlled stop would take v/a = 100 ms
+    # at once: a controlled stop would take v/a = 100 ms. Measured from when the device got
+    # the byte (its own clock), not from a host time read before sending it, which would
+    # count the host's write and scheduling (test_drive_load does the same)
+    t_estop = stopped_at.last_estop_byte_t
+    assert math.isfinite(t_estop), 'the device never saw the e-stop byte'
     assert stopped_at.last_step_t - t_estop < 0.05
     assert stopped_at.drill_off_t - t_estop < 0.05
     time.sleep(0.2)
@@ -358,9 +368,12 @@ def test_watchdog_stops_stage_and_drill_when_host_goes_silent(backend, link) -> 
     drill_s = p.drill_off_t - p.last_line_t
     assert not p.drill_on and p.steps < 20000
     # watchdog time + the controlled stop's ramp ((v - 100)/a, the document) + a loop / tick of
-    # slack; the lower bound fails an abrupt stop (0.25 s), which the document rules out
-    assert 0.25 + 0.8 * (speed - P.MIN_SPEED_SPS) / accel <= stop_s <= 0.25 + speed / accel + 0.05
-    assert 0.25 <= drill_s <= 0.30
+    # slack (+ a starved tick on sim_stage); the lower bound fails an abrupt stop (0.25 s),
+    # which the document rules out
+    slack = TICK_SLACK_S[backend.name]
+    assert 0.25 + 0.8 * (speed - P.MIN_SPEED_SPS) / accel <= stop_s \
+        <= 0.25 + speed / accel + 0.05 + slack, stop_s
+    assert 0.25 <= drill_s <= 0.30 + slack, drill_s
     s = status(lk)
     assert (s.state, s.alarm) == (State.ALARM, Alarm.COMM_WATCHDOG)
     lk.command('RESET')
@@ -381,10 +394,12 @@ def test_a_cut_link_mid_move_the_board_stops_itself_and_keeps_its_state(backend,
     assert wait_for(lambda: lk.lost_reason is not None, 2.0)
     lk.close()
     assert wait_for(lambda: not backend.probe().drill_on, 1.0)
-    time.sleep(0.05 + speed / accel)
+    slack = TICK_SLACK_S[backend.name]
+    time.sleep(0.05 + speed / accel + slack)
     p = backend.probe()
     stop_s, drill_s = p.last_step_t - p.last_line_t, p.drill_off_t - p.last_line_t
-    assert 0.25 <= drill_s <= 0.30 and stop_s <= 0.25 + speed / accel + 0.05, (drill_s, stop_s)
+    assert 0.25 <= drill_s <= 0.30 + slack and stop_s <= 0.25 + speed / accel + 0.05 + slack, \
+        (drill_s, stop_s)
     assert p.steps < 20000
     backend.restore_link()
     lk.open()
