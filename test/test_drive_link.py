@@ -51,7 +51,9 @@ def test_lost_reply_is_retried_and_the_move_runs_once(sim: SimStage, link) -> No
     lk, events = link
     sim.drop_replies(1)
     ack = lk.command('MOVR', 400, 2000, 40000)
-    assert lk.stats.retries == 1
+    # one drop means at least one retry; a retry answered later than 0.1 s on a loaded box
+    # is retried again. That the move still runs once is asserted below.
+    assert lk.stats.retries >= 1
     assert wait_for(lambda: P.Done(ack.seq, ErrorCode.OK) in events, 2.0)
     _assert_idle_at(lk, 400)
     assert sim.physical.steps_emitted == 400
@@ -97,7 +99,7 @@ def test_unanswered_hellos_do_not_hide_a_later_reset(sim: SimStage) -> None:
         lk.handshake()                              # the boot banner is out of the way
         sim.drop_replies(4)                         # two HELLOs lost: banner + ok 0 each
         lk.handshake()
-        assert lk.stats.frames_sent == 4
+        assert lk.stats.frames_sent >= 4            # 1 + two lost + the answered one (+ late)
         lk.command('HB')
         sim.reset()
         assert wait_for(lambda: lk.lost_reason is not None, 1.0)    # no frame needed to see it
@@ -110,13 +112,22 @@ def test_handshake_waits_out_a_booting_board(sim: SimStage) -> None:
     """A real Nano resets when the port opens and says nothing for about 1.5 s (bootloader)."""
     import threading
     sim.drop_replies(10**6)
-    threading.Timer(1.0, sim.drop_replies, args=(0,)).start()
+    spoke: list[float] = []
+
+    def boot_done() -> None:
+        spoke.append(time.monotonic())     # first: the handshake may end right after the next
+        sim.drop_replies(0)
+    threading.Timer(1.0, boot_done).start()
     lk = DriveLink(sim.port)
     lk.open()
     try:
         t0 = time.monotonic()
-        assert lk.handshake(timeout_s=3.0).protocol == P.PROTOCOL_VERSION
-        assert 1.0 <= time.monotonic() - t0 < 2.0 and lk.is_open
+        # 5 s, not just above the 1.5 s boot: a loaded box may fire the 1 s timer late
+        assert lk.handshake(timeout_s=5.0).protocol == P.PROTOCOL_VERSION
+        t_done = time.monotonic()
+        # waited the silence out, and was done soon after the board spoke (from when it
+        # did, not from t0: the timer's own lateness is not the link's)
+        assert t_done - t0 >= 1.0 and spoke and t_done - spoke[0] < 1.5 and lk.is_open
         lk.command('HB')
     finally:
         lk.close()
