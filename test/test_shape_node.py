@@ -229,13 +229,25 @@ def test_diagnostics_say_error_when_every_frame_is_refused_and_warn_when_some_ar
                      and peer.set_params.service_is_ready(), timeout_s=30.0)
     assert peer.set_parameter('base_s_m', 5.0).successful      # off the 0.65 m fiber
     shapes_before = len(peer.shapes)
-    for i in range(10):
+
+    def refused() -> int:
+        return int(peer.diagnostic_value('refused too_few_gauges') or 0)
+    # Frames right after discovery can be lost before both sides matched, so they are sent
+    # until 10 were seen refused, and the counts are compared with what shape_node got.
+    for i in range(100):
+        if refused() >= 10:
+            break
         peer.strain_pub.publish(frame_to_msg(strain_frame(1_765_000_000_000_000_000 + i,
                                                           paper_calibration())))
-    assert peer.wait(lambda: peer.diagnostic_value('refused too_few_gauges') == '10'
-                     and peer.level() == 2), 'all refused did not become ERROR'
+        peer.wait(lambda: refused() >= 10, timeout_s=0.05)
+    assert peer.wait(lambda: refused() >= 10 and peer.level() == 2
+                     and peer.diagnostic_value('frames in') == str(refused())), \
+        'all refused did not become ERROR'
     status = peer.last_status()
-    assert 'all 10 strain frames' in status.message and 'too_few_gauges' in status.message
+    in_window = int(peer.diagnostic_value('refused in window'))
+    assert in_window >= 10 and peer.diagnostic_value('accepted in window') == '0'
+    assert f'all {in_window} strain frames' in status.message, status.message
+    assert 'too_few_gauges' in status.message
     assert len(peer.shapes) == shapes_before
     assert all(KEY_PATTERN.match(kv.key) for kv in status.values), \
         [kv.key for kv in status.values]
@@ -244,7 +256,10 @@ def test_diagnostics_say_error_when_every_frame_is_refused_and_warn_when_some_ar
     peer.shape_for(strain_frame(1_765_000_000_000_000_100, paper_calibration()))
     assert peer.wait(lambda: peer.level() == 1 and peer.diagnostic_value('shapes published')
                      == '1'), 'some refused did not become WARN'
-    assert '10 of 11 strain frames' in peer.last_status().message
+    # the one good frame among the refused ones of the window (some may have aged out)
+    in_window = int(peer.diagnostic_value('refused in window'))
+    assert in_window >= 1 and peer.diagnostic_value('accepted in window') == '1'
+    assert f'{in_window} of {in_window + 1} strain frames' in peer.last_status().message
     # its data is a year old at publish (a 2025 stamp): the age is shown and flagged
     assert peer.diagnostic_value('age clock') == 'disagrees'
     assert float(peer.diagnostic_value('age p95 [ms]')) > 1e9

@@ -136,10 +136,17 @@ def test_deployed_shape_follows_the_stage(shape_process, rclpy_context) -> None:
     assert planned.poses[-1].pose.position.x == pytest.approx(
         plan_points_in_base(PLAN, np.array([0.050]))[0][0])
 
-    # 1. no joint state yet: no deployed shape, but the fiber view still comes out
-    peer.send(frame_at(0.030, 1))
-    assert peer.wait(lambda: peer.fiber), 'no shape_fiber'
-    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_unknown') == '1')
+    # 1. no joint state yet: no deployed shape, but the fiber view still comes out. Right
+    # after discovery a frame can be lost before both sides matched: sent until one is seen
+    for stamp in range(1, 11):
+        peer.send(frame_at(0.030, stamp))
+        if peer.wait(lambda: peer.fiber, timeout_s=2.0):
+            break
+    assert peer.fiber, 'no shape_fiber'
+    # every frame that reached shape_node counted once, each refused for the unknown insertion
+    assert peer.wait(lambda: peer.diagnostic_value('frames in') not in (None, '0') and
+                     peer.diagnostic_value('deployed refused insertion_unknown')
+                     == peer.diagnostic_value('frames in'))
     assert not peer.shapes
 
     # 2. each insertion step: the tip where the plan's first d puts it, error ~0
@@ -164,8 +171,10 @@ def test_deployed_shape_follows_the_stage(shape_process, rclpy_context) -> None:
     peer.joint(math.nan)
     peer.wait(lambda: False, timeout_s=0.3)
     count = len(peer.shapes)
+    unknown = int(peer.diagnostic_value('deployed refused insertion_unknown'))
     peer.send(frame_at(0.050, 100))
-    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_unknown') == '2')
+    assert peer.wait(lambda: peer.diagnostic_value('deployed refused insertion_unknown')
+                     == str(unknown + 1))
     assert len(peer.shapes) == count
 
     # 4. stale insertion (older than joint_states_timeout_s = 1 s) is refused

@@ -131,13 +131,23 @@ def test_arm_moves_the_mount_along_the_tool_axis_and_the_world_shape_follows(
             # the tip 0.1 + 0.045 m out along the tool axis (base +x = mount +z)
             np.testing.assert_allclose(tip0, start + 0.145 * axis, atol=1e-9)
 
-            sent = time.monotonic()
-            arm.goal(0.010, 0.005)
+            # The first command after discovery can be lost before sim_arm's subscription
+            # matched ours (a volatile sample): sent until the arm takes a goal. The move
+            # started at the earliest at the first send and at the latest at the last.
+            first_sent = time.monotonic()
+            for _ in range(10):
+                last_sent = time.monotonic()
+                arm.goal(0.010, 0.005)
+                if spin_until(arm.executor, lambda: arm.state.get('goal_id', 0) >= 1, 1.0):
+                    break
             arm.spin(lambda: arm.state.get('state') == 'moving', 5.0, 'moving', check)
-            assert arm.state['goal_id'] == 1 and arm.state['goal_m'] == 0.010
+            goal_id = arm.state['goal_id']
+            assert goal_id >= 1 and arm.state['goal_m'] == 0.010
             arm.spin(lambda: arm.state.get('state') == 'arrived', 10.0, 'arrived', check)
-            took = time.monotonic() - sent
-            assert 1.5 < took < 6.0, took                  # 10 mm at 5 mm/s = 2 s
+            arrived = time.monotonic()
+            # 10 mm at 5 mm/s = 2 s
+            assert arrived - first_sent > 1.5 and arrived - last_sent < 6.0, \
+                (arrived - first_sent, arrived - last_sent)
             arm.spin(lambda: arm.tool is not None and abs(arm.tool.position[0] - 0.010) < TOL_M,
                      2.0, 'tool_state at the goal')
             count = len(arm.tips)
@@ -152,7 +162,7 @@ def test_arm_moves_the_mount_along_the_tool_axis_and_the_world_shape_follows(
             arm.spin(lambda: arm.state.get('refusals') == 1, 5.0, 'refusal', check)
             assert '0.5' in arm.state['last_refusal']          # names the value
             assert ADAPTER or 'outside the travel' in arm.state['last_refusal']
-            assert arm.state['state'] == 'arrived' and arm.state['goal_id'] == 1
+            assert arm.state['state'] == 'arrived' and arm.state['goal_id'] == goal_id
 
             # stop mid-move: stays where it stopped
             arm.goal(0.0, 0.002)
