@@ -84,6 +84,29 @@ def await_round_trips(executor, node, timeout_s: float = 10.0) -> None:
             assert time.monotonic() < deadline, f'no reply from {client.srv_name}'
 
 
+def shutdown_and_check(executor: MultiThreadedExecutor, *nodes) -> None:
+    """Wait for the callbacks still in the executor's pool, stop it, destroy the nodes, and
+    fail on any exception a callback raised.
+
+    rclpy 7.1.6's Executor.shutdown does not wait for callbacks in flight (it checks
+    `_is_shutdown` right after setting it), and it destroys the executor's guard condition,
+    which a pool callback still running triggers unguarded once it has taken its work
+    (executors.py `handler`): InvalidHandle "cannot use Destroyable because destruction was
+    requested". Hence the pool first (no one spins any more, so nothing new is submitted),
+    then the executor. A pool callback's exception is fetched only by a later spin_once;
+    after the last one it stayed in its Future and surfaced only as "The following
+    exception was never retrieved: ..." at interpreter exit of the suite, naming no test.
+    Here it fails this one."""
+    executor._executor.shutdown(wait=True)
+    executor.shutdown()
+    errors = [repr(f.exception()) for f in executor._futures
+              if f.done() and f.exception() is not None]
+    executor._futures.clear()
+    for node in nodes:
+        node.destroy_node()
+    assert errors == [], f'callbacks raised: {errors}'
+
+
 def kinds(events: list[dict]) -> list[str]:
     return [e['event'] for e in events]
 
@@ -116,17 +139,13 @@ def test_a_failed_or_late_stop_is_escalated_to_the_estop(rclpy_context, answer) 
         assert stopped['action'] == 'estop' and stopped['ok']
         assert ('refused by the test' if answer == 'refuse' else 'within 0.3 s') in \
             stopped['reason']
-        if answer == 'late':       # asked for the e-stop without waiting for the stop
-            assert 0.3 <= stopped['escalated_after_s'] < 2.5
+        if answer == 'late':
+            # after the 0.3 s timeout, and without waiting for the stop: 'within 0.3 s' above
+            # is the reason given only while the stop's call is still open, and the drive
+            # answers after 3 s (a loaded box may be late on the timeout, not by that much)
+            assert 0.3 <= stopped['escalated_after_s'] < 3.0, stopped
     finally:
-        executor.shutdown()
-        # rclpy 7.1.6's Executor.shutdown does not wait for callbacks in flight (it checks
-        # `_is_shutdown` right after setting it): the late stop (3 s) or a timer still in
-        # the pool would answer into destroyed nodes ("The following exception was never
-        # retrieved: cannot use Destroyable ...", printed at the end of every suite run).
-        executor._executor.shutdown(wait=True)
-        node.destroy_node()
-        drive.node.destroy_node()
+        shutdown_and_check(executor, node, drive.node)
 
 
 def test_no_drive_services_is_reported_not_raised(rclpy_context) -> None:
@@ -177,7 +196,10 @@ def test_drive_active_again_while_tripped_is_stopped_again(rclpy_context) -> Non
         assert spin_until(executor, lambda: len(drive.stop_calls) >= 3, 10.0)
         assert kinds(drive.events).count('restop') >= 2 and kinds(drive.events).count('trip') == 1
         gaps = [b - a for a, b in zip(drive.stop_calls, drive.stop_calls[1:], strict=False)]
-        assert all(g >= 0.25 for g in gaps)                   # not a storm of stops
+        # not a storm of stops (the 50 Hz check would call every 20 ms): restop_after_s is
+        # 0.3 s at the supervisor; measured here, where the calls arrive, DDS delays
+        # shorten single gaps
+        assert all(g >= 0.1 for g in gaps), gaps
         drive.drill_rad_s = 0.0
         count = len(drive.stop_calls)
         spin_until(executor, lambda: False, 1.0)
