@@ -15,7 +15,6 @@ import pytest
 
 rclpy = pytest.importorskip('rclpy')
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
-from rclpy.context import Context  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from ctsdr_tools.rig_client import RigClient, RigError  # noqa: E402
@@ -30,9 +29,10 @@ def _report(node, pub, age: str, conditions: str) -> None:
     pub.publish(array)
 
 
-def test_waits_until_the_supervisor_reports_fresh_shapes():
-    context = Context()
-    rclpy.init(context=context)
+def test_waits_until_the_supervisor_reports_fresh_shapes(rclpy_context):
+    # the test's own domain (conftest): another test's or run's supervisor on the base
+    # domain would otherwise feed this wait its /diagnostics
+    context = rclpy_context
     client = RigClient(context)
     sup = rclpy.create_node('fake_supervisor_diag', context=context)
     pub = sup.create_publisher(DiagnosticArray, '/diagnostics',
@@ -58,4 +58,3 @@ def test_waits_until_the_supervisor_reports_fresh_shapes():
         thread.join()
         client.destroy()
         sup.destroy_node()
-        rclpy.shutdown(context=context)
