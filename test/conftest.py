@@ -65,3 +65,46 @@ def rclpy_context(ros_domain_id: int) -> Iterator[object]:
     finally:
         rclpy.try_shutdown(context=context)
 
+
+
+# --- rclpy Futures whose exception nobody fetched ---------------------------------------------
+# rclpy prints "The following exception was never retrieved: ..." from Future.__del__, at
+# whatever moment the Future is collected (often interpreter exit), naming no test. Each such
+# exception is recorded with the test that was running (or had just run) and listed in the
+# terminal summary. No per-test cost: one attribute store per test, one gc.collect at the end.
+_current_test = ['(before any test)']
+_unretrieved: list[tuple[str, str]] = []
+
+
+def _record_unretrieved_rclpy_exceptions() -> None:
+    try:
+        from rclpy.task import Future
+    except ImportError:
+        return
+    original = Future.__del__
+
+    def __del__(self) -> None:
+        if self._exception is not None and not self._exception_fetched:
+            _unretrieved.append((_current_test[0], repr(self._exception)))
+        original(self)
+    Future.__del__ = __del__
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    _record_unretrieved_rclpy_exceptions()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    _current_test[0] = item.nodeid
+    yield
+    _current_test[0] = f'after {item.nodeid}'
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    import gc
+    gc.collect()
+    if _unretrieved:
+        terminalreporter.section('rclpy exceptions never retrieved')
+        for test, exc in _unretrieved:
+            terminalreporter.write_line(f'{test}: {exc}')
