@@ -13,12 +13,20 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+# Hypothesis on a loaded 2-core CI box: a single example can take longer than the default
+# 200 ms deadline and data generation can trip too_slow, failing a test that found nothing.
+# No deadline and no too_slow check for every test; a test that passes its own
+# suppress_health_check list replaces this one, so such lists name too_slow as well.
+settings.register_profile('ctsdr', deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile('ctsdr')
 
 # Linux leaves domain ids 1..101 clear of the ephemeral port range.
 _RUN_BASE = int(os.environ.get('ROS_DOMAIN_ID', str(os.getpid() % 100)))
@@ -57,3 +65,46 @@ def rclpy_context(ros_domain_id: int) -> Iterator[object]:
     finally:
         rclpy.try_shutdown(context=context)
 
+
+
+# --- rclpy Futures whose exception nobody fetched ---------------------------------------------
+# rclpy prints "The following exception was never retrieved: ..." from Future.__del__, at
+# whatever moment the Future is collected (often interpreter exit), naming no test. Each such
+# exception is recorded with the test that was running (or had just run) and listed in the
+# terminal summary. No per-test cost: one attribute store per test, one gc.collect at the end.
+_current_test = ['(before any test)']
+_unretrieved: list[tuple[str, str]] = []
+
+
+def _record_unretrieved_rclpy_exceptions() -> None:
+    try:
+        from rclpy.task import Future
+    except ImportError:
+        return
+    original = Future.__del__
+
+    def __del__(self) -> None:
+        if self._exception is not None and not self._exception_fetched:
+            _unretrieved.append((_current_test[0], repr(self._exception)))
+        original(self)
+    Future.__del__ = __del__
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    _record_unretrieved_rclpy_exceptions()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    _current_test[0] = item.nodeid
+    yield
+    _current_test[0] = f'after {item.nodeid}'
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    import gc
+    gc.collect()
+    if _unretrieved:
+        terminalreporter.section('rclpy exceptions never retrieved')
+        for test, exc in _unretrieved:
+            terminalreporter.write_line(f'{test}: {exc}')
