@@ -28,7 +28,7 @@ from ctsdr_bag.info import bag_info
 from ctsdr_bag.reprocess import reprocess
 from ctsdr_tools.bringup import ProcessGroup
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(300)]
 
 SHAPE_PARAMS = {'planned_enabled': True, 'planned_radius_m': 0.039,
                 'planned_straight_m': 0.015, 'length_m': 0.045}

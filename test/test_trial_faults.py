@@ -45,7 +45,7 @@ from ctsdr_tools.rig_client import RigError
 from ctsdr_tools.trial import Protocol, TrialAborted, TrialError, TrialRunner, parse_protocol
 from ctsdr_tools.trial_ros import SIM_MAX_SPEED_MPS, RosTrialRig
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(300)]
 
 TIME_SCALE = 3.0            # stage at 4.5 mm/s: a 10 mm step is 2.2 s of motion
 # the loaded box: docs/bringup.md, "Inter-shape gaps", has the figures
