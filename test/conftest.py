@@ -86,6 +86,13 @@ def _record_unretrieved_rclpy_exceptions() -> None:
     def __del__(self) -> None:
         if self._exception is not None and not self._exception_fetched:
             _unretrieved.append((_current_test[0], repr(self._exception)))
+            # a future freed at interpreter exit comes after the summary: name it here too,
+            # right above rclpy's own line, which names no test
+            try:
+                print(f'[conftest] the next rclpy line comes from {_current_test[0]}',
+                      file=sys.stderr)
+            except (OSError, ValueError, AttributeError):   # stderr closed or gone at exit
+                pass
         original(self)
     Future.__del__ = __del__
 

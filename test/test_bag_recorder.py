@@ -99,7 +99,7 @@ def test_kill9_loses_only_the_last_moments(tmp_path: Path, ros_env, pub_node, ga
     # The product's bound is 1 s (docs/bags.md, measured 0.01-0.26 s); a pass/fail test on
     # a loaded 2-core box gets a generous one, and it must still fail on a recorder that
     # stops writing after its first chunks: most of the 6 s is on disk.
-    assert loss_window_s <= 5.0
+    assert loss_window_s <= 3.0
     assert len(recorded) >= len(stamps) / 2, (len(recorded), len(stamps))
 
 

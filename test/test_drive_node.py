@@ -13,6 +13,7 @@ import sys
 import time
 from typing import Iterator
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -147,10 +148,10 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     assert backend.probe().steps == 1200
     assert c.call('stop').success
     assert c.spin(lambda: c.latest().velocity[1] == 0.0, 2.0)
-    stamps = [t for t, _ in c.joints[-20:]]
-    # ~50 Hz; the bound only catches a node that stopped its periodic joint_states (a loaded
-    # box stalls this process for hundreds of ms)
-    assert len(stamps) == 20 and (stamps[-1] - stamps[0]) / 19 < 0.5
+    # ~50 Hz, read from the messages' own stamps (the status lines' arrival): the median gap,
+    # which a stall of this process for hundreds of ms on a loaded box shifts little
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in c.joints[-60:]]
+    assert len(stamps) == 60 and 0.0 < float(np.median(np.diff(stamps))) < 0.04, np.diff(stamps)
     assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
     ok = [s for d in c.diags for s in d.status if s.level == DiagnosticStatus.OK][-1]
     values = {kv.key: kv.value for kv in ok.values}
@@ -162,9 +163,9 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     # would read seconds)
     assert 0.0 <= float(values['latency p95 [ms]']) < 1000.0
     assert int(values['accepted total']) >= 20 and values['refused total'] == '0'
-    # ~50 Hz; > 5 only tells a working rate from a stalled one (0) on a loaded box
+    # ~50 Hz; a loaded box can hold a window's rate down for a while, so 15 s to see it
     assert c.spin(lambda: float({kv.key: kv.value for kv in c.diags[-1].status[0].values}
-                                ['rate [Hz]']) > 5, 3.0)
+                                ['rate [Hz]']) > 25, 15.0)
     assert c.raw and all(isinstance(P.parse_device_line(m.data.encode()), (P.Status, P.Ack, P.Done,
                                                                            P.Banner, P.Rejected))
                          for m in c.raw[-50:])

@@ -138,6 +138,8 @@ def test_node_publishes_what_the_mock_sent(ros):
         assert diag['_hardware_id'] == 'ODiSI 6104 s/n MOCK-0001'
         assert diag['_level'] == 0 and diag['dropped'] == '0'
         assert diag['checksum mismatches'] == '0' and int(diag['checksum checked']) > 10
+        # the mock's stream (the documented format) takes the fast decoder every time
+        assert (diag['fast path'], diag['fast path declined']) == ('on', '0')
         assert 'parse time p95 [ms]' in diag and 'latency p95 [ms]' in diag
         # the mock stamps in this host's wall clock: the age of published strain is live
         assert diag['age clock'] == 'agrees' and 0.0 <= float(diag['age p95 [ms]']) < 10_000

@@ -277,7 +277,7 @@ def print_chain_gaps(path: Path, t0_ns: int, t1_ns: int, what: str) -> None:
     late (stamps regular) while strain kept arriving (shape_node late), or both late at
     once (the listener itself, i.e. the whole box, starved). README figures."""
     rows: dict[str, list[tuple[int, int]]] = {'shape': [], 'strain': []}
-    for line in path.read_text().splitlines():
+    for line in listener_lines(path):
         kind, arrival, stamp = line.split()
         if t0_ns <= int(arrival) <= t1_ns:
             rows[kind].append((int(arrival), int(stamp)))
@@ -303,8 +303,18 @@ def print_chain_gaps(path: Path, t0_ns: int, t1_ns: int, what: str) -> None:
 def listener_strain_stamps(path: Path) -> set[int]:
     """Every strain stamp GAP_LISTENER saw: a second witness of what the rig published, from
     a process that does nothing but spin (the test's node may fall behind)."""
-    return {int(line.split()[2]) for line in path.read_text().splitlines()
-            if line.startswith('strain ')}
+    stamps = set()
+    for line in listener_lines(path):
+        fields = line.split()
+        if len(fields) == 3 and fields[0] == 'strain':
+            stamps.add(int(fields[2]))
+    return stamps
+
+
+def listener_lines(path: Path) -> list[str]:
+    """GAP_LISTENER's whole lines: it is still writing, so its last line may be cut short."""
+    text = path.read_text()
+    return text[:text.rfind('\n') + 1].splitlines()
 
 
 def device_lines(log: Path, since: float) -> list[dict[str, str]]:
@@ -488,8 +498,8 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
     # thread (its intake delay), which lag on a loaded box: a generous pass/fail bound, the
     # figure is printed (docs/bringup.md has the measured windows, 0.04-0.23 s). A recorder
     # that kept only the bag's first few messages fails the second check: the bag holds at
-    # least half of what the rig published while it was recording.
-    assert loss_s <= 10.0
+    # least half of what the rig published from the bag's first strain message to the kill.
+    assert loss_s <= 5.0
     window = [s for s in published if recorded[0] <= s <= fired * 1e9]
     assert len(recorded) >= len(window) / 2, (len(recorded), len(window))
     events = harness.bag_events(bag)
