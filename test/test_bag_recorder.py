@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from bag_helpers import (header_stamp_ns, only_bag, read_topic, start_recorder, stop,
                          strain_frame, wait_for)
+from ros_helpers import ServiceClients
 
 from ctsdr_bag.layout import read_metadata
 from ctsdr_bag.recover import recover_bag
@@ -234,14 +235,10 @@ def test_services_give_one_bag_per_trial_and_split_files(tmp_path: Path, ros_env
     from std_srvs.srv import Trigger
     node, executor = pub_node
     pub = _strain_publisher(node)
-    spin = lambda t: executor.spin_once(timeout_sec=t)  # noqa: E731
+    services = ServiceClients(node, executor)
 
     def call(service: str, srv=Trigger, request=None):
-        client = node.create_client(srv, f'/bag_recorder/{service}')
-        assert wait_for(client.service_is_ready, 20.0, spin), service
-        future = client.call_async(request or srv.Request())
-        assert wait_for(future.done, 20.0, spin), service
-        return future.result()
+        return services.call(srv, f'/bag_recorder/{service}', request)
 
     def set_trial(trial: str) -> None:
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=trial)
