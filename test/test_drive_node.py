@@ -28,7 +28,7 @@ from ctsdr_drive.controller import DriveState
 from ctsdr_drive.protocol import DriveError
 from ctsdr_shape.health import KEY_PATTERN
 from drive_backends import make_backend, wait_for
-from ros_helpers import spin_until
+from ros_helpers import ServiceClients, spin_until
 
 pytestmark = pytest.mark.ros
 SPM = P.STEPS_PER_MM * 1000.0     # steps per metre
@@ -56,16 +56,16 @@ class Client:
                                       qos_profile_sensor_data)
         self.cmd_pub = self.node.create_publisher(JointState, f'{namespace_node}/joint_command', 10)
         self.ns = namespace_node
+        self.services = ServiceClients(self.node, executor, [
+            *((Trigger, f'{namespace_node}/{name}')
+              for name in ('zero', 'stop', 'step_forward', 'step_backward')),
+            (SetBool, f'{namespace_node}/drill')])
 
     def call(self, name: str, value: bool | None = None, timeout_s: float = 5.0):
         srv_type = Trigger if value is None else SetBool
-        client = self.node.create_client(srv_type, f'{self.ns}/{name}')
-        assert spin_until(self.executor, client.service_is_ready, timeout_s), f'{name} not ready'
         req = srv_type.Request() if value is None else SetBool.Request(data=value)
-        future = client.call_async(req)
-        assert spin_until(self.executor, future.done, timeout_s), f'{name} no response'
-        self.node.destroy_client(client)
-        return future.result()
+        return self.services.call(srv_type, f'{self.ns}/{name}', req,
+                                  ready_s=max(timeout_s, 10.0), timeout_s=timeout_s)
 
     def latest(self) -> JointState | None:
         return self.joints[-1][1] if self.joints else None

@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from ctsdr_shape.path_cdr import serialize_planar_path
 from ctsdr_tools.bringup import ProcessGroup
-from ros_helpers import spin_until
+from ros_helpers import ServiceClients, spin_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -47,6 +47,7 @@ class ArmClient:
         self.node = Node('arm_test_client', context=context)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
+        self.services = ServiceClients(self.node, self.executor, [(Trigger, f'{NODE}/stop')])
         self.state: dict = {}
         self.poses: list[PoseStamped] = []
         self.tips: list[PoseStamped] = []
@@ -87,11 +88,7 @@ class ArmClient:
                                         velocity=[] if speed_mps is None else [speed_mps]))
 
     def call(self, name: str):
-        client = self.node.create_client(Trigger, name)
-        self.spin(client.service_is_ready, 20.0, f'{name} ready')
-        future = client.call_async(Trigger.Request())
-        self.spin(future.done, 10.0, f'{name} answer')
-        return future.result()
+        return self.services.call(Trigger, name, timeout_s=10.0)
 
     def destroy(self) -> None:
         self.node.destroy_node()

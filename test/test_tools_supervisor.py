@@ -28,7 +28,7 @@ from std_srvs.srv import SetBool, Trigger
 from ctsdr_drive import protocol as P
 from ctsdr_tools.bringup import MOCK_ODISI_LISTENING, ProcessGroup, start_mock_odisi
 from drive_backends import make_backend
-from ros_helpers import spin_until
+from ros_helpers import ServiceClients, spin_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 SPM = P.STEPS_PER_MM * 1000.0
@@ -62,6 +62,9 @@ class Operator:
         self.tip_error = self.node.create_publisher(Float64, 'tip_error', 10)
         self.supervisor_level: bytes | None = None
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
+        self.services = ServiceClients(self.node, self.executor, [
+            (Trigger, 'drive_node/zero'), (SetBool, 'drive_node/drill'),
+            (Trigger, 'supervisor/reset')])
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -80,13 +83,9 @@ class Operator:
 
     def call(self, name: str, value: bool | None = None, timeout_s: float = 10.0):
         srv_type = Trigger if value is None else SetBool
-        client = self.node.create_client(srv_type, name)
-        self.spin(client.service_is_ready, 30.0, f'{name} ready')
-        future = client.call_async(Trigger.Request() if value is None
-                                   else SetBool.Request(data=value))
-        self.spin(future.done, timeout_s, f'{name} to answer')
-        self.node.destroy_client(client)
-        return future.result()
+        return self.services.call(srv_type, name, None if value is None
+                                  else SetBool.Request(data=value), ready_s=30.0,
+                                  timeout_s=timeout_s)
 
     def trips(self) -> list[dict]:
         return [e for e in self.events if e['event'] == 'trip']
