@@ -76,6 +76,28 @@ def wait_for(condition: Callable[[], bool], timeout_s: float, spin=None) -> bool
     return condition()
 
 
+def recorder_status(node, executor, predicate, timeout_s: float):
+    """(whether a bag_recorder /diagnostics status met `predicate` in time, all seen)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    seen = []
+    sub = node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(
+        s for s in m.status if s.name.startswith('bag_recorder')), 10)
+    try:
+        ok = wait_for(lambda: any(predicate(s) for s in seen), timeout_s,
+                      spin=lambda t: executor.spin_once(timeout_sec=t))
+        return ok, seen
+    finally:
+        node.destroy_subscription(sub)
+
+
+def wait_received(node, executor, count: int, timeout_s: float = 20.0,
+                  key: str = 'received') -> None:
+    """Until the recorder's /diagnostics say it has taken `count` messages (`key`)."""
+    ok, seen = recorder_status(node, executor, lambda s: int(
+        {kv.key: kv.value for kv in s.values}.get(key, '0')) >= count, timeout_s)
+    assert ok, (count, [{kv.key: kv.value for kv in s.values}.get(key) for s in seen])
+
+
 def only_bag(folder: Path) -> Path:
     bags = [p for p in folder.iterdir() if p.is_dir()]
     assert len(bags) == 1, bags

@@ -147,7 +147,7 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
     from sensor_msgs.msg import JointState, PointCloud2
     from std_msgs.msg import String
 
-    from bag_helpers import only_bag, start_recorder, stop, wait_for
+    from bag_helpers import only_bag, start_recorder, stop, wait_for, wait_received
     from ctsdr_shape.strain import StrainFrame
     from ctsdr_shape.strain_msg import frame_to_msg
 
@@ -211,14 +211,7 @@ def test_a_bag_recorded_by_bag_recorder_evaluates_per_snapshot(tmp_path: Path, r
         emit('trial_end', snapshots=3)
         # the recorder has taken all of it before SIGINT (which writes what it took): a
         # lagging one would otherwise miss the last frames or trial_end
-        from diagnostic_msgs.msg import DiagnosticArray
-        reports: list[int] = []
-        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: reports.extend(
-            int({kv.key: kv.value for kv in s.values}['received']) for s in m.status
-            if s.name.startswith('bag_recorder')), 10)
-        assert wait_for(lambda: any(r >= published[0] for r in reports), 20.0,
-                        spin=lambda t: executor.spin_once(timeout_sec=t)), \
-            (published[0], reports)
+        wait_received(node, executor, published[0])
     finally:
         assert stop(proc) == 0, (tmp_path / 'recorder.log').read_text()
         node.destroy_node()

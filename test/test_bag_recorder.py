@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_helpers import (header_stamp_ns, only_bag, read_topic, start_recorder, stop,
-                         strain_frame, wait_for)
+from bag_helpers import (header_stamp_ns, only_bag, read_topic, recorder_status,
+                         start_recorder, stop, strain_frame, wait_for, wait_received)
 from ros_helpers import ServiceClients
 
 from ctsdr_bag.layout import read_metadata
@@ -124,7 +124,7 @@ def test_sigterm_closes_cleanly_with_qos_and_trial_data(tmp_path: Path, ros_env,
         stamps = _publish_strain(pub, 460, 31.25, duration_s=2.0)
         # every strain message and the latched state taken before SIGTERM: what the bag
         # lacks then is the clean close's fault, not a lagging recorder's
-        _wait_received(node, executor, len(stamps) + 1)
+        wait_received(node, executor, len(stamps) + 1)
     finally:
         assert stop(proc, signal.SIGTERM) == 0
     bag = only_bag(tmp_path / 'bags')
@@ -146,27 +146,6 @@ def test_sigterm_closes_cleanly_with_qos_and_trial_data(tmp_path: Path, ros_env,
     assert custom['ctsdr.code_version'] != 'unknown'
 
 
-def _recorder_status(node, executor, predicate, timeout_s: float):
-    from diagnostic_msgs.msg import DiagnosticArray
-    seen = []
-    sub = node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(
-        s for s in m.status if s.name.startswith('bag_recorder')), 10)
-    try:
-        ok = wait_for(lambda: any(predicate(s) for s in seen), timeout_s,
-                      spin=lambda t: executor.spin_once(timeout_sec=t))
-        return ok, seen
-    finally:
-        node.destroy_subscription(sub)
-
-
-def _wait_received(node, executor, count: int, timeout_s: float = 20.0,
-                   key: str = 'received') -> None:
-    """Until the recorder's /diagnostics say it has taken `count` messages (`key`)."""
-    ok, seen = _recorder_status(node, executor, lambda s: int(
-        {kv.key: kv.value for kv in s.values}.get(key, '0')) >= count, timeout_s)
-    assert ok, (count, [{kv.key: kv.value for kv in s.values}.get(key) for s in seen])
-
-
 def test_unwritable_folder_is_reported_and_node_keeps_running(tmp_path: Path, ros_env, pub_node):
     from diagnostic_msgs.msg import DiagnosticStatus
     node, executor = pub_node
@@ -174,7 +153,7 @@ def test_unwritable_folder_is_reported_and_node_keeps_running(tmp_path: Path, ro
     blocker.write_text('')
     proc = start_recorder(ros_env, blocker / 'bags', log=tmp_path / 'recorder.log')
     try:
-        ok, seen = _recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
+        ok, seen = recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
                                     and 'cannot create' in s.message, 30.0)
         assert ok, [s.message for s in seen]
         assert proc.poll() is None
@@ -193,7 +172,7 @@ def test_full_disk_keeps_what_was_written(tmp_path: Path, ros_env, pub_node):
     try:
         _wait_matched(pub, executor)
         stamps = _publish_strain(pub, 460, 100.0, duration_s=6.0)   # ~3.3 MB > the limit
-        ok, seen = _recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
+        ok, seen = recorder_status(node, executor, lambda s: s.level == DiagnosticStatus.ERROR
                                     and 'write failed' in s.message, 20.0)
         assert ok, [s.message for s in seen]
         values = {kv.key: kv.value for kv in seen[-1].values}
@@ -258,17 +237,17 @@ def test_services_give_one_bag_per_trial_and_split_files(tmp_path: Path, ros_env
         # recorder would otherwise put the last of trial A's messages in no bag, or the
         # idle ones into trial B's
         first = _publish_strain(pub, 460, 50.0, duration_s=1.0)
-        _wait_received(node, executor, len(first))
+        wait_received(node, executor, len(first))
         assert call('split').success
         second = _publish_strain(pub, 460, 50.0, duration_s=1.0)
-        _wait_received(node, executor, len(first) + len(second))
+        wait_received(node, executor, len(first) + len(second))
         assert call('stop').success
         idle = _publish_strain(pub, 460, 50.0, duration_s=0.5)  # idle: not recorded
-        _wait_received(node, executor, len(idle), key='ignored while idle')
+        wait_received(node, executor, len(idle), key='ignored while idle')
         set_trial('trial-B')
         assert call('start').success
         third = _publish_strain(pub, 460, 50.0, duration_s=1.0)
-        _wait_received(node, executor, len(first) + len(second) + len(third))
+        wait_received(node, executor, len(first) + len(second) + len(third))
     finally:
         assert stop(proc) == 0
     bags = sorted(p for p in (tmp_path / 'bags').iterdir() if p.is_dir())
