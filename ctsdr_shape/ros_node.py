@@ -8,10 +8,12 @@ unhandled exception.
 from __future__ import annotations
 
 import gc
+import math
 import sys
 import threading
+import time
 from contextlib import ExitStack
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, NamedTuple
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -90,31 +92,69 @@ class _ServedByOwnThread(CallbackGroup):
         pass
 
 
+class _Entry(NamedTuple):
+    subscription: Any
+    msg_type: Any
+    callback: Callable[..., None]
+    with_info: bool
+    raw: bool
+    depth: int          # keep-last depth, 0 for keep-all
+
+
+class ServedTimer:
+    """A periodic job of a `SubscriptionServer` (see `SubscriptionServer.every`)."""
+
+    def __init__(self, server: 'SubscriptionServer', period_s: float,
+                 callback: Callable[[], None]) -> None:
+        self._server = server
+        self.callback = callback
+        self.period_s = float(period_s)
+        self.due_s = time.monotonic() + self.period_s
+        self.cancelled = False
+
+    def set_period(self, period_s: float) -> None:
+        """A new period from now on (the next run is at most `period_s` away)."""
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f'period_s = {period_s!r}: expected a finite number > 0')
+        self.period_s = float(period_s)
+        self.due_s = min(self.due_s, time.monotonic() + self.period_s)
+        self._server.wake()
+
+    def run_soon(self) -> None:
+        """Run at the next turn of the loop instead of waiting for the period."""
+        self.due_s = time.monotonic()
+        self._server.wake()
+
+    def cancel(self) -> None:
+        self.cancelled = True
+        self._server.wake()
+
+
 class SubscriptionServer:
-    """Raw subscriptions of `node`, served by one thread of their own instead of the executor.
+    """Raw subscriptions and periodic jobs of `node`, served by one thread of their own.
 
     Why: rclpy's executor rebuilds its wait set in Python over every entity of the node
     (subscriptions, timers, the six parameter services, guard conditions) on each wake and
-    wraps each callback in a task: shape_node at 460 gauges and 500 Hz used 1.5 ms of CPU
-    per frame on the executor and 0.8 ms on this thread (in one process with its
-    publisher; docs/benchmarks.md), and the executor's share lost frames at 1000 Hz;
-    bag_recorder, with 22 subscriptions, used 43 % of a core for ~220 messages/s on the
-    executor in the simulated rig (docs/bags.md). This thread waits on a wait set of just
-    its subscriptions and a wake guard (as rclpy's own `wait_for_message` does), then
+    wraps each callback in a task. On the 2-core lab-like box that is about 1 ms of CPU per
+    callback: a 50 Hz timer alone costs 3 % of a core on the executor and 0.6 % here; one
+    50 Hz subscription 5.2 % against 1.7 % (docs/benchmarks.md, "What a node costs at
+    rest"). This thread waits on a wait set of just its subscriptions and a wake guard (as
+    rclpy's own `wait_for_message` does), with a timeout until the next job is due; it then
     takes every queued message of each ready subscription and calls its callback for each,
-    in arrival order per subscription.
+    in arrival order per subscription, and then runs the jobs that are due. Messages first:
+    a job that checks for silence (the supervisor's interlocks) sees everything that had
+    arrived when it runs, however late the thread woke.
 
-    `add()` may be called before or after `start()`, from any thread: the next wait
-    includes the new subscription. Each subscription is a normal entity of the node (its
-    topic, remapping, QoS and graph presence are the node's), in a callback group that
-    executors skip, so exactly one thread takes its messages. Callbacks run on this thread:
-    state they share with the node's other callbacks needs a lock. An exception from a
-    callback is logged (throttled) and counted in `failures`; the thread goes on with the
-    next message. Should the wait itself fail while the context is valid, the thread ends,
-    says why on the log and in `error`, and the node's health goes stale. Call `stop()`
-    before destroying the node. There is no remove(): destroying a subscription it serves
-    (`node.destroy_subscription`) while it runs ends the thread for all of them
-    (`error` = 'InvalidHandle: ...').
+    `add()`, `every()` and `remove()` may be called before or after `start()`, from any
+    thread: the next wait includes the change. Each subscription is a normal entity of the
+    node (its topic, remapping, QoS and graph presence are the node's), in a callback group
+    that executors skip, so exactly one thread takes its messages. Callbacks and jobs run on
+    this thread: state they share with the node's other callbacks (services, parameters on
+    the executor) needs a lock. An exception from a callback or job is logged (throttled)
+    and counted in `failures`; the thread goes on. Should the wait itself fail while the
+    context is valid, the thread ends, says why on the log and in `error`, and the node's
+    health goes stale. Call `stop()` before destroying the node (a node's `destroy_node`
+    should).
 
     `full_takes` counts takes that emptied a full keep-last history (depth messages or
     more in one go): the thread was at least depth x the message period behind, and DDS
@@ -126,39 +166,70 @@ class SubscriptionServer:
 
     def __init__(self, node: Node, *, name: str) -> None:
         self._node = node
-        # (subscription, message type, callback, pass MessageInfo, keep-last depth or 0);
         # replaced, never mutated, so the thread reads a consistent tuple without a lock
-        self._entries: tuple[tuple[Any, Any, Callable[..., None], bool, int], ...] = ()
+        self._entries: tuple[_Entry, ...] = ()
+        self._timers: tuple[ServedTimer, ...] = ()
         self._add_lock = threading.Lock()
         self._wake = GuardCondition(None, None, node.context)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.name = name
         self.failures = 0
         self.full_takes = 0
         self.error = ''        # why the thread ended early; '' while it serves
 
     def add(self, msg_type: Any, topic: str, callback: Callable[..., None], qos: QoSProfile,
-            *, with_info: bool = False) -> Any:
-        """Subscribe (raw=True) and serve it here: `callback(raw_bytes)`, or with
-        `with_info` `callback(raw_bytes, message_info)` (rclpy's MessageInfo dict:
-        `source_timestamp`, `received_timestamp`, ... in ns). Returns the subscription."""
+            *, with_info: bool = False, raw: bool = True) -> Any:
+        """Subscribe and serve it here: `callback(message)`, or with `with_info`
+        `callback(message, message_info)` (rclpy's MessageInfo dict: `source_timestamp`,
+        `received_timestamp`, ... in ns). The message is its CDR bytes (raw, the default)
+        or, with `raw=False`, the deserialized message. Returns the subscription."""
         subscription = self._node.create_subscription(
             msg_type, topic, self._never_called, qos, raw=True,
             callback_group=_ServedByOwnThread())
         depth = qos.depth if qos.history != HistoryPolicy.KEEP_ALL else 0
         with self._add_lock:
             self._entries = (*self._entries,
-                             (subscription, msg_type, callback, with_info, depth))
-        if not self._stop.is_set():
-            self._wake.trigger()
+                             _Entry(subscription, msg_type, callback, with_info, raw, depth))
+        self.wake()
         return subscription
+
+    def remove(self, subscription: Any) -> None:
+        """Stop serving `subscription` and destroy it (after the thread let go of it)."""
+        with self._add_lock:
+            self._entries = tuple(e for e in self._entries if e.subscription is not subscription)
+        self.wake()
+        # rclpy defers the destruction of a handle the thread still holds until it lets go
+        self._node.destroy_subscription(subscription)
+
+    def every(self, period_s: float, callback: Callable[[], None]) -> ServedTimer:
+        """Run `callback()` on this thread every `period_s` seconds (monotonic clock). A job
+        that is late by more than a period runs once, then keeps the period from then on."""
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f'period_s = {period_s!r}: expected a finite number > 0')
+        timer = ServedTimer(self, period_s, callback)
+        with self._add_lock:
+            self._timers = (*self._timers, timer)
+        self.wake()
+        return timer
 
     @staticmethod
     def _never_called(_: bytes) -> None:   # executors skip the group; kept for rclpy's API
         raise AssertionError('a SubscriptionServer subscription was run by an executor')
 
+    def wake(self) -> None:
+        if not self._stop.is_set():
+            try:
+                self._wake.trigger()
+            except Exception:  # noqa: BLE001 - the context may be gone: the wait ends anyway
+                pass
+
     def start(self) -> None:
         self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Wake and end the thread; returns once it has finished its current message.
@@ -179,70 +250,108 @@ class SubscriptionServer:
             self._serve()
         except Exception as exc:  # noqa: BLE001 - said on the log and on /diagnostics
             self.error = f'{type(exc).__name__}: {exc}'
-            self._node.get_logger().error(f'{self._thread.name} ended: {self.error}')
+            self._node.get_logger().error(f'{self.name} ended: {self.error}')
 
     def _serve(self) -> None:
         context = self._node.context
         context_handle = context.handle
         assert context_handle is not None, 'the node has a context'
-        timeout_ns = int(self.WAIT_S * 1e9)
-        entries: tuple = ()
+        entries: tuple[_Entry, ...] = ()
+        handles: list[Any] = []
         wait_set = None
-        while not self._stop.is_set():
-            if wait_set is None or entries is not self._entries:
-                entries = self._entries
-                wait_set = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, context_handle)
-            try:
-                with ExitStack() as held:
-                    held.enter_context(context_handle)
-                    held.enter_context(self._wake.handle)
-                    for subscription, *_ in entries:
-                        held.enter_context(subscription.handle)
+        # The handles are held (entered) as long as the wait set names them, not entered and
+        # left around every wait: with 22 subscriptions that bookkeeping was most of the
+        # recorder's idle cost. rclpy defers destroying a held handle until it is let go.
+        held = ExitStack()
+        try:
+            while not self._stop.is_set():
+                if wait_set is None or entries is not self._entries:
+                    entries = self._entries
+                    holding = ExitStack()
+                    holding.enter_context(context_handle)
+                    holding.enter_context(self._wake.handle)
+                    handles = [e.subscription.handle for e in entries]
+                    for handle in handles:
+                        holding.enter_context(handle)
+                    held.close()        # let go of the previous set (a removed subscription)
+                    held = holding
+                    wait_set = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, context_handle)
+                try:
                     wait_set.clear_entities()
-                    for subscription, *_ in entries:
-                        wait_set.add_subscription(subscription.handle)
+                    for handle in handles:
+                        wait_set.add_subscription(handle)
                     wait_set.add_guard_condition(self._wake.handle)
-                    wait_set.wait(timeout_ns)
+                    wait_set.wait(self._timeout_ns())
                     ready = wait_set.get_ready_entities('subscription')
-            except Exception:
-                if self._stop.is_set() or not context.ok():
-                    return
-                raise
-            for subscription, msg_type, callback, with_info, depth in entries:
-                if ready and subscription.handle.pointer in ready:
-                    if not self._take_all(subscription.handle, msg_type, callback, with_info,
-                                          depth, context):
+                except Exception:
+                    if self._stop.is_set() or not context.ok():
                         return
+                    raise
+                if ready:
+                    for entry, handle in zip(entries, handles):
+                        if handle.pointer in ready and not self._take_all(handle, entry, context):
+                            return
+                if not self._run_due_timers(context):
+                    return
+        finally:
+            held.close()
 
-    def _take_all(self, handle: Any, msg_type: Any, callback: Callable[..., None],
-                  with_info: bool, depth: int, context: Any) -> bool:
+    def _timeout_ns(self) -> int:
+        timeout_s = self.WAIT_S
+        if self._timers:
+            now = time.monotonic()
+            for timer in self._timers:
+                if not timer.cancelled:
+                    timeout_s = min(timeout_s, timer.due_s - now)
+        return max(0, int(timeout_s * 1e9))
+
+    def _run_due_timers(self, context: Any) -> bool:
+        if not self._timers:
+            return True
+        if any(t.cancelled for t in self._timers):
+            with self._add_lock:
+                self._timers = tuple(t for t in self._timers if not t.cancelled)
+        for timer in self._timers:
+            now = time.monotonic()
+            if timer.cancelled or now < timer.due_s:
+                continue
+            timer.due_s += timer.period_s
+            if timer.due_s <= now:          # late by more than a period: no burst to catch up
+                timer.due_s = now + timer.period_s
+            if not self._call(timer.callback, (), context):
+                return False
+        return True
+
+    def _call(self, callback: Callable[..., None], args: tuple, context: Any) -> bool:
+        """One callback; False once the thread must end (the context is shutting down)."""
+        try:
+            callback(*args)
+        except Exception as exc:  # noqa: BLE001 - one message or job must not end the thread
+            if not context.ok():
+                return False        # a publish after shutdown began
+            self.failures += 1
+            self._node.get_logger().error(
+                f'{self.name}: callback failed: {exc!r}', throttle_duration_sec=5.0)
+        return True
+
+    def _take_all(self, handle: Any, entry: _Entry, context: Any) -> bool:
         """Every queued message of one subscription; False once the thread must end."""
         taken_here = 0
+        msg_type, raw, with_info = entry.msg_type, entry.raw, entry.with_info
         while not self._stop.is_set():
             try:
-                with handle:
-                    taken = handle.take_message(msg_type, True)
+                taken = handle.take_message(msg_type, raw)
             except Exception:
                 if self._stop.is_set() or not context.ok():
                     return False
                 raise
             if taken is None:
-                if depth and taken_here >= depth:
+                if entry.depth and taken_here >= entry.depth:
                     self.full_takes += 1
                 return True
             taken_here += 1
-            try:
-                if with_info:
-                    callback(taken[0], taken[1])
-                else:
-                    callback(taken[0])
-            except Exception as exc:  # noqa: BLE001 - one message must not end the thread
-                if not context.ok():
-                    return False        # a publish after shutdown began
-                self.failures += 1
-                self._node.get_logger().error(
-                    f'{self._thread.name}: callback failed: {exc!r}',
-                    throttle_duration_sec=5.0)
+            if not self._call(entry.callback, taken if with_info else (taken[0],), context):
+                return False
         return False
 
 
@@ -255,6 +364,28 @@ class SubscriptionThread(SubscriptionServer):
                  callback: Callable[[bytes], None], qos: QoSProfile, *, name: str) -> None:
         super().__init__(node, name=name)
         self.subscription = self.add(msg_type, topic, callback, qos)
+
+
+class Throttle:
+    """Says when a throttled message is due, cheaply (ROS-free).
+
+    rclpy's `throttle_duration_sec` finds its caller in the Python stack on every call, due
+    or not: on a 31.25 Hz path that refuses every frame (shape_node before homing) that was
+    a fifth of the node's CPU. `Throttle(5.0).due()` is True at most once per period.
+    """
+
+    def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.period_s = float(period_s)
+        self._clock = clock
+        self._last: dict[str, float] = {}
+
+    def due(self, key: str = '') -> bool:
+        now = self._clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self.period_s:
+            return False
+        self._last[key] = now
+        return True
 
 
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],

@@ -265,3 +265,75 @@ def test_subscription_server_counts_takes_that_found_the_history_full(ros_env) -
     words = next(line for line in result.stdout.splitlines() if line.startswith('calm')).split()
     calm, full = int(words[1]), int(words[3])
     assert calm == 0 and full >= 1, output
+
+
+JOBS_PROBE = '''
+import threading, time
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from ctsdr_shape.ros_node import SubscriptionServer
+
+rclpy.init()
+node = rclpy.create_node('jobs_probe')
+qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+runs, order, got = [], [], {'typed': [], 'gone': []}
+server = SubscriptionServer(node, name='probe-loop')
+
+def job():
+    runs.append((time.monotonic(), threading.current_thread().name))
+    if len(runs) == 3:
+        raise ValueError('the third run')
+
+def on_typed(msg):
+    got['typed'].append(msg.data)
+    order.append('message')
+
+server.every(0.05, job)
+server.add(String, 'typed', on_typed, qos, raw=False)
+gone = server.add(String, 'gone', lambda raw: got['gone'].append(raw), qos)
+server.start()
+pub, pub_gone = node.create_publisher(String, 'typed', qos), node.create_publisher(String, 'gone', qos)
+deadline = time.monotonic() + 20
+while (pub.get_subscription_count() < 1 or pub_gone.get_subscription_count() < 1) \\
+        and time.monotonic() < deadline:
+    time.sleep(0.02)
+pub.publish(String(data='one'))
+pub_gone.publish(String(data='before'))
+while (not got['typed'] or not got['gone']) and time.monotonic() < deadline:
+    time.sleep(0.02)
+server.remove(gone)
+while pub_gone.get_subscription_count() > 0 and time.monotonic() < deadline:
+    time.sleep(0.02)
+pub_gone.publish(String(data='after'))
+late = server.every(10.0, lambda: order.append('late job'))
+late.run_soon()
+slow = server.every(10.0, lambda: order.append('fast job'))
+slow.set_period(0.05)
+time.sleep(0.5)
+slow.cancel()
+count_at_cancel = order.count('fast job')
+time.sleep(0.3)
+server.stop()
+gaps = [b[0] - a[0] for a, b in zip(runs, runs[1:])]
+print('runs', len(runs) >= 8, 'threads', sorted({t for _, t in runs}),
+      'gap', round(min(gaps), 3) >= 0.03, 'failures', server.failures,
+      'typed', got['typed'], 'gone', len(got['gone']),
+      'late', order.count('late job'), 'fast', count_at_cancel >= 3,
+      'cancelled', order.count('fast job') == count_at_cancel, 'error', repr(server.error))
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+
+def test_subscription_server_runs_jobs_typed_messages_and_removes(ros_env) -> None:
+    """What the lean nodes rely on: periodic jobs on the server's thread at their period (a
+    job that raises is counted, the next run still comes), `run_soon`, `set_period` and
+    `cancel`; a subscription served deserialized (`raw=False`); a removed subscription
+    unmatched and no longer served."""
+    result = subprocess.run([sys.executable, '-c', JOBS_PROBE], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert ("runs True threads ['probe-loop'] gap True failures 1 typed ['one'] gone 1 "
+            "late 1 fast True cancelled True error ''" in output), output
