@@ -7,7 +7,8 @@ drive_node:
     retries: 3
     heartbeat_period_s: 0.1
     watchdog_ms: 250              # device comm watchdog
-    status_rate_hz: 50.0          # status poll = joint_states rate
+    status_rate_hz: 50.0          # status poll = joint_states rate while moving, drilling or commanded
+    idle_status_rate_hz: 10.0     # ... and while the drive rests (1 s after its last command or motion)
     reconnect_period_s: 1.0
     insertion_joint: ctsdr_insertion
     drill_joint: ctsdr_drill

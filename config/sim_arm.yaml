@@ -11,3 +11,4 @@ sim_arm:
     max_speed_mps: 0.005
     default_speed_mps: 0.0015              # a goal without velocity (paper: 1.5 mm/s)
     rate_hz: 50.0
+    idle_rate_hz: 20.0            # ... while the mount rests (shape_world max_pose_age_s 0.1 > 1 / 20 Hz)

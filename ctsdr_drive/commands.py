@@ -100,3 +100,22 @@ def homing_speed_sps(motion: MotionSettings, spm: float) -> int:
 def is_homed(status: P.Status) -> bool:
     """The device knows where it is (HOME found the switch, or ZERO declared it)."""
     return bool(status.flags & P.Flag.HOMED)
+
+
+ACTIVE_STATES = frozenset({P.State.MOVING, P.State.JOG, P.State.HOMING, P.State.HOLD})
+
+
+def is_active(status: P.Status) -> bool:
+    """The stage moves (or holds a move) or the drill turns or ramps: joint states change."""
+    return (status.state in ACTIVE_STATES or status.speed_sps != 0 or status.rpm != 0
+            or status.rpm_target != 0)
+
+
+def poll_rate_hz(*, active: bool, status_rate_hz: float, idle_status_rate_hz: float) -> float:
+    """The status poll (= joint_states) rate: full while the drive is active or was within
+    `IDLE_AFTER_S`, `idle_status_rate_hz` (never above the full rate) while it rests."""
+    return status_rate_hz if active else min(idle_status_rate_hz, status_rate_hz)
+
+
+IDLE_AFTER_S = 1.0
+"""The drive counts as resting this long after its last command or active status."""

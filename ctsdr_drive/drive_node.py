@@ -30,12 +30,12 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from ctsdr_drive import protocol as P
-from ctsdr_drive.commands import (RPM_PER_RAD_S, VMIN_MPS, MotionSettings, drill_args,
-                                  speed_args, target_steps)
+from ctsdr_drive.commands import (IDLE_AFTER_S, RPM_PER_RAD_S, VMIN_MPS, MotionSettings,
+                                  drill_args, is_active, poll_rate_hz, speed_args, target_steps)
 from ctsdr_drive.controller import DriveController, DriveState, JointSample, LinkSettings
 from ctsdr_drive.protocol import DriveError
 from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
-from ctsdr_shape.ros_node import declare, diagnostic_status, run
+from ctsdr_shape.ros_node import SubscriptionServer, declare, diagnostic_status, run
 
 MOTION_FIELDS = tuple(MotionSettings.__dataclass_fields__)
 RATE_WINDOW_S = 1.0
@@ -76,8 +76,14 @@ class DriveNode(Node):
         self.port: str = gp('port').value
         self._joint_names = [gp('insertion_joint').value, gp('drill_joint').value]
         self._status_rate_hz = float(gp('status_rate_hz').value)
+        self._idle_rate_hz = min(float(gp('idle_status_rate_hz').value), self._status_rate_hz)
         # A status older than five polls (at least 0.5 s) no longer counts as fresh.
-        self._stale_after_s = max(0.5, 5.0 / self._status_rate_hz)
+        self._stale_after_s = max(0.5, 5.0 / self._idle_rate_hz)
+        # Polled at the full rate until this monotonic time (a command or an active status
+        # moves it IDLE_AFTER_S ahead), at the idle rate after; since when the rate in force
+        # holds (the joint_states rate check waits a window after a change)
+        self._active_until = time.monotonic() + IDLE_AFTER_S
+        self._rate_since = time.monotonic()
         # One device status in, one joint_states out. No staleness rule here: a missing
         # status is the controller's ERROR (`drive_health`), stronger than FrameHealth's WARN.
         self._joint_health = FrameHealth(what='joint states', window_s=RATE_WINDOW_S,
@@ -122,9 +128,14 @@ class DriveNode(Node):
         self.create_service(SetBool, '~/hold', self._srv_hold)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        self.create_timer(1.0 / self._status_rate_hz, c.request_status)
-        self.create_timer(1.0, self._publish_diagnostics)
+        # The status poll and /diagnostics run on a thread of their own (SubscriptionServer:
+        # a 50 Hz job there costs a fifth of an executor timer); commands and services stay
+        # on the executor, the device's answers arrive on the link's reader thread.
+        self._served = SubscriptionServer(self, name='drive_node-poll')
+        self._poll_job = self._served.every(1.0 / self._status_rate_hz, self._poll)
+        self._served.every(1.0, self._publish_diagnostics)
         c.start()
+        self._served.start()
 
     # --- parameters --------------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
@@ -140,7 +151,10 @@ class DriveNode(Node):
         ro('heartbeat_period_s', 0.1, 'heartbeat period, s (well below watchdog_ms)',
            float_range=(0.01, 2.0))
         ro('watchdog_ms', P.WATCHDOG_DEFAULT_MS, 'device comm watchdog, ms')
-        ro('status_rate_hz', 50.0, 'status poll and joint_states rate, Hz', float_range=(1.0, 100.0))
+        ro('status_rate_hz', 50.0, 'status poll and joint_states rate while the stage moves or '
+           'the drill turns (and 1 s after, or after a command), Hz', float_range=(1.0, 100.0))
+        ro('idle_status_rate_hz', 10.0, 'status poll and joint_states rate while the drive '
+           'rests, Hz (at most status_rate_hz)', float_range=(1.0, 100.0))
         ro('reconnect_period_s', 1.0, 'time between reconnect attempts, s', float_range=(0.1, 60.0))
         ro('insertion_joint', 'ctsdr_insertion', 'joint name of the insertion stage (m)')
         ro('drill_joint', 'ctsdr_drill', 'joint name of the drill (rad, rad/s)')
@@ -199,6 +213,23 @@ class DriveNode(Node):
     def state(self) -> DriveState:
         return self.controller.state
 
+    def _poll(self) -> None:
+        """The status poll (served thread): full rate while active, idle rate at rest."""
+        self.controller.request_status()
+        now = time.monotonic()
+        rate = poll_rate_hz(active=now < self._active_until, status_rate_hz=self._status_rate_hz,
+                            idle_status_rate_hz=self._idle_rate_hz)
+        if abs(1.0 / rate - self._poll_job.period_s) > 1e-9:
+            self._poll_job.set_period(1.0 / rate)
+            self._rate_since = now
+
+    def _mark_active(self, now: float) -> None:
+        """A command or an active status: poll at the full rate from now on (at once)."""
+        was_idle = now >= self._active_until
+        self._active_until = now + IDLE_AFTER_S
+        if was_idle:
+            self._poll_job.run_soon()
+
     def _log(self, level: str, text: str) -> None:
         # rclpy ties a severity to the calling line: one call site per level.
         logger = self.get_logger()
@@ -221,6 +252,8 @@ class DriveNode(Node):
         self._publish_diagnostics()
 
     def _on_sample(self, sample: JointSample) -> None:
+        if is_active(sample.status):
+            self._mark_active(sample.t_mono)
         msg = JointState()
         msg.header.stamp = self.get_clock().now().to_msg()
         if sample.insertion_m is None:
@@ -248,9 +281,13 @@ class DriveNode(Node):
             now = time.monotonic()
             # a sliding window: an on-change report a few ms after the last one reads the same
             stream = self._joint_health.report(now=now)
+            # the rate in force, or the lower one within a window of a change of rate
+            expected = 1.0 / self._poll_job.period_s
+            if now - self._rate_since < RATE_WINDOW_S:
+                expected = min(expected, self._idle_rate_hz)
             health = c.health(stale_after_s=self._stale_after_s,
                               rate_hz=float(stream.values['rate [Hz]']),
-                              expected_rate_hz=self._status_rate_hz, now=now)
+                              expected_rate_hz=expected, now=now)
             message = health.message
             if stream.level > Level.OK:
                 message = f'{message}; {stream.message}'
@@ -259,7 +296,8 @@ class DriveNode(Node):
                 HealthReport(worst(health.level, stream.level), message, stream.values),
                 name='ctsdr_drive: stage and drill link',
                 hardware_id=self.port + (f' fw {banner.firmware}' if banner else ''),
-                values=c.diagnostic_values())
+                values={**c.diagnostic_values(),
+                        'poll rate [Hz]': f'{1.0 / self._poll_job.period_s:g}'})
             arr = DiagnosticArray(status=[status])
             arr.header.stamp = self.get_clock().now().to_msg()
             self._safe_publish(self._diag_pub, arr)
@@ -296,6 +334,7 @@ class DriveNode(Node):
         self._drill_cmd = (time.monotonic(), float(speed_rad_s))
 
     def _on_joint_command(self, msg: JointState) -> None:
+        self._mark_active(time.monotonic())
         try:
             actions = self._joint_command_actions(msg)
         except DriveError as exc:
@@ -349,6 +388,7 @@ class DriveNode(Node):
         return actions
 
     def _on_position_cmd(self, msg: Float64) -> None:
+        self._mark_active(time.monotonic())
         try:
             self._check_supervisor(starts_insertion=True, starts_drill=False)
             self.controller.move_to(msg.data)
@@ -361,6 +401,7 @@ class DriveNode(Node):
                  what: str, service: str) -> Trigger.Response | SetBool.Response:
         # A refusal is labelled by the service, never by `what` (the success text: a refused
         # ~/stop read 'stage and drill stopped: stop refused ...' on /diagnostics).
+        self._mark_active(time.monotonic())
         try:
             action()
             response.success, response.message = True, what
@@ -407,6 +448,7 @@ class DriveNode(Node):
         try:
             self.safe_stop()
         finally:
+            self._served.stop()
             self.close()
             super().destroy_node()
 

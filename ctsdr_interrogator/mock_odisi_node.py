@@ -40,7 +40,7 @@ from ctsdr_interrogator.mock_sources import (DataSource, ExportSource, ModelConf
 from ctsdr_interrogator.sensing_model import scripted_insertion_m
 from ctsdr_shape.errors import ShapeError
 from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
-from ctsdr_shape.ros_node import declare, diagnostic_status, run
+from ctsdr_shape.ros_node import SubscriptionServer, declare, diagnostic_status, run
 
 
 class MockOdisiNode(Node):
@@ -142,13 +142,17 @@ class MockOdisiNode(Node):
         self.mock = MockOdisi(source, config, on_sent=self._on_sent).start()
         # best effort matches reliable and best-effort publishers alike; a stale joint
         # state times out anyway (joint_states_timeout_s)
-        self.create_subscription(JointState, 'joint_states', self._on_joint_states,
-                                 qos_profile_sensor_data)
+        # (on a thread of its own, SubscriptionServer: on the executor the 50 Hz joint
+        # states were half of the mock's CPU)
+        self._served = SubscriptionServer(self, name='mock_odisi-inputs')
+        self._served.add(JointState, 'joint_states', self._on_joint_states,
+                         qos_profile_sensor_data, raw=False)
         # ros2/demos set_parameters_callback: validate the whole set, then apply it
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_timer(diagnostics_period_s, self._publish_diagnostics)
+        self._served.every(diagnostics_period_s, self._publish_diagnostics)
+        self._served.start()
         self._endpoint = f'{host}:{self.mock.port}'
         self.get_logger().info(f'mock ODiSI listening on {self._endpoint}')
 
@@ -289,6 +293,7 @@ class MockOdisiNode(Node):
         return f'on: drilled {radius}, phantom entry at {mode.entry_m * 1e3:.1f} mm'
 
     def destroy_node(self) -> None:
+        self._served.stop()
         self.mock.stop()
         super().destroy_node()
 

@@ -194,6 +194,7 @@ class SensingModel:
         self._rng = np.random.default_rng(seed)
         window = int(round(effects.transition_m / layout.pitch_m))
         self._window = window | 1 if window > 1 else 0   # odd, so the ramp stays centred
+        self._clean_cache: tuple[tuple[float, int], np.ndarray, tuple] | None = None
         self.drilling = drilling
 
     @property
@@ -277,8 +278,14 @@ class SensingModel:
         drill_rad_s * t_s: the instrument's angle at a constant speed).
         """
         mode = self._drilling   # one mode for the whole frame, even if swapped meanwhile
-        strain = self.clean_strain_ue(insertion_m, _mode=mode) + self.drilling_strain_ue(
-            insertion_m, drill_rad_s, t_s, _mode=mode)
+        # The clean strain depends on the insertion and the mode only: a stage at rest (most
+        # frames of a trial, all of them at rest) reuses the last one instead of recomputing.
+        key = (float(insertion_m), id(mode))
+        cached = self._clean_cache
+        if cached is None or cached[0] != key or cached[2] is not mode:
+            cached = self._clean_cache = (key, self.clean_strain_ue(insertion_m, _mode=mode),
+                                          mode)
+        strain = cached[1] + self.drilling_strain_ue(insertion_m, drill_rad_s, t_s, _mode=mode)
         n = strain.size
         quality = np.ones(n)
         if self.effects.noise_ue > 0.0:

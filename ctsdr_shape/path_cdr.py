@@ -13,6 +13,9 @@ the payload, aligned relative to its own start.
 """
 from __future__ import annotations
 
+import struct
+from typing import NamedTuple
+
 import numpy as np
 
 from ctsdr_shape.strain import split_stamp_ns
@@ -94,3 +97,144 @@ def serialize_planar_pose_stamped(*, stamp_ns: int, frame_id: str, x_m: float, y
 def serialize_float64(value: float) -> bytes:
     """Serialized std_msgs/Float64."""
     return _ENCAPSULATION_CDR_LE + np.array([value], dtype='<f8').tobytes()
+
+
+# --- 3-D poses, both ways (shape_world, sim_arm) --------------------------------------------------
+
+class PosesCdr(NamedTuple):
+    """A PoseStamped (one pose) or a Path read from CDR: the (path's) stamp and frame_id, and
+    per pose its stamp, position (m) and quaternion (x, y, z, w), as arrays."""
+
+    stamp_ns: int
+    frame_id: str
+    pose_stamps_ns: np.ndarray      # (N,) int64
+    positions_m: np.ndarray         # (N, 3)
+    quats_xyzw: np.ndarray          # (N, 4)
+
+
+def _read_header(data: memoryview, offset: int) -> tuple[int, str, int]:
+    """std_msgs/Header at payload `offset` (4-aligned): (stamp ns, frame_id, end offset)."""
+    if offset + 12 > len(data):
+        raise ValueError('truncated header')
+    sec, nanosec, length = struct.unpack_from('<iII', data, offset)
+    end = offset + 12 + length
+    if length < 1 or end > len(data) or data[end - 1] != 0:
+        raise ValueError(f'bad frame_id string of length {length}')
+    if sec < 0 or nanosec >= 1_000_000_000:
+        raise ValueError(f'stamp ({sec}, {nanosec}) is not a valid ROS time')
+    frame = bytes(data[offset + 12:end - 1]).decode('utf-8')
+    return sec * 1_000_000_000 + nanosec, frame, end
+
+
+def parse_pose_stamped_cdr(raw: bytes) -> PosesCdr:
+    """geometry_msgs/PoseStamped from its little-endian CDR (what rclpy publishes on x86 and
+    arm64). ValueError for anything else (another encapsulation, truncated, bad string):
+    the caller falls back to rclpy's deserializer or refuses the message."""
+    data = memoryview(raw)
+    if bytes(data[:2]) != _ENCAPSULATION_CDR_LE[:2]:
+        raise ValueError('not little-endian plain CDR')
+    body = data[4:]
+    stamp_ns, frame, end = _read_header(body, 0)
+    start = end + _pad(end, 8)
+    if start + 56 > len(body):
+        raise ValueError('truncated pose')
+    values = np.frombuffer(body, dtype='<f8', count=7, offset=start)
+    return PosesCdr(stamp_ns, frame, np.array([stamp_ns], dtype=np.int64),
+                    values[:3].reshape(1, 3).copy(), values[3:].reshape(1, 4).copy())
+
+
+def parse_path_cdr(raw: bytes) -> PosesCdr:
+    """nav_msgs/Path from its little-endian CDR, poses as arrays (no Python object per pose).
+    ValueError for anything this cannot read (the caller falls back to rclpy)."""
+    data = memoryview(raw)
+    if bytes(data[:2]) != _ENCAPSULATION_CDR_LE[:2]:
+        raise ValueError('not little-endian plain CDR')
+    body = data[4:]
+    stamp_ns, frame, end = _read_header(body, 0)
+    offset = end + _pad(end, 4)
+    if offset + 4 > len(body):
+        raise ValueError('truncated pose count')
+    (n,) = struct.unpack_from('<I', body, offset)
+    offset += 4
+    if n > (len(body) - offset) // 72:      # a pose takes at least 12 + 1 + 3 + 56 bytes
+        raise ValueError(f'{n} poses cannot fit in {len(body)} bytes')
+    stamps = np.empty(n, dtype=np.int64)
+    values = np.empty((n, 7))
+    i = 0
+    while i < n:
+        pose_stamp, pose_frame, end = _read_header(body, offset)
+        start = end + _pad(end, 8)
+        if start + 56 > len(body):
+            raise ValueError('truncated pose')
+        stamps[i] = pose_stamp
+        values[i] = np.frombuffer(body, dtype='<f8', count=7, offset=start)
+        offset = start + 56
+        i += 1
+        if i == 1 and n > 1:
+            # Every later pose starts 8-aligned: with the same frame_id length they share one
+            # record layout, read in one go (as serialize_planar_path writes them).
+            length = len(pose_frame.encode('utf-8')) + 1
+            prefix = 12 + length + _pad(12 + length, 8)
+            record = np.dtype({'names': ['sec', 'nanosec', 'length', 'pose'],
+                               'formats': ['<i4', '<u4', '<u4', ('<f8', 7)],
+                               'offsets': [0, 4, 8, prefix], 'itemsize': prefix + 56})
+            if offset + (n - 1) * record.itemsize <= len(body):
+                rest = np.frombuffer(body, dtype=record, count=n - 1, offset=offset)
+                if np.all(rest['length'] == length) and np.all(rest['sec'] >= 0) \
+                        and np.all(rest['nanosec'] < 1_000_000_000):
+                    stamps[1:] = rest['sec'].astype(np.int64) * 1_000_000_000 + rest['nanosec']
+                    values[1:] = rest['pose']
+                    offset += (n - 1) * record.itemsize
+                    i = n
+    return PosesCdr(stamp_ns, frame, stamps, values[:, :3], values[:, 3:])
+
+
+def serialize_pose_stamped(*, stamp_ns: int, frame_id: str, position_m: np.ndarray,
+                           quat_xyzw: np.ndarray) -> bytes:
+    """Serialized geometry_msgs/PoseStamped (every byte defined, padding zero)."""
+    sec, nanosec = split_stamp_ns(stamp_ns)
+    out = bytearray(_header_bytes(sec, nanosec, frame_id.encode('utf-8')))
+    out += b'\x00' * _pad(len(out), 8)
+    out += np.concatenate((np.asarray(position_m, dtype='<f8').reshape(3),
+                           np.asarray(quat_xyzw, dtype='<f8').reshape(4))).astype('<f8').tobytes()
+    return _ENCAPSULATION_CDR_LE + bytes(out)
+
+
+def serialize_path(*, stamp_ns: int, frame_id: str, positions_m: np.ndarray,
+                   quats_xyzw: np.ndarray, pose_stamps_ns: np.ndarray | None = None) -> bytes:
+    """Serialized nav_msgs/Path of 3-D poses, each in `frame_id`, stamped with its own
+    `pose_stamps_ns` (default: the path's stamp)."""
+    positions = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+    quats = np.asarray(quats_xyzw, dtype=np.float64).reshape(-1, 4)
+    n = positions.shape[0]
+    if quats.shape[0] != n:
+        raise ValueError(f'{n} positions but {quats.shape[0]} orientations')
+    sec, nanosec = split_stamp_ns(stamp_ns)
+    frame = frame_id.encode('utf-8')
+    out = bytearray(_header_bytes(sec, nanosec, frame))
+    out += b'\x00' * _pad(len(out), 4)
+    out += struct.pack('<I', n)
+    values = np.concatenate((positions, quats), axis=1).astype('<f8')
+    if pose_stamps_ns is None or np.all(np.asarray(pose_stamps_ns) == int(stamp_ns)):
+        if n == 0:
+            return _ENCAPSULATION_CDR_LE + bytes(out)
+        pose_header = _header_bytes(sec, nanosec, frame)
+        out += pose_header
+        out += b'\x00' * _pad(len(out), 8)
+        out += values[0].tobytes()
+        if n > 1:      # every later pose 8-aligned: one record layout
+            prefix = len(pose_header) + _pad(len(pose_header), 8)
+            record = np.dtype({'names': ['head', 'pose'], 'formats': [f'V{prefix}', ('<f8', 7)],
+                               'offsets': [0, prefix], 'itemsize': prefix + 56})
+            rest = np.zeros(n - 1, dtype=record)
+            rest['head'] = np.void(pose_header + b'\x00' * (prefix - len(pose_header)))
+            rest['pose'] = values[1:]
+            out += rest.tobytes()
+        return _ENCAPSULATION_CDR_LE + bytes(out)
+    stamps = np.asarray(pose_stamps_ns, dtype=np.int64).reshape(n)
+    for i in range(n):
+        pose_sec, pose_nanosec = split_stamp_ns(int(stamps[i]))
+        out += _header_bytes(pose_sec, pose_nanosec, frame)
+        out += b'\x00' * _pad(len(out), 8)
+        out += values[i].tobytes()
+    return _ENCAPSULATION_CDR_LE + bytes(out)

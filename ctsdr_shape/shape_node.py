@@ -47,7 +47,8 @@ from ctsdr_shape.health import FrameHealth
 from ctsdr_shape.path_cdr import heading_to_quaternion_z_w, serialize_planar_path
 from ctsdr_shape.pipeline import ShapeConfig, ShapePipeline
 from ctsdr_shape.reconstruction import Shape
-from ctsdr_shape.ros_node import SubscriptionThread, describe, diagnostic_status, run
+from ctsdr_shape.ros_node import (SubscriptionServer, Throttle, describe, diagnostic_status,
+                                  run)
 # the table and the value conversions are ROS-free, shared with the offline tools
 from ctsdr_shape.shape_config import (SHAPE_PARAMETERS, calibration_from_value,
                                       config_from_values, tracker_from_values)
@@ -116,13 +117,13 @@ class ShapeNode(Node):
         # the executor's per-message cost matched the frame's own work at 460 gauges).
         # Everything it shares with the executor's callbacks (pipeline, tracker, health,
         # frame ids, last results) is touched under self._lock.
-        self._strain = SubscriptionThread(self, PointCloud2, 'strain', self._on_strain,
-                                          strain_qos, name='shape_node-strain')
-        self._strain_sub = self._strain.subscription
+        self._strain = SubscriptionServer(self, name='shape_node-strain')
+        self._strain_sub = self._strain.add(PointCloud2, 'strain', self._on_strain, strain_qos)
         # best effort matches reliable and best-effort joint_states publishers alike; a lost
-        # sample only ages the last one, and staleness is checked per frame
-        self.create_subscription(JointState, 'joint_states', self._on_joint_states,
-                                 qos_profile_sensor_data)
+        # sample only ages the last one, and staleness is checked per frame. On the same
+        # thread as the strain, so a frame and the insertion it is placed at never race.
+        self._strain.add(JointState, 'joint_states', self._on_joint_states,
+                         qos_profile_sensor_data, raw=False)
         self._shape_pub = self.create_publisher(Path, 'shape', reliable)
         self._fiber_pub = self.create_publisher(Path, 'shape_fiber', reliable)
         self._tip_pub = self.create_publisher(PoseStamped, 'tip', reliable)
@@ -143,7 +144,8 @@ class ShapeNode(Node):
         self._last_errors: tuple[float, float] | None = None
         self._last_deployed: tuple[float, float] | None = None   # (insertion m, deployed m)
         self._publish_plan()
-        self.create_timer(float(values['diagnostics_period_s']), self._publish_diagnostics)
+        self._throttle = Throttle(5.0)
+        self._strain.every(float(values['diagnostics_period_s']), self._publish_diagnostics)
         self.get_logger().info(
             f'shape_node ready: region {self.pipeline.config.region}, calibration '
             f"{self._calibration_file or 'paper (shipped)'}")
@@ -231,7 +233,8 @@ class ShapeNode(Node):
             reason = OVERSIZE if isinstance(exc, OversizeMessage) else MALFORMED
             self.pipeline.count_refusal(reason)
             self.health.refused(reason, str(exc))
-            self.get_logger().warning(f'strain frame dropped: {exc}', throttle_duration_sec=5.0)
+            if self._throttle.due('dropped'):
+                self.get_logger().warning(f'strain frame dropped: {exc}')
             return
         # Both views from every frame; the frame counts once, refused if either view was.
         # frame_output is the one definition of the bytes, shared with `ctsdr reprocess`;
@@ -267,26 +270,22 @@ class ShapeNode(Node):
             self.insertion.update(msg.name, msg.position, now_ns)
 
     def _log_refusals(self, output: FrameOutput) -> None:
-        """One throttled log line per kind of refusal (each call site throttles on its own)."""
+        """One throttled log line per kind of refusal (each kind throttles on its own)."""
         fiber, deployed = output.fiber_refusal, output.deployed_refusal
-        if fiber is not None:
+        log = self.get_logger()
+        if fiber is not None and self._throttle.due(f'fiber {fiber.kind.name}'):
             if fiber.kind is RefusalKind.FAILED:
-                self.get_logger().error(f'strain frame failed: {fiber.error!r}',
-                                        throttle_duration_sec=5.0)
+                log.error(f'strain frame failed: {fiber.error!r}')
             else:
-                self.get_logger().warning(f'strain frame refused: {fiber.error}',
-                                          throttle_duration_sec=5.0)
-        if deployed is None:
+                log.warning(f'strain frame refused: {fiber.error}')
+        if deployed is None or not self._throttle.due(f'deployed {deployed.kind.name}'):
             return
         if deployed.kind is RefusalKind.NO_INSERTION:
-            self.get_logger().warning(f'no deployed shape: {deployed.error}',
-                                      throttle_duration_sec=5.0)
+            log.warning(f'no deployed shape: {deployed.error}')
         elif deployed.kind is RefusalKind.FAILED:
-            self.get_logger().error(f'deployed shape failed: {deployed.error!r}',
-                                    throttle_duration_sec=5.0)
+            log.error(f'deployed shape failed: {deployed.error!r}')
         else:
-            self.get_logger().warning(f'deployed shape refused: {deployed.error}',
-                                      throttle_duration_sec=5.0)
+            log.warning(f'deployed shape refused: {deployed.error}')
 
     def _markers(self, stamp_ns: int, shape: Shape) -> MarkerArray:
         x_m, y_m = shape.x_m, shape.y_m

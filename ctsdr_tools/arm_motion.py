@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -108,6 +109,23 @@ def mount_pose_along_axis(reference: RigidTransform, tool_axis_in_mount: np.ndar
     """The mount moved by position_m along its own tool axis from the reference pose."""
     offset = reference.rotation.apply(tool_axis_in_mount) * position_m
     return RigidTransform(reference.translation_m + offset, reference.rotation)
+
+
+class MountAlongAxis(NamedTuple):
+    """`mount_pose_along_axis` for one reference, with the rotation worked out once: the
+    position is origin + q * axis, the orientation the reference's (sim_arm's 50 Hz tick)."""
+
+    origin_m: np.ndarray
+    axis_m: np.ndarray              # the tool axis in the reference's parent frame
+    quat_xyzw: np.ndarray
+
+    @classmethod
+    def of(cls, reference: RigidTransform, tool_axis_in_mount: np.ndarray) -> MountAlongAxis:
+        return cls(np.asarray(reference.translation_m, dtype=np.float64),
+                   reference.rotation.apply(tool_axis_in_mount), reference.quat_xyzw())
+
+    def position_m(self, position_m: float) -> np.ndarray:
+        return self.origin_m + self.axis_m * position_m
 
 
 def unit_axis(axis: list[float] | np.ndarray) -> np.ndarray:

@@ -269,9 +269,16 @@ class Interlocks:
                                    'tip error is not a finite number'))
         return found
 
-    def check(self, now_s: float) -> Trip | None:
-        """A new trip, when armed, not tripped and a condition held at this and the last check."""
+    def check(self, now_s: float, *, confirm: bool = True) -> Trip | None:
+        """A new trip, when armed, not tripped and a condition held at this and the last check.
+
+        `confirm=False`: a check that ran late after the checker itself was held up. What
+        it sees may be its own stall (messages not handed over yet), so it neither trips
+        nor counts as the first of two; the previous check's conditions stay for the next.
+        """
         present = self.conditions(now_s)
+        if not confirm:
+            return None
         causes = {cond.cause for cond in present}
         confirmed = [cond for cond in present if cond.cause in self._previous]
         self._previous = causes

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from typing import Any
 
@@ -32,8 +33,8 @@ from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
-from ctsdr_shape.ros_node import declare, run
-from ctsdr_tools.interlocks import (InterlockConfig, InterlockError, Interlocks, Trip,
+from ctsdr_shape.ros_node import SubscriptionServer, Throttle, declare, run
+from ctsdr_tools.interlocks import (Arming, InterlockConfig, InterlockError, Interlocks, Trip,
                                     header_stamp_from_cdr, parse_arming)
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -110,16 +111,22 @@ class SupervisorNode(Node):
         # with depth 10 a starved supervisor lost shapes from its own queue and counted
         # their strain frames as refused (strain_refused trips in the loaded demo).
         shapes = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.create_subscription(Path, 'shape', self._on_shape, shapes, raw=True)
+        # Every input and the interlock check run on one thread of their own, not on the
+        # executor (SubscriptionServer: about a tenth of the executor's CPU per message); the
+        # check runs after the messages that had arrived when it woke. The executor keeps
+        # ~/reset and the stop clients' answers; `_lock` guards what they share.
+        self._lock = threading.RLock()
+        self._served = SubscriptionServer(self, name='supervisor-interlocks')
+        self._served.add(Path, 'shape', self._on_shape, shapes)
         if strain_topic:
-            self.create_subscription(PointCloud2, strain_topic, self._on_strain,
-                                     qos_profile_sensor_data, raw=True)
-        self.create_subscription(Float64, 'tip_error', self._on_tip_error, reliable)
+            self._served.add(PointCloud2, strain_topic, self._on_strain, qos_profile_sensor_data)
+        self._served.add(Float64, 'tip_error', self._on_tip_error, reliable, raw=False)
         self._state_topic = state_topic
         if state_topic:
-            self.create_subscription(String, state_topic, self._on_interrogator_state, LATCHED)
-        self.create_subscription(JointState, 'joint_states', self._on_joint_state,
-                                 qos_profile_sensor_data)
+            self._served.add(String, state_topic, self._on_interrogator_state, LATCHED,
+                             raw=False)
+        self._served.add(JointState, 'joint_states', self._on_joint_state,
+                         qos_profile_sensor_data, raw=False)
         self._tripped_pub = self.create_publisher(Bool, '~/tripped', LATCHED)
         self._state_pub = self.create_publisher(String, '~/state', LATCHED)
         self._events_pub = self.create_publisher(String, '~/events', EVENTS_QOS)
@@ -131,6 +138,7 @@ class SupervisorNode(Node):
         self._seq = 0
         self._held_events: list[tuple[str, dict[str, Any]]] | None = None   # see _on_trip
         self._bad_messages = 0
+        self._bad_throttle = Throttle(5.0)
         self._restops = 0
         self._stop_in_flight: tuple[float, float, Any] | None = None   # (mono, wall, future)
         self._last_stop_s = -math.inf
@@ -138,65 +146,107 @@ class SupervisorNode(Node):
         self._published_state = ''
         self._publishers_checked_s = -math.inf
         self._state_topic_resolved = self.resolve_topic_name(state_topic) if state_topic else ''
+        self._check_period_s = check_period_s
+        self._last_check_s = -math.inf
+        self._last_period_s = check_period_s
+        self.late_checks = 0
         self._publish_state()
-        self.create_timer(check_period_s, self._check)
-        self.create_timer(diagnostics_period_s, self._publish_diagnostics)
+        # Disarmed, nothing can trip: the check runs at a tenth of its rate (conditions for
+        # /diagnostics and reset); a joint state that arms the interlocks runs it at once and
+        # at check_period_s from then on.
+        self._check_job = self._served.every(self._disarmed_period_s(), self._check)
+        self._served.every(diagnostics_period_s, self._publish_diagnostics)
+        self._served.start()
         self.get_logger().info(
             f'supervisor ready: shape timeout {self.config.shape_timeout_s * 1e3:.0f} ms, tip '
             f'margin {self.config.tip_error_margin_m * 1e3:.1f} mm, arming '
             f'{self.config.arming.value}, stopping {self._stop_client.srv_name}')
 
-    # -- inputs -------------------------------------------------------------------------------
+    def _disarmed_period_s(self) -> float:
+        if self.config.arming is Arming.ALWAYS:
+            return self._check_period_s
+        return min(10.0 * self._check_period_s, 0.2)
+
+    def destroy_node(self) -> None:
+        self._served.stop()     # no check in flight while the entities go
+        super().destroy_node()
+
+    # -- inputs (the served thread) -------------------------------------------------------------
     def _stamp(self, raw: bytes) -> tuple[int, int] | None:
         try:
             return header_stamp_from_cdr(raw)
         except InterlockError as exc:
             self._bad_messages += 1
-            self.get_logger().warning(f'message dropped: {exc}', throttle_duration_sec=5.0)
+            if self._bad_throttle.due():
+                self.get_logger().warning(f'message dropped: {exc}')
             return None
 
     def _on_shape(self, raw: bytes) -> None:
         stamp = self._stamp(raw)
         if stamp is not None:
-            self.interlocks.on_shape(time.monotonic(), stamp)
+            with self._lock:
+                self.interlocks.on_shape(time.monotonic(), stamp)
 
     def _on_strain(self, raw: bytes) -> None:
         stamp = self._stamp(raw)
         if stamp is not None:
-            self.interlocks.on_strain(time.monotonic(), stamp)
+            with self._lock:
+                self.interlocks.on_strain(time.monotonic(), stamp)
 
     def _on_tip_error(self, msg: Float64) -> None:
-        self.interlocks.on_tip_error(time.monotonic(), msg.data)
+        with self._lock:
+            self.interlocks.on_tip_error(time.monotonic(), msg.data)
 
     def _on_interrogator_state(self, msg: String) -> None:
-        self.interlocks.on_interrogator_state(time.monotonic(), msg.data)
+        with self._lock:
+            self.interlocks.on_interrogator_state(time.monotonic(), msg.data)
 
     def _on_joint_state(self, msg: JointState) -> None:
         # drive_node's way of saying "not homed": the drill joint without the insertion joint
         not_homed = self._insertion_joint not in msg.name and self._drill_joint in msg.name
-        self.interlocks.on_joint_state(time.monotonic(),
-                                       _joint_velocity(msg, self._insertion_joint),
-                                       _joint_velocity(msg, self._drill_joint),
-                                       stage_not_homed=not_homed)
+        now = time.monotonic()
+        with self._lock:
+            was_armed = self.interlocks.armed(now)
+            self.interlocks.on_joint_state(now, _joint_velocity(msg, self._insertion_joint),
+                                           _joint_velocity(msg, self._drill_joint),
+                                           stage_not_homed=not_homed)
+            armed = self.interlocks.armed(now)
+        if armed and not was_armed:
+            self._check_job.set_period(self._check_period_s)
+            self._check_job.run_soon()
 
     # -- checking and stopping ----------------------------------------------------------------
     def _check(self) -> None:
         now = time.monotonic()
-        # A graph query is costly next to the check itself, and DDS notices a dead
-        # publisher only after its lease anyway (seconds): a few times a second is enough.
-        if self._state_topic and now - self._publishers_checked_s >= 0.25:
-            self._publishers_checked_s = now
-            self.interlocks.on_interrogator_publishers(now, self.count_publishers(
-                self._state_topic_resolved))
-        trip = self.interlocks.check(now)
-        if trip is not None:
-            self._on_trip(trip, now)
-        elif self.interlocks.restop_due(now, self._last_stop_s) and self._stop_in_flight is None:
-            self._restops += 1
-            self._event('restop', detail='drive active while tripped: stopping it again')
-            self._request_stop(now)
-        self._watch_stop(now)
-        self._publish_state()
+        # A check far behind its period ran after this thread itself was held up: what it
+        # sees may be the supervisor's stall (messages DDS had not handed over yet), not the
+        # chain's, so it cannot confirm a trip; the next check on time can.
+        on_time = now - self._last_check_s <= 2.0 * max(self._last_period_s,
+                                                        self._check_job.period_s)
+        if not on_time and math.isfinite(self._last_check_s):
+            self.late_checks += 1
+        self._last_check_s, self._last_period_s = now, self._check_job.period_s
+        with self._lock:
+            # A graph query is costly next to the check itself, and DDS notices a dead
+            # publisher only after its lease anyway (seconds): a few times a second is enough.
+            if self._state_topic and now - self._publishers_checked_s >= 0.25:
+                self._publishers_checked_s = now
+                self.interlocks.on_interrogator_publishers(now, self.count_publishers(
+                    self._state_topic_resolved))
+            trip = self.interlocks.check(now, confirm=on_time)
+            if trip is not None:
+                self._on_trip(trip, now)
+            elif (self.interlocks.restop_due(now, self._last_stop_s)
+                  and self._stop_in_flight is None):
+                self._restops += 1
+                self._event('restop', detail='drive active while tripped: stopping it again')
+                self._request_stop(now)
+            self._watch_stop(now)
+            self._publish_state()
+            armed = self.interlocks.armed(now) or self.interlocks.tripped is not None
+        period = self._check_period_s if armed else self._disarmed_period_s()
+        if period != self._check_job.period_s:
+            self._check_job.set_period(period)
 
     def _on_trip(self, trip: Trip, now: float) -> None:
         # Stop first, report after: the service call goes out before any logging. Events
@@ -266,13 +316,14 @@ class SupervisorNode(Node):
 
     # -- reset, state, events, diagnostics ----------------------------------------------------
     def _on_reset(self, _req: Trigger.Request, res: Trigger.Response) -> Trigger.Response:
-        was = self.interlocks.tripped
-        res.success, res.message = self.interlocks.reset(time.monotonic())
-        if was is not None:
-            self._event('reset' if res.success else 'reset_refused', cause=was.cause.value,
-                        detail=res.message)
-        self._publish_state()
-        self._publish_diagnostics()
+        with self._lock:
+            was = self.interlocks.tripped
+            res.success, res.message = self.interlocks.reset(time.monotonic())
+            if was is not None:
+                self._event('reset' if res.success else 'reset_refused', cause=was.cause.value,
+                            detail=res.message)
+            self._publish_state()
+            self._publish_diagnostics()
         return res
 
     def _state_name(self) -> str:
@@ -289,16 +340,21 @@ class SupervisorNode(Node):
         self._tripped_pub.publish(Bool(data=name == 'TRIPPED'))
 
     def _event(self, kind: str, **fields: Any) -> None:
-        if self._held_events is not None:
-            self._held_events.append((kind, fields))
-            return
-        self._seq += 1
-        record = {'event': kind, 'seq': self._seq, 'time': time.time(), 'node':
-                  self.get_fully_qualified_name(), **fields}
-        self._events_pub.publish(String(data=json.dumps(record, allow_nan=False,
-                                                        default=str)))
+        with self._lock:
+            if self._held_events is not None:
+                self._held_events.append((kind, fields))
+                return
+            self._seq += 1
+            record = {'event': kind, 'seq': self._seq, 'time': time.time(), 'node':
+                      self.get_fully_qualified_name(), **fields}
+            self._events_pub.publish(String(data=json.dumps(record, allow_nan=False,
+                                                            default=str)))
 
     def _publish_diagnostics(self) -> None:
+        with self._lock:
+            self._publish_diagnostics_locked()
+
+    def _publish_diagnostics_locked(self) -> None:
         now = time.monotonic()
         il, track = self.interlocks, self.interlocks.track
         trip = il.tripped
@@ -333,6 +389,8 @@ class SupervisorNode(Node):
             'insertion speed [m/s]': f'{track.insertion_speed_mps:.6f}',
             'drill speed [rad/s]': f'{track.drill_speed_rad_s:.3f}',
             'last stop': self._last_stop_result, 'bad messages': str(self._bad_messages),
+            'late checks': str(self.late_checks),
+            'check period [s]': f'{self._check_job.period_s:g}',
         }
         status = DiagnosticStatus(level=level, name='ctsdr supervisor: interlocks',
                                   message=message, hardware_id='supervisor',

@@ -28,8 +28,11 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
-from ctsdr_shape.ros_node import declare, run
+from ctsdr_shape.path_cdr import (PosesCdr, parse_path_cdr, parse_pose_stamped_cdr,
+                                  serialize_path, serialize_pose_stamped)
+from ctsdr_shape.ros_node import SubscriptionServer, Throttle, declare, run
 from ctsdr_tools.frames import (FramesError, PoseHistory, Poses, RigidTransform,
                                 transform_poses)
 
@@ -57,17 +60,6 @@ def _pose_arrays(msg_poses) -> Poses:
         positions[i] = (p.x, p.y, p.z)
         quats[i] = (q.x, q.y, q.z, q.w)
     return Poses(positions, quats)
-
-
-def _fill_pose(pose, position: np.ndarray, quat: np.ndarray) -> None:
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
-    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
-     pose.orientation.w) = (float(v) for v in quat)
-
-
-def transform_from_pose_msg(pose, what: str) -> RigidTransform:
-    p, q = pose.position, pose.orientation
-    return RigidTransform.from_xyz_quat((p.x, p.y, p.z), (q.x, q.y, q.z, q.w), what=what)
 
 
 class WorldShapeNode(Node):
@@ -106,10 +98,14 @@ class WorldShapeNode(Node):
         self._last_refusal = ''
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self._arm_pose_topic = self.create_subscription(
+        # Inputs and diagnostics on one thread of their own (SubscriptionServer: a tenth of
+        # the executor's CPU per message); the executor only serves the parameter services.
+        # Messages are read and written as CDR bytes (path_cdr): no Python object per pose.
+        self._served = SubscriptionServer(self, name='shape_world-inputs')
+        self._arm_pose_topic = self._served.add(
             PoseStamped, 'arm_pose', self._on_arm_pose, reliable).topic_name
-        self.create_subscription(Path, 'shape', self._on_shape, reliable)
-        self.create_subscription(PoseStamped, 'tip', self._on_tip, reliable)
+        self._served.add(Path, 'shape', self._on_shape, reliable)
+        self._served.add(PoseStamped, 'tip', self._on_tip, reliable)
         self._shape_pub = self.create_publisher(Path, 'shape_world', reliable)
         self._tip_pub = self.create_publisher(PoseStamped, 'tip_world', reliable)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -117,7 +113,13 @@ class WorldShapeNode(Node):
         self._broadcaster = None
         if publish_tf:
             self._start_static_tf()
-        self.create_timer(period_s, self._publish_diagnostics)
+        self._throttle = Throttle(5.0)
+        self._served.every(period_s, self._publish_diagnostics)
+        self._served.start()
+
+    def destroy_node(self) -> None:
+        self._served.stop()
+        super().destroy_node()
 
     # -- static TF ----------------------------------------------------------------------------
     def _start_static_tf(self) -> None:
@@ -150,76 +152,97 @@ class WorldShapeNode(Node):
     def _refuse(self, reason: str, detail: str) -> None:
         self.counts[f'refused {reason}'] += 1
         self._last_refusal = f'{reason}: {detail}'
-        self.get_logger().warning(f'{reason}: {detail}', throttle_duration_sec=5.0)
+        if self._throttle.due(reason):
+            self.get_logger().warning(f'{reason}: {detail}')
 
-    def _on_arm_pose(self, msg: PoseStamped) -> None:
-        self.counts['arm poses'] += 1
+    def _read(self, raw: bytes, msg_type: Any, what: str) -> PosesCdr | None:
+        """The poses of a raw PoseStamped or Path; a message in another CDR form goes through
+        rclpy's deserializer, bytes that are neither are refused."""
+        parse = parse_path_cdr if msg_type is Path else parse_pose_stamped_cdr
         try:
-            T = transform_from_pose_msg(msg.pose, 'arm_pose')
+            return parse(raw)
+        except ValueError:
+            pass
+        try:
+            msg = deserialize_message(raw, msg_type)
+        except Exception as exc:  # noqa: BLE001 - rmw raises several types for bad bytes
+            self._refuse('bad_input', f'{what}: not a readable {msg_type.__name__}: {exc}')
+            return None
+        stamped = list(msg.poses) if msg_type is Path else [msg]
+        poses = _pose_arrays(stamped)
+        return PosesCdr(_stamp_ns(msg.header.stamp), msg.header.frame_id,
+                        np.array([_stamp_ns(p.header.stamp) for p in stamped], dtype=np.int64),
+                        poses.positions_m, poses.quats_xyzw)
+
+    def _on_arm_pose(self, raw: bytes) -> None:
+        self.counts['arm poses'] += 1
+        pose = self._read(raw, PoseStamped, 'arm_pose')
+        if pose is None:
+            return
+        try:
+            T = RigidTransform.from_xyz_quat(pose.positions_m[0], pose.quats_xyzw[0],
+                                             what='arm_pose')
         except FramesError as exc:
             self._refuse('bad_arm_pose', str(exc))
             return
-        if not msg.header.frame_id:
+        if not pose.frame_id:
             self._refuse('bad_arm_pose', 'arm_pose without header.frame_id')
             return
-        if msg.header.frame_id != self._world_frame:
+        if pose.frame_id != self._world_frame:
             if self._world_frame:
                 # counted and throttled: two arm_pose sources (sim_arm beside a lab adapter)
                 # change the frame at every message
                 self.counts['arm frame changes'] += 1
-                self.get_logger().warning(f'arm_pose frame changed from {self._world_frame!r} '
-                                          f'to {msg.header.frame_id!r}: history cleared',
-                                          throttle_duration_sec=5.0)
+                if self._throttle.due('frame change'):
+                    self.get_logger().warning(f'arm_pose frame changed from {self._world_frame!r}'
+                                              f' to {pose.frame_id!r}: history cleared')
             self.history.clear()
-            self._world_frame = msg.header.frame_id
-        if not self.history.add(_stamp_ns(msg.header.stamp), T):
+            self._world_frame = pose.frame_id
+        if not self.history.add(pose.stamp_ns, T):
             self._refuse('arm_pose_out_of_order', 'stamp not newer than the last arm_pose')
 
-    def _world_transform(self, header, what: str) -> RigidTransform | None:
-        if header.frame_id != self._base_frame:
-            self._refuse('wrong_frame', f'{what} in {header.frame_id!r}, expected '
+    def _world_transform(self, stamp_ns: int, frame_id: str, what: str) -> RigidTransform | None:
+        if frame_id != self._base_frame:
+            self._refuse('wrong_frame', f'{what} in {frame_id!r}, expected '
                                         f'{self._base_frame!r}')
             return None
-        found = self.history.at(_stamp_ns(header.stamp), self._max_age_s)
+        found = self.history.at(stamp_ns, self._max_age_s)
         if found.transform is None:
             self._refuse(found.refusal, f'{what}: nearest arm_pose {found.age_s:.3f} s from its '
                                         f'stamp (max {self._max_age_s:g} s)')
             return None
         return found.transform.compose(self.T_mount_base)
 
-    def _convert(self, header, poses: Poses, what: str,
-                 publish: Callable[[Poses], None]) -> None:
+    def _convert(self, raw: bytes, msg_type: Any, what: str,
+                 publish: Callable[[PosesCdr, Poses], None]) -> None:
         self.counts[f'{what} in'] += 1
-        T = self._world_transform(header, what)
+        poses = self._read(raw, msg_type, what)
+        if poses is None:
+            return
+        T = self._world_transform(poses.stamp_ns, poses.frame_id, what)
         if T is None:
             return
         try:
-            publish(transform_poses(T, poses))
+            publish(poses, transform_poses(T, Poses(poses.positions_m, poses.quats_xyzw)))
         except FramesError as exc:
             self._refuse('bad_input', f'{what}: {exc}')
             return
         self.counts[f'{what} out'] += 1
 
-    def _on_shape(self, msg: Path) -> None:
-        def publish(world: Poses) -> None:
-            out = Path()
-            out.header.stamp, out.header.frame_id = msg.header.stamp, self._world_frame
-            for stamped, position, quat in zip(msg.poses, world.positions_m,
-                                               world.quats_xyzw, strict=True):
-                pose = PoseStamped()
-                pose.header.stamp, pose.header.frame_id = stamped.header.stamp, self._world_frame
-                _fill_pose(pose.pose, position, quat)
-                out.poses.append(pose)
-            self._shape_pub.publish(out)
-        self._convert(msg.header, _pose_arrays(msg.poses), 'shapes', publish)
+    def _on_shape(self, raw: bytes) -> None:
+        def publish(shape: PosesCdr, world: Poses) -> None:
+            self._shape_pub.publish(serialize_path(
+                stamp_ns=shape.stamp_ns, frame_id=self._world_frame,
+                positions_m=world.positions_m, quats_xyzw=world.quats_xyzw,
+                pose_stamps_ns=shape.pose_stamps_ns))
+        self._convert(raw, Path, 'shapes', publish)
 
-    def _on_tip(self, msg: PoseStamped) -> None:
-        def publish(world: Poses) -> None:
-            out = PoseStamped()
-            out.header.stamp, out.header.frame_id = msg.header.stamp, self._world_frame
-            _fill_pose(out.pose, world.positions_m[0], world.quats_xyzw[0])
-            self._tip_pub.publish(out)
-        self._convert(msg.header, _pose_arrays([msg]), 'tips', publish)
+    def _on_tip(self, raw: bytes) -> None:
+        def publish(tip: PosesCdr, world: Poses) -> None:
+            self._tip_pub.publish(serialize_pose_stamped(
+                stamp_ns=tip.stamp_ns, frame_id=self._world_frame,
+                position_m=world.positions_m[0], quat_xyzw=world.quats_xyzw[0]))
+        self._convert(raw, PoseStamped, 'tips', publish)
 
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:

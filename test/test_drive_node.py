@@ -146,12 +146,15 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     c.cmd_pub.publish(JointState(name=['ctsdr_insertion'], position=[0.001], velocity=[0.004]))
     assert c.spin(lambda: round(c.latest().position[0] * SPM) == 400 and c.latest().velocity[0] == 0, 5.0)
     assert backend.probe().steps == 1200
-    assert c.call('stop').success
-    assert c.spin(lambda: c.latest().velocity[1] == 0.0, 2.0)
-    # ~50 Hz, read from the messages' own stamps (the status lines' arrival): the median gap,
-    # which a stall of this process for hundreds of ms on a loaded box shifts little
+    # ~50 Hz while the drill turns, read from the messages' own stamps (the status lines'
+    # arrival): the median gap, which a stall of this process for hundreds of ms on a loaded
+    # box shifts little
     stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in c.joints[-60:]]
     assert len(stamps) == 60 and 0.0 < float(np.median(np.diff(stamps))) < 0.04, np.diff(stamps)
+    # ~50 Hz; a loaded box can hold a window's rate down for a while, so 15 s to see it
+    assert c.spin(lambda: bool(c.diags) and float(c.diag_values()['rate [Hz]']) > 25, 15.0)
+    assert c.call('stop').success
+    assert c.spin(lambda: c.latest().velocity[1] == 0.0, 2.0)
     assert c.spin(lambda: any(s.level == DiagnosticStatus.OK for d in c.diags for s in d.status), 3.0)
     ok = [s for d in c.diags for s in d.status if s.level == DiagnosticStatus.OK][-1]
     values = {kv.key: kv.value for kv in ok.values}
@@ -163,12 +166,41 @@ def test_node_publishes_si_joint_states_and_runs_services(in_process) -> None:
     # would read seconds)
     assert 0.0 <= float(values['latency p95 [ms]']) < 1000.0
     assert int(values['accepted total']) >= 20 and values['refused total'] == '0'
-    # ~50 Hz; a loaded box can hold a window's rate down for a while, so 15 s to see it
-    assert c.spin(lambda: float({kv.key: kv.value for kv in c.diags[-1].status[0].values}
-                                ['rate [Hz]']) > 25, 15.0)
     assert c.raw and all(isinstance(P.parse_device_line(m.data.encode()), (P.Status, P.Ack, P.Done,
                                                                            P.Banner, P.Rejected))
                          for m in c.raw[-50:])
+
+
+def test_joint_states_rate_follows_the_activity(in_process) -> None:
+    """Full rate (50 Hz) while the drill turns and for a second after a command; the idle
+    rate (10 Hz) while the drive rests, without a rate WARN; a command brings the full rate
+    back at once, before the device has even reported any motion."""
+    node, c, backend = in_process
+    assert c.call('zero').success
+    after = len(c.diags)
+
+    def poll_hz() -> float:     # reported after the command
+        return float(c.diag_values()['poll rate [Hz]']) if len(c.diags) > after else math.nan
+
+    assert c.spin(lambda: poll_hz() == 10.0, 10.0), c.diag_values()
+    resting = len(c.joints)
+    assert c.spin(lambda: len(c.joints) >= resting + 12, 10.0)
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in c.joints[-10:]]
+    assert 0.07 < float(np.median(np.diff(stamps))) < 0.2, np.diff(stamps)
+    # at rest for a whole rate window: the level does not complain about the lower rate
+    assert c.spin(lambda: any(s.level == DiagnosticStatus.OK and 'Hz' not in s.message
+                              for s in c.diags[-1].status), 5.0), c.diags[-1].status[0].message
+    asked = time.monotonic()
+    assert c.call('drill', True).success
+    before = len(c.joints)
+    assert c.spin(lambda: len(c.joints) >= before + 20, 5.0)
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in c.joints[-15:]]
+    assert float(np.median(np.diff(stamps))) < 0.04, np.diff(stamps)
+    assert time.monotonic() - asked < 5.0
+    assert c.call('drill', False).success
+    assert c.spin(lambda: c.latest().velocity[1] == 0.0, 5.0)
+    after = len(c.diags)
+    assert c.spin(lambda: poll_hz() == 10.0, 10.0)
 
 
 def test_node_validates_before_sending(in_process) -> None:

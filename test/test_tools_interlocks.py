@@ -56,6 +56,25 @@ def test_shape_timeout_trips_after_two_checks_only_while_armed() -> None:
     assert il.check(t + 1.0) is None and il.trips == 1       # latched: no second trip
 
 
+def test_a_late_check_neither_trips_nor_counts_as_the_first_of_two() -> None:
+    """The supervisor's own stall must not read as the chain's: a check that ran late (its
+    thread was held up, shapes may still sit in DDS) cannot confirm, nor start, a trip."""
+    il = make()
+    stream(il, 0.0, 1.0)
+    last = il.track.last_shape_s
+    assert il.check(last + 0.105) is None                     # on time: first sighting
+    assert il.check(last + 0.300, confirm=False) is None       # late: no trip
+    assert il.tripped is None
+    il.on_shape(last + 0.301, (5000, 0))                       # what the stall had held back
+    assert il.check(last + 0.310) is None and il.tripped is None
+    # a late first sighting is not the first of two either
+    assert il.check(last + 0.500, confirm=False) is None
+    trip_at = last + 0.520
+    assert il.check(trip_at) is None                          # the first on-time sighting
+    trip = il.check(trip_at + 0.02)
+    assert trip is not None and trip.cause is Cause.SHAPE_TIMEOUT
+
+
 def test_not_armed_while_the_drive_is_still() -> None:
     il = make(disarm_delay_s=0.5)
     stream(il, 0.0, 1.0, moving=False)

@@ -247,13 +247,18 @@ def test_two_arm_pose_publishers_are_reported_not_silently_mixed(rclpy_context) 
             set_stamp_ns(msg.header.stamp, T0_NS + (2 * i + 1) * 10_000_000)
             msg.header.frame_id = 'lbr_link_0'
             msg.pose.orientation.w = 1.0
+            # one at a time, so the frames alternate at the node (its inputs are taken on a
+            # thread of their own, in arrival order)
             h.publish_arm(T0_NS + 2 * i * 10_000_000, (0.0, 0.0, 0.5), (0, 0, 0, 1))
+            assert h.spin(lambda n=2 * i + 1: h.node.counts['arm poses'] == n)
             arm2.publish(msg)
             assert h.spin(lambda n=2 * i + 2: h.node.counts['arm poses'] == n)
 
         def reported() -> bool:
+            # the report after the last pose (inputs and diagnostics share that thread)
             return bool(statuses) and statuses[-1].level == DiagnosticStatus.WARN \
-                and '2 publishers on arm_pose' in statuses[-1].message
+                and '2 publishers on arm_pose' in statuses[-1].message \
+                and {kv.key: kv.value for kv in statuses[-1].values}['arm poses'] == '12'
         assert h.spin(reported, 3.0), [(s.level, s.message) for s in statuses[-3:]]
         values = {kv.key: kv.value for kv in statuses[-1].values}
         assert values['arm pose publishers'] == '2'
