@@ -258,3 +258,57 @@ def test_cdr_fast_path_leaves_other_layouts_to_rclpy() -> None:
     assert cdr_to_frame(b'') is None
     with pytest.raises(ShapeError):
         cdr_to_frame(serialize_frame(frame)[:-40])
+
+
+_FINITE = st.floats(-10.0, 10.0, allow_nan=False)
+_TEXT = st.text(st.characters(exclude_characters='\x00', exclude_categories=('Cs',)), max_size=12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(frame_id=_TEXT, n=st.integers(0, 40), same_stamps=st.booleans(),
+       stamp_ns=st.integers(0, (2 ** 31 - 1) * 1_000_000_000), seed=st.integers(0, 2 ** 16))
+def test_3d_path_and_pose_cdr_agree_with_rclpy_both_ways(frame_id: str, n: int,
+                                                          same_stamps: bool, stamp_ns: int,
+                                                          seed: int) -> None:
+    """shape_world and sim_arm write and read poses as CDR bytes: what they write is rclpy's
+    message, and what they read from rclpy's bytes is the message's content."""
+    from ctsdr_shape.path_cdr import (parse_path_cdr, parse_pose_stamped_cdr, serialize_path,
+                                      serialize_pose_stamped)
+    rng = np.random.default_rng(seed)
+    positions, quats = rng.normal(size=(n, 3)), rng.normal(size=(n, 4))
+    stamps = (None if same_stamps else
+              np.minimum(stamp_ns + rng.integers(0, 10 ** 9, n), (2 ** 31 - 1) * 10 ** 9))
+    ours = serialize_path(stamp_ns=stamp_ns, frame_id=frame_id, positions_m=positions,
+                          quats_xyzw=quats, pose_stamps_ns=stamps)
+    msg = deserialize_message(ours, Path)
+    assert msg.header.frame_id == frame_id and len(msg.poses) == n
+    assert [p.header.frame_id for p in msg.poses] == [frame_id] * n
+    back = parse_path_cdr(serialize_message(msg))       # rclpy's bytes, padding and all
+    assert back.stamp_ns == stamp_ns and back.frame_id == frame_id
+    np.testing.assert_array_equal(back.positions_m, positions.reshape(n, 3))
+    np.testing.assert_array_equal(back.quats_xyzw, quats.reshape(n, 4))
+    np.testing.assert_array_equal(back.pose_stamps_ns,
+                                  np.full(n, stamp_ns) if stamps is None else stamps)
+    if n:
+        pose = serialize_pose_stamped(stamp_ns=stamp_ns, frame_id=frame_id,
+                                      position_m=positions[0], quat_xyzw=quats[0])
+        reference = deserialize_message(pose, PoseStamped)
+        assert reference == msg.poses[0] or not same_stamps
+        one = parse_pose_stamped_cdr(serialize_message(reference))
+        assert one.stamp_ns == stamp_ns and one.frame_id == frame_id
+        np.testing.assert_array_equal(one.positions_m[0], positions[0])
+        np.testing.assert_array_equal(one.quats_xyzw[0], quats[0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.binary(max_size=300))
+def test_cdr_pose_readers_refuse_garbage_with_value_error(data: bytes) -> None:
+    """Bytes that are no readable message are a ValueError (shape_world falls back to rclpy,
+    then refuses and counts them), never another exception or a huge allocation."""
+    from ctsdr_shape.path_cdr import parse_path_cdr, parse_pose_stamped_cdr
+    for parse in (parse_path_cdr, parse_pose_stamped_cdr):
+        for raw in (data, b'\x00\x01\x00\x00' + data):
+            try:
+                parse(raw)
+            except ValueError:
+                pass
