@@ -38,8 +38,9 @@ from ctsdr_shape.health import FrameHealth, HealthReport, Level, worst
 from ctsdr_shape.ros_node import SubscriptionServer, declare, diagnostic_status, run
 
 MOTION_FIELDS = tuple(MotionSettings.__dataclass_fields__)
-RATE_WINDOW_S = 1.0
-"""joint_states rate and latency are measured over this sliding window."""
+RATE_WINDOW_S = 2.0
+"""joint_states rate and latency are measured over this sliding window: 20 samples at the
+idle rate, so one late status on a loaded machine does not read as half the rate."""
 
 
 SUPERVISOR_SPIN_RPM = 1

@@ -141,7 +141,8 @@ class SubscriptionServer:
     rest"). This thread waits on a wait set of just its subscriptions and a wake guard (as
     rclpy's own `wait_for_message` does), with a timeout until the next job is due; it then
     takes every queued message of each ready subscription and calls its callback for each,
-    in arrival order per subscription, and then runs the jobs that are due. Messages first:
+    in the order DDS received them (across subscriptions too), and then runs the jobs that
+    are due. Messages first:
     a job that checks for silence (the supervisor's interlocks) sees everything that had
     arrived when it runs, however late the thread woke.
 
@@ -288,9 +289,11 @@ class SubscriptionServer:
                         return
                     raise
                 if ready:
-                    for entry, handle in zip(entries, handles):
-                        if handle.pointer in ready and not self._take_all(handle, entry, context):
-                            return
+                    due = [(entry, handle) for entry, handle in zip(entries, handles)
+                           if handle.pointer in ready]
+                    if not (self._take_all(*due[0], context) if len(due) == 1
+                            else self._take_in_arrival_order(due, context)):
+                        return
                 if not self._run_due_timers(context):
                     return
         finally:
@@ -334,7 +337,35 @@ class SubscriptionServer:
                 f'{self.name}: callback failed: {exc!r}', throttle_duration_sec=5.0)
         return True
 
-    def _take_all(self, handle: Any, entry: _Entry, context: Any) -> bool:
+    def _take_in_arrival_order(self, due: list[tuple[_Entry, Any]], context: Any) -> bool:
+        """Several subscriptions ready at once: every queued message of each, then the
+        callbacks in the order DDS received them (shape_node places a strain frame at the
+        joint state that had arrived before it, as ctsdr reprocess does from the bag)."""
+        batch: list[tuple[int, int, _Entry, tuple]] = []
+        for entry, handle in due:
+            taken_here = 0
+            while not self._stop.is_set():
+                try:
+                    taken = handle.take_message(entry.msg_type, entry.raw)
+                except Exception:
+                    if self._stop.is_set() or not context.ok():
+                        return False
+                    raise
+                if taken is None:
+                    break
+                taken_here += 1
+                batch.append((taken[1].get('received_timestamp', 0), len(batch), entry, taken))
+            if entry.depth and taken_here >= entry.depth:
+                self.full_takes += 1
+        batch.sort(key=lambda item: (item[0], item[1]))
+        for _, _, entry, taken in batch:
+            if self._stop.is_set():
+                return False
+            if not self._call(entry.callback, taken if entry.with_info else (taken[0],), context):
+                return False
+        return not self._stop.is_set()
+
+    def _take_all(self, entry: _Entry, handle: Any, context: Any) -> bool:
         """Every queued message of one subscription; False once the thread must end."""
         taken_here = 0
         msg_type, raw, with_info = entry.msg_type, entry.raw, entry.with_info

@@ -315,9 +315,10 @@ slow.cancel()
 count_at_cancel = order.count('fast job')
 time.sleep(0.3)
 server.stop()
-gaps = [b[0] - a[0] for a, b in zip(runs, runs[1:])]
+gaps = sorted(b[0] - a[0] for a, b in zip(runs, runs[1:]))
+# the median: a late run is followed by an early one (the period keeps its phase)
 print('runs', len(runs) >= 8, 'threads', sorted({t for _, t in runs}),
-      'gap', round(min(gaps), 3) >= 0.03, 'failures', server.failures,
+      'gap', 0.03 <= gaps[len(gaps) // 2] <= 0.2, 'failures', server.failures,
       'typed', got['typed'], 'gone', len(got['gone']),
       'late', order.count('late job'), 'fast', count_at_cancel >= 3,
       'cancelled', order.count('fast job') == count_at_cancel, 'error', repr(server.error))
