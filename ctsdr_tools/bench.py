@@ -2,6 +2,7 @@
 
     ctsdr bench [--quick] [--json FILE] [--repeat N] [--soak MINUTES]
                 [--rt-priority PRIO [--rt-load N]]
+    ctsdr bench --rig [--quick] [--json FILE]        # the whole sim rig (ctsdr_tools.bench_rig)
 
 Measures, on this machine, each figure next to a baseline measured in the same run
 (absolute times on a shared machine are not stable; ratios are):
@@ -548,12 +549,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='run the 31.25 Hz end-to-end comparison N times (floor and chain '
                              'back to back each time); the p99 goals are read on the median '
                              '(5 recommended: one run\'s p99 ratio varies by 2x)')
+    rig = parser.add_argument_group('the whole sim rig (instead of the measurements above)')
+    rig.add_argument('--rig', action='store_true',
+                     help='CPU per node of `ctsdr bringup sim` at rest and during the sim_short '
+                          'trial, beside bare rclpy skeletons of the same graph (--quick: '
+                          'shorter windows)')
+
+
+def rig_options_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the --rig options, or None."""
+    if args.rig and (args.soak or args.rt_priority or args.repeat != 1):
+        return '--rig replaces the chain measurements: no --soak, --rt-priority or --repeat'
+    return None
+
+
+def run_rig(args: argparse.Namespace, log) -> int:
+    """`--rig`: the tables printed, the figures in --json."""
+    from ctsdr_tools import bench_rig
+    result: dict = {}
+    tables = []
+    try:
+        options = bench_rig.RigOptions.quick() if args.quick else bench_rig.RigOptions()
+        result['rig'] = bench_rig.measure_rig(options, log)
+        tables.append(bench_rig.markdown_rig(result['rig']))
+    except bench_rig.BenchRigError as exc:
+        log(f'ctsdr bench: {exc}')
+        return 1
+    print('\n'.join(tables), end='')
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     def log(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
+    problem = rig_options_error(args)
+    if problem:
+        log(f'ctsdr bench: {problem}')
+        return 2
+    if args.rig:
+        return run_rig(args, log)
     if args.rt_priority:
         # a refused chrt would end the nodes at once and the run minutes later, with nothing
         probe = subprocess.run(['chrt', '-f', str(args.rt_priority), 'true'],
