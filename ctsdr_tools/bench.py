@@ -3,6 +3,7 @@
     ctsdr bench [--quick] [--json FILE] [--repeat N] [--soak MINUTES]
                 [--rt-priority PRIO [--rt-load N]]
     ctsdr bench --rig [--quick] [--json FILE]        # the whole sim rig (ctsdr_tools.bench_rig)
+    ctsdr bench --trips N [--load L ...] [--keep DIR]   # ctsdr_tools.bench_trips
 
 Measures, on this machine, each figure next to a baseline measured in the same run
 (absolute times on a shared machine are not stable; ratios are):
@@ -554,24 +555,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help='CPU per node of `ctsdr bringup sim` at rest and during the sim_short '
                           'trial, beside bare rclpy skeletons of the same graph (--quick: '
                           'shorter windows)')
+    rig.add_argument('--trips', type=int, default=0, metavar='N',
+                     help='run the sim_short trial N times per --load: completed or tripped, '
+                          'the largest gaps between shapes and strain frames')
+    rig.add_argument('--load', type=int, nargs='+', default=[0], metavar='L',
+                     help='busy loops beside the --trips trials, one set of N trials per value '
+                          '(default 0), e.g. --load 0 2 4')
+    rig.add_argument('--keep', type=Path, metavar='DIR',
+                     help='keep the --trips trial folders (bags, node logs) in DIR')
 
 
 def rig_options_error(args: argparse.Namespace) -> str | None:
-    """What is wrong with the --rig options, or None."""
-    if args.rig and (args.soak or args.rt_priority or args.repeat != 1):
-        return '--rig replaces the chain measurements: no --soak, --rt-priority or --repeat'
+    """What is wrong with the --rig / --trips options, or None."""
+    rig_mode = args.rig or args.trips
+    if args.trips < 0:
+        return f'--trips {args.trips}: expected 1 or more'
+    if any(load < 0 for load in args.load):
+        return f'--load {" ".join(map(str, args.load))}: expected 0 or more busy loops each'
+    if not args.trips and (args.load != [0] or args.keep is not None):
+        return '--load and --keep go with --trips N'
+    if rig_mode and (args.soak or args.rt_priority or args.repeat != 1):
+        return '--rig and --trips replace the chain measurements: no --soak, --rt-priority or --repeat'
     return None
 
 
 def run_rig(args: argparse.Namespace, log) -> int:
-    """`--rig`: the tables printed, the figures in --json."""
-    from ctsdr_tools import bench_rig
+    """`--rig` and/or `--trips`: the tables printed, the figures in --json."""
+    from ctsdr_tools import bench_rig, bench_trips
     result: dict = {}
     tables = []
     try:
-        options = bench_rig.RigOptions.quick() if args.quick else bench_rig.RigOptions()
-        result['rig'] = bench_rig.measure_rig(options, log)
-        tables.append(bench_rig.markdown_rig(result['rig']))
+        if args.rig:
+            options = bench_rig.RigOptions.quick() if args.quick else bench_rig.RigOptions()
+            result['rig'] = bench_rig.measure_rig(options, log)
+            tables.append(bench_rig.markdown_rig(result['rig']))
+        if args.trips:
+            result['trips'] = bench_trips.measure_trips(args.trips, args.load, log, keep=args.keep)
+            tables.append(bench_trips.markdown_trips(result['trips']))
     except bench_rig.BenchRigError as exc:
         log(f'ctsdr bench: {exc}')
         return 1
@@ -589,7 +609,7 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         log(f'ctsdr bench: {problem}')
         return 2
-    if args.rig:
+    if args.rig or args.trips:
         return run_rig(args, log)
     if args.rt_priority:
         # a refused chrt would end the nodes at once and the run minutes later, with nothing
