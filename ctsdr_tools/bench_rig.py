@@ -102,6 +102,23 @@ def children(pid: int) -> dict[int, str]:
     return out
 
 
+class ProcessTree:
+    """`pid` and its children, named (`process_name`): a callable for `Sampler`. The
+    children are listed again at most every `refresh_s` (a listing reads every
+    /proc/<pid>/stat of the machine; a restarted node appears within that)."""
+
+    def __init__(self, pid: int, name: str, refresh_s: float = 1.0) -> None:
+        self.pid, self.name, self.refresh_s = pid, name, refresh_s
+        self._listed_at = -math.inf
+        self._children: dict[int, str] = {}
+
+    def __call__(self) -> dict[int, str]:
+        now = time.monotonic()
+        if now - self._listed_at >= self.refresh_s:
+            self._children, self._listed_at = children(self.pid), now
+        return {self.pid: self.name, **self._children}
+
+
 def _cpu_s(pid: int) -> float | None:
     from ctsdr_tools.bench_chain import cpu_s
     try:
@@ -284,7 +301,7 @@ def measure_rest(env: Mapping[str, str], workdir: Path, *, settle_s: float, wind
                 raise BenchRigError(f'ctsdr bringup sim did not come up (exit {proc.poll()}):\n{tail}')
             time.sleep(0.1)
         log(f'rig up; settling {settle_s:g} s, then measuring {window_s:g} s')
-        with Sampler(lambda: {proc.pid: 'ctsdr bringup', **children(proc.pid)}) as sampler:
+        with Sampler(ProcessTree(proc.pid, 'ctsdr bringup')) as sampler:
             time.sleep(settle_s)
             start = time.time()
             time.sleep(window_s)
@@ -541,7 +558,7 @@ def _sampled_trial(out: Path, env: Mapping[str, str]) -> tuple[TrialRun, Sampler
 
     def started(proc: subprocess.Popen) -> None:
         nonlocal sampler
-        sampler = Sampler(lambda: {proc.pid: 'trial runner', **children(proc.pid)})
+        sampler = Sampler(ProcessTree(proc.pid, 'trial runner'))
         sampler.__enter__()
 
     try:

@@ -27,6 +27,25 @@ def test_process_names_come_from_the_command_line():
     assert bench_rig.process_name(['/usr/bin/simavr']) == 'simavr'
 
 
+def test_a_process_tree_names_the_process_and_its_children():
+    import os
+    import subprocess
+    import sys
+    child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(30)', '--ros-args',
+                              '-r', '__node:=some_node'])
+    try:
+        tree = bench_rig.ProcessTree(os.getpid(), 'the bench')
+        named = tree()
+        assert named[os.getpid()] == 'the bench' and named[child.pid] == 'some_node'
+        sampler = bench_rig.Sampler(tree)
+        sampler.sample()
+        sampler.sample()
+        assert set(sampler.samples[-1].cpu_s) >= {os.getpid(), child.pid}
+    finally:
+        child.kill()
+        child.wait()
+
+
 def _sample(t: float, cpu: dict[int, float], names: dict[int, str], busy: int = 0,
             total: int = 0, load: float = 1.0) -> Sample:
     return Sample(t, cpu, {p: names[p] for p in cpu}, load, busy, total)
