@@ -582,6 +582,7 @@ def rig_options_error(args: argparse.Namespace) -> str | None:
 def run_rig(args: argparse.Namespace, log) -> int:
     """`--rig` and/or `--trips`: the tables printed, the figures in --json."""
     from ctsdr_tools import bench_rig, bench_trips
+    from ctsdr_tools.bringup import ConfigError
     result: dict = {}
     tables = []
     try:
@@ -595,6 +596,9 @@ def run_rig(args: argparse.Namespace, log) -> int:
     except bench_rig.BenchRigError as exc:
         log(f'ctsdr bench: {exc}')
         return 1
+    except ConfigError as exc:        # a parameter file the skeletons read (as bringup's exit 2)
+        log(f'ctsdr bench: {exc}')
+        return 2
     print('\n'.join(tables), end='')
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1))

@@ -129,3 +129,20 @@ def test_a_bad_option_ends_the_bench_before_anything_runs(capsys):
     assert bench.run(_args('--load', '3')) == 2
     assert time.monotonic() - started < 5.0
     assert '--load and --keep go with --trips N' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('mode', [['--trips', '1'], ['--rig']])
+def test_a_bad_parameter_file_ends_the_bench_before_anything_runs(mode, tmp_path, monkeypatch,
+                                                                  capsys):
+    """As bringup's exit 2: one line naming the file, no rig or trial started."""
+    import shutil
+
+    from conftest import REPO_ROOT
+    for path in (REPO_ROOT / 'config').glob('*.yaml'):
+        shutil.copy(path, tmp_path)
+    (tmp_path / 'supervisor.yaml').write_text('supervisor: [\n')
+    monkeypatch.setenv('CTSDR_CONFIG_DIR', str(tmp_path))
+    started = time.monotonic()
+    assert bench.run(_args(*mode)) == 2
+    assert time.monotonic() - started < 5.0
+    assert f'{tmp_path / "supervisor.yaml"}: not valid YAML' in capsys.readouterr().err
