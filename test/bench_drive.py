@@ -9,7 +9,10 @@ host's last frame until the last STEP edge and the drill output going off when t
 goes silent mid-move (the comm watchdog). Then the stops under load (issue 7), each on a
 fresh back-end, in the back-end's clock (simulated time for the firmware): the 0x18 byte behind
 a burst of `?`, the e-stop button pressed while a burst is answered, the `!` byte behind a
-burst, and how many status lines a 2000-`?` burst gets. Then drive_node as a process,
+burst, and how many status lines a 2000-`?` burst gets. Then what sim_stage as a process costs
+the host (`--cpu`: share of one core from /proc utime + stime) with a drive_node-like client
+(`DriveController`: heartbeats at 10 Hz, `?` at 50 Hz): at rest, moving at 1.5 and 5 mm/s,
+and with the drill on. Then drive_node as a process,
 mid-insertion with the drill on (5 mm/s, 50 mm/s^2, watchdog 250 ms): kill -9 (the device
 watchdog stops everything) and SIGTERM (the node stops drill and stage itself). The
 pass/fail tests in test_drive_node.py and test_drive_load.py assert these with generous
@@ -155,6 +158,65 @@ def bench_node(make) -> None:
             backend.close()
 
 
+def _sim_stage_cpu_share(pid: int, seconds: float) -> float:
+    from ctsdr_tools.bench_chain import cpu_s
+    c0, t0 = cpu_s(pid), time.monotonic()
+    time.sleep(seconds)
+    return (cpu_s(pid) - c0) / (time.monotonic() - t0)
+
+
+def bench_sim_cpu(rest_s: float = 30.0, move_s: float = 10.0) -> None:
+    """sim_stage as a process (as the rig runs it) with drive_node's traffic, ROS-free."""
+    import tempfile
+    import threading
+
+    from ctsdr_drive.controller import DriveController, DriveState, LinkSettings
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-') as tmp:
+        link = str(Path(tmp) / 'ttySIM')
+        proc = subprocess.Popen([sys.executable, '-m', 'ctsdr_drive.sim_stage', '--link', link],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        controller = DriveController(LinkSettings(port=link))
+        polling = threading.Event()
+
+        def poll() -> None:                 # drive_node's status timer
+            while not polling.wait(0.02):
+                controller.request_status()
+        poller = threading.Thread(target=poll, daemon=True)
+        try:
+            if not wait_for(lambda: os.path.exists(link), 10.0):
+                raise RuntimeError('sim_stage did not start')
+            idle = _sim_stage_cpu_share(proc.pid, min(rest_s, 10.0))
+            controller.start()
+            if not wait_for(lambda: controller.state is DriveState.CONNECTED, 10.0):
+                raise RuntimeError('no connection to sim_stage')
+            poller.start()
+            controller.zero()
+            time.sleep(1.0)
+            rest = _sim_stage_cpu_share(proc.pid, rest_s)
+            print(f'[sim] sim_stage process CPU, share of one core: no host {100 * idle:.2f} %; '
+                  f'at rest with HB 10 Hz + "?" 50 Hz {100 * rest:.2f} % ({rest_s:.0f} s)')
+            # 0 -> 60 mm at 5 mm/s (12 s), then back at 1.5 mm/s (40 s): each window inside its move
+            for speed_mps, target_m, seconds in ((0.005, 0.06, min(move_s, 8.0)), (0.0015, 0.0, move_s)):
+                controller.move_to(target_m, speed_mps)
+                time.sleep(1.0)
+                share = _sim_stage_cpu_share(proc.pid, seconds)
+                print(f'[sim] sim_stage process CPU while moving at {1000 * speed_mps:.1f} mm/s: '
+                      f'{100 * share:.2f} % ({seconds:.0f} s)')
+                controller.stop()
+                time.sleep(0.5)
+            controller.drill(True)
+            time.sleep(1.0)
+            share = _sim_stage_cpu_share(proc.pid, move_s)
+            print(f'[sim] sim_stage process CPU at rest with the drill on: {100 * share:.2f} % ({move_s:.0f} s)')
+            controller.drill(False)
+        finally:
+            polling.set()
+            controller.safe_stop()
+            controller.close()
+            proc.terminate()
+            proc.wait(timeout=5)
+
+
 def _moving(backend, drill: bool = True) -> RawPort:
     raw = RawPort(backend.port)
     raw.hello()
@@ -233,7 +295,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--backend', choices=('sim', 'firmware', 'both'), default='both')
     parser.add_argument('--no-node', action='store_true', help='skip the drive_node process figures')
+    parser.add_argument('--cpu', action='store_true', help='only the CPU figures of sim_stage as a process')
+    parser.add_argument('--cpu-rest-s', type=float, default=30.0, help='at-rest measurement, s')
     args = parser.parse_args()
+    if args.cpu:
+        bench_sim_cpu(args.cpu_rest_s)
+        return 0
     if args.backend in ('sim', 'both'):
         b = SimBackend()
         try:
@@ -241,6 +308,7 @@ def main() -> int:
         finally:
             b.close()
         bench_stops(SimBackend)
+        bench_sim_cpu(args.cpu_rest_s)
         if not args.no_node:
             bench_node(SimBackend)
     if args.backend in ('firmware', 'both'):
