@@ -5,6 +5,12 @@ can drive it deterministically) and returns the bytes the device sends. It follo
 firmware/ctsdr_drive/ctsdr_drive.ino rule for rule (sequence handling, states, limits,
 watchdog, ramps); the same protocol test-suite runs against both. `sim_stage` puts it
 behind a real pseudo-terminal. ROS-free.
+
+Time runs in ticks of `TICK_S` on the model's own clock, whenever the caller looks
+(`advance`, `receive`): the steps, the drill ramp and the watchdog land on that grid
+whether the caller comes every millisecond or once a second. Ticks in which nothing can
+happen are skipped, and `next_event_s` says when the next thing will, so a caller can
+sleep until then.
 """
 from __future__ import annotations
 
@@ -17,6 +23,12 @@ from ctsdr_drive.protocol import Alarm, ErrorCode, Flag, LimitBit, ResetCause, S
 JOY_MOVE_STEPS = 10 * P.STEPS_PER_MM    # one joystick push = 10 mm (paper, section II-B)
 JOY_SPEED_SPS = 600                     # 1.5 mm/s
 JOY_ACCEL_SPS2 = 4000
+
+TICK_S = 0.001
+"""The model's time step: motion, drill ramp, switches and the comm watchdog are looked at once
+a tick. (The firmware's step timer runs at 10 kHz; at full speed a model tick holds up to 4
+steps, all stamped with the tick's time.)"""
+_GRID_EPS = 1e-6        # of a tick: a caller's clock summed from the same steps may land a rounding short
 
 # The firmware's transmit ring (ctsdr_drive.ino, "output"): a status line for '?' is sent only with
 # TX_EVENT_RESERVE bytes to spare, else it is owed (one line answers every request made meanwhile)
@@ -105,6 +117,7 @@ class DeviceModel:
         self._assembler = P.LineAssembler(take_oob=True, max_len=P.MAX_FRAME_LEN)
         self._set_drill_output(now)
         self._now = now
+        self._tick_t = now          # the last tick run; the grid restarts at boot
         self._tx_level, self._tx_t = 0.0, now
         self._status_owed = False
         # the newline ends whatever line a reset cut, so the banner starts a line of its own
@@ -113,6 +126,7 @@ class DeviceModel:
 
     def reset(self, now: float, cause: ResetCause = ResetCause.EXTERNAL) -> bytes:
         """The MCU resets: outputs off, state lost, banner sent."""
+        self._run_ticks(now, watchdog=True)     # what the board did until then (steps) stands
         self.motion.running = False
         self._boot(now, cause)
         return self._take()
@@ -174,7 +188,15 @@ class DeviceModel:
                         round(self.rpm), round(self.rpm_target), self.limits(), flags, self.alarm)
 
     def receive(self, data: bytes, now: float) -> bytes:
-        """Bytes from the host; returns what the device answers."""
+        """Bytes from the host; returns what the device answers.
+
+        The ticks since the caller last looked run first, so the bytes meet the device as it
+        is at `now`, but without the comm watchdog's check: the bytes came at some moment in
+        that time, when a UART interrupt would have taken them, so a frame among them was in
+        time (a caller that was held up must not trip the watchdog on a live host). A
+        watchdog that did expire without them trips on the next tick.
+        """
+        self._run_ticks(now, watchdog=False)
         self._now = now
         if data:
             self.physical.last_rx_t = now
@@ -241,6 +263,7 @@ class DeviceModel:
     def set_estop_button(self, pressed: bool, now: float) -> bytes:
         """The button's pin changed: a press latches the e-stop at once, as the firmware's
         pin-change interrupt does (a press shorter than a tick is never missed)."""
+        self._run_ticks(now, watchdog=True)
         self._now = now
         if pressed and not self.physical.estop_button:
             self.physical.estop_press_t = now
@@ -418,12 +441,61 @@ class DeviceModel:
             self.physical.drill_off_t = now
         self.physical.drill_output_rpm = rpm_out
 
-    def advance(self, now: float, dt: float) -> bytes:
-        """Let ``dt`` seconds pass, ending at ``now``; returns unsolicited device output."""
+    def advance(self, now: float, dt: float | None = None) -> bytes:
+        """Run the device up to `now` (every tick due); returns unsolicited device output.
+
+        `dt` is not needed, the model counts its own time; callers that step a clock of
+        their own may still pass their step.
+        """
+        self._run_ticks(now, watchdog=True)
+        self._now = now
+        return self._take()
+
+    @property
+    def busy(self) -> bool:
+        """The stage moves or the drill ramps: every tick changes the outputs."""
+        return self.motion.running or self.rpm != self.rpm_target
+
+    def next_event_s(self) -> float:
+        """When the device will next act by itself, on its clock; inf: not without input.
+
+        Besides this, while `busy`, it works every tick. At rest the ticks until then do
+        nothing: the comm watchdog's deadline, a status owed until the transmit ring has
+        room, a pin that changed (joystick pushed or released, e-stop button held) are the
+        only things that make it act.
+        """
+        next_tick = self._tick_t + TICK_S
+        if ((abs(self.physical.joystick) > 0.5) != self.joy_was_pushed
+                or (self.physical.estop_button and self.state is not State.ESTOP)):
+            return next_tick
+        due = math.inf
+        if self._watchdog_armed() and self.state is not State.ESTOP \
+                and self.alarm is not Alarm.COMM_WATCHDOG:
+            due = self.last_frame_t + self.watchdog_ms / 1000.0     # trips the tick after it
+        if self._status_owed:
+            self._tx_free()
+            backlog = self._tx_level - (TX_RING_BYTES - STATUS_MAX - TX_EVENT_RESERVE)
+            due = min(due, self._tx_t + max(0.0, backlog) / UART_BYTES_PER_S)
+        return max(next_tick, due)
+
+    def _run_ticks(self, now: float, *, watchdog: bool) -> None:
+        """Every tick up to `now`; the clock jumps over ticks in which nothing can happen."""
+        limit = now + _GRID_EPS * TICK_S
+        while True:
+            due = min(self._tick_t + TICK_S if self.busy else self.next_event_s(), limit)
+            idle = math.ceil((due - self._tick_t) / TICK_S - _GRID_EPS) - 1
+            if idle > 0:
+                self._tick_t += idle * TICK_S
+            if self._tick_t + TICK_S > limit:
+                return
+            self._tick_t += TICK_S
+            self._tick(self._tick_t, watchdog=watchdog)
+
+    def _tick(self, now: float, *, watchdog: bool) -> None:
         self._now = now
         if self.physical.estop_button and self.state is not State.ESTOP:
             self._estop(now)
-        if self._watchdog_armed() and (now - self.last_frame_t) * 1000.0 > self.watchdog_ms \
+        if watchdog and self._watchdog_armed() and (now - self.last_frame_t) * 1000.0 > self.watchdog_ms \
                 and self.state is not State.ESTOP and self.alarm is not Alarm.COMM_WATCHDOG:
             if self.motion.running:
                 self.motion.stopping = True
@@ -433,11 +505,10 @@ class DeviceModel:
             self.held = None
             self._raise_alarm(Alarm.COMM_WATCHDOG, now)
         self._joystick(now)
-        self._drill(dt, now)
-        self._step(now, dt)
+        self._drill(TICK_S, now)
+        self._step(now, TICK_S)
         if self._status_owed and self._tx_free() >= STATUS_MAX + TX_EVENT_RESERVE:
             self._send_status()
-        return self._take()
 
     def _drill(self, dt: float, now: float) -> None:
         if self.rpm != self.rpm_target:
