@@ -530,13 +530,15 @@ class DeviceModel:
     def _limit_stop(self, now: float) -> bool:
         """Like the firmware's step interrupt: switches are looked at before every step."""
         m = self.motion
-        lim = self.limits()
-        if m.homing and LimitBit.MIN in lim:
+        # what limits() says of the two switches, without building its flags on every step
+        at = self.physical.position_steps
+        at_min, at_max = at <= 0, at >= self.physical.max_switch_steps
+        if m.homing and at_min:
             self.position, self.homed = 0, True
             self.alarm, self.state = Alarm.NONE, State.IDLE
             self._finish(ErrorCode.OK, keep_state=True)
             return True
-        if (m.direction < 0 and LimitBit.MIN in lim) or (m.direction > 0 and LimitBit.MAX in lim):
+        if (m.direction < 0 and at_min) or (m.direction > 0 and at_max):
             self._finish(ErrorCode.LIMIT_HIT, keep_state=True)
             self._raise_alarm(Alarm.HARD_LIMIT, now)
             return True
