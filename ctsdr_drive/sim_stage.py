@@ -8,6 +8,14 @@ delayed replies, a spontaneous reset. Runnable without ROS::
 
     sim_stage [--link /tmp/ctsdr-stage]   # prints the port path, serves until Ctrl-C
 
+The thread sleeps until there is something to do: bytes from the host, the model's next
+event (`DeviceModel.next_event_s`: the comm watchdog's deadline, an owed status line, a
+pin that changed), a delayed reply falling due, or a call from another thread. While the
+stage moves or the drill ramps it also runs every `BUSY_PERIOD_S`; the steps themselves
+fall on the model's own 1 ms grid however seldom it runs, and `physical` and `outputs()`
+bring the model up to the present before they answer. With no host it never wakes; at rest
+it wakes once per request of its host (`wakeups` counts how often the thread ran).
+
 As a process (the bringup sim profile), SIGUSR1 cuts the link and SIGUSR2 restores it
 (`cut_link` / `restore_link`), and every change of the device's outputs is one line on
 stdout, `sim_stage: device t=<UNIX s> drill_rpm=<PWM output> moving=<0|1> state=<S>
@@ -16,6 +24,7 @@ alarm=<A>`: what the board did, seen from the board, not from drive_node.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import select
 import signal
@@ -25,12 +34,27 @@ import threading
 import time
 import tty
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 from ctsdr_drive.device_model import DeviceModel, Physical
 from ctsdr_drive.protocol import DriveError, ResetCause
 
-TICK_S = 0.001
+BUSY_PERIOD_S = 0.01
+"""While the stage moves or the drill ramps, the thread runs at least this often, so a move's
+`done` (or a limit's `alarm`) reaches the host at most this late and the drill's output is
+seen stepping as the firmware's 10 ms ramp steps it. The steps' own times do not depend on it."""
+
+
+class Outputs(NamedTuple):
+    """What the board drives: drill PWM output (rpm), STEP generator running, state, alarm."""
+
+    drill_rpm: float
+    moving: bool
+    state: str
+    alarm: str
+
+
+OutputsCallback = Callable[[float, Outputs], None]
 
 
 class SimStage:
@@ -51,8 +75,13 @@ class SimStage:
         self._drop_replies = 0
         self._delay_s = 0.0
         self._delayed: list[tuple[float, bytes]] = []
+        self._outputs = self._read_outputs()
+        self._on_outputs: OutputsCallback | None = None
+        self._changes: list[tuple[float, Outputs]] = []
+        self._wakeups = 0
         self._stop = threading.Event()
-        self._plugged = threading.Event()
+        # another thread that changes what the loop waits for writes a byte here
+        self._wake_r, self._wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
         self._open_pty()
         self._thread = threading.Thread(target=self._run, name='sim_stage', daemon=True)
         self._thread.start()
@@ -68,10 +97,8 @@ class SimStage:
             os.unlink(tmp)
         os.symlink(os.ttyname(slave), tmp)
         os.replace(tmp, self.port)
-        self._plugged.set()
 
     def _close_pty(self) -> None:
-        self._plugged.clear()
         for fd in (self._master, self._slave):
             if fd >= 0:
                 os.close(fd)
@@ -83,22 +110,33 @@ class SimStage:
 
     @property
     def physical(self) -> Physical:
-        return self.model.physical
+        """What motor and drill have done up to now (the model is brought up to the present)."""
+        with self._lock:
+            self._sync_from_caller()
+            return self.model.physical
+
+    @property
+    def wakeups(self) -> int:
+        """How many times the loop thread has woken since start."""
+        return self._wakeups
 
     # --- fault injection -----------------------------------------------------------------------
     def unplug(self) -> None:
         """The USB cable is pulled: the pty goes away; the board loses power (outputs off)."""
         with self._lock:
+            self._sync_from_caller()
             self._close_pty()
             if os.path.lexists(self.port):
                 os.unlink(self.port)
             self.model.reset(self.now(), ResetCause.POWER)   # banner goes nowhere
+            self._note_outputs()
 
     def cut_link(self) -> None:
         """The data link goes away while the board keeps running (a broken USB data pair,
         an externally powered board): the pty and its symlink vanish, the device model keeps
         its state and time, so its comm watchdog must stop drill and stage by itself."""
         with self._lock:
+            self._sync_from_caller()
             self._close_pty()
             if os.path.lexists(self.port):
                 os.unlink(self.port)
@@ -108,13 +146,22 @@ class SimStage:
         with self._lock:
             if self._master < 0:
                 self._open_pty()
+            self._wake()
 
-    def outputs(self) -> tuple[float, bool, str, str]:
-        """(drill PWM output rpm, carriage moving, device state, alarm) as the board has them."""
+    def outputs(self) -> Outputs:
+        """(drill PWM output rpm, carriage moving, device state, alarm) as the board has them now."""
         with self._lock:
-            m = self.model
-            return (m.physical.drill_output_rpm, bool(m.motion.running), m.state.name,
-                    m.alarm.name)
+            self._sync_from_caller()
+            return self._outputs
+
+    def watch_outputs(self, callback: OutputsCallback) -> None:
+        """Call `callback(unix_time_s, outputs)` on the loop thread: once with the present
+        outputs, then on each change, as seen each time the model runs (a drill ramp's steps
+        between two runs, BUSY_PERIOD_S apart, are one change)."""
+        with self._lock:
+            self._on_outputs = callback
+            self._changes.append((time.time(), self._outputs))
+            self._wake()
 
     def replug(self) -> None:
         """A new pty appears under the same port path; the board boots (banner)."""
@@ -122,11 +169,14 @@ class SimStage:
             if self._master >= 0:
                 return
             self._open_pty()
+            self._wake()
 
     def reset(self) -> None:
         """A spontaneous reset (brown-out, DTR): outputs off, banner, position unknown."""
         with self._lock:
+            self._sync_from_caller()
             self._write(self.model.reset(self.now(), ResetCause.EXTERNAL))
+            self._note_outputs()
 
     def inject_garbage(self, data: bytes) -> None:
         """Bytes on the line towards the host, as from a noisy cable."""
@@ -145,10 +195,13 @@ class SimStage:
 
     def set_estop_button(self, pressed: bool) -> None:
         with self._lock:
+            self._sync_from_caller()
             self._write(self.model.set_estop_button(pressed, self.now()))
+            self._note_outputs()
 
     def set_joystick(self, x: float) -> None:
         with self._lock:
+            self._sync_from_caller()
             self.model.physical.joystick = max(-1.0, min(1.0, x))
 
     # --- loop ----------------------------------------------------------------------------------
@@ -167,59 +220,117 @@ class SimStage:
                 return
         if not raw and self._delay_s > 0:
             self._delayed.append((self.now() + self._delay_s, data))
+            self._wake()
             return
         try:
             os.write(self._master, data)
         except (BlockingIOError, OSError):
             pass    # nobody reading and the pty buffer is full: the bytes are lost, like on a UART
 
-    def _run(self) -> None:
-        last = self.now()
-        while not self._stop.is_set():
-            master = self._master
-            if master < 0:
-                self._plugged.wait(0.05)
-                with self._lock:
-                    now = self.now()
-                    self.model.advance(now, now - last)
-                    last = now
-                continue
+    def _wake(self) -> None:
+        """Make the loop thread look again (a no-op on the loop thread itself)."""
+        if threading.current_thread() is self._thread:
+            return
+        try:
+            os.write(self._wake_w, b'\0')
+        except BlockingIOError:
+            pass    # the pipe is full: the loop has wake-ups enough waiting
+
+    def _read_outputs(self) -> Outputs:
+        m = self.model
+        return Outputs(m.physical.drill_output_rpm, bool(m.motion.running), m.state.name, m.alarm.name)
+
+    def _note_outputs(self) -> None:
+        outputs = self._read_outputs()
+        if outputs != self._outputs:
+            self._outputs = outputs
+            if self._on_outputs is not None:
+                self._changes.append((time.time(), outputs))
+                self._wake()
+
+    def _sync(self) -> None:
+        """Run the board up to the present (lock held): the host's bytes, then the ticks due."""
+        now = self.now()
+        out = bytearray()
+        data = b''
+        if self._master >= 0:
             try:
-                ready, _, _ = select.select([master], [], [], TICK_S)
-            except (OSError, ValueError):
-                continue
+                data = os.read(self._master, 4096)
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                pass        # EIO: no process has the slave open; keep serving
+        if data:
+            # Input first: if this thread was starved (a loaded host), the frames waiting in
+            # the pty arrived in time, as a UART interrupt would have taken them; the model
+            # runs the ticks before them without the watchdog's check.
+            out += self.model.receive(data, now)
+        out += self.model.advance(now)
+        self._write(bytes(out))
+        if self._delayed:
+            due = [d for d in self._delayed if d[0] <= now]
+            if due:
+                self._delayed = [d for d in self._delayed if d[0] > now]
+                for _, chunk in due:
+                    self._write(chunk, raw=True)
+        self._note_outputs()
+
+    def _sync_from_caller(self) -> None:
+        """`_sync` for a call from another thread: the loop must then work out its sleep again
+        (the bytes read here may have started a move; a pin may have changed)."""
+        self._sync()
+        self._wake()
+
+    def _sleep_s(self) -> float | None:
+        """How long the loop may sleep before the board has something to do (None: until woken)."""
+        now = self.now()
+        due = self.model.next_event_s()
+        if self.model.busy:
+            due = min(due, now + BUSY_PERIOD_S)
+        if self._delayed:
+            due = min(due, min(t for t, _ in self._delayed))
+        return None if math.isinf(due) else max(0.0, due - now)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
             with self._lock:
-                if master != self._master:
-                    continue
-                now = self.now()
-                out = bytearray()
-                if ready:
-                    try:
-                        data = os.read(master, 4096)
-                    except (BlockingIOError, InterruptedError):
-                        data = b''
-                    except OSError:
-                        data = b''      # EIO: no process has the slave open; keep serving
-                    # Input first: if this thread was starved (a loaded host), the frames
-                    # waiting in the pty arrived in time, as a UART interrupt would have
-                    # taken them; advancing first would trip the watchdog on a live host.
-                    out += self.model.receive(data, now)
-                out += self.model.advance(now, now - last)
-                last = now
-                self._write(bytes(out))
-                due = [d for d in self._delayed if d[0] <= now]
-                if due:
-                    self._delayed = [d for d in self._delayed if d[0] > now]
-                    for _, data in due:
-                        self._write(data, raw=True)
+                self._sync()
+                changes, self._changes = self._changes, []
+                callback = self._on_outputs
+                timeout = self._sleep_s()
+                master = self._master
+            if callback is not None:
+                try:
+                    for t, outputs in changes:
+                        callback(t, outputs)
+                except Exception as exc:  # noqa: BLE001 - the board runs on whatever its watcher does
+                    print(f'sim_stage: outputs callback failed, no more calls: {exc!r}', file=sys.stderr)
+                    with self._lock:
+                        self._on_outputs = None
+            fds = [self._wake_r] if master < 0 else [self._wake_r, master]
+            try:
+                ready, _, _ = select.select(fds, [], [], timeout)
+            except (OSError, ValueError):
+                ready = []      # the pty was closed meanwhile; the next run sees the new one
+            self._wakeups += 1
+            if self._wake_r in ready:
+                try:
+                    while os.read(self._wake_r, 4096):
+                        pass
+                except BlockingIOError:
+                    pass
 
     def close(self) -> None:
         self._stop.set()
+        self._wake()
         self._thread.join(timeout=2.0)
         with self._lock:
             self._close_pty()
             if os.path.lexists(self.port):
                 os.unlink(self.port)
+        if not self._thread.is_alive():
+            os.close(self._wake_r)
+            os.close(self._wake_w)
         if self._tmpdir is not None:
             self._tmpdir.cleanup()
 
@@ -228,6 +339,11 @@ class SimStage:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def format_outputs(unix_t: float, outputs: Outputs) -> str:
+    return (f'sim_stage: device t={unix_t:.3f} drill_rpm={outputs.drill_rpm:.0f} '
+            f'moving={int(outputs.moving)} state={outputs.state} alarm={outputs.alarm}')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -248,37 +364,39 @@ def main(argv: list[str] | None = None) -> int:
     link = args.link or options.get('link')
     start_mm = args.start_mm if args.start_mm is not None else float(options.get('start_mm', 5.0))
     from ctsdr_drive.protocol import STEPS_PER_MM
+    # This thread takes the signals itself (sigwait), blocked before the loop thread starts
+    # so that it inherits the mask: no handler interrupts a print, and SIGUSR1 (the link
+    # cut a test or an operator injects; the board keeps running) acts at once, while the
+    # loop sleeps. A signal sent during start-up waits instead of killing the process.
+    signals = {signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2}
+    signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:
         sim = SimStage(link=link, physical=Physical(start_steps=round(start_mm * STEPS_PER_MM)))
     except (OSError, DriveError) as exc:
         print(f'sim_stage: {exc}', file=sys.stderr)
         return 1
-    print(sim.port, flush=True)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    # the link cut a test (or an operator) injects from outside: the board keeps running.
-    # The handlers only record the request (a print inside a handler can re-enter the
-    # main loop's print); the loop below applies it within 10 ms.
-    requests: list[str] = []
-    signal.signal(signal.SIGUSR1, lambda *_: requests.append('cut'))
-    signal.signal(signal.SIGUSR2, lambda *_: requests.append('restore'))
-    last: tuple[float, bool, str, str] | None = None
+    stdout_lock = threading.Lock()      # one whole line at a time from either thread
+
+    def say(line: str) -> None:
+        with stdout_lock:
+            try:
+                sys.stdout.write(line + '\n')
+                sys.stdout.flush()
+            except (OSError, ValueError):
+                pass        # stdout closed under us: the board runs on without its log
+    say(sim.port)
+    sim.watch_outputs(lambda t, outputs: say(format_outputs(t, outputs)))
     try:
-        while not stop.wait(0.01):
-            while requests:
-                if requests.pop(0) == 'cut':
-                    sim.cut_link()
-                    print(f'sim_stage: link cut t={time.time():.3f}', flush=True)
-                else:
-                    sim.restore_link()
-                    print(f'sim_stage: link restored t={time.time():.3f}', flush=True)
-            now = sim.outputs()
-            if now != last:
-                last = now
-                print(f'sim_stage: device t={time.time():.3f} drill_rpm={now[0]:.0f} '
-                      f'moving={int(now[1])} state={now[2]} alarm={now[3]}', flush=True)
-    except KeyboardInterrupt:
-        pass
+        while True:
+            signum = signal.sigwait(signals)
+            if signum == signal.SIGUSR1:
+                sim.cut_link()
+                say(f'sim_stage: link cut t={time.time():.3f}')
+            elif signum == signal.SIGUSR2:
+                sim.restore_link()
+                say(f'sim_stage: link restored t={time.time():.3f}')
+            else:
+                break
     finally:
         sim.close()
     return 0
