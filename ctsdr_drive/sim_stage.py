@@ -41,8 +41,8 @@ from ctsdr_drive.protocol import DriveError, ResetCause
 
 BUSY_PERIOD_S = 0.01
 """While the stage moves or the drill ramps, the thread runs at least this often, so a move's
-`done` (or a limit's `alarm`) reaches the host at most this late and the drill's output is
-seen stepping as the firmware's 10 ms ramp steps it. The steps' own times do not depend on it."""
+`done` (or a limit's `alarm`) reaches the host at most this late and the output lines follow a
+drill ramp in the firmware's 10 ms ramp steps. The steps' own times do not depend on it."""
 
 
 class Outputs(NamedTuple):
