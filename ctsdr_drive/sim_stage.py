@@ -368,7 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     # so that it inherits the mask: no handler interrupts a print, and SIGUSR1 (the link
     # cut a test or an operator injects; the board keeps running) acts at once, while the
     # loop sleeps. A signal sent during start-up waits instead of killing the process.
-    signals = {signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2}
+    signals = {signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2}
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signals.add(signal.SIGINT)      # Ctrl-C; one that the parent made ignored stays so
     signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:
         sim = SimStage(link=link, physical=Physical(start_steps=round(start_mm * STEPS_PER_MM)))

@@ -183,3 +183,31 @@ def test_the_process_prints_its_outputs_and_takes_the_link_signals(tmp_path: Pat
         code = proc.close()
     assert code == 0
     assert proc.popen.stderr is not None and proc.popen.stderr.read() == ''
+
+
+@pytest.mark.parametrize('sigint', ['default', 'ignored'])
+def test_sigint_ends_the_process_unless_its_parent_made_it_ignored(tmp_path: Path, sigint: str) -> None:
+    """Ctrl-C ends it with 0, as SIGTERM does; a SIGINT the parent set to be ignored (a job
+    started in the background) stays ignored, as for any Python program."""
+    link = tmp_path / 'ttySIM'
+
+    def ignore_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    popen = subprocess.Popen([sys.executable, '-m', 'ctsdr_drive.sim_stage', '--link', str(link)],
+                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                             preexec_fn=ignore_sigint if sigint == 'ignored' else None)
+    try:
+        assert popen.stdout is not None and popen.stdout.readline().strip() == str(link)
+        popen.send_signal(signal.SIGINT)
+        if sigint == 'ignored':
+            with pytest.raises(subprocess.TimeoutExpired):
+                popen.wait(timeout=0.5)
+            popen.terminate()
+        assert popen.wait(timeout=10) == 0
+        assert not os.path.lexists(link)
+    finally:
+        if popen.poll() is None:
+            popen.kill()
+            popen.wait()
+        if popen.stdout is not None:
+            popen.stdout.close()
