@@ -68,8 +68,9 @@ class MockOdisiNode(Node):
                         'the guide [m]'),
             straight_m=ro('straight_m', d.straight_m, 'straight run of the J-trajectory [m]: '
                           'the guide, behind its exit'),
-            tube_radius_m=ro('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
-                             '0.039, R50 0.050, R117 0.117; 0 = straight)'),
+            tube_radius_m=p('tube_radius_m', d.tube_radius_m, 'NiTi tube radius [m] (R39 '
+                            '0.039, R50 0.050, R117 0.117; 0 = straight); settable: the '
+                            'mounted tube changes'),
             bend_sign=ro('bend_sign', d.bend_sign, '+1 bends toward +y, -1 toward -y'),
             calibration_file=ro('calibration_file', '', 'calibration YAML; empty = paper'),
             ideal=ro('ideal', False, 'switch all paper effects and noise off'),
@@ -202,12 +203,16 @@ class MockOdisiNode(Node):
         drilling_fields = {f.name for f in dataclasses.fields(ModelConfig)} & {
             'drilling', 'phantom_entry_m', 'drilled_radius_m', 'vibration_ue',
             'tissue_noise_ue', 'drill_spin_threshold_rad_s'}
-        changes = {p.name: p.value for p in params if p.name in drilling_fields}
+        changes = {p.name: p.value for p in params
+                   if p.name in drilling_fields or p.name == 'tube_radius_m'}
         if changes:
             try:
                 candidate = dataclasses.replace(self._model_cfg, **changes)
                 pending['drilling_mode'] = (candidate, candidate.drilling_mode)
-            except (InterrogatorError, TypeError) as exc:
+                if 'tube_radius_m' in changes and self._model is not None:
+                    # another tube: a model of its own, built here so a bad value is refused
+                    pending['model'] = build_model(candidate)
+            except (InterrogatorError, ShapeError, TypeError, ValueError) as exc:
                 self._pending = {}
                 return SetParametersResult(successful=False, reason=str(exc))
         for param in params:
@@ -239,6 +244,11 @@ class MockOdisiNode(Node):
             self._profile_period_s = pending.get('profile_period_s', self._profile_period_s)
             self._drill_fixed_rad_s = pending.get('drill_speed_rad_s',
                                                   self._drill_fixed_rad_s)
+        if 'model' in pending:
+            # one reference swap: the streaming thread's next measurement uses the new tube
+            self._model = pending['model']
+            assert isinstance(self.mock.source, ModelSource)
+            self.mock.source.model = self._model
         if 'drilling_mode' in pending:
             self._model_cfg, mode = pending['drilling_mode']
             if self._model is not None:   # an export replay has no model to drill with

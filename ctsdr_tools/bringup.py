@@ -426,6 +426,7 @@ class Rig:
         self._context = None
         self._ros = None
         self._drive_clients: dict = {}
+        self._diagnostics_seen: dict[str, float] = {}     # status name -> when last heard
 
     # -- start ----------------------------------------------------------------------------------
     def _params_path(self, spec: NodeSpec) -> Path:
@@ -438,6 +439,12 @@ class Rig:
 
     def start(self) -> None:
         try:
+            # Our own participant exists before any node, so each node meets it while it
+            # starts: a participant that joins a running rig makes every node's DDS open a
+            # shared-memory port to it, which on a loaded machine holds that node's sends
+            # (and, through rclpy, its whole interpreter) for up to a third of a second
+            # (docs/bringup.md, "One participant for the rig's clients").
+            self._ros_node()
             for spec in self.nodes:
                 self._start_one(spec)
             self._wait_ready()
@@ -525,7 +532,35 @@ class Rig:
             from std_srvs.srv import Trigger
             self._drive_clients = {service: self._ros.create_client(Trigger, service)
                                    for service in DRIVE_STOP_SERVICES}
+            # Every node's /diagnostics, on a thread of their own: who reports, and with it
+            # that every node has sent to this participant (its port is open).
+            from diagnostic_msgs.msg import DiagnosticArray
+            from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+            from ctsdr_shape.ros_node import SubscriptionServer
+            self._diagnostics = SubscriptionServer(self._ros, name='bringup-diagnostics')
+            self._diagnostics.add(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                  QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE),
+                                  raw=False)
+            self._diagnostics.start()
         return self._ros
+
+    @property
+    def context(self):
+        """The rig's rclpy Context (one DDS participant for bringup and the trial runner)."""
+        self._ros_node()
+        return self._context
+
+    def _on_diagnostics(self, msg) -> None:
+        now = time.monotonic()
+        for status in msg.status:
+            self._diagnostics_seen[status.name] = now
+
+    def _heard_from_every_node(self) -> bool:
+        """A /diagnostics status from as many sources as /diagnostics has publishers."""
+        assert self._ros is not None
+        publishers = self._ros.count_publishers('/diagnostics')
+        return publishers > 0 and len(self._diagnostics_seen) >= publishers
 
     def _wait_ready(self) -> None:
         """Until every ROS node of the profile is on the graph (or one died)."""
@@ -535,13 +570,17 @@ class Rig:
         while True:
             self._check_startup()
             missing = wanted - set(node.get_node_names())
-            if not missing:
+            if not missing and self._heard_from_every_node():
                 self._log(f'{self.profile}: all {len(self.nodes)} processes up '
                           f'(logs in {self.log_dir})')
                 return
             if time.monotonic() > deadline:
-                raise RigFailure(EXIT_STARTUP, f'not on the ROS graph within '
-                                 f'{self.ready_timeout_s:.0f} s: {", ".join(sorted(missing))}')
+                if missing:
+                    raise RigFailure(EXIT_STARTUP, f'not on the ROS graph within '
+                                     f'{self.ready_timeout_s:.0f} s: {", ".join(sorted(missing))}')
+                raise RigFailure(EXIT_STARTUP, f'no /diagnostics within '
+                                 f'{self.ready_timeout_s:.0f} s from every node (heard: '
+                                 f'{", ".join(sorted(self._diagnostics_seen)) or "none"})')
             time.sleep(0.1)
 
     # -- watch ----------------------------------------------------------------------------------
@@ -580,24 +619,6 @@ class Rig:
                                            own_session=True)
             run.restart_at = math.inf
             self._log(f'{run.spec.name} restarted (log {run.process.log_path})')
-
-    def reconfigure(self, name: str, parameters: Mapping[str, str]) -> None:
-        """Restart node `name` with these parameters on top of its command line (a tube
-        change: mock_odisi's simulated tube, shape_node's planned trajectory). Not a crash:
-        the restart budget is untouched. mock_odisi keeps its port."""
-        run = self.running[name]
-        self.group.stop(run.process)
-        argv = list(run.argv)
-        for key, value in parameters.items():
-            argv += ['-p', f'{key}:={value}']
-        if run.spec is MOCK_ODISI:
-            argv += ['-p', f'port:={self.mock_port}']
-            run.process, _port = start_mock_odisi(self.group, argv=argv, echo=self.echo,
-                                                  timeout_s=self.ready_timeout_s)
-        else:
-            run.process = self.group.start(name, argv, echo=self.echo, own_session=True)
-        run.argv = argv
-        self._log(f'{name} restarted with {dict(parameters)}')
 
     def remember_parameters(self, name: str, parameters: Mapping[str, str]) -> None:
         """Keep these parameters (already set on the running node) for its next start: a
@@ -674,6 +695,7 @@ class Rig:
                 self._log(f'{name}: stop failed: {exc!r}')
         self.group.stop_all()
         if self._ros is not None:
+            self._diagnostics.stop()
             self._executor.shutdown()
             self._ros.destroy_node()
             self._context.try_shutdown()

@@ -122,20 +122,16 @@ def _typed(text: str) -> float | bool:
 
 class RosTrialRig:
     def __init__(self, rig: Rig, *, out_dir: Path, arm: ArmInterface = ArmInterface()) -> None:
-        import rclpy
-        from rclpy.context import Context
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Bool, String
         from std_srvs.srv import Trigger
 
         from ctsdr_tools.rig_client import RigClient
         self.rig, self.out_dir, self.arm = rig, out_dir, arm
-        self.context = Context()
-        domain = rig.group.env.get('ROS_DOMAIN_ID')
-        rclpy.init(context=self.context, args=[], domain_id=int(domain) if domain else None,
-                   signal_handler_options=SignalHandlerOptions.NO)
+        # the rig's own participant, which every node met while it started: a participant
+        # of our own would join the running rig (Rig.start says why that stalls the nodes)
+        self.context = rig.context
         self.client = RigClient(self.context)
         node = self.node = self.client.node
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -163,6 +159,7 @@ class RosTrialRig:
         # (seconds on a loaded machine); this one is matched while the rig homes
         self._bag_params = node.create_client(SetParameters, '/bag_recorder/set_parameters')
         self._shape_params = node.create_client(SetParameters, '/shape_node/set_parameters')
+        self._mock_params = node.create_client(SetParameters, '/mock_odisi/set_parameters')
         self._bag_start = node.create_client(Trigger, '/bag_recorder/start')
         self._bag_stop = node.create_client(Trigger, '/bag_recorder/stop')
         self._sup_reset = node.create_client(Trigger, '/supervisor/reset')
@@ -226,7 +223,11 @@ class RosTrialRig:
         self._set_parameters(self._shape_params, 'shape_node',
                              {k: _typed(v) for k, v in shape.items()})
         if 'mock_odisi' in self.rig.running:
-            self.rig.reconfigure('mock_odisi', mock)    # sim: the mounted tube changes
+            # sim: the mounted tube changes, on the running mock (a restarted one would be a
+            # new participant joining the rig: Rig.start says why that stalls the nodes)
+            self.rig.remember_parameters('mock_odisi', mock)
+            self._set_parameters(self._mock_params, 'mock_odisi',
+                                 {k: _typed(v) for k, v in mock.items()})
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
         if 'supervisor' in self.rig.running:
@@ -408,8 +409,7 @@ class RosTrialRig:
                 self.client.spin_for(0.1)
 
     def close(self) -> None:
-        self.client.destroy()
-        self.context.try_shutdown()
+        self.client.destroy()          # the context is the rig's: it ends with the rig
 
 
 # --- a trial set: protocols run on one rig, then the table and the figures ----------------------
