@@ -327,6 +327,26 @@ def device_lines(log: Path, since: float) -> list[dict[str, str]]:
     return out
 
 
+def _participants_in_this_process() -> int:
+    """Fast DDS runs one event thread ('dds.ev.0') per participant."""
+    tasks = Path('/proc/self/task')
+    return sum(1 for task in tasks.iterdir()
+               if (task / 'comm').read_text().strip() == 'dds.ev.0')
+
+
+def test_the_trial_runner_is_no_participant_of_its_own(harness: Harness, tmp_path) -> None:
+    """A participant joining the running rig stalls every node for up to a third of a second
+    on a loaded machine (docs/bringup.md, "One participant for the rig's clients"): the
+    trial runner's node lives in the rig's participant, made before the first node."""
+    before = _participants_in_this_process()
+    extra = RosTrialRig(harness.rig, out_dir=tmp_path)
+    try:
+        assert _participants_in_this_process() == before
+        assert extra.context is harness.rig.context
+    finally:
+        extra.close()
+
+
 def test_garbage_on_the_odisi_stream_is_a_counted_drop_and_the_trial_completes(
         rig_ready: Harness) -> None:
     harness = rig_ready
