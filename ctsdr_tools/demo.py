@@ -13,17 +13,8 @@ faster than real time (`--time-scale`, default 6). Demo settings beside the prot
   at full insertion and the supervisor trips at its 2 mm margin, as it should). With 1.0
   (the 10 mm strain ramp, noise and null gauges remain) the simulated errors at 50 mm are
   of the paper's order: R117 0.52, R50 1.18, R39 1.48 mm against its 0.97, 0.78, 1.32;
-- supervisor `shape_timeout_s` 0.5 (100 ms on the rig) and `max_refused_frames` 10 in
-  its 1 s window (3 on the rig): nine Python processes on a 2-core machine can starve
-  the shape chain for longer than that, and a starved shape_node or supervisor leaves
-  strain frames without a shape for a moment, which the supervisor counts as refused;
-- supervisor `tip_error_frames` 10 (3 on the rig): the 2 mm margin stays, but a
-  deviation must last ~0.3 s. The simulated fiber bends at the insertion mock_odisi last
-  heard on joint_states, so at 9 mm/s every 100 ms of delivery delay on a starved
-  machine puts the live shape ~1 mm of insertion off the stage for a moment;
-- drive_node `watchdog_ms` 1000 (250 ms on the rig), as the earlier demo had: a
-  starved drive_node sends its heartbeats late and the simulated Arduino's watchdog
-  stops everything (ALARM COMM_WATCHDOG).
+- the rig's own supervisor and drive settings (100 ms shape timeout, 3 refused frames,
+  3 tip-error frames over the 2 mm margin, 250 ms device watchdog).
 All can be set back with `--set`.
 """
 from __future__ import annotations
@@ -33,9 +24,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0', 'supervisor.shape_timeout_s=0.5',
-                 'supervisor.max_refused_frames=10', 'supervisor.tip_error_frames=10',
-                 'drive_node.watchdog_ms=1000')
+DEMO_SETTINGS = ('mock_odisi.sensitivity=1.0',)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

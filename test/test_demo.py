@@ -96,14 +96,15 @@ def test_the_main_job_runs_a_trial_set_through_the_trial_runner(ros_env: dict[st
             live_mm = s['live']['tip_error_m'] * 1e3
             assert s['live']['frames'] > 0 and live_mm < TIP_TOLERANCE_MM, s
             assert abs(live_mm - evaluated[round(s['stage_m'] * 1e3, 1)]) < 0.3, (s, evaluated)
-        # the demo-only settings the README lists are what the rig ran under, in the bag
+        # what the README says the rig ran under is in the bag: the demo's one setting and
+        # the rig's shipped supervisor and drive values
         custom = yaml.safe_load((bag / 'metadata.yaml').read_text())[
             'rosbag2_bagfile_information']['custom_data']
-        for node, setting in (('supervisor', 'shape_timeout_s: 0.5'),
-                              ('supervisor', 'max_refused_frames: 10'),
-                              ('supervisor', 'tip_error_frames: 10'),
+        for node, setting in (('supervisor', 'shape_timeout_s: 0.1'),
+                              ('supervisor', 'max_refused_frames: 3'),
+                              ('supervisor', 'tip_error_frames: 3'),
                               ('mock_odisi', 'sensitivity: 1.0'),
-                              ('drive_node', 'watchdog_ms: 1000')):
+                              ('drive_node', 'watchdog_ms: 250')):
             assert setting in custom.get(f'ctsdr.parameters.{node}', '').splitlines(), (
                 node, setting, sorted(custom))
         if phantom:
