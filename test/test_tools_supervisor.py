@@ -110,20 +110,17 @@ SHAPE_NODE = ('shape_node', 'ctsdr_shape.shape_node', {'planned_enabled': False}
 
 
 MOCK_PARAMS = {'tube_radius_m': 0.05}
-# Not the shipped 0.1 s: seven processes on a loaded 2-core box leave gaps > 100 ms between
-# shapes (docs/bringup.md: up to 18 per 30 s), which would trip before the fault or name the
-# wrong cause. test_trial_faults and `ctsdr demo` use 0.5 s for the same reason. The 0.1 s
-# default is checked in test_tools_supervisor_node, the timeout logic in test_tools_interlocks.
-SHAPE_TIMEOUT_S = 0.5
+# The shipped 0.1 s (config/supervisor.yaml's): the chain keeps it on a loaded box now
+# (docs/bringup.md, "One participant for the rig's clients": the operator's participant
+# exists before the rig's nodes start).
+SHAPE_TIMEOUT_S = 0.1
 
 
 @contextmanager
 def simulated_rig(backend, env: dict[str, str], log_dir: Path,
                   supervisor: dict | None = None) -> Iterator[ProcessGroup]:
     with ProcessGroup(log_dir, env=env) as group:
-        # The loaded 2-core box runs seven processes here: the demo's 1 s drive watchdog.
-        group.start_node('drive_node', 'ctsdr_drive.drive_node',
-                         {'port': backend.port, 'watchdog_ms': 1000})
+        group.start_node('drive_node', 'ctsdr_drive.drive_node', {'port': backend.port})
         _, port = start_mock_odisi(group, MOCK_PARAMS)
         group.start_node('odisi_node', 'ctsdr_interrogator.odisi_node',
                          {'host': '127.0.0.1', 'port': port})
