@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from contextlib import ExitStack
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Callable, Iterable, Mapping, NamedTuple
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -145,8 +145,8 @@ class SubscriptionServer:
     a job that checks for silence (the supervisor's interlocks) sees everything that had
     arrived when it runs, however late the thread woke.
 
-    `add()`, `every()` and `remove()` may be called before or after `start()`, from any
-    thread: the next wait includes the change. Each subscription is a normal entity of the
+    `add()`, `every()`, `remove()`, `park()` and `serve()` may be called before or after
+    `start()`, from any thread: the next wait includes the change. Each subscription is a normal entity of the
     node (its topic, remapping, QoS and graph presence are the node's), in a callback group
     that executors skip, so exactly one thread takes its messages. Callbacks and jobs run on
     this thread: state they share with the node's other callbacks (services, parameters on
@@ -160,6 +160,13 @@ class SubscriptionServer:
     more in one go): the thread was at least depth x the message period behind, and DDS
     may have overwritten older messages before they were taken. No delay measured on the
     messages taken can show that loss, since none of them is older than the history.
+
+    A subscription can be *parked* (`add(..., parked=True)`, `park()`): it stays a matched
+    DDS reader, DDS keeps its keep-last history, but it is in no wait set, so Python never
+    wakes for it (a parked 50 Hz JointState cost 0.55 % of a core on the lab-like box,
+    served here 1.3-1.7 %). `serve()` puts it back; its next take gets the history DDS
+    kept meanwhile, oldest first, and is not counted in `full_takes` (a full history is
+    expected after a park, not a sign of a thread behind).
     """
 
     WAIT_S = 0.25      # a stop() also wakes the wait at once; this bounds a missed wake
@@ -168,6 +175,9 @@ class SubscriptionServer:
         self._node = node
         # replaced, never mutated, so the thread reads a consistent tuple without a lock
         self._entries: tuple[_Entry, ...] = ()
+        self._parked: tuple[_Entry, ...] = ()
+        # served again after a park: their first take may empty a full history on purpose
+        self._unparked: set[Any] = set()
         self._timers: tuple[ServedTimer, ...] = ()
         self._add_lock = threading.Lock()
         self._wake = GuardCondition(None, None, node.context)
@@ -179,18 +189,22 @@ class SubscriptionServer:
         self.error = ''        # why the thread ended early; '' while it serves
 
     def add(self, msg_type: Any, topic: str, callback: Callable[..., None], qos: QoSProfile,
-            *, with_info: bool = False, raw: bool = True) -> Any:
+            *, with_info: bool = False, raw: bool = True, parked: bool = False) -> Any:
         """Subscribe and serve it here: `callback(message)`, or with `with_info`
         `callback(message, message_info)` (rclpy's MessageInfo dict: `source_timestamp`,
         `received_timestamp`, ... in ns). The message is its CDR bytes (raw, the default)
-        or, with `raw=False`, the deserialized message. Returns the subscription."""
+        or, with `raw=False`, the deserialized message. With `parked` it starts parked
+        (see the class). Returns the subscription."""
         subscription = self._node.create_subscription(
             msg_type, topic, self._never_called, qos, raw=True,
             callback_group=_ServedByOwnThread())
         depth = qos.depth if qos.history != HistoryPolicy.KEEP_ALL else 0
+        entry = _Entry(subscription, msg_type, callback, with_info, raw, depth)
         with self._add_lock:
-            self._entries = (*self._entries,
-                             _Entry(subscription, msg_type, callback, with_info, raw, depth))
+            if parked:
+                self._parked = (*self._parked, entry)
+            else:
+                self._entries = (*self._entries, entry)
         self.wake()
         return subscription
 
@@ -198,9 +212,34 @@ class SubscriptionServer:
         """Stop serving `subscription` and destroy it (after the thread let go of it)."""
         with self._add_lock:
             self._entries = tuple(e for e in self._entries if e.subscription is not subscription)
+            self._parked = tuple(e for e in self._parked if e.subscription is not subscription)
+            self._unparked.discard(subscription)
         self.wake()
         # rclpy defers the destruction of a handle the thread still holds until it lets go
         self._node.destroy_subscription(subscription)
+
+    def park(self, subscriptions: Iterable[Any]) -> None:
+        """Take these out of the wait set; DDS goes on keeping their history."""
+        chosen = set(subscriptions)
+        with self._add_lock:
+            moving = tuple(e for e in self._entries if e.subscription in chosen)
+            self._entries = tuple(e for e in self._entries if e.subscription not in chosen)
+            self._parked = (*self._parked, *moving)
+            self._unparked -= chosen
+        self.wake()
+
+    def serve(self, subscriptions: Iterable[Any]) -> None:
+        """Put parked subscriptions back into the wait set (one wake for all of them)."""
+        chosen = set(subscriptions)
+        with self._add_lock:
+            moving = tuple(e for e in self._parked if e.subscription in chosen)
+            self._parked = tuple(e for e in self._parked if e.subscription not in chosen)
+            self._entries = (*self._entries, *moving)
+            self._unparked |= {e.subscription for e in moving}
+        self.wake()
+
+    def is_parked(self, subscription: Any) -> bool:
+        return any(e.subscription is subscription for e in self._parked)
 
     def every(self, period_s: float, callback: Callable[[], None]) -> ServedTimer:
         """Run `callback()` on this thread every `period_s` seconds (monotonic clock). A job
@@ -346,7 +385,9 @@ class SubscriptionServer:
                     return False
                 raise
             if taken is None:
-                if entry.depth and taken_here >= entry.depth:
+                if self._unparked and entry.subscription in self._unparked:
+                    self._unparked.discard(entry.subscription)   # the history of its park
+                elif entry.depth and taken_here >= entry.depth:
                     self.full_takes += 1
                 return True
             taken_here += 1

@@ -337,3 +337,53 @@ def test_subscription_server_runs_jobs_typed_messages_and_removes(ros_env) -> No
     assert result.returncode == 0, output
     assert ("runs True threads ['probe-loop'] gap True failures 1 typed ['one'] gone 1 "
             "late 1 fast True cancelled True error ''" in output), output
+
+
+PARK_PROBE = '''
+import time
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from ctsdr_shape.ros_node import SubscriptionServer
+
+rclpy.init()
+node = rclpy.create_node('park_probe')
+qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+got = []
+server = SubscriptionServer(node, name='probe-park')
+sub = server.add(String, 'parked', lambda raw: got.append(raw), qos, parked=True)
+server.start()
+pub = node.create_publisher(String, 'parked', qos)
+deadline = time.monotonic() + 20
+while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    time.sleep(0.02)                 # parked: still a matched reader
+for i in range(30):                  # more than the depth, all while parked
+    pub.publish(String(data=str(i)))
+time.sleep(0.5)
+while_parked = len(got)
+server.serve([sub])
+while len(got) < 10 and time.monotonic() < deadline:
+    time.sleep(0.02)
+time.sleep(0.2)
+after_serve = len(got)
+server.park([sub])
+time.sleep(0.3)
+pub.publish(String(data='late'))
+time.sleep(0.5)
+parked_again = len(got)
+print('parked', while_parked, 'served', after_serve, 'again', parked_again,
+      'is_parked', server.is_parked(sub), 'full', server.full_takes, 'failures', server.failures)
+node.destroy_node()
+rclpy.shutdown()
+'''
+
+
+def test_subscription_server_parks_subscriptions_and_serves_their_history(ros_env) -> None:
+    """What the idle recorder relies on: a parked subscription stays matched and DDS keeps
+    its keep-last history, but its callback never runs; served again, it gets that history
+    (the newest `depth` messages), which is not counted as a thread behind."""
+    result = subprocess.run([sys.executable, '-c', PARK_PROBE], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert 'parked 0 served 10 again 10 is_parked True full 0 failures 0' in output, output
