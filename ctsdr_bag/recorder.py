@@ -8,6 +8,12 @@ still queued (the queue is reported on /diagnostics; it stays near empty while
 the disk keeps up). A write error (full disk, folder gone) stops the bag without
 touching what is already on disk, is kept as `error` for /diagnostics and the
 log, and every later message is counted as dropped until a new start succeeds.
+
+Latched topics (state published once and kept by DDS for late joiners: the tare, the
+interrogator's metadata and state, the plan) would otherwise be in a bag only if they
+happened to change while it was open. The recorder keeps the latest message of each, in
+any state, and writes them first into every bag and into every new storage file after a
+split: log time = the moment the bag or file starts, publish time = the original one.
 """
 from __future__ import annotations
 
@@ -39,6 +45,12 @@ class _Item(NamedTuple):
     data: bytes
 
 
+class _Cut(NamedTuple):
+    items: list[_Item]
+    latest: dict[str, _Item]
+    at_ns: int
+
+
 @dataclass
 class RecorderCounters:
     """Per topic and in total; `dropped` is by reason."""
@@ -48,6 +60,8 @@ class RecorderCounters:
     dropped: collections.Counter = field(default_factory=collections.Counter)
     ignored_while_idle: int = 0
     max_queue_bytes: int = 0
+    #: latched messages written again at the start of a bag or of a split's new file
+    latched_repeated: int = 0
 
 
 def bag_name(trial_id: str, now_s: float) -> str:
@@ -82,6 +96,12 @@ class Recorder:
         self.bags: list[Path] = []
         self._log = log
         self._topics: dict[str, tuple[str, list[Qos]]] = {}
+        self._latched: set[str] = set()
+        self._latest: dict[str, _Item] = {}      # latched topic -> its latest message
+        #: when the recording began (idle -> recording; a switch to the next bag keeps it),
+        #: and when the open bag began [ns, time.time_ns]
+        self.recording_since_ns = 0
+        self.bag_started_ns = 0
         self._queue: collections.deque[_Item] = collections.deque()
         self._queue_bytes = 0
         self._lock = threading.Lock()            # queue, counters, state
@@ -97,13 +117,17 @@ class Recorder:
         """Open a new bag (closing one in progress first). Raises BagError.
 
         A switch from one bag to the next keeps recording: what was queued before the call
-        goes into the old bag, what arrives while it switches into the new one."""
+        goes into the old bag, what arrives while it switches into the new one. The new bag
+        begins with the latest message of every latched topic."""
         trial = custom_data.get('ctsdr.trial_id', '')
         with self._write_lock:
             with self._lock:
                 switching = self.state is RecorderState.RECORDING
+            latest: Mapping[str, _Item] = {}
+            switched_ns = 0
             if switching:
-                self._write_locked(self._take_now())
+                items, latest, switched_ns = self._cut()
+                self._write_locked(items)
                 old, self._writer = self._writer, None   # offers keep queuing meanwhile
                 if old is not None:
                     self._close_writer(old)
@@ -122,8 +146,15 @@ class Recorder:
                 raise
             self._writer = writer
             with self._lock:
+                if not switching:
+                    # the moment it records: what was offered before is idle, what comes
+                    # after is queued; the latched ones kept until now open the bag
+                    latest, switched_ns = dict(self._latest), time.time_ns()
+                    self.recording_since_ns = switched_ns
                 self.state, self.error, self.bag_dir = RecorderState.RECORDING, '', bag_dir
+                self.bag_started_ns = switched_ns
                 self.bags.append(bag_dir)
+            self._write_latched_locked(latest, switched_ns)
         self._log(f'recording to {bag_dir}')
         return bag_dir
 
@@ -164,20 +195,29 @@ class Recorder:
             return writer.bag_dir
 
     def split(self) -> Path:
-        """Continue the bag in its next storage file (e.g. per insertion step)."""
+        """Continue the bag in its next storage file (e.g. per insertion step); the new file
+        begins with the latest message of every latched topic."""
         with self._write_lock:
-            self._write_locked(self._take_now())
+            items, latest, split_ns = self._cut()
+            self._write_locked(items)
             if self._writer is None:
                 raise BagError('not recording; nothing to split')
             try:
-                return self._writer.split()
+                path = self._writer.split()
             except BagError as exc:
                 self._fail_locked(str(exc))
                 raise
+            self._write_latched_locked(latest, split_ns)
+            return path
 
-    def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos]) -> None:
-        """A topic the node subscribed to; it goes into the open bag and every later one."""
+    def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos], *,
+                  latched: bool = False) -> None:
+        """A topic the node subscribed to; it goes into the open bag and every later one.
+        Of a `latched` one the latest message is kept, also while idle, and opens every
+        bag and every file after a split."""
         self._topics[topic] = (msgtype, list(offered_qos))
+        if latched:
+            self._latched.add(topic)
         with self._write_lock:
             if self._writer is not None:
                 try:
@@ -202,12 +242,33 @@ class Recorder:
             self._wake.notify()
         self._thread.join(timeout=10.0)
 
+    @property
+    def latched_kept(self) -> list[str]:
+        """The latched topics whose latest message is kept (they open the next bag)."""
+        with self._lock:
+            return sorted(self._latest)
+
     # -- data path --------------------------------------------------------------------------
     def offer(self, topic: str, data: bytes, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
-        """From a subscription callback: count and queue, never block on the disk."""
+              publish_time_ns: int | None = None, *, received_ns: int | None = None) -> None:
+        """From a subscription callback: count and queue, never block on the disk.
+
+        `received_ns` (when DDS received it, time.time_ns clock) tells a subscription's
+        history from before the recording began apart from what came after: such a
+        message is ignored like one offered while idle, except a latched topic's, which
+        is recorded at the bag's start."""
+        publish = log_time_ns if publish_time_ns is None else publish_time_ns
         with self._lock:
-            if self.state is RecorderState.IDLE:
+            idle = self.state is RecorderState.IDLE
+            early = received_ns is not None and received_ns < self.recording_since_ns
+            if topic in self._latched:
+                if early and not idle:
+                    # kept before the bag began, taken after: it belongs at the bag's start
+                    log_time_ns = self.recording_since_ns
+                self._latest[topic] = _Item(topic, log_time_ns, publish, data)
+                if idle:
+                    return
+            elif idle or early:
                 self.counters.ignored_while_idle += 1
                 return
             self.counters.received[topic] += 1
@@ -217,9 +278,7 @@ class Recorder:
             if self._queue_bytes + len(data) > self.queue_limit_bytes:
                 self.counters.dropped['queue_full'] += 1
                 return
-            self._queue.append(_Item(topic, log_time_ns,
-                                     log_time_ns if publish_time_ns is None else publish_time_ns,
-                                     data))
+            self._queue.append(_Item(topic, log_time_ns, publish, data))
             self._queue_bytes += len(data)
             self.counters.max_queue_bytes = max(self.counters.max_queue_bytes, self._queue_bytes)
             self._wake.notify()
@@ -237,11 +296,25 @@ class Recorder:
         """Everything queued. Taken only under _write_lock, so that stop(), start() and
         split() (which hold it) write every message offered before them, and the writer
         thread never holds messages outside the lock while a bag closes."""
+        return self._cut().items
+
+    def _cut(self) -> _Cut:
+        """Everything queued, the latched topics' latest messages and the time, of one
+        moment: each latched message is then either queued (the file that ends) or repeated
+        at the start of the next one, never both, never neither."""
         with self._lock:
             items = list(self._queue)
             self._queue.clear()
             self._queue_bytes = 0
-            return items
+            return _Cut(items, dict(self._latest), time.time_ns())
+
+    def _write_latched_locked(self, latest: Mapping[str, _Item], start_ns: int) -> None:
+        """Caller holds _write_lock: the latched messages at the start of the current file."""
+        items = [_Item(topic, start_ns, item.publish_time_ns, item.data)
+                 for topic, item in sorted(latest.items())]
+        self._write_locked(items)
+        with self._lock:
+            self.counters.latched_repeated += len(items)
 
     def _write_locked(self, items: list[_Item]) -> None:
         """Caller holds _write_lock."""

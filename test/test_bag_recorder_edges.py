@@ -241,3 +241,94 @@ def test_a_start_while_recording_switches_bags_without_losing_a_message(tmp_path
         with AnyReader([bag]) as reader:
             stamps += [timestamp for _, timestamp, _ in reader.messages()]
     assert offered > 0 and sorted(stamps) == [n * 1_000_000 for n in range(1, offered + 1)]
+
+
+def _messages(bag: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, log time, bytes) of every message, file by file in the bag's order."""
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+def _string(text: str) -> bytes:
+    data = text.encode() + b'\x00'
+    return b'\x00\x01\x00\x00' + len(data).to_bytes(4, 'little') + data
+
+
+def test_latched_messages_open_every_bag_and_every_file_after_a_split(tmp_path: Path) -> None:
+    """The tare, the interrogator's state and the plan are published once; a bag opened
+    later held none of them (a replay showed no plan). The latest of each is kept, also
+    while idle, and written first into each bag and each file of a split, at that file's
+    start time with its original publish time."""
+    import time
+
+    from mcap.reader import make_reader
+    recorder = Recorder(tmp_path)
+    try:
+        recorder.add_topic('/odisi_node/state', 'std_msgs/msg/String',
+                           [make_qos(reliable=True, transient_local=True)], latched=True)
+        recorder.add_topic('/trial_events', 'std_msgs/msg/String', [make_qos()])
+        recorder.offer('/odisi_node/state', _string('connecting'), 1_000, 500)
+        recorder.offer('/odisi_node/state', _string('measuring'), 2_000, 1_500)  # idle: kept
+        recorder.offer('/trial_events', _string('idle'), 3_000)                 # idle: not
+        assert recorder.latched_kept == ['/odisi_node/state']
+        before = time.time_ns()
+        first = recorder.start({'ctsdr.trial_id': 'a'})
+        assert before <= recorder.bag_started_ns <= time.time_ns()
+        recorder.offer('/trial_events', _string('in a'), time.time_ns())
+        assert recorder.split().name.endswith('_1.mcap')
+        recorder.offer('/odisi_node/state', _string('stopped'), time.time_ns(), 7)
+        second = recorder.start({'ctsdr.trial_id': 'b'})           # a switch
+        assert recorder.stop() == second
+        recorder.offer('/odisi_node/state', _string('idle again'), 9_000, 8_000)
+        third = recorder.start({'ctsdr.trial_id': 'c'})
+        recorder.stop()
+    finally:
+        recorder.close()
+    assert recorder.counters.ignored_while_idle == 1
+    messages = _messages(first)
+    assert [(topic, raw) for topic, _, raw in messages] == [
+        ('/odisi_node/state', _string('measuring')), ('/trial_events', _string('in a')),
+        ('/odisi_node/state', _string('measuring')),     # the split's new file opens with it
+        ('/odisi_node/state', _string('stopped'))]
+    files = sorted(first.glob('*.mcap'))
+    for path in files:                 # each file on its own holds the state, first
+        with path.open('rb') as stream:
+            records = list(make_reader(stream).iter_messages())
+        channel, message = records[0][1], records[0][2]
+        assert channel.topic == '/odisi_node/state' and message.data == _string('measuring')
+        assert message.publish_time == 1_500 and message.log_time >= before
+        assert message.log_time == min(m.log_time for _, _, m in records)
+    assert [raw for _, _, raw in _messages(second)] == [_string('stopped')]
+    assert [raw for _, _, raw in _messages(third)] == [_string('idle again')]
+
+
+def test_a_subscription_history_from_before_the_recording_is_not_recorded(
+        tmp_path: Path) -> None:
+    """A subscription kept while idle hands its history over when served again at the
+    start: what DDS received before the recording began is `ignored while idle`, except a
+    latched topic's message, which opens the bag; a switch to the next bag loses nothing."""
+    import time
+
+    recorder = Recorder(tmp_path)
+    try:
+        recorder.add_topic('/trial_events', 'std_msgs/msg/String', [make_qos()])
+        recorder.add_topic('/tare', 'std_msgs/msg/String', [make_qos()], latched=True)
+        before = time.time_ns()
+        bag = recorder.start({'ctsdr.trial_id': 'a'})
+        since = recorder.recording_since_ns
+        recorder.offer('/trial_events', _string('old'), before - 10, received_ns=before - 10)
+        recorder.offer('/tare', _string('old tare'), before - 5, 3, received_ns=before - 5)
+        now = time.time_ns()
+        recorder.offer('/trial_events', _string('new'), now, received_ns=now)
+        switched = recorder.start({'ctsdr.trial_id': 'b'})
+        assert recorder.recording_since_ns == since          # still the same recording
+        late = time.time_ns()
+        recorder.offer('/trial_events', _string('late'), late, received_ns=late)
+        recorder.stop()
+    finally:
+        recorder.close()
+    assert recorder.counters.ignored_while_idle == 1
+    assert [(topic, t, raw) for topic, t, raw in _messages(bag)] == [
+        ('/tare', since, _string('old tare')), ('/trial_events', now, _string('new'))]
+    assert [raw for _, _, raw in _messages(switched)] == [_string('old tare'), _string('late')]
