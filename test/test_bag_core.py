@@ -473,3 +473,85 @@ def test_info_tells_a_stopped_interrogator_from_lost_frames(tmp_path: Path) -> N
     assert f'at {49 * 0.032:.3f} s: {81 * 32.0:.1f} ms, ~80 frame(s); interrogator meanwhile: ' \
            'disconnected, connected, measuring (stream stopped, not lost)' in text
     assert f'at {169 * 0.032:.3f} s: 64.0 ms, ~1 frame(s)\n' in text + '\n'
+
+
+# -- when the recorder asks for parameters ---------------------------------------------------
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_parameter_asks_settle_time_out_retry_and_give_up() -> None:
+    """A response Fast DDS drops (the server had not matched the reader yet) used to leave a
+    bag without that node's parameters for good: each node is asked once its services have
+    been ready for the settle time, a lost answer is asked again after a timeout with a
+    growing wait, a late answer to a dropped request is not taken, and a node that never
+    answers is reported after the last attempt."""
+    from ctsdr_bag.parameter_asks import AskOptions, ParameterAsks
+    clock = _Clock()
+    asks = ParameterAsks(AskOptions(settle_s=0.5, timeout_s=2.0, attempts=3, retry_s=1.0),
+                         clock)
+    asks.begin()
+    asks.ready(['/mock_odisi', '/shape_node'])
+    assert asks.step().ask == []                          # settling
+    clock.now += 0.5
+    first = asks.step()
+    assert [name for name, _ in first.ask] == ['/mock_odisi', '/shape_node']
+    tokens = dict(first.ask)
+    assert asks.answered('/shape_node', tokens['/shape_node'])
+    clock.now += 2.0                                      # mock_odisi's answer was lost
+    timed_out = asks.step()
+    assert timed_out.abandon == ['/mock_odisi'] and timed_out.ask == []
+    assert not asks.answered('/mock_odisi', tokens['/mock_odisi'])     # late: not taken
+    clock.now += 1.0
+    retry = asks.step()
+    assert [name for name, _ in retry.ask] == ['/mock_odisi']
+    clock.now += 2.0
+    assert asks.step().abandon == ['/mock_odisi']
+    clock.now += 1.9
+    assert asks.step().ask == []                          # the second wait is doubled
+    clock.now += 0.1
+    assert [name for name, _ in asks.step().ask] == ['/mock_odisi']
+    clock.now += 2.0
+    last = asks.step()
+    assert last.failed == ['/mock_odisi'] and asks.unanswered == ['/mock_odisi']
+    clock.now += 60.0
+    assert asks.step() == ([], [], [])                    # bounded: no more requests
+    assert asks.pending == []
+
+
+def test_parameter_asks_a_restarted_node_again() -> None:
+    """A node that restarts during a bag runs with new parameters: it is asked again when
+    its services come back, or when it announces new parameters (debounced, since a node
+    declares them one by one; an announcement during a request asks once more after it)."""
+    from ctsdr_bag.parameter_asks import AskOptions, ParameterAsks
+    clock = _Clock()
+    asks = ParameterAsks(AskOptions(settle_s=0.5, debounce_s=0.5), clock)
+    asks.begin()
+    asks.ready(['/mock_odisi'])
+    clock.now += 0.5
+    (name, token), = asks.step().ask
+    asks.announced('/mock_odisi')                         # declared one more while asked
+    assert asks.answered(name, token)
+    assert asks.step().ask == []
+    clock.now += 0.5
+    (_, token), = asks.step().ask                         # once more, after the first answer
+    assert asks.answered('/mock_odisi', token)
+    clock.now += 10.0
+    assert asks.step().ask == []                          # answered: not asked again
+    asks.ready([])                                        # it stopped ...
+    asks.ready(['/mock_odisi'])                           # ... and came back
+    clock.now += 0.5
+    (_, token), = asks.step().ask
+    assert asks.answered('/mock_odisi', token)
+    for _ in range(5):                                    # a quick restart, seen as events
+        asks.announced('/mock_odisi')
+        clock.now += 0.1
+        assert asks.step().ask == []
+    clock.now += 0.4
+    assert [n for n, _ in asks.step().ask] == ['/mock_odisi']
+    assert asks.begin() == ['/mock_odisi']                # a new bag drops the request
