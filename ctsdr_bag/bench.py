@@ -1,6 +1,9 @@
-"""Benchmark (not a test): how far above the lab's rates the recorder keeps up; reprocess speed.
+"""Benchmark (not a test): how far above the lab's rates the recorder keeps up; what it costs
+idle; what it loses at a start; reprocess speed.
 
     python -m ctsdr_bag.bench recorder [--seconds 5] [--factors 1,2,4,8]
+    python -m ctsdr_bag.bench idle [--seconds 30]
+    python -m ctsdr_bag.bench startup [--rounds 3]
     python -m ctsdr_bag.bench reprocess [--frames 300]
 
 recorder: a bag_recorder process records what this process publishes over real DDS
@@ -10,6 +13,12 @@ the nominal rate: (a) 25,800-gauge strain at 31.25 Hz plus the suite's other top
 /diagnostics 5 Hz); (b) 460-gauge strain at 250 Hz. For each it prints the rate the
 publisher achieved, how many messages reached the bag, the recorder's own dropped
 counter and its largest queue. The margin is the highest factor with nothing lost.
+idle: the CPU share of an idle bag_recorder (default topics, never started) while another
+process publishes what the simulated rig publishes at rest (`rig_at_rest_streams`), from
+/proc utime + stime over the window.
+startup: messages published after `~/start` answered that are missing from the bag, at
+460 gauges (250 Hz) and 25,800 gauges (31.25 Hz), for a publisher that existed long before
+the start and for one made just before it.
 reprocess: frames per second of `ctsdr reprocess` at 460 and 25,800 gauges.
 """
 from __future__ import annotations
@@ -151,33 +160,47 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def suite_streams(factor: float) -> list:
-    """(topic, class, message, rate Hz): 25,800-gauge strain and the suite's other topics."""
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import PoseStamped
+def _path_msg() -> Any:
     from nav_msgs.msg import Path as PathMsg
     from rclpy.serialization import deserialize_message
+
+    from ctsdr_shape.path_cdr import serialize_planar_path
+    return deserialize_message(serialize_planar_path(
+        stamp_ns=1, frame_id='ctsdr_base', x_m=np.linspace(0, 0.045, 71), y_m=np.zeros(71),
+        heading_rad=np.zeros(71)), PathMsg)
+
+
+def _joint_state_msg() -> Any:
+    from sensor_msgs.msg import JointState
+    return JointState(name=['ctsdr_insertion', 'ctsdr_drill'], position=[0.01, 0.0],
+                      velocity=[0.0015, 33.5], effort=[])
+
+
+def _status_msg() -> Any:
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    return DiagnosticArray(status=[DiagnosticStatus(name=BENCH_DIAG, values=[
+        KeyValue(key=f'k{i}', value='v' * 10) for i in range(12)])])
+
+
+def suite_streams(factor: float) -> list:
+    """(topic, class, message, rate Hz): 25,800-gauge strain and the suite's other topics."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
     from sensor_msgs.msg import JointState, PointCloud2
     from std_msgs.msg import Float64, String
 
-    from ctsdr_shape.path_cdr import serialize_planar_path
     from ctsdr_shape.strain_msg import frame_to_msg
-    path = deserialize_message(serialize_planar_path(
-        stamp_ns=1, frame_id='ctsdr_base', x_m=np.linspace(0, 0.045, 71), y_m=np.zeros(71),
-        heading_rad=np.zeros(71)), PathMsg)
-    joints = JointState(name=['ctsdr_insertion', 'ctsdr_drill'], position=[0.01, 0.0],
-                        velocity=[0.0015, 33.5], effort=[])
-    status = DiagnosticArray(status=[DiagnosticStatus(name=BENCH_DIAG, values=[
-        KeyValue(key=f'k{i}', value='v' * 10) for i in range(12)])])
+    path = _path_msg()
     f = factor
     return [('strain', PointCloud2, frame_to_msg(_frame(25_800, 1)), 31.25 * f),
-            ('joint_states', JointState, joints, 50.0 * f),
+            ('joint_states', JointState, _joint_state_msg(), 50.0 * f),
             ('shape', PathMsg, path, 31.25 * f),
             ('tip', PoseStamped, PoseStamped(), 31.25 * f),
             ('tip_error', Float64, Float64(data=0.001), 31.25 * f),
             ('shape_error', Float64, Float64(data=0.001), 31.25 * f),
             ('drive_node/raw_rx', String, String(data='<Idle|MPos:0.000|FS:0,0>'), 50.0 * f),
-            ('diagnostics', DiagnosticArray, status, 5.0 * f)]
+            ('diagnostics', DiagnosticArray, _status_msg(), 5.0 * f)]
 
 
 def fast_strain_streams(factor: float) -> list:
@@ -212,6 +235,224 @@ def bench_recorder(seconds: float, factors: list[float]) -> None:
                   f'{100 * result["cpu_share"]:11.0f}%')
 
 
+def rig_at_rest_streams() -> list:
+    """(topic, class, message, rate Hz, reliable): what `ctsdr bringup sim` publishes at rest
+    (measured on its graph, before homing: no shapes yet): 460-gauge strain, joint states,
+    the drive's raw lines (best effort, as drive_node sends them) and /diagnostics."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState, PointCloud2
+    from std_msgs.msg import String
+
+    from ctsdr_shape.strain_msg import frame_to_msg
+    return [('strain', PointCloud2, frame_to_msg(_frame(460, 1)), 31.25, True),
+            ('joint_states', JointState, _joint_state_msg(), 50.0, True),
+            ('drive_node/raw_rx', String, String(data='<Idle|MPos:0.000|FS:0,0>'), 60.0, False),
+            ('diagnostics', DiagnosticArray, _status_msg(), 7.0, True)]
+
+
+def latched_state() -> list:
+    """(topic, class, message): the rig's latched state topics, each published once."""
+    from nav_msgs.msg import Path as PathMsg
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import String
+
+    from ctsdr_shape.strain_msg import frame_to_msg
+    return [('tare', PointCloud2, frame_to_msg(_frame(460, 1))),
+            ('odisi_node/state', String, String(data='measuring')),
+            ('odisi_node/metadata', String, String(data='{"gauges": 460}')),
+            ('planned_shape', PathMsg, _path_msg())]
+
+
+class _Peer:
+    """This process on the bench's DDS domain: publishers, a client per recorder service."""
+
+    def __init__(self, env: dict[str, str], name: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=int(env['ROS_DOMAIN_ID']))
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._clients: dict[str, Any] = {}
+
+    def publisher(self, topic: str, cls: Any, *, reliable: bool = True, latched: bool = False,
+                  depth: int = 100) -> Any:
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        return self.node.create_publisher(cls, topic, QoSProfile(
+            depth=1 if latched else depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE))
+
+    def spin_until(self, condition, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not condition() and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        return bool(condition())
+
+    def trigger(self, service: str, timeout_s: float = 30.0) -> tuple[bool, str]:
+        """Call a std_srvs/Trigger service; the first call to a service waits 1 s after it
+        is seen (a response to a client the server has not matched yet is dropped)."""
+        from std_srvs.srv import Trigger
+        client = self._clients.get(service)
+        if client is None:
+            client = self._clients[service] = self.node.create_client(Trigger, service)
+            if not self.spin_until(client.service_is_ready, 30.0):
+                raise RuntimeError(f'{service}: not ready')
+            end = time.monotonic() + 1.0
+            self.spin_until(lambda: time.monotonic() >= end, 1.0)
+        future = client.call_async(Trigger.Request())
+        if not self.spin_until(future.done, timeout_s):
+            raise RuntimeError(f'{service}: no answer in {timeout_s} s')
+        return future.result().success, future.result().message
+
+    def close(self) -> None:
+        import rclpy
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _recorder_process(folder: Path, env: dict[str, str], **params: str) -> subprocess.Popen:
+    argv = [sys.executable, '-m', 'ctsdr_bag.recorder_node', '--ros-args',
+            '-p', f'output_folder:={folder}', '-p', "parameter_nodes:=['none']"]
+    for name, value in params.items():
+        argv += ['-p', f'{name}:={value}']
+    return subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def publish_for(streams: list, publishers: list, seconds: float) -> None:
+    """Publish each (serialized) stream at its rate for `seconds`."""
+    from rclpy.serialization import serialize_message
+    data = [serialize_message(msg) for _, _, msg, *_ in streams]
+    rates = [rate for _, _, _, rate, *_ in streams]
+    start = time.monotonic()
+    next_due = [start] * len(streams)
+    while time.monotonic() - start < seconds:
+        index = int(np.argmin(next_due))
+        delay = next_due[index] - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        publishers[index].publish(data[index])
+        next_due[index] += 1.0 / rates[index]
+
+
+def idle_cost(env: dict[str, str], seconds: float) -> float:
+    """CPU share of an idle recorder (default topics) while this process publishes the rig's
+    traffic at rest and its latched state."""
+    peer = _Peer(env, 'bench_rig_at_rest')
+    streams = rig_at_rest_streams()
+    publishers = [peer.publisher(topic, cls, reliable=reliable)
+                  for topic, cls, _, _, reliable in streams]
+    for topic, cls, msg in latched_state():
+        peer.publisher(topic, cls, latched=True).publish(msg)
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-') as tmp:
+        proc = _recorder_process(Path(tmp) / 'bags', env, autostart='false')
+        try:
+            publish_for(streams, publishers, 5.0)       # the recorder starts and settles
+            before = _cpu_s(proc.pid)
+            started = time.monotonic()
+            publish_for(streams, publishers, seconds)
+            share = (_cpu_s(proc.pid) - before) / (time.monotonic() - started)
+        finally:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(30)
+            peer.close()
+    return share
+
+
+def startup_loss(env: dict[str, str], gauges: int, rate_hz: float, *, fresh: bool,
+                 seconds: float = 2.0) -> tuple[int, int]:
+    """(missing, published) of the strain messages published after `~/start` answered. The
+    publisher publishes all along, from long before the start (`fresh` False) or from just
+    before it: made, then the start asked at once."""
+    import struct
+    import threading
+
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    from ctsdr_bag.reading import iter_messages, open_bag
+    from ctsdr_shape.strain_msg import frame_to_msg, set_stamp_ns
+    peer = _Peer(env, 'bench_startup')
+    msg = frame_to_msg(_frame(gauges, 1))
+    sent: list[int] = []
+    done = threading.Event()
+
+    def publish(pub: Any) -> None:
+        period, start, i = 1.0 / rate_hz, time.monotonic(), 0
+        while not done.is_set():
+            delay = start + i * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            stamp = time.time_ns()
+            set_stamp_ns(msg.header.stamp, stamp)
+            pub.publish(serialize_message(msg))
+            sent.append(stamp)
+            i += 1
+
+    with tempfile.TemporaryDirectory(prefix='ctsdr-bench-') as tmp:
+        folder = Path(tmp) / 'bags'
+        proc = _recorder_process(folder, env, autostart='false', topics="['strain']",
+                                 discovery_period_s='0.5')
+        thread = None
+        try:
+            peer.trigger('/bag_recorder/stop')          # the service is up and settled
+            pub = peer.publisher('strain', PointCloud2)
+            thread = threading.Thread(target=publish, args=(pub,), daemon=True)
+            thread.start()
+            if not fresh:
+                end = time.monotonic() + 2.0
+                peer.spin_until(lambda: time.monotonic() >= end, 2.0)
+            ok, text = peer.trigger('/bag_recorder/start')
+            answered = time.time_ns()
+            if not ok:
+                raise RuntimeError(text)
+            end = time.monotonic() + seconds
+            peer.spin_until(lambda: time.monotonic() >= end, seconds)
+            done.set()
+            thread.join()
+            pub.wait_for_all_acked()
+            peer.trigger('/bag_recorder/stop')
+        finally:
+            done.set()
+            if thread is not None:
+                thread.join()
+            proc.send_signal(signal.SIGINT)
+            proc.wait(30)
+            peer.close()
+        got = set()
+        with open_bag(next(p for p in folder.iterdir() if p.is_dir())) as reader:
+            for message in iter_messages(reader):
+                sec, nanosec = struct.unpack_from('<iI', message.data, 4)
+                got.add(sec * 1_000_000_000 + nanosec)
+    after = [stamp for stamp in sent if stamp > answered]
+    return sum(1 for stamp in after if stamp not in got), len(after)
+
+
+def bench_idle(seconds: float) -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=os.environ.get('ROS_DOMAIN_ID', str(random.randint(1, 100))))
+    traffic = sum(rate for _, _, _, rate, _ in rig_at_rest_streams())
+    share = idle_cost(env, seconds)
+    print(f'idle bag_recorder, {traffic:.0f} msg/s of the rig at rest on its topics: '
+          f'{100 * share:.2f} % of a core over {seconds:.0f} s')
+
+
+def bench_startup(rounds: int) -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=os.environ.get('ROS_DOMAIN_ID', str(random.randint(1, 100))))
+    print(f'{"gauges":>7} {"Hz":>6} {"publisher":>22} {"missing after ~/start answered":>32}')
+    for gauges, rate in ((460, 250.0), (25_800, 31.25)):
+        for fresh in (False, True):
+            results = [startup_loss(env, gauges, rate, fresh=fresh) for _ in range(rounds)]
+            text = ', '.join(f'{missing} of {sent}' for missing, sent in results)
+            print(f'{gauges:7d} {rate:6.2f} {"made just before" if fresh else "there long before":>22}'
+                  f' {text:>32}')
+
+
 def bench_reprocess(frames: int) -> None:
     from ctsdr_bag.layout import make_qos
     from ctsdr_bag.reprocess import reprocess
@@ -244,11 +485,19 @@ def main() -> None:
     rec = sub.add_parser('recorder')
     rec.add_argument('--seconds', type=float, default=5.0)
     rec.add_argument('--factors', default='1,2,4,8')
+    idle = sub.add_parser('idle')
+    idle.add_argument('--seconds', type=float, default=30.0)
+    startup = sub.add_parser('startup')
+    startup.add_argument('--rounds', type=int, default=3)
     rep = sub.add_parser('reprocess')
     rep.add_argument('--frames', type=int, default=300)
     args = parser.parse_args()
     if args.what == 'recorder':
         bench_recorder(args.seconds, [float(f) for f in args.factors.split(',')])
+    elif args.what == 'idle':
+        bench_idle(args.seconds)
+    elif args.what == 'startup':
+        bench_startup(args.rounds)
     else:
         bench_reprocess(args.frames)
 
