@@ -7,10 +7,13 @@ bag_recorder:
              drive_node/state, drive_node/raw_rx, shape, shape_fiber, tip, planned_shape,
              tip_error, shape_error, /diagnostics, trial_events, /parameter_events,
              supervisor/events, supervisor/state, arm_pose, shape_world, tip_world]
-    # whose parameters each bag stores (ctsdr.parameters.<node>): the interlocks' settings
-    # and the simulator's are what a trial ran under; a node not running (mock_odisi,
-    # sim_arm in the lab) is skipped
-    parameter_nodes: [odisi_node, shape_node, drive_node, supervisor, mock_odisi, sim_arm]
+    # whose parameters each bag stores (ctsdr.parameters.<node>): every node on the graph,
+    # so the interlocks', the simulators' and a node started per tube are what a trial ran
+    # under; the recorder's own are stored too
+    parameter_nodes: ['*']
+    # the state topics: the latest message of each opens every bag and every split file
+    latched_topics: [tare, odisi_node/metadata, odisi_node/state, drive_node/state,
+                     planned_shape, supervisor/state, supervisor/tripped, sim_arm/state]
     output_folder: bags            # relative to the working directory of bringup
     autostart: false               # a bag per trial, opened by ~/start
     flush_period_s: 0.2

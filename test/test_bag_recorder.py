@@ -229,10 +229,11 @@ def test_services_give_one_bag_per_trial_and_split_files(tmp_path: Path, ros_env
                           extra={'autostart': 'false', **STRAIN_ONLY})
     try:
         assert not call('stop').success                  # idle: nothing to stop
-        _wait_matched(pub, executor)
         set_trial('trial-A')
         answer = call('start')
         assert answer.success and 'trial-A' in answer.message
+        # ~/start answers once our publisher is matched: what follows is recorded
+        assert pub.get_subscription_count() == 1
         # each service call once the recorder has taken what came before it: a lagging
         # recorder would otherwise put the last of trial A's messages in no bag, or the
         # idle ones into trial B's
@@ -242,8 +243,10 @@ def test_services_give_one_bag_per_trial_and_split_files(tmp_path: Path, ros_env
         second = _publish_strain(pub, 460, 50.0, duration_s=1.0)
         wait_received(node, executor, len(first) + len(second))
         assert call('stop').success
-        idle = _publish_strain(pub, 460, 50.0, duration_s=0.5)  # idle: not recorded
-        wait_received(node, executor, len(idle), key='ignored while idle')
+        # idle, the recorder is no reader of a stream: DDS sends it nothing
+        assert wait_for(lambda: pub.get_subscription_count() == 0, 20.0,
+                        spin=lambda t: executor.spin_once(timeout_sec=t))
+        _publish_strain(pub, 460, 50.0, duration_s=0.5)         # idle: not recorded
         set_trial('trial-B')
         assert call('start').success
         third = _publish_strain(pub, 460, 50.0, duration_s=1.0)
