@@ -24,7 +24,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
@@ -101,7 +101,10 @@ class DriveNode(Node):
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._joint_pub = self.create_publisher(JointState, 'joint_states', reliable)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._state_pub = self.create_publisher(String, '~/state', reliable)
+        # latched: a late subscriber (a restarted bag_recorder) gets the current state
+        self._state_pub = self.create_publisher(String, '~/state', QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
         # Raw device lines (checksums included) so a bag can be re-parsed; loss is acceptable.
         self._raw_pub = self.create_publisher(String, '~/raw_rx', qos_profile_sensor_data)
         self.create_subscription(JointState, '~/joint_command', self._on_joint_command, reliable)
