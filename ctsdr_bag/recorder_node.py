@@ -184,12 +184,14 @@ class BagRecorderNode(Node):
         self._parameters_unanswered: tuple[str, ...] = ()
         self._parameter_timer = self.create_timer(PARAMETER_PERIOD_S, self._ask_parameters)
         self._parameter_timer.cancel()                     # runs while a bag is open
-        with self._graph_lock:
-            self._discover()
         self._served.every(float(discovery_s), self._discover_job)
         self._served.every(float(diag_s), self._publish_diagnostics)
         if autostart:
+            # the bag first: what is discovered then (a transient-local history too) is in it
             self._start(answering=False)
+        else:
+            with self._graph_lock:
+                self._discover()
         self._served.start()
 
     # -- trials -----------------------------------------------------------------------------
@@ -205,30 +207,34 @@ class BagRecorderNode(Node):
     def _start(self, *, answering: bool = True) -> tuple[bool, str]:
         """Subscribe every recorded topic that has publishers, wait until they all match,
         then open the bag: once this returns success, whatever those publishers publish
-        is recorded (docs/bags.md, "What ~/start guarantees"). Not `answering` (autostart:
-        nobody waits for the guarantee), a bag is opened even if some never matched."""
+        is recorded (docs/bags.md, "What ~/start guarantees").
+
+        Not `answering` (autostart, as the node starts): nobody waits for that guarantee,
+        so the bag opens first and each topic is recorded from its subscription on (a
+        wait for the match would only drop what arrives meanwhile)."""
         with self._graph_lock:
             was_active, self._active = self._active, True
-            self._discover()
-        unmatched = self._wait_matched(time.monotonic() + self._match_timeout_s)
-        if unmatched and not answering:
-            self.get_logger().warning('recording although not every publisher matched within '
-                                      f'{self._match_timeout_s:g} s: ' + ', '.join(unmatched))
-        elif unmatched:
-            text = (f'not started: publishers not matched within {self._match_timeout_s:g} s: '
-                    + ', '.join(unmatched))
-            self.get_logger().error(text)
-            if not was_active:
-                self._go_idle()
-            return False, text
+            if answering:
+                self._discover()
+        if answering:
+            unmatched = self._wait_matched(time.monotonic() + self._match_timeout_s)
+            if unmatched:
+                text = (f'not started: publishers not matched within '
+                        f'{self._match_timeout_s:g} s: ' + ', '.join(unmatched))
+                self.get_logger().error(text)
+                if not was_active:
+                    self._go_idle()
+                return False, text
         try:
             bag = self.recorder.start(self._custom_data())
         except BagError as exc:
             self.get_logger().error(f'cannot start a bag: {exc}')
-            if not was_active:
+            if answering and not was_active:
                 self._go_idle()
             return False, str(exc)
         with self._graph_lock:
+            if not answering:
+                self._discover()
             self._served.serve(r.subscription for r in self._recorded.values())
         self._begin_parameters()
         return True, f'recording to {bag}'

@@ -332,3 +332,61 @@ def test_a_subscription_history_from_before_the_recording_is_not_recorded(
     assert [(topic, t, raw) for topic, t, raw in _messages(bag)] == [
         ('/tare', since, _string('old tare')), ('/trial_events', now, _string('new'))]
     assert [raw for _, _, raw in _messages(switched)] == [_string('old tare'), _string('late')]
+
+
+def test_autostart_records_every_topic_from_its_subscription_on(tmp_path: Path) -> None:
+    """With autostart nobody waits for `~/start`'s answer: the bag opens first, so what a
+    publisher known at start-up sends once it sees the subscription is all in the bag (a
+    wait for the match there would drop what arrives meanwhile as from before the bag), and
+    a transient-local history from before the node started is in it too."""
+    import time
+
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from ctsdr_bag.recorder_node import BagRecorderNode
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    peer = rclpy.create_node('autostart_peer', context=context)
+    stream = peer.create_publisher(String, 'stream', QoSProfile(
+        depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    events = peer.create_publisher(String, 'events', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    events.publish(String(data='before the recorder'))
+    sent: list[str] = []
+    done = threading.Event()
+
+    def publish() -> None:
+        while stream.get_subscription_count() == 0 and not done.is_set():
+            time.sleep(0.001)
+        for i in range(100):            # from the moment the recorder subscribed
+            sent.append(f'm{i}')
+            stream.publish(String(data=sent[-1]))
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    node = BagRecorderNode(context=context, parameter_overrides=[
+        Parameter('output_folder', value=str(tmp_path / 'bags')),
+        Parameter('topics', value=['stream', 'events']), Parameter('parameter_nodes',
+                                                                   value=['none'])])
+    try:
+        thread.join(20.0)
+        bag = node.recorder.bag_dir
+        assert bag is not None and len(sent) == 100
+        deadline = time.monotonic() + 10.0
+        while sum(node.recorder.counters.received.values()) < 101 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        done.set()
+        node.destroy_node()
+        peer.destroy_node()
+        rclpy.shutdown(context=context)
+    texts = {'/stream': [], '/events': []}
+    for topic, _, raw in _messages(bag):
+        texts[topic].append(raw[8:].rstrip(b'\x00').decode())
+    assert texts['/stream'] == sent
+    assert texts['/events'] == ['before the recorder']
