@@ -290,9 +290,10 @@ class RosTrialRig:
         # the recorder answers between its subscriptions' callbacks: slow on a loaded box
         message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         self._recorder_restarts = self.rig.restarts('bag_recorder')
-        # The trial's events must be in its bag: the recorder subscribes to /trial_events
-        # only once its discovery (every 0.5 s) has seen our publisher, later still after a
-        # recorder restart. Events sent before that match would be missing from the bag.
+        # The trial's events must be in its bag. ~/start answers once the recorder matched
+        # every publisher its graph shows (docs/bags.md, "What ~/start guarantees"); a
+        # recorder just restarted may not have seen ours yet, and events sent before the
+        # match would be missing from the bag: so wait until it is a reader of ours.
         self.client.spin_until(self._recorder_hears_events, 30.0,
                                'bag_recorder to subscribe to /trial_events', self.rig.poll)
         return message
