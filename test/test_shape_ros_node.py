@@ -371,6 +371,7 @@ time.sleep(0.3)
 pub.publish(String(data='late'))
 time.sleep(0.5)
 parked_again = len(got)
+server.stop()
 print('parked', while_parked, 'served', after_serve, 'again', parked_again,
       'is_parked', server.is_parked(sub), 'full', server.full_takes, 'failures', server.failures)
 node.destroy_node()
