@@ -241,7 +241,7 @@ def test_tip_error_beyond_the_margin_trips_until_it_is_back(rclpy_context, ros_e
             for _ in range(10):                                 # within the margin: no trip
                 op.tip_error.publish(Float64(data=0.0015))
                 spin_until(op.executor, lambda: False, 0.03)
-            assert op.trips() == []
+            assert op.trips() == [], op.trips()
             t0 = time.time()
             deadline = time.monotonic() + 10.0
             while not op.trips() and time.monotonic() < deadline:
