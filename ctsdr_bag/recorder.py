@@ -31,6 +31,10 @@ from rosbags.interfaces import Qos
 from ctsdr_bag.errors import BagError
 from ctsdr_bag.writer import BagWriter, WriterOptions
 
+#: Longest a file's latched messages wait for its first other message (whose receive time
+#: may precede the file's start): the recorder's intake WARNs at 1 s behind the topics.
+OPENING_WAIT_NS = 1_000_000_000
+
 
 class RecorderState(Enum):
     IDLE = 'idle'
@@ -98,6 +102,8 @@ class Recorder:
         self._topics: dict[str, tuple[str, list[Qos]]] = {}
         self._latched: set[str] = set()
         self._latest: dict[str, _Item] = {}      # latched topic -> its latest message
+        # latched messages that open the current file, with its start (_write_latched_locked)
+        self._opening: tuple[dict[str, _Item], int] | None = None
         #: when the recording began (idle -> recording; a switch to the next bag keeps it),
         #: and when the open bag began [ns, time.time_ns]
         self.recording_since_ns = 0
@@ -309,15 +315,26 @@ class Recorder:
             return _Cut(items, dict(self._latest), time.time_ns())
 
     def _write_latched_locked(self, latest: Mapping[str, _Item], start_ns: int) -> None:
-        """Caller holds _write_lock: the latched messages at the start of the current file."""
-        items = [_Item(topic, start_ns, item.publish_time_ns, item.data)
-                 for topic, item in sorted(latest.items())]
-        self._write_locked(items)
-        with self._lock:
-            self.counters.latched_repeated += len(items)
+        """Caller holds _write_lock: the latched messages open the current file, written
+        with its first batch: their log time is the file's start, or the receive time of the
+        file's earliest message when that is earlier (one DDS received before the cut and
+        this thread took after it), so no message of a file is logged before them."""
+        self._opening = (dict(latest), start_ns)
 
-    def _write_locked(self, items: list[_Item]) -> None:
-        """Caller holds _write_lock."""
+    def _write_locked(self, items: list[_Item], *, batch: bool = False) -> None:
+        """Caller holds _write_lock. `batch`: the writer thread's periodic batch, which may
+        be empty before a late message of the file arrives: the latched messages then wait
+        for it, up to OPENING_WAIT_NS."""
+        if self._opening is not None and self._writer is not None and not (
+                batch and not items and time.time_ns() - self._opening[1] < OPENING_WAIT_NS):
+            latest, start_ns = self._opening
+            self._opening = None
+            if items:
+                start_ns = min(start_ns, min(item.log_time_ns for item in items))
+            items = [_Item(topic, start_ns, item.publish_time_ns, item.data)
+                     for topic, item in sorted(latest.items())] + items
+            with self._lock:
+                self.counters.latched_repeated += len(latest)
         if not items:
             return
         writer = self._writer
@@ -344,7 +361,7 @@ class Recorder:
         while True:
             self._wait_for_items(period)
             with self._write_lock:
-                self._write_locked(self._take_now())
+                self._write_locked(self._take_now(), batch=True)
                 if self._writer is not None:
                     try:
                         self._writer.flush_if_due()
