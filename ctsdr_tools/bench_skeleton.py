@@ -36,6 +36,8 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
+from ctsdr_tools.bringup import profile_nodes
+
 PHASES = ('rest', 'trial')
 SKELETON_MODULE = 'ctsdr_tools.bench_skeleton'
 
@@ -310,14 +312,14 @@ def rig_skeletons(rig: RigParameters, phase: str, duty: TrialDuty = AT_REST) -> 
             + (Endpoint('/drive_node/drill', SET_BOOL), Endpoint('/drive_node/hold', SET_BOOL))),
     ]
     nodes.append(_recorder(rig, nodes, trial))
-    from ctsdr_tools.bringup import profile_nodes
     order = [spec.name for spec in profile_nodes('sim')]
     return sorted(nodes, key=lambda node: order.index(node.name))
 
 
 def _recorder(rig: RigParameters, nodes: list[NodeSkeleton], trial: bool) -> NodeSkeleton:
-    """bag_recorder: subscribed to every listed topic that has a publisher (idle or not),
-    with the publishers' own reliability and durability at `subscription_depth`."""
+    """bag_recorder: subscribed to every listed topic that has a publisher, with the
+    publishers' own reliability and durability at `subscription_depth`; at rest (idle) to
+    the transient-local ones only (its latched topics and event logs: docs/bags.md)."""
     depth = int(rig.get('bag_recorder', 'subscription_depth', 100))
     offered: dict[str, list[Pub]] = {}
     for node in nodes:
@@ -330,14 +332,20 @@ def _recorder(rig: RigParameters, nodes: list[NodeSkeleton], trial: bool) -> Nod
         pubs = offered.get(topic)
         if not pubs:
             continue            # nothing publishes it in the sim profile (odisi_node/raw)
+        latched = all(p.qos.latched for p in pubs)
+        if not trial and not latched:
+            continue            # a stream: no subscription while idle
         subs.append(Sub(topic, pubs[0].msg_type,
                         Qos(reliable=all(p.qos.reliable for p in pubs),
-                            latched=all(p.qos.latched for p in pubs), depth=depth)))
+                            latched=latched, depth=depth)))
     clients: tuple[Endpoint, ...] = ()
     if trial:        # AsyncParameterClient per parameter node, made once a bag is open
-        clients = tuple(Endpoint(f'/{node}/{name}', srv)
-                        for node in rig.get('bag_recorder', 'parameter_nodes', [])
-                        for name, srv in PARAMETER_SERVICES)
+        # '*': every node on the graph, i.e. the sim profile's ROS nodes
+        listed: list[str] = list(rig.get('bag_recorder', 'parameter_nodes', []))
+        asked = ([spec.name for spec in profile_nodes('sim') if spec.ros] if '*' in listed
+                 else listed)
+        clients = tuple(Endpoint(f'/{name}/{service}', srv)
+                        for name in asked for service, srv in PARAMETER_SERVICES)
     return NodeSkeleton(
         'bag_recorder', publishers=(_diag(rig, 'bag_recorder'),), subscriptions=tuple(subs),
         jobs=(Job('discovery', float(rig.get('bag_recorder', 'discovery_period_s', 0.5))),),

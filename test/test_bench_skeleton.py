@@ -77,18 +77,25 @@ def test_rates_follow_the_parameter_files():
 def test_the_recorder_subscribes_like_the_recorder(shipped):
     """Every listed topic someone publishes (messages or not), with the publishers'
     reliability and durability at `subscription_depth`; none for a topic nobody offers."""
-    rest = _by_name(rig_skeletons(shipped, 'rest'))
-    subs = {sub.topic: sub.qos for sub in rest['bag_recorder'].subscriptions}
-    assert '/shape' in subs and '/tip_error' in subs            # publishers exist at rest
+    trial = _by_name(rig_skeletons(shipped, 'trial'))
+    subs = {sub.topic: sub.qos for sub in trial['bag_recorder'].subscriptions}
+    assert '/shape' in subs and '/tip_error' in subs
     assert '/odisi_node/raw' not in subs                        # publish_raw: false
     assert subs['/odisi_node/state'].latched and subs['/odisi_node/state'].reliable
     assert not subs['/drive_node/raw_rx'].reliable             # sensor-data publisher
     depth = shipped.get('bag_recorder', 'subscription_depth', None)
     assert {q.depth for q in subs.values()} == {depth}
+    # idle: the transient-local topics only, no parameter clients
+    rest = _by_name(rig_skeletons(shipped, 'rest'))
+    idle = {sub.topic: sub.qos for sub in rest['bag_recorder'].subscriptions}
+    assert idle and all(q.latched for q in idle.values()) and '/odisi_node/state' in idle
+    assert '/shape' not in idle and '/strain' not in idle
     assert not rest['bag_recorder'].clients
-    trial = _by_name(rig_skeletons(shipped, 'trial'))
-    parameter_nodes = shipped.get('bag_recorder', 'parameter_nodes', [])
-    assert len(trial['bag_recorder'].clients) == 6 * len(parameter_nodes)
+    from ctsdr_tools.bringup import profile_nodes
+    asked = shipped.get('bag_recorder', 'parameter_nodes', [])
+    if '*' in asked:
+        asked = [spec.name for spec in profile_nodes('sim') if spec.ros]
+    assert len(trial['bag_recorder'].clients) == 6 * len(asked)
 
 
 def _sim_short():
