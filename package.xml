@@ -46,6 +46,9 @@
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <!-- pytest plugins that setup.cfg ([tool:pytest]) uses: timeout, and two workers (xdist) -->
+  <test_depend>python3-pytest-timeout</test_depend>
+  <test_depend>python3-pytest-xdist</test_depend>
   <!-- test/test_lint.py: mypy here; ruff has no rosdep key (pip: ruff==0.17.5,
        requirements-test.txt), and the test skips ruff where it is not installed. -->
   <test_depend>python3-mypy</test_depend>

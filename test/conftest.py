@@ -28,13 +28,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 settings.register_profile('ctsdr', deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile('ctsdr')
 
-# Linux leaves domain ids 1..101 clear of the ephemeral port range.
+# Linux leaves domain ids 1..101 clear of the ephemeral port range. Each pytest-xdist
+# worker counts through a range of its own (worker w of n: the w-th of n equal slices), so
+# two tests running at once never share a domain. The first id of a worker's range (offset
+# by the run's base, so concurrent runs rarely meet) is its process's ROS_DOMAIN_ID, for
+# anything that reads the environment; next_domain_id() hands out the others.
 _RUN_BASE = int(os.environ.get('ROS_DOMAIN_ID', str(os.getpid() % 100)))
-_domain_counter = itertools.count()
+_WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+_WORKER = int(os.environ.get('PYTEST_XDIST_WORKER', 'gw0')[2:] or 0)
+_SLICE = 101 // _WORKERS
+assert _SLICE >= 2, f'{_WORKERS} workers leave fewer than 2 domain ids each'
+_FIRST = 1 + _WORKER * _SLICE
+os.environ['ROS_DOMAIN_ID'] = str(_FIRST + _RUN_BASE % _SLICE)
+_domain_counter = itertools.count(1)
 
 
 def next_domain_id() -> int:
-    return (_RUN_BASE + next(_domain_counter)) % 101 + 1
+    return _FIRST + (_RUN_BASE + next(_domain_counter)) % _SLICE
 
 
 @pytest.fixture
@@ -115,3 +125,32 @@ def pytest_terminal_summary(terminalreporter) -> None:
         terminalreporter.section('rclpy exceptions never retrieved')
         for test, exc in _unretrieved:
             terminalreporter.write_line(f'{test}: {exc}')
+
+
+
+# --- order for two workers (pytest-xdist, --dist loadfile) --------------------------------------
+# Files go to the workers in collection order, whole. The few that take most of the time are
+# put first, so the two workers end together instead of one finishing a long file alone at the
+# end. Longest first, from the suite's --durations (seconds of one file on a loaded box); a
+# file missing here runs after these, in its usual order.
+HEAVY_FIRST = (
+    'test_bag_recorder.py',         # ~85 s
+    'test_drive_node.py',           # ~75
+    'test_trial_faults.py',         # ~70
+    'test_bench_quick.py',          # ~60 (ctsdr bench --quick)
+    'test_demo.py',                 # ~60 (the main job)
+    'test_tools_supervisor.py',     # ~60
+    'test_drive_device.py',         # ~55
+    'test_bag_trial.py',            # ~45
+    'test_bag_recorder_start.py',   # ~40
+    'test_drive_load.py',           # ~40
+    'test_tools_bringup.py',        # ~35
+    'test_bag_player.py',           # ~35
+    'test_bag_core.py',             # ~30
+    'test_bag_review.py',           # ~30
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))    # stable: keeps the rest
