@@ -444,6 +444,11 @@ class DriveNode(Node):
         """Drill off and stage stopped before anything else; e-stop byte if the frames fail."""
         self.controller.safe_stop()
 
+    def on_stop_signal(self) -> None:
+        """SIGINT/SIGTERM (`run`'s signal thread): drill and stage stop at once, before the
+        executor is even woken; `destroy_node` then stops them again and closes the link."""
+        self.safe_stop()
+
     def close(self) -> None:
         self.controller.close()
 

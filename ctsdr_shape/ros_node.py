@@ -3,12 +3,15 @@
 It lives in ctsdr_shape because every wing may import ctsdr_shape (never each other).
 A node that drives hardware puts it into a safe state in `destroy_node`, which `run`
 calls on every way out: normal shutdown, SIGINT/SIGTERM, a configuration error and an
-unhandled exception.
+unhandled exception; and, if it has one, in `on_stop_signal`, which `run` calls the moment
+a SIGINT or SIGTERM arrives, before anything else.
 """
 from __future__ import annotations
 
 import gc
 import math
+import os
+import signal
 import sys
 import threading
 import time
@@ -21,11 +24,12 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterImmutableException)
 from rclpy.callback_groups import CallbackGroup
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile
+from rclpy.signals import SignalHandlerOptions
 
 from ctsdr_shape.health import HealthReport
 
@@ -111,19 +115,34 @@ class ServedTimer:
         self.period_s = float(period_s)
         self.due_s = time.monotonic() + self.period_s
         self.cancelled = False
+        # set_period / run_soon come from other threads too, while the serving thread moves
+        # due_s on: each change of due_s is under this lock, so none is lost
+        self.lock = threading.Lock()
 
     def set_period(self, period_s: float) -> None:
         """A new period from now on (the next run is at most `period_s` away)."""
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ValueError(f'period_s = {period_s!r}: expected a finite number > 0')
-        self.period_s = float(period_s)
-        self.due_s = min(self.due_s, time.monotonic() + self.period_s)
+        with self.lock:
+            self.period_s = float(period_s)
+            self.due_s = min(self.due_s, time.monotonic() + self.period_s)
         self._server.wake()
 
     def run_soon(self) -> None:
         """Run at the next turn of the loop instead of waiting for the period."""
-        self.due_s = time.monotonic()
+        with self.lock:
+            self.due_s = time.monotonic()
         self._server.wake()
+
+    def take_due(self, now: float) -> bool:
+        """True (and the next time set) if the job is due at `now` (the serving thread)."""
+        with self.lock:
+            if self.cancelled or now < self.due_s:
+                return False
+            self.due_s += self.period_s
+            if self.due_s <= now:       # late by more than a period: no burst to catch up
+                self.due_s = now + self.period_s
+            return True
 
     def cancel(self) -> None:
         self.cancelled = True
@@ -183,6 +202,8 @@ class SubscriptionServer:
         self._add_lock = threading.Lock()
         self._wake = GuardCondition(None, None, node.context)
         self._stop = threading.Event()
+        self._turn = 0                          # loop turns done (flush waits on them)
+        self._turns = threading.Condition()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.name = name
         self.failures = 0
@@ -256,6 +277,25 @@ class SubscriptionServer:
     @staticmethod
     def _never_called(_: bytes) -> None:   # executors skip the group; kept for rclpy's API
         raise AssertionError('a SubscriptionServer subscription was run by an executor')
+
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Return once the thread has served everything that arrived before the call (a
+        turn of its loop that began after it); False on timeout or if it is not running.
+        For a `~/stop` that must not leave received messages behind."""
+        if not self._thread.is_alive() or threading.current_thread() is self._thread:
+            return False
+        deadline = time.monotonic() + timeout_s
+        with self._turns:
+            # two turns: the one under way may have taken its messages before the call
+            first = self._turn
+            for target in (first + 1, first + 2):
+                self.wake()
+                while self._turn < target and not self._stop.is_set():
+                    left = deadline - time.monotonic()
+                    if left <= 0.0:
+                        return False
+                    self._turns.wait(left)
+            return not self._stop.is_set()
 
     def wake(self) -> None:
         if not self._stop.is_set():
@@ -335,8 +375,13 @@ class SubscriptionServer:
                         return
                 if not self._run_due_timers(context):
                     return
+                with self._turns:
+                    self._turn += 1
+                    self._turns.notify_all()
         finally:
             held.close()
+            with self._turns:
+                self._turns.notify_all()
 
     def _timeout_ns(self) -> int:
         timeout_s = self.WAIT_S
@@ -354,12 +399,8 @@ class SubscriptionServer:
             with self._add_lock:
                 self._timers = tuple(t for t in self._timers if not t.cancelled)
         for timer in self._timers:
-            now = time.monotonic()
-            if timer.cancelled or now < timer.due_s:
+            if not timer.take_due(time.monotonic()):
                 continue
-            timer.due_s += timer.period_s
-            if timer.due_s <= now:          # late by more than a period: no burst to catch up
-                timer.due_s = now + timer.period_s
             if not self._call(timer.callback, (), context):
                 return False
         return True
@@ -394,7 +435,9 @@ class SubscriptionServer:
                     break
                 taken_here += 1
                 batch.append((taken[1].get('received_timestamp', 0), len(batch), entry, taken))
-            if entry.depth and taken_here >= entry.depth:
+            if self._unparked and entry.subscription in self._unparked:
+                self._unparked.discard(entry.subscription)   # the history of its park
+            elif entry.depth and taken_here >= entry.depth:
                 self.full_takes += 1
         batch.sort(key=lambda item: (item[0], item[1]))
         for _, _, entry, taken in batch:
@@ -460,6 +503,105 @@ class Throttle:
         return True
 
 
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+class StopSignals:
+    """SIGINT and SIGTERM served by a thread of their own, not by rclpy's handler.
+
+    `install()` (main thread) gives both signals a Python handler that does nothing and
+    sets the interpreter's wakeup fd: whichever thread the kernel hands a signal to, its C
+    handler writes the signal's number to that pipe, and this thread, blocked reading it,
+    acts at once, whatever the main thread is doing. On the first signal it calls
+    `on_signal` (a hardware node's safe stop: before anything else), then `stop` (`run`'s:
+    the spin loop ends; the main thread destroys the node and shuts the context down). A
+    second signal while the node cleans up is said on stderr and changes nothing, so a
+    parent that signals twice (ros2 launch, systemd) cannot cut a safe stop short. Both are
+    taken even where the parent left SIGINT ignored: a node is stopped by SIGINT under
+    launch.
+
+    Why not rclpy's handler: under load, drive_node (rclpy 7.1.6) now and then went on
+    spinning after a SIGTERM for 10 s and more, its context never shut down.
+    """
+
+    def __init__(self, prog: str) -> None:
+        self.prog = prog
+        self.received: list[int] = []
+        self.failed = False         # on_signal raised (run() then exits 1)
+        self._on_signal: Callable[[], None] | None = None
+        self._stop: Callable[[], None] = lambda: None
+        self._thread: threading.Thread | None = None
+        self._pipe: tuple[int, int] | None = None
+        self._previous: dict[int, Any] = {}
+        self._previous_fd = -1
+
+    def install(self) -> None:
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        self._pipe = (read_fd, write_fd)
+        for signum in STOP_SIGNALS:
+            self._previous[signum] = signal.signal(signum, self._noted)
+        self._previous_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    @staticmethod
+    def _noted(_signum: int, _frame: Any) -> None:
+        """The main thread's part: nothing (the signal thread has it from the pipe)."""
+
+    def start(self, on_signal: Callable[[], None] | None, stop: Callable[[], None]) -> None:
+        self._on_signal, self._stop = on_signal, stop
+        self._thread = threading.Thread(target=self._serve, name=f'{self.prog}-signals',
+                                        daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        assert self._pipe is not None
+        while True:
+            try:
+                data = os.read(self._pipe[0], 64)
+            except OSError:
+                return
+            for signum in data:
+                if signum == 0:
+                    return          # close()'s byte
+                if signum in STOP_SIGNALS:
+                    self._act(signum)
+
+    def _act(self, signum: int) -> None:
+        self.received.append(signum)
+        name = signal.Signals(signum).name
+        if len(self.received) > 1:
+            print(f'{self.prog}: {name} again: still stopping', file=sys.stderr, flush=True)
+            return
+        try:
+            if self._on_signal is not None:
+                self._on_signal()
+        except Exception as exc:  # noqa: BLE001 - the spin loop must still end
+            self.failed = True
+            print(f'{self.prog}: stop on {name} failed: {exc!r}', file=sys.stderr, flush=True)
+        finally:
+            self._stop()
+
+    def close(self) -> None:
+        """End the thread and give the signals back (a process that goes on, as a test does)."""
+        if self._pipe is None:
+            return
+        read_fd, write_fd = self._pipe
+        if threading.current_thread() is threading.main_thread():
+            signal.set_wakeup_fd(self._previous_fd)
+            for signum, previous in self._previous.items():
+                signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            try:
+                os.write(write_fd, bytes([0]))
+            except OSError:
+                pass
+            self._thread.join(2.0)
+        os.close(write_fd)
+        if self._thread is None or not self._thread.is_alive():
+            os.close(read_fd)
+        self._pipe = None
+
+
 def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseException], ...],
         args: list[str] | None = None) -> int:
     """Spin the node until shutdown; returns the exit code.
@@ -467,29 +609,51 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
     A configuration error in `errors` is printed, not raised, and exits with 1 so a
     launch file or the demo sees the node fail.
 
-    A SIGINT/SIGTERM shuts the context down from rclpy's signal handler; when that lands
-    between spin's `context.ok()` and the executor building its wait set, spin raises
-    RCLError ("failed to initialize wait set: the given context is not valid",
-    ros2/rclpy#398). That is still a normal shutdown (exit 0); an RCLError while the
-    context is still valid is a real failure and is raised.
+    SIGINT/SIGTERM are taken by `StopSignals`: the node's `on_stop_signal()` (if it has
+    one) at once, then the spin loop is told to end and woken; `destroy_node` and the
+    context's shutdown follow on the main thread (exit 0). The context is shut down only
+    there, after spin, so no executor ever builds a wait set on a dead context (the race of
+    ros2/rclpy#398 with rclpy's own handler); an RCLError while the context is still valid is
+    a real failure and is raised.
     """
+    signals = StopSignals(prog)
+    signals.install()
     try:
-        rclpy.init(args=args)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except _rclpy.RCLError as exc:
         # rcl refuses the command line itself: a params file it cannot open or parse.
         print(f'{prog}: {_one_line(exc)}', file=sys.stderr)
+        signals.close()
         return 1
     node = None
     code = 0
     refused: tuple[type[BaseException], ...] = (*errors, *PARAMETER_ERRORS)
+    executor = SingleThreadedExecutor()
+    stopping = threading.Event()
+    wake: list[Any] = []
+
+    def stop_spinning() -> None:
+        # a guard condition of the node: its (empty) callback is work, so spin_once returns
+        # (the executor's own wake() only rebuilds the wait set and waits on)
+        stopping.set()
+        for guard in wake:
+            try:
+                guard.trigger()
+            except Exception:  # noqa: BLE001 - destroyed with the node: spin has ended
+                pass
+
     try:
         node = make_node()
+        wake.append(node.create_guard_condition(lambda: None))
+        executor.add_node(node)
+        signals.start(getattr(node, 'on_stop_signal', None), stop_spinning)
         # Everything built so far (numpy, rclpy, scipy, the node) lives as long as the
         # process: move it out of the collector's reach, so that a full (gen 2) collection
         # mid-run scans only what was made since, not the ~10^5 import-time objects
         # (docs/bringup.md, "Inter-shape gaps": full collections were 27-82 ms mid-run per node).
         gc.freeze()
-        rclpy.spin(node)
+        while not stopping.is_set() and rclpy.ok():
+            executor.spin_once()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except _rclpy.RCLError:
@@ -501,7 +665,13 @@ def run(make_node: Callable[[], Node], prog: str, errors: tuple[type[BaseExcepti
         print(f'{prog}: {_one_line(exc)}', file=sys.stderr)
         code = 1
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            if node is not None:
+                node.destroy_node()         # first: a hardware node's safe stop
+            executor.shutdown()
+            rclpy.try_shutdown()
+        finally:
+            signals.close()
+    if signals.failed:
+        code = code or 1
     return code

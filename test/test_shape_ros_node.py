@@ -1,12 +1,11 @@
 """ctsdr_shape.ros_node.run, the main idiom of every node: how it ends.
 
-The signal race (ros2/rclpy#398) is provoked deterministically with a real signal and
-rclpy's own signal handler: a callback group whose `can_execute`, which the executor
-calls while gathering entities (after spin checked `context.ok()`, before it builds
-the wait set), sends SIGTERM to its own process and waits until the handler has shut
-the context down. The executor then builds its wait set on a dead context. (SIGINT is
-not used: rclpy chains it to Python's handler, whose KeyboardInterrupt would leave the
-gathering before the wait set is built; `run` treats that as a normal shutdown anyway.)
+The moment of rclpy's signal race (ros2/rclpy#398: a handler that shut the context down
+between spin's `context.ok()` and the executor building its wait set) is provoked
+deterministically with a real signal: a callback group whose `can_execute`, which the
+executor calls while gathering entities, sends SIGTERM to its own process and gives the
+signal thread time to act. `run` shuts the context down only after its spin loop, so the
+wait set is built on a live context and the node ends normally.
 """
 from __future__ import annotations
 
@@ -40,9 +39,7 @@ class InterruptsTheGathering(MutuallyExclusiveCallbackGroup):
             if MODE == 'error':
                 raise _rclpy.RCLError('injected while the context is valid')
             os.kill(os.getpid(), getattr(signal, MODE))
-            deadline = time.monotonic() + 20.0
-            while context.ok() and time.monotonic() < deadline:
-                time.sleep(0.005)
+            time.sleep(0.5)         # the signal thread takes it meanwhile
             print('context ok after the signal:', context.ok(), flush=True)
         return super().can_execute(entity)
 
@@ -71,7 +68,7 @@ def _run_probe(mode: str, ros_env: dict[str, str]) -> tuple[int, str]:
 
 def test_sigterm_between_ok_and_the_wait_set_is_a_normal_shutdown(ros_env) -> None:
     code, output = _run_probe('SIGTERM', ros_env)
-    assert 'context ok after the signal: False' in output, output      # the race was hit
+    assert 'context ok after the signal: True' in output, output    # shut down after spin
     assert code == 0 and 'Traceback' not in output and 'RCLError' not in output, output
     assert 'destroy_node ran' in output, output
 
