@@ -191,6 +191,8 @@ class DriveController:
         self.device_status: P.Status | None = None
         self.banner: P.Banner | None = None
         self._stop_event = threading.Event()
+        self._stopping = False                  # safe_stop() began: no more commands
+        self._command_lock = threading.Lock()   # a command's check and send, as one
         self.link: DriveLink | None = None
         self._supervisor: threading.Thread | None = None
 
@@ -201,13 +203,29 @@ class DriveController:
         self._supervisor.start()
 
     def safe_stop(self) -> None:
-        """Drill off and stage stopped before anything else; e-stop byte if the frames fail."""
+        """Drill off and stage stopped before anything else; e-stop byte if the frames fail.
+
+        Safe to call from any thread while commands come from others (a signal's stop runs
+        beside the executor): from here on no command is sent, and one that was already on
+        its way when the stop went out is followed by a second stop sequence."""
+        self._stopping = True           # latched: `_command` refuses from here on
         self._stop_event.set()
         link = self.link
         if link is None or not link.is_open:
             return
         try:
-            stop_drill_and_stage(link)
+            # A command holds the lock from its check to its answer (a few ms): with the lock,
+            # none can follow the stop; without it within 20 ms, the stop goes out at once
+            # and again once that command has gone.
+            free = self._command_lock.acquire(timeout=0.02)
+            try:
+                stop_drill_and_stage(link)
+            finally:
+                if free:
+                    self._command_lock.release()
+            if not free:
+                with self._command_lock:
+                    stop_drill_and_stage(link)
         except DriveError:
             pass                # the e-stop byte went out (or the link is gone: watchdog)
         self._set_state(DriveState.SHUTDOWN)
@@ -435,7 +453,10 @@ class DriveController:
         return link
 
     def _command(self, name: str, *args: int) -> None:
-        self._require_link(name).command(name, *args)
+        with self._command_lock:
+            if self._stopping:
+                raise DriveError(f'{name} refused: the node is stopping')
+            self._require_link(name).command(name, *args)
 
     def record_rejection(self, what: str, exc: Exception) -> str:
         """Count a refused command; returns the line to log. It shows on health for a while."""

@@ -221,6 +221,41 @@ def test_every_stop_turns_the_drill_off_first(rig) -> None:
     assert ctl.state is DriveState.SHUTDOWN
 
 
+def test_a_command_on_its_way_when_the_stop_goes_out_is_stopped_too(rig, monkeypatch) -> None:
+    """A signal's stop runs beside the executor: a MOVA that passed its checks and reaches
+    the wire only after the stop frames gets a second stop after it; nothing after that."""
+    ctl, rec, backend = rig
+    ctl.zero()
+    command = DriveLink.command
+    held, release = threading.Event(), threading.Event()
+
+    def slow_mova(link: DriveLink, name: str, *args: int) -> P.Ack:
+        if name == 'MOVA':
+            held.set()
+            release.wait(5.0)           # the stop's frames go out meanwhile
+        return command(link, name, *args)
+    monkeypatch.setattr(DriveLink, 'command', slow_mova)
+    mover = threading.Thread(target=lambda: ctl.move_to(0.02, 0.005), daemon=True)
+    mover.start()
+    assert held.wait(5.0)
+    rec.sent.clear()
+    stopper = threading.Thread(target=ctl.safe_stop, daemon=True)
+    stopper.start()
+    assert wait_for(lambda: rec.sent.count('STOP') >= 1, 5.0)
+    release.set()
+    mover.join(5.0)
+    stopper.join(5.0)
+    sent = [x for x in rec.sent if x not in ('HB', '?')]
+    assert sent == ['DSTOP', 'STOP', 'MOVA', 'DSTOP', 'STOP'], sent
+    # the stage at rest on the device's own record (no samples come after the node's stop)
+    assert wait_for(lambda: (lambda p: not p.drill_on and (math.isnan(p.last_step_t)
+                                                          or p.t - p.last_step_t > 0.2))(
+        backend.probe()), 5.0)
+    assert backend.probe().steps < 0.005 * SPM        # stopped at once, not after 5 mm
+    with pytest.raises(DriveError, match='stopping'):
+        ctl.move_to(0.01, 0.005)
+
+
 def test_refused_commands_never_reach_the_device(rig) -> None:
     ctl, rec, backend = rig
     ctl.zero()
