@@ -44,6 +44,14 @@ class Cause(str, enum.Enum):
     TIP_DEVIATION = 'tip_deviation'
 
 
+# Judged on silence (what has not arrived): a checker that was itself held up sees silence
+# that may be its own stall. The other causes are judged on messages that did arrive.
+SILENCE_CAUSES = frozenset({Cause.SHAPE_TIMEOUT, Cause.STRAIN_REFUSED})
+# Late checks in a row that may excuse a silence: a checker starved longer than this judges
+# silence again, so a dead shape_node still trips (at most this many checks later).
+EXCUSED_LATE_CHECKS = 3
+
+
 class Arming(str, enum.Enum):
     MOTION = 'motion'       # armed while the stage moves or the drill spins
     ALWAYS = 'always'       # armed from start (trips until shapes flow; reset then)
@@ -155,6 +163,7 @@ class Interlocks:
         self.tripped: Trip | None = None
         self.trips = 0
         self._previous: set[Cause] = set()
+        self.late_in_a_row = 0
 
     # -- inputs -------------------------------------------------------------------------------
     def on_shape(self, now_s: float, stamp: Stamp) -> None:
@@ -272,15 +281,23 @@ class Interlocks:
     def check(self, now_s: float, *, confirm: bool = True) -> Trip | None:
         """A new trip, when armed, not tripped and a condition held at this and the last check.
 
-        `confirm=False`: a check that ran late after the checker itself was held up. What
-        it sees may be its own stall (messages not handed over yet), so it neither trips
-        nor counts as the first of two; the previous check's conditions stay for the next.
+        `confirm=False`: a check that ran late after the checker itself was held up. The
+        silence it sees (`SILENCE_CAUSES`: no shape, refused frames) may be its own stall
+        (messages not handed over yet), so a silence neither trips nor counts as the first
+        of two there; the last on-time check's silences stay for the next. Causes judged on
+        what did arrive (interrogator lost, tip deviation) trip as at any check. After
+        `EXCUSED_LATE_CHECKS` late checks in a row, silence is judged again: a checker
+        starved for good still trips on a dead chain.
         """
         present = self.conditions(now_s)
-        if not confirm:
-            return None
-        causes = {cond.cause for cond in present}
-        confirmed = [cond for cond in present if cond.cause in self._previous]
+        self.late_in_a_row = 0 if confirm else self.late_in_a_row + 1
+        excused = 0 < self.late_in_a_row <= EXCUSED_LATE_CHECKS
+        judged = [cond for cond in present
+                  if not (excused and cond.cause in SILENCE_CAUSES)]
+        causes = {cond.cause for cond in judged}
+        if excused:
+            causes |= self._previous & SILENCE_CAUSES
+        confirmed = [cond for cond in judged if cond.cause in self._previous]
         self._previous = causes
         if self.tripped is not None or not confirmed or not self.armed(now_s):
             return None

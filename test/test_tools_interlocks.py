@@ -75,6 +75,41 @@ def test_a_late_check_neither_trips_nor_counts_as_the_first_of_two() -> None:
     assert trip is not None and trip.cause is Cause.SHAPE_TIMEOUT
 
 
+def test_a_checker_starved_for_good_still_trips_on_a_dead_chain() -> None:
+    """Late checks excuse a silence only EXCUSED_LATE_CHECKS times in a row: a supervisor
+    whose every check runs late would otherwise never trip on a dead shape_node."""
+    from ctsdr_tools.interlocks import EXCUSED_LATE_CHECKS
+    il = make()
+    stream(il, 0.0, 1.0)
+    t = il.track.last_shape_s + 0.2                              # shape_node dead since
+    for _ in range(EXCUSED_LATE_CHECKS):
+        assert il.check(t, confirm=False) is None
+        t += 0.05
+    assert il.check(t, confirm=False) is None                    # judged again: first sighting
+    trip = il.check(t + 0.05, confirm=False)
+    assert trip is not None and trip.cause is Cause.SHAPE_TIMEOUT
+
+
+def test_a_late_check_trips_on_what_did_arrive() -> None:
+    """A tip deviation or a faulted interrogator is judged on messages received, which a
+    stall of the checker cannot fake: late checks confirm those as any check does."""
+    il = make(tip_error_frames=3)
+    t = stream(il, 0.0, 1.0, tip_error_m=0.0005)
+    for k in range(3):
+        il.on_shape(t + 0.001 * k, (5000 + k, 0))
+        il.on_tip_error(t + 0.001 * k, 0.0035)
+    assert il.check(t + 0.01, confirm=False) is None              # first sighting, late
+    trip = il.check(t + 0.02, confirm=False)
+    assert trip is not None and trip.cause is Cause.TIP_DEVIATION
+    il2 = make()
+    t = stream(il2, 0.0, 1.0)
+    il2.on_interrogator_state(t, 'disconnected')
+    il2.on_shape(t + 0.005, (9000, 0))
+    assert il2.check(t + 0.01, confirm=False) is None
+    trip = il2.check(t + 0.02, confirm=False)
+    assert trip is not None and trip.cause is Cause.INTERROGATOR_LOST
+
+
 def test_not_armed_while_the_drive_is_still() -> None:
     il = make(disarm_delay_s=0.5)
     stream(il, 0.0, 1.0, moving=False)
