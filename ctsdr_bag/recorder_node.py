@@ -281,6 +281,8 @@ class BagRecorderNode(Node):
         return response
 
     def _on_stop(self, request, response):
+        # what DDS received before the request is in the bag: the thread takes it first
+        self._served.flush()
         bag = self.recorder.stop()
         self._go_idle()
         if bag is None:
@@ -294,6 +296,7 @@ class BagRecorderNode(Node):
         return response
 
     def _on_split(self, request, response):
+        self._served.flush()        # what came before the request goes to the old file
         try:
             path = self.recorder.split()
         except BagError as exc:
