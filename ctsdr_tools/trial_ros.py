@@ -40,6 +40,7 @@ from ctsdr_tools.trial import (
     read_yaml,
 )
 
+PARAMETER_RESEND_S = 3.0        # a SetParameters left unanswered this long is sent again
 SIM_MAX_SPEED_MPS = 0.01        # drive_node's and sim_arm's ceiling for a sped-up sim
 SIM_MAX_ACCEL_MPS2 = 0.1        # drive_node's ceiling (accel_mps2)
 SIM_MAX_DRILL_ACCEL_RAD_S2 = 2000.0 * 2.0 * math.pi / 60.0   # the device's 2000 rpm/s
@@ -150,6 +151,7 @@ class RosTrialRig:
                                  latched)
         self.tripped = False
         self.trip_cause = ''
+        self.parameter_resends = 0      # SetParameters requests sent again (no answer came)
         node.create_subscription(Bool, '/supervisor/tripped',
                                  lambda m: setattr(self, 'tripped', bool(m.data)),  # type: ignore[attr-defined]
                                  latched)
@@ -279,10 +281,23 @@ class RosTrialRig:
             return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
         self.client.spin_until(client.service_is_ready, 30.0, f'{node} parameters',
                                self.rig.poll)
-        future = client.call_async(SetParameters.Request(parameters=[
-            Parameter(name=k, value=value(v)) for k, v in values.items()]))
-        self.client.spin_until(future.done, 30.0, f'{node} parameters', self.rig.poll)
-        refused = [r.reason for r in future.result().results if not r.successful]
+        request = SetParameters.Request(parameters=[
+            Parameter(name=k, value=value(v)) for k, v in values.items()])
+        # Setting the same values again is harmless, so a request left unanswered is sent
+        # again: Fast DDS can drop the answer to a client's first request to a node that has
+        # just (re)started (docs/drive.md, "Calling these services").
+        sent = [client.call_async(request), time.monotonic()]
+
+        def answered() -> bool:
+            if sent[0].done():
+                return True
+            if time.monotonic() - sent[1] > PARAMETER_RESEND_S:
+                client.remove_pending_request(sent[0])
+                sent[:] = [client.call_async(request), time.monotonic()]
+                self.parameter_resends += 1
+            return False
+        self.client.spin_until(answered, 30.0, f'{node} parameters', self.rig.poll)
+        refused = [r.reason for r in sent[0].result().results if not r.successful]
         if refused:
             raise TrialError(f'{node} refused {sorted(values)}: {refused}')
 

@@ -328,10 +328,10 @@ def device_lines(log: Path, since: float) -> list[dict[str, str]]:
 
 
 def _participants_in_this_process() -> int:
-    """Fast DDS runs one event thread ('dds.ev.0') per participant."""
+    """Fast DDS runs one event thread per participant: 'dds.ev.0', 'dds.ev.1', ..."""
     tasks = Path('/proc/self/task')
     return sum(1 for task in tasks.iterdir()
-               if (task / 'comm').read_text().strip() == 'dds.ev.0')
+               if (task / 'comm').read_text().strip().startswith('dds.ev.'))
 
 
 def test_the_trial_runner_is_no_participant_of_its_own(harness: Harness, tmp_path) -> None:
@@ -339,6 +339,7 @@ def test_the_trial_runner_is_no_participant_of_its_own(harness: Harness, tmp_pat
     on a loaded machine (docs/bringup.md, "One participant for the rig's clients"): the
     trial runner's node lives in the rig's participant, made before the first node."""
     before = _participants_in_this_process()
+    assert before >= 1                              # the rig's own participant is counted
     extra = RosTrialRig(harness.rig, out_dir=tmp_path)
     try:
         assert _participants_in_this_process() == before
