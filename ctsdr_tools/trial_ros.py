@@ -222,13 +222,13 @@ class RosTrialRig:
         # a loaded box, which tripped the first step. The rig keeps the values too, so a
         # crashed shape_node restarted by bringup comes back with this tube's plan.
         self.rig.remember_parameters('shape_node', shape)
-        self._set_parameters(self._shape_params, 'shape_node',
+        self._set_parameters('_shape_params', 'shape_node',
                              {k: _typed(v) for k, v in shape.items()})
         if 'mock_odisi' in self.rig.running:
             # sim: the mounted tube changes, on the running mock (a restarted one would be a
             # new participant joining the rig: Rig.start says why that stalls the nodes)
             self.rig.remember_parameters('mock_odisi', mock)
-            self._set_parameters(self._mock_params, 'mock_odisi',
+            self._set_parameters('_mock_params', 'mock_odisi',
                                  {k: _typed(v) for k, v in mock.items()})
         self.client.wait_for_drive(self.rig.poll)
         self.client.wait_for_shapes(self.rig.poll)
@@ -268,8 +268,10 @@ class RosTrialRig:
                                    self.rig.poll)
         self.move_arm(0.0, 0.005, check=self.rig.poll)   # at rest, drill off: no trip check
 
-    def _set_parameters(self, client, node: str, values: dict[str, str | float | bool]) -> None:
-        """One SetParameters call (all values at once); a refusal is a TrialError."""
+    def _set_parameters(self, client_attr: str, node: str,
+                        values: dict[str, str | float | bool]) -> None:
+        """One SetParameters call (all values at once) through the client `self.<client_attr>`;
+        a refusal is a TrialError."""
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
         from rcl_interfaces.srv import SetParameters
 
@@ -279,21 +281,29 @@ class RosTrialRig:
             if isinstance(v, float):
                 return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=v)
             return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
+        client = getattr(self, client_attr)
         self.client.spin_until(client.service_is_ready, 30.0, f'{node} parameters',
                                self.rig.poll)
         request = SetParameters.Request(parameters=[
             Parameter(name=k, value=value(v)) for k, v in values.items()])
         # Setting the same values again is harmless, so a request left unanswered is sent
         # again: Fast DDS can drop the answer to a client's first request to a node that has
-        # just (re)started (docs/drive.md, "Calling these services").
-        sent = [client.call_async(request), time.monotonic()]
+        # just (re)started (docs/drive.md, "Calling these services"). A restarted
+        # bag_recorder now and then answered none of 10 requests in 30 s (cause not found):
+        # from the third resend on, they go through a new client (endpoints matched afresh).
+        sent = [client.call_async(request), time.monotonic(), 0]
 
         def answered() -> bool:
             if sent[0].done():
                 return True
             if time.monotonic() - sent[1] > PARAMETER_RESEND_S:
-                client.remove_pending_request(sent[0])
-                sent[:] = [client.call_async(request), time.monotonic()]
+                current = getattr(self, client_attr)
+                current.remove_pending_request(sent[0])
+                if sent[2] == 2:
+                    self.node.destroy_client(current)
+                    current = self.node.create_client(SetParameters, current.srv_name)
+                    setattr(self, client_attr, current)
+                sent[:] = [current.call_async(request), time.monotonic(), sent[2] + 1]
                 self.parameter_resends += 1
             return False
         self.client.spin_until(answered, 30.0, f'{node} parameters', self.rig.poll)
@@ -302,7 +312,7 @@ class RosTrialRig:
             raise TrialError(f'{node} refused {sorted(values)}: {refused}')
 
     def start_bag(self, metadata: dict[str, str]) -> str:
-        self._set_parameters(self._bag_params, 'bag_recorder', dict(metadata))
+        self._set_parameters('_bag_params', 'bag_recorder', dict(metadata))
         # the recorder answers between its subscriptions' callbacks: slow on a loaded box
         message = self._call(self._bag_start, 'bag_recorder/start', timeout_s=30.0)
         self._recorder_restarts = self.rig.restarts('bag_recorder')
