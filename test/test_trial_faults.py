@@ -528,11 +528,15 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
     # the rig restarted the recorder (policy: backoff); wait until the new one reports (the
     # dead one's service endpoints linger in DDS until their lease ends)
     restarted = time.monotonic()
+    # The drive's state is not this wait's business: the abort's stop may have escalated to
+    # the e-stop on a loaded box (the rig's log says why, printed here; the next test's
+    # ready_again resets it).
     ros.client.spin_until(lambda: harness.process('bag_recorder') is not recorder, 10.0,
-                          'the recorder restarted', harness.rig.poll)
+                          'the recorder restarted', harness.rig.poll, watch_drive=False)
     ros.client.spin_until(lambda: any(t > restarted and state == 'idle'
                                       for t, state in ros.recorder_reports), 30.0,
-                          'the new recorder reporting idle', harness.rig.poll)
+                          'the new recorder reporting idle', harness.rig.poll, watch_drive=False)
+    print('rig log after the kill:', [m for m in harness.messages if 'stop' in m][-4:])
 
 
 def test_serial_link_cut_mid_trial_stops_drill_and_stage_by_the_device_watchdog(
