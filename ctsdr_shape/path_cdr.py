@@ -29,14 +29,45 @@ def _pad(length: int, alignment: int) -> int:
 
 def _header_bytes(stamp_sec: int, stamp_nanosec: int, frame_id: bytes) -> bytes:
     """std_msgs/Header; it must start 4-aligned (stamp) and ends unpadded."""
-    return (np.array([stamp_sec], '<i4').tobytes() + np.array([stamp_nanosec], '<u4').tobytes()
-            + np.array([len(frame_id) + 1], '<u4').tobytes() + frame_id + b'\x00')
+    return _HEADER_HEAD.pack(stamp_sec, stamp_nanosec, len(frame_id) + 1) + frame_id + b'\x00'
+
+
+_HEADER_HEAD = struct.Struct('<iII')      # stamp.sec, stamp.nanosec, frame_id length (+NUL)
 
 
 def heading_to_quaternion_z_w(heading_rad: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """A rotation about +z by heading: (z, w) of the unit quaternion (x = y = 0)."""
     half = 0.5 * np.asarray(heading_rad, dtype=np.float64)
     return np.sin(half), np.cos(half)
+
+
+class _PoseRecords(NamedTuple):
+    """Every pose after the first of an n-pose Path with this frame_id, as one record array:
+    a PoseStamped there starts 8-aligned, so all of them share a layout."""
+
+    template: np.ndarray        # frame_id, its length and the padding filled in; stamps 0
+    prefix: int                 # bytes of header + padding before each pose's 7 float64
+
+
+_RECORDS: dict[tuple[bytes, int], _PoseRecords] = {}
+_RECORDS_KEPT = 16              # a node shapes a few (frame_id, size) pairs, not many
+
+
+def _pose_records(frame: bytes, count: int) -> _PoseRecords:
+    key = (frame, count)
+    records = _RECORDS.get(key)
+    if records is None:
+        header = _header_bytes(0, 0, frame)
+        prefix = len(header) + _pad(len(header), 8)
+        dtype = np.dtype({'names': ['sec', 'nanosec', 'head', 'pose'],
+                          'formats': ['<i4', '<u4', f'V{prefix - 8}', ('<f8', 7)],
+                          'offsets': [0, 4, 8, prefix], 'itemsize': prefix + 56})
+        template = np.zeros(count, dtype=dtype)
+        template['head'] = np.void(header[8:] + b'\x00' * (prefix - len(header)))
+        if len(_RECORDS) >= _RECORDS_KEPT:
+            _RECORDS.clear()
+        records = _RECORDS[key] = _PoseRecords(template, prefix)
+    return records
 
 
 def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m: np.ndarray,
@@ -49,33 +80,33 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
     n = x.size
     sec, nanosec = split_stamp_ns(stamp_ns)
     frame = frame_id.encode('utf-8')
-    out = bytearray(_header_bytes(sec, nanosec, frame))
-    out += b'\x00' * _pad(len(out), 4)
-    out += np.array([n], '<u4').tobytes()
-    if n == 0:
-        return _ENCAPSULATION_CDR_LE + bytes(out)
-    qz, qw = heading_to_quaternion_z_w(heading_rad)
-    poses = np.zeros((n, 7), dtype='<f8')
-    poses[:, 0] = x
-    poses[:, 1] = y_m
-    poses[:, 2] = z_m
-    poses[:, 5] = qz
-    poses[:, 6] = qw
     pose_header = _header_bytes(sec, nanosec, frame)
+    out = bytearray(_ENCAPSULATION_CDR_LE)
+    out += pose_header                      # the Path's header: the same bytes
+    out += b'\x00' * _pad(len(out) - 4, 4)
+    out += struct.pack('<I', n)
+    if n == 0:
+        return bytes(out)
+    qz, qw = heading_to_quaternion_z_w(heading_rad)
     # First pose: starts wherever the sequence length left us (4-aligned).
     out += pose_header
-    out += b'\x00' * _pad(len(out), 8)
-    out += poses[0].tobytes()
+    out += b'\x00' * _pad(len(out) - 4, 8)
+    out += struct.pack('<7d', float(x[0]), float(y_m[0]), z_m, 0.0, 0.0, float(qz[0]),
+                       float(qw[0]))
     if n > 1:
-        # Every later pose starts 8-aligned, so they share one record layout.
-        prefix = len(pose_header) + _pad(len(pose_header), 8)
-        record = np.dtype({'names': ['head', 'pose'], 'formats': [f'V{prefix}', ('<f8', 7)],
-                           'offsets': [0, prefix], 'itemsize': prefix + 56})
-        rest = np.zeros(n - 1, dtype=record)
-        rest['head'] = np.void(pose_header + b'\x00' * (prefix - len(pose_header)))
-        rest['pose'] = poses[1:]
+        records = _pose_records(frame, n - 1)
+        rest = records.template.copy()
+        rest['sec'] = sec
+        rest['nanosec'] = nanosec
+        pose = rest['pose']
+        pose[:, 0] = x[1:]
+        pose[:, 1] = y_m[1:]
+        if z_m:
+            pose[:, 2] = z_m
+        pose[:, 5] = qz[1:]
+        pose[:, 6] = qw[1:]
         out += rest.tobytes()
-    return _ENCAPSULATION_CDR_LE + bytes(out)
+    return bytes(out)
 
 
 def serialize_planar_pose_stamped(*, stamp_ns: int, frame_id: str, x_m: float, y_m: float,
