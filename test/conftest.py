@@ -128,9 +128,9 @@ def pytest_terminal_summary(terminalreporter) -> None:
 
 
 
-# --- order for two workers (pytest-xdist, --dist loadfile) --------------------------------------
+# --- order for the workers (pytest-xdist, --dist loadfile) --------------------------------------
 # Files go to the workers in collection order, whole. The few that take most of the time are
-# put first, so the two workers end together instead of one finishing a long file alone at the
+# put first, so the workers end together instead of one finishing a long file alone at the
 # end. Longest first, from the suite's --durations (seconds of one file on a loaded box); a
 # file missing here runs after these, in its usual order.
 HEAVY_FIRST = (
