@@ -128,6 +128,51 @@ def pytest_terminal_summary(terminalreporter) -> None:
 
 
 
+# --- how many workers (setup.cfg: -n auto) --------------------------------------------------
+# Three workers when the box is idle: the suite's processes leave a 2-core box a quarter
+# idle with two (433 s against 313 s with three, measured idle). On a box already busy with
+# other work a third worker only adds contention, and the rig's timing (the device
+# watchdog, the supervisor's 0.1 s shape timeout) is what then suffers: two there. The box's
+# own busy share over half a second decides; PYTEST_XDIST_AUTO_NUM_WORKERS or -n N override.
+IDLE_WORKERS, BUSY_WORKERS = 3, 2
+BUSY_ABOVE_CORES = 0.5          # other work taking more than this many cores: the box is busy
+_workers_why: list[str] = []
+
+
+def _busy_cores(window_s: float = 0.5) -> float:
+    """CPU cores in use on the whole box over `window_s` (from /proc/stat)."""
+    import time
+
+    def sample() -> tuple[int, int]:
+        with open('/proc/stat') as stat:
+            fields = [int(v) for v in stat.readline().split()[1:]]
+        idle = fields[3] + fields[4]          # idle + iowait
+        return sum(fields[:8]) - idle, sum(fields[:8])
+    busy0, total0 = sample()
+    time.sleep(window_s)
+    busy1, total1 = sample()
+    return (os.cpu_count() or 1) * (busy1 - busy0) / max(1, total1 - total0)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    forced = os.environ.get('PYTEST_XDIST_AUTO_NUM_WORKERS')
+    if forced:
+        _workers_why.append(f'{forced} (PYTEST_XDIST_AUTO_NUM_WORKERS)')
+        return int(forced)
+    try:
+        cores = _busy_cores()
+    except OSError:
+        cores = float('nan')
+    workers = IDLE_WORKERS if cores <= BUSY_ABOVE_CORES else BUSY_WORKERS
+    _workers_why.append(f'{workers} (the box had {cores:.2f} of {os.cpu_count()} cores busy; '
+                        f'{IDLE_WORKERS} when at most {BUSY_ABOVE_CORES}, else {BUSY_WORKERS})')
+    return workers
+
+
+def pytest_report_header(config: pytest.Config) -> list[str]:
+    return [f'xdist workers: {why}' for why in _workers_why]
+
+
 # --- order for the workers (pytest-xdist, --dist loadfile) --------------------------------------
 # Files go to the workers in collection order, whole. The few that take most of the time are
 # put first, so the workers end together instead of one finishing a long file alone at the
