@@ -221,10 +221,12 @@ class Recorder:
         """A topic the node subscribed to; it goes into the open bag and every later one.
         Of a `latched` one the latest message is kept, also while idle, and opens every
         bag and every file after a split."""
-        self._topics[topic] = (msgtype, list(offered_qos))
         if latched:
             self._latched.add(topic)
+        # under the write lock: start() goes through the topics under it (the discovery
+        # thread adds them while a service opens a bag)
         with self._write_lock:
+            self._topics[topic] = (msgtype, list(offered_qos))
             if self._writer is not None:
                 try:
                     self._writer.add_topic(topic, msgtype, offered_qos)

@@ -1,9 +1,15 @@
-"""bag_recorder's edges: bag names within one second, a bag that cannot be closed.
+"""bag_recorder's edges: bag names within one second, a bag that cannot be closed, a topic
+discovered while a bag opens.
 
 Bag directories are named `<trial_id>_<UTC yyyymmdd_hhmmss>`, to the second. A recorder
 started with `autostart` and then told `~/start` for the trial (or a trial restarted at
 once) asked for the same name twice; the second bag failed with 'exists' and the recorder
 went to FAILED, recording nothing for the trial.
+
+A topic is added by bag_recorder's discovery thread while `~/start` (the executor) opens a
+bag; the bag's topic list changed under start()'s loop, the service callback raised
+'dictionary changed size during iteration' and the recorder process died mid-trial
+(a restarted recorder, test_trial_faults: the runner's ~/start never answered).
 
 Closing a bag writes its summary and metadata.yaml; when that fails (full disk, the folder
 gone) the recorder held its write lock while reporting the failure, which takes the same
@@ -390,3 +396,33 @@ def test_autostart_records_every_topic_from_its_subscription_on(tmp_path: Path) 
         texts[topic].append(raw[8:].rstrip(b'\x00').decode())
     assert texts['/stream'] == sent
     assert texts['/events'] == ['before the recorder']
+
+
+def test_a_topic_added_while_a_bag_opens_is_recorded_in_it(tmp_path: Path, monkeypatch) -> None:
+    from ctsdr_bag import recorder as recorder_module
+    recorder = Recorder(tmp_path)
+    recorder.add_topic('/trial_events', 'std_msgs/msg/String', [make_qos()])
+    adder = threading.Thread(target=lambda: recorder.add_topic(
+        '/late', 'std_msgs/msg/String', [make_qos()]))
+    original = recorder_module.BagWriter.add_topic
+
+    def add_topic(self, topic, msgtype, qos):
+        original(self, topic, msgtype, qos)
+        if topic == '/trial_events' and not adder.is_alive():
+            # the discovery thread adds a topic while start() goes through the list; it
+            # must wait for the bag to be open (it did not: start() raised RuntimeError)
+            adder.start()
+            adder.join(0.3)
+    monkeypatch.setattr(recorder_module.BagWriter, 'add_topic', add_topic)
+    try:
+        bag = recorder.start({'ctsdr.trial_id': 'R39-3'})
+        adder.join(5.0)
+        assert not adder.is_alive()
+        recorder.offer('/late', STRING_CDR, 1_000_000_000)
+        assert recorder.state is RecorderState.RECORDING, recorder.error
+        assert recorder.stop() == bag
+    finally:
+        recorder.close()
+    with AnyReader([bag]) as reader:
+        assert {c.topic for c in reader.connections} == {'/trial_events', '/late'}
+        assert reader.message_count == 1
