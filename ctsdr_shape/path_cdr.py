@@ -76,7 +76,7 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
 
     Every pose carries the path's stamp and frame_id.
     """
-    x = np.asarray(x_m, dtype=np.float64)
+    x = np.asarray(x_m, dtype=np.float64).reshape(-1)
     n = x.size
     sec, nanosec = split_stamp_ns(stamp_ns)
     frame = frame_id.encode('utf-8')
@@ -87,11 +87,14 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
     out += struct.pack('<I', n)
     if n == 0:
         return bytes(out)
-    qz, qw = heading_to_quaternion_z_w(heading_rad)
+    # a scalar (or length-1) y or heading applies to every pose
+    y = np.broadcast_to(np.asarray(y_m, dtype=np.float64).reshape(-1), (n,))
+    qz, qw = heading_to_quaternion_z_w(
+        np.broadcast_to(np.asarray(heading_rad, dtype=np.float64).reshape(-1), (n,)))
     # First pose: starts wherever the sequence length left us (4-aligned).
     out += pose_header
     out += b'\x00' * _pad(len(out) - 4, 8)
-    out += struct.pack('<7d', float(x[0]), float(y_m[0]), z_m, 0.0, 0.0, float(qz[0]),
+    out += struct.pack('<7d', float(x[0]), float(y[0]), z_m, 0.0, 0.0, float(qz[0]),
                        float(qw[0]))
     if n > 1:
         records = _pose_records(frame, n - 1)
@@ -100,9 +103,8 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
         rest['nanosec'] = nanosec
         pose = rest['pose']
         pose[:, 0] = x[1:]
-        pose[:, 1] = y_m[1:]
-        if z_m:
-            pose[:, 2] = z_m
+        pose[:, 1] = y[1:]
+        pose[:, 2] = z_m
         pose[:, 5] = qz[1:]
         pose[:, 6] = qw[1:]
         out += rest.tobytes()
