@@ -106,9 +106,11 @@ class RigClient:
     # -- waiting ----------------------------------------------------------------------------
     def spin_until(self, condition: Callable[[], bool], timeout_s: float, what: str,
                    check: Callable[[], None] | None = None, *,
-                   expected_alarm: str | None = None, watch_drive: bool = True) -> None:
-        """Spin until `condition()`; RigError on timeout, or (`watch_drive`) as soon as the
-        drive reports ALARM or ESTOP during the wait (other than `expected_alarm`)."""
+                   expected_alarm: str | None = None,
+                   tolerate: frozenset[str] = frozenset()) -> None:
+        """Spin until `condition()`; RigError on timeout, or as soon as the drive reports
+        ALARM or ESTOP during the wait (other than ALARM `expected_alarm`, or a state in
+        `tolerate`)."""
         started = time.monotonic()
         deadline = started + timeout_s
         while not condition():
@@ -118,8 +120,10 @@ class RigClient:
                 check()
             # only a report made during this wait counts: the one before it may still show
             # the boot alarm that the command being waited on clears
-            state = self.device_state_since(started) if watch_drive else ''
-            if state == 'ALARM' and self._device[1].get('alarm') == expected_alarm:
+            state = self.device_state_since(started)
+            if state in tolerate:
+                pass
+            elif state == 'ALARM' and self._device[1].get('alarm') == expected_alarm:
                 pass    # the alarm the command being waited on clears (NOT_HOMED for HOME)
             elif state in ('ALARM', 'ESTOP'):
                 raise RigError(f"drive in {state} ({self._device[1].get('alarm')}) while "
@@ -157,11 +161,13 @@ class RigClient:
             raise RigError(f'{what} refused: {response.message}')
         return response
 
-    def wait_for_drive(self, check=None) -> None:
-        # a drive that just booted is in ALARM NOT_HOMED (its /diagnostics may come before
-        # the first joint_states matches): that is the state being waited out, not a fault
+    def wait_for_drive(self, check=None, *, booting: bool = False) -> None:
+        """Until joint_states arrive. `booting`: the drive was just started and is not homed
+        yet, so its ALARM NOT_HOMED (its /diagnostics may come before the first joint_states
+        match) is the state being waited out; otherwise that alarm fails the wait."""
         self.spin_until(lambda: time.monotonic() - self._joint_monotonic < 0.5, 30.0,
-                        'joint_states from drive_node', check, expected_alarm='NOT_HOMED')
+                        'joint_states from drive_node', check,
+                        expected_alarm='NOT_HOMED' if booting else None)
 
     def home(self, check=None) -> None:
         self._call(self._home, Trigger.Request(), 'homing', check)

@@ -141,7 +141,7 @@ def _record_trial(tmp_path: Path, env: dict[str, str], context) -> Path:
                          {'port': str(link), 'insertion_speed_mps': 0.005, 'watchdog_ms': 1000})
         rig = RigClient(context)
         try:
-            rig.wait_for_drive(group.check_alive)
+            rig.wait_for_drive(group.check_alive, booting=True)
             rig.home(group.check_alive)
             # as `ctsdr demo`: the mock binds port 0 and reports the port it got
             started_ns = time.time_ns()

@@ -32,6 +32,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,6 +239,9 @@ def rig_ready(harness: Harness) -> Harness:
     test before it left behind."""
     harness.ros.ready_again()
     return harness
+
+
+ESTOP_ONLY = frozenset({'ESTOP'})
 
 
 def strictly_increasing(stamps: list[int]) -> bool:
@@ -528,15 +532,19 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
     # the rig restarted the recorder (policy: backoff); wait until the new one reports (the
     # dead one's service endpoints linger in DDS until their lease ends)
     restarted = time.monotonic()
-    # The drive's state is not this wait's business: the abort's stop may have escalated to
-    # the e-stop on a loaded box (the rig's log says why, printed here; the next test's
-    # ready_again resets it).
+    # The abort's stop may have escalated to the e-stop on a loaded box (drive_node/stop
+    # not confirmed within 3 s): the drill and stage are stopped either way and the next
+    # test's ready_again resets it, so an ESTOP does not fail these waits (an ALARM does),
+    # but it is said, with the rig's word on the stop.
     ros.client.spin_until(lambda: harness.process('bag_recorder') is not recorder, 10.0,
-                          'the recorder restarted', harness.rig.poll, watch_drive=False)
+                          'the recorder restarted', harness.rig.poll, tolerate=ESTOP_ONLY)
     ros.client.spin_until(lambda: any(t > restarted and state == 'idle'
                                       for t, state in ros.recorder_reports), 30.0,
-                          'the new recorder reporting idle', harness.rig.poll, watch_drive=False)
-    print('rig log after the kill:', [m for m in harness.messages if 'stop' in m][-4:])
+                          'the new recorder reporting idle', harness.rig.poll,
+                          tolerate=ESTOP_ONLY)
+    if ros.client.device_state_since(restarted) == 'ESTOP':
+        warnings.warn('the abort\'s stop escalated to the e-stop: '
+                      + '; '.join(m for m in harness.messages if 'drive_node/' in m)[-600:])
 
 
 def test_serial_link_cut_mid_trial_stops_drill_and_stage_by_the_device_watchdog(
