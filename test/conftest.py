@@ -129,18 +129,27 @@ def pytest_terminal_summary(terminalreporter) -> None:
 
 
 # --- how many workers (setup.cfg: -n auto) --------------------------------------------------
-# Three workers when the box is idle: the suite's processes leave a 2-core box a quarter
-# idle with two (433 s against 313 s with three, measured idle). On a box already busy with
-# other work a third worker only adds contention, and the rig's timing (the device
-# watchdog, the supervisor's 0.1 s shape timeout) is what then suffers: two there. The box's
-# own busy share over half a second decides; PYTEST_XDIST_AUTO_NUM_WORKERS or -n N override.
+# One more worker than cores when the box is idle: the suite's processes leave a 2-core box a
+# quarter idle with two (433 s against 313 s with three, measured idle). On a box already
+# busy with other work an extra worker only adds contention, and the rig's timing (the
+# device watchdog, the supervisor's 0.1 s shape timeout) is what then suffers: there, two
+# (one on a single core). Never more than three: the rigs' own processes fill the cores.
+# The box's busy share over half a second decides, for the cores this process may use;
+# PYTEST_XDIST_AUTO_NUM_WORKERS or -n N override it.
 IDLE_WORKERS, BUSY_WORKERS = 3, 2
-BUSY_ABOVE_CORES = 0.5          # other work taking more than this many cores: the box is busy
+BUSY_ABOVE = 0.25               # other work using more than this share of the cores: busy
 _workers_why: list[str] = []
 
 
-def _busy_cores(window_s: float = 0.5) -> float:
-    """CPU cores in use on the whole box over `window_s` (from /proc/stat)."""
+def _usable_cpus() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _busy_share(window_s: float = 0.5) -> float:
+    """The share of the machine's CPU time in use over `window_s` (from /proc/stat)."""
     import time
 
     def sample() -> tuple[int, int]:
@@ -151,26 +160,30 @@ def _busy_cores(window_s: float = 0.5) -> float:
     busy0, total0 = sample()
     time.sleep(window_s)
     busy1, total1 = sample()
-    return (os.cpu_count() or 1) * (busy1 - busy0) / max(1, total1 - total0)
+    return (busy1 - busy0) / max(1, total1 - total0)
 
 
-def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    forced = os.environ.get('PYTEST_XDIST_AUTO_NUM_WORKERS')
-    if forced:
-        _workers_why.append(f'{forced} (PYTEST_XDIST_AUTO_NUM_WORKERS)')
+@pytest.hookimpl(optionalhook=True)     # xdist absent or -p no:xdist: not called
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    forced = os.environ.get('PYTEST_XDIST_AUTO_NUM_WORKERS', '')
+    if forced.strip().isdigit():
+        _workers_why.append(f'{int(forced)} (PYTEST_XDIST_AUTO_NUM_WORKERS)')
         return int(forced)
+    cpus = _usable_cpus()
     try:
-        cores = _busy_cores()
-    except OSError:
-        cores = float('nan')
-    workers = IDLE_WORKERS if cores <= BUSY_ABOVE_CORES else BUSY_WORKERS
-    _workers_why.append(f'{workers} (the box had {cores:.2f} of {os.cpu_count()} cores busy; '
-                        f'{IDLE_WORKERS} when at most {BUSY_ABOVE_CORES}, else {BUSY_WORKERS})')
+        share = _busy_share()
+    except (OSError, ValueError, IndexError):
+        share = 0.0             # no /proc/stat: as on an idle box
+    busy = share > BUSY_ABOVE
+    workers = min(BUSY_WORKERS, cpus) if busy else min(IDLE_WORKERS, cpus + 1)
+    _workers_why.append(f'{workers} (the machine {100 * share:.0f} % busy: '
+                        f'{"busy, over" if busy else "idle, at most"} {100 * BUSY_ABOVE:.0f} %; '
+                        f'{cpus} usable cores)')
     return workers
 
 
 def pytest_report_header(config: pytest.Config) -> list[str]:
-    return [f'xdist workers: {why}' for why in _workers_why]
+    return [f'xdist workers (-n auto): {why}' for why in _workers_why]
 
 
 # --- order for the workers (pytest-xdist, --dist loadfile) --------------------------------------
