@@ -74,12 +74,13 @@ class Operator:
     def _on_shape(self, _raw: bytes) -> None:
         self.shapes += 1
 
-    def spin(self, condition, timeout_s: float, what: str, check=None) -> None:
+    def spin(self, condition, timeout_s: float, what: str, check=None, seen=None) -> None:
         def done() -> bool:
             if check is not None:
                 check()
             return condition()
-        assert spin_until(self.executor, done, timeout_s), f'timed out waiting for {what}'
+        assert spin_until(self.executor, done, timeout_s), (
+            f'timed out waiting for {what}' + (f' (seen: {seen()})' if seen else ''))
 
     def call(self, name: str, value: bool | None = None, timeout_s: float = 10.0):
         srv_type = Trigger if value is None else SetBool
@@ -145,10 +146,16 @@ def start_drilling_insertion(op: Operator, group: ProcessGroup, backend, *,
     op.spin(lambda: op.state == 'DISARMED' and op.supervisor_level == DiagnosticStatus.OK,
             30.0, 'supervisor DISARMED and all clear', check)
     assert op.call('drive_node/drill', True).success
+    # a command published before drive_node's subscription matched is lost (a loaded box
+    # discovers slowly)
+    op.spin(lambda: op.command.get_subscription_count() > 0, 30.0,
+            "drive_node's joint_command subscription", check)
     op.command.publish(JointState(name=['ctsdr_insertion'], position=[target_m],
                                   velocity=[0.0015]))
-    op.spin(lambda: backend.probe().steps > 200 and op.state == 'ARMED', 20.0,
-            'insertion under way and supervisor ARMED', check)
+    op.spin(lambda: backend.probe().steps > 200 and op.state == 'ARMED', 30.0,
+            'insertion under way and supervisor ARMED', check,
+            seen=lambda: f'{backend.probe().steps} steps, supervisor {op.state}, '
+                         f'trips {op.trips()}')
     assert op.trips() == [], f'tripped before the fault: {op.trips()}'
 
 

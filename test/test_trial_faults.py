@@ -544,7 +544,8 @@ def test_kill_9_of_the_recorder_mid_trial_leaves_a_recoverable_bag(rig_ready: Ha
                           tolerate=ESTOP_ONLY)
     if ros.client.device_state_since(restarted) == 'ESTOP':
         warnings.warn('the abort\'s stop escalated to the e-stop: '
-                      + '; '.join(m for m in harness.messages if 'drive_node/' in m)[-600:])
+                      + '; '.join(m for m in harness.messages if 'drive_node/' in m)[-600:],
+                      stacklevel=1)
 
 
 def test_serial_link_cut_mid_trial_stops_drill_and_stage_by_the_device_watchdog(
