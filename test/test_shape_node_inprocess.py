@@ -147,7 +147,9 @@ def test_strain_is_served_by_its_own_thread_not_the_executor(rclpy_context, node
                 assert node.set_parameters([Parameter('max_bridge_gauges', value=4)])[0] \
                     .successful
         deadline = time.monotonic() + 20.0
-        while node.pipeline.counters.frames_in < count and time.monotonic() < deadline:
+        # frames_in counts a frame as its reconstruction begins, frames_out as it ends:
+        # the last one may be under way when the 60th is counted in
+        while node.pipeline.counters.frames_out < count and time.monotonic() < deadline:
             time.sleep(0.05)
         assert node.pipeline.counters.frames_in == count
         assert node.pipeline.counters.frames_out == count
