@@ -303,8 +303,18 @@ def test_interrogator_loss_trips_and_reset_waits_for_the_link(rclpy_context, ros
             op.spin(lambda: not backend.probe().drill_on
                     and backend.probe().t - backend.probe().last_step_t > 0.3, 10.0,
                     'drill and stage stopped')
-            res = op.call('supervisor/reset')
-            assert not res.success and 'interrogator_lost' in res.message
+            # odisi_node says 'disconnected' once it has read the FIN: on a loaded box that
+            # may come after the shape timeout and the stop, so a reset refused for the
+            # timeout alone is asked again until the refusal names the link (it must, within
+            # a generous bound; never a success while the link is down)
+            deadline = time.monotonic() + 10.0
+            while True:
+                res = op.call('supervisor/reset')
+                assert not res.success, res.message
+                if 'interrogator_lost' in res.message or time.monotonic() > deadline:
+                    break
+                spin_until(op.executor, lambda: False, 0.2)     # events meanwhile
+            assert 'interrogator_lost' in res.message, res.message
             start_mock_odisi(group, MOCK_PARAMS, port=port)   # the instrument is back
             shapes = op.shapes
             # odisi_node holds frames until the next periodic metadata (<= 5 s)
