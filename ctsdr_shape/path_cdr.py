@@ -41,22 +41,17 @@ def heading_to_quaternion_z_w(heading_rad: np.ndarray | float) -> tuple[np.ndarr
     return np.sin(half), np.cos(half)
 
 
-class _PoseRecords(NamedTuple):
-    """Every pose after the first of an n-pose Path with this frame_id, as one record array:
-    a PoseStamped there starts 8-aligned, so all of them share a layout."""
-
-    template: np.ndarray        # frame_id, its length and the padding filled in; stamps 0
-    prefix: int                 # bytes of header + padding before each pose's 7 float64
-
-
-_RECORDS: dict[tuple[bytes, int], _PoseRecords] = {}
-_RECORDS_KEPT = 16              # a node shapes a few (frame_id, size) pairs, not many
+# Every pose after the first of an n-pose Path with a given frame_id, as one record array (a
+# PoseStamped there starts 8-aligned, so all of them share a layout): kept per (frame_id,
+# n) with the frame_id, its length and the padding filled in, stamps and poses zero.
+_TEMPLATES: dict[tuple[bytes, int], np.ndarray] = {}
+_TEMPLATES_KEPT = 16            # a node shapes a few (frame_id, size) pairs, not many
 
 
-def _pose_records(frame: bytes, count: int) -> _PoseRecords:
+def _pose_template(frame: bytes, count: int) -> np.ndarray:
     key = (frame, count)
-    records = _RECORDS.get(key)
-    if records is None:
+    template = _TEMPLATES.get(key)
+    if template is None:
         header = _header_bytes(0, 0, frame)
         prefix = len(header) + _pad(len(header), 8)
         dtype = np.dtype({'names': ['sec', 'nanosec', 'head', 'pose'],
@@ -64,10 +59,10 @@ def _pose_records(frame: bytes, count: int) -> _PoseRecords:
                           'offsets': [0, 4, 8, prefix], 'itemsize': prefix + 56})
         template = np.zeros(count, dtype=dtype)
         template['head'] = np.void(header[8:] + b'\x00' * (prefix - len(header)))
-        if len(_RECORDS) >= _RECORDS_KEPT:
-            _RECORDS.clear()
-        records = _RECORDS[key] = _PoseRecords(template, prefix)
-    return records
+        if len(_TEMPLATES) >= _TEMPLATES_KEPT:
+            _TEMPLATES.clear()
+        _TEMPLATES[key] = template
+    return template
 
 
 def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m: np.ndarray,
@@ -97,8 +92,7 @@ def serialize_planar_path(*, stamp_ns: int, frame_id: str, x_m: np.ndarray, y_m:
     out += struct.pack('<7d', float(x[0]), float(y[0]), z_m, 0.0, 0.0, float(qz[0]),
                        float(qw[0]))
     if n > 1:
-        records = _pose_records(frame, n - 1)
-        rest = records.template.copy()
+        rest = _pose_template(frame, n - 1).copy()
         rest['sec'] = sec
         rest['nanosec'] = nanosec
         pose = rest['pose']

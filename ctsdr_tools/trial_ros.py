@@ -288,9 +288,10 @@ class RosTrialRig:
             Parameter(name=k, value=value(v)) for k, v in values.items()])
         # Setting the same values again is harmless, so a request left unanswered is sent
         # again: Fast DDS can drop the answer to a client's first request to a node that has
-        # just (re)started (docs/drive.md, "Calling these services"). A restarted
-        # bag_recorder now and then answered none of 10 requests in 30 s (cause not found):
-        # from the third resend on, they go through a new client (endpoints matched afresh).
+        # just (re)started (docs/drive.md, "Calling these services"). From the third resend
+        # on they go through a new client (endpoints matched afresh): a defence kept from
+        # when a restarted bag_recorder answered none for 30 s (that was the recorder dying
+        # in ~/start, since fixed in ctsdr_bag/recorder.py).
         sent = [client.call_async(request), time.monotonic(), 0]
 
         def answered() -> bool:
